@@ -1,0 +1,53 @@
+"""Planar poses and transforms shared by the stages: (x, y, θ) arrays, batched over points."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+def wrap_angle(a: F64 | float) -> F64:
+    """Wrap to [-π, π)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def rot(theta: float) -> F64:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def compose(a: F64, b: F64) -> F64:
+    """Pose a ⊕ b: b expressed in a's frame, returned in a's parent frame."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))])
+
+
+def inverse(a: F64) -> F64:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2]))])
+
+
+def relative(a: F64, b: F64) -> F64:
+    """Pose of b in a's frame: a⁻¹ ⊕ b."""
+    return compose(inverse(a), b)
+
+
+def transform_points(pose: F64, pts: F64) -> F64:
+    """Points (n, 2) given in the frame of ``pose`` into its parent frame."""
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    return pts @ rot(float(pose[2])).T + np.asarray(pose[:2], dtype=float)
+
+
+def transform_vectors(pose: F64, vec: F64) -> F64:
+    """Free vectors (velocities) (n, 2) rotated by the pose's heading."""
+    return np.asarray(vec, dtype=float).reshape(-1, 2) @ rot(float(pose[2])).T
+
+
+def polar_to_xy(ranges: F64, angles: F64) -> F64:
+    return np.stack([ranges * np.cos(angles), ranges * np.sin(angles)], axis=-1)
+
+
+def beam_angles(n: int, angle_min: float, angle_increment: float) -> F64:
+    return angle_min + angle_increment * np.arange(n, dtype=float)

@@ -1,0 +1,323 @@
+"""The service runtime that every artrack service stands on.
+
+A :class:`Service` opens one Zenoh session, declares the liveliness token ``…/<node>/alive``, publishes
+``…/<node>/stats`` about once a second, and shuts down cleanly on SIGTERM and SIGINT. Subscriptions
+decode through :mod:`common.schema`; a payload that fails to decode is dropped, counted as ``invalid``
+and logged (rate limited); a handler that raises is counted as ``errors`` and logged. Neither ever stops
+the service. All handlers run in one dispatch thread, in arrival order, so pure cores need no locks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import psutil
+import zenoh
+
+from common import keys, schema
+from common.zconfig import ZenohSettings, open_session
+
+M = TypeVar("M", bound=schema.Message)
+log = logging.getLogger("artrack")
+
+
+# --------------------------------------------------------------------------- logging
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message and any ``extra={"fields": {...}}``."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "t": round(record.created, 3),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        out.update(getattr(record, "fields", {}) or {})
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def setup_logging(level: str = "info") -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("ARTRACK_LOG_FORMAT", "json") == "json":
+        handler.setFormatter(JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+class RateLimitedLog:
+    """At most ``burst`` lines per ``period`` seconds for one kind of event; the rest are counted."""
+
+    def __init__(self, logger: logging.Logger, period: float = 5.0, burst: int = 5) -> None:
+        self.logger, self.period, self.burst = logger, period, burst
+        self._window: dict[str, tuple[float, int, int]] = {}
+
+    def warning(self, kind: str, msg: str, **fields: Any) -> None:
+        now = time.monotonic()
+        start, shown, hidden = self._window.get(kind, (now, 0, 0))
+        if now - start > self.period:
+            if hidden:
+                fields["suppressed"] = hidden
+            start, shown, hidden = now, 0, 0
+        if shown < self.burst:
+            self.logger.warning(msg, extra={"fields": {"kind": kind, **fields}})
+            shown += 1
+        else:
+            hidden += 1
+        self._window[kind] = (start, shown, hidden)
+
+
+# --------------------------------------------------------------------------- command-line options
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every service takes: identity on the bus and how to reach the router."""
+    g = p.add_argument_group("bus")
+    g.add_argument("--robot", default=os.environ.get("ARTRACK_ROBOT") or keys.default_robot(),
+                   help="robot name in key expressions (default: $ARTRACK_ROBOT or the host name)")
+    g.add_argument("--fleet", default=os.environ.get("ARTRACK_FLEET", keys.DEFAULT_FLEET),
+                   help="fleet name in key expressions (default: artrack)")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447); repeatable")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on; repeatable")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
+    g.add_argument("--log-level", default=os.environ.get("ARTRACK_LOG_LEVEL", "info"))
+
+
+def settings_from_args(args: argparse.Namespace, mode: str = "client") -> ZenohSettings:
+    s = ZenohSettings.from_env(mode)
+    if getattr(args, "zenoh_config", None):
+        s.config_file = args.zenoh_config
+        s.connect = [] if mode == "router" else s.connect
+    if getattr(args, "connect", None):
+        s.connect = list(args.connect)
+    if getattr(args, "listen", None):
+        s.listen = list(args.listen)
+    return s
+
+
+# --------------------------------------------------------------------------- the service
+
+
+@dataclass
+class Counters:
+    frames_in: int = 0
+    frames_out: int = 0
+    invalid: int = 0
+    dropped: int = 0
+    errors: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Service:
+    """One artrack process on the bus. Use as a context manager, then call :meth:`run`."""
+
+    STATS_PERIOD_S = 1.0
+    QUEUE_LIMIT = 10_000
+
+    def __init__(self, node: str, *, robot: str, fleet: str = keys.DEFAULT_FLEET,
+                 settings: ZenohSettings | None = None) -> None:
+        self.node = keys.check_chunk(node, "node")
+        self.robot = keys.check_chunk(robot, "robot")
+        self.fleet = keys.check_chunk(fleet, "fleet")
+        self.settings = settings or ZenohSettings.from_env("client")
+        self.log = logging.getLogger(f"artrack.{node}")
+        self.rlog = RateLimitedLog(self.log)
+        self.counters = Counters()
+        self.stop_event = threading.Event()
+        self._queue: queue.Queue[tuple[Callable[..., Any], Any]] = queue.Queue(self.QUEUE_LIMIT)
+        self._latencies: deque[float] = deque(maxlen=1000)
+        self._seq: dict[str, int] = {}
+        self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
+        self._entities: list[Any] = []
+        self._started = time.monotonic()
+        self._proc = psutil.Process()
+        self._proc.cpu_percent(None)
+        self.session: zenoh.Session = open_session(self.settings)
+        self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot, node))
+        self._stats_pub = self.session.declare_publisher(keys.stats_key(self.fleet, self.robot, node))
+        self.log.info("started", extra={"fields": {"robot": robot, "fleet": fleet, "mode": self.settings.mode,
+                                                   "connect": self.settings.connect}})
+
+    # ---- keys and publishing
+
+    def key(self, topic: tuple[str, str], robot: str | None = None) -> str:
+        return keys.key(self.fleet, robot or self.robot, *topic)
+
+    def next_seq(self, topic: str) -> int:
+        self._seq[topic] = self._seq.get(topic, -1) + 1
+        return self._seq[topic]
+
+    def publisher(self, topic: tuple[str, str], *, reliable: bool = True,
+                  block: bool = True) -> Callable[[schema.Message], None]:
+        """A function that encodes and publishes a message on ``…/<node>/<topic>`` of this robot."""
+        pub = self.session.declare_publisher(
+            self.key(topic),
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+        )
+        self._entities.append(pub)
+
+        def publish(msg: schema.Message) -> None:
+            pub.put(schema.encode(msg))
+            self.counters.frames_out += 1
+
+        return publish
+
+    # ---- subscribing
+
+    def subscribe(self, key_expr: str, cls: type[M], handler: Callable[[M], None], *,
+                  counts_as_frame: bool = True, with_key: bool = False) -> None:
+        """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            try:
+                self._queue.put_nowait((lambda kp: self._deliver(kp, cls, handler, counts_as_frame, with_key),
+                                        item))
+            except queue.Full:
+                self.counters.dropped += 1
+                self.rlog.warning("queue_full", "dispatch queue full; sample dropped", key=item[0])
+
+        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def _deliver(self, item: tuple[str, bytes], cls: type[M], handler: Callable[..., None],
+                 counts_as_frame: bool, with_key: bool) -> None:
+        key_expr, payload = item
+        try:
+            msg = schema.decode(payload, cls)
+        except schema.SchemaError as exc:
+            self.counters.invalid += 1
+            self.rlog.warning("invalid", "invalid message dropped", key=key_expr, error=str(exc))
+            return
+        if counts_as_frame:
+            self.counters.frames_in += 1
+        t0 = time.perf_counter()
+        try:
+            handler(key_expr, msg) if with_key else handler(msg)
+        except Exception as exc:  # a bad message must never stop the service
+            self.counters.errors += 1
+            self.rlog.warning("handler_error", "handler raised; message dropped", key=key_expr,
+                              error=repr(exc), trace=traceback.format_exc(limit=4))
+        finally:
+            self._latencies.append((time.perf_counter() - t0) * 1e3)
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in the dispatch thread (e.g. from a Zenoh callback or another thread)."""
+        self._queue.put((lambda _: fn(), None))
+
+    def every(self, period_s: float, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in the dispatch thread about every ``period_s`` seconds."""
+        self._timers.append((period_s, fn, [time.monotonic() + period_s]))
+
+    def declare(self, entity: Any) -> Any:
+        """Keep a Zenoh entity (queryable, liveliness subscriber, …) alive until shutdown."""
+        self._entities.append(entity)
+        return entity
+
+    # ---- stats
+
+    def stats(self) -> schema.Stats:
+        lat = sorted(self._latencies)
+        extra = dict(self.counters.extra)
+        extra["errors"] = self.counters.errors
+        if lat:
+            extra["latency_p99_ms"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+        return schema.Stats(
+            robot=self.robot, seq=self.next_seq("stats"), stamp=time.time(), node=self.node,
+            frames_in=self.counters.frames_in, frames_out=self.counters.frames_out,
+            invalid=self.counters.invalid, dropped=self.counters.dropped,
+            latency_ms=float(sum(lat) / len(lat)) if lat else 0.0,
+            cpu=self._proc.cpu_percent(None) / 100.0, rss_mb=self._proc.memory_info().rss / 2**20,
+            uptime_s=time.monotonic() - self._started, extra=extra,
+        )
+
+    def _publish_stats(self) -> None:
+        self._stats_pub.put(schema.encode(self.stats()))
+
+    # ---- lifecycle
+
+    def install_signal_handlers(self) -> None:
+        def stop(signum: int, _frame: Any) -> None:
+            self.log.info("signal", extra={"fields": {"signal": signal.Signals(signum).name}})
+            self.stop_event.set()
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+
+    def run(self, until: Callable[[], bool] | None = None) -> None:
+        """Dispatch samples and timers until SIGTERM/SIGINT, :meth:`stop` or ``until()`` is true."""
+        if threading.current_thread() is threading.main_thread():
+            self.install_signal_handlers()
+        next_stats = time.monotonic()
+        while not self.stop_event.is_set() and not (until and until()):
+            now = time.monotonic()
+            if now >= next_stats:
+                self._safe(self._publish_stats)
+                next_stats = now + self.STATS_PERIOD_S
+            for period, fn, due in self._timers:
+                if now >= due[0]:
+                    self._safe(fn)
+                    due[0] = now + period
+            try:
+                fn, item = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            fn(item)
+
+    def _safe(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception as exc:
+            self.counters.errors += 1
+            self.rlog.warning("timer_error", "periodic task raised", error=repr(exc),
+                              trace=traceback.format_exc(limit=4))
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def close(self) -> None:
+        try:
+            self._safe(self._publish_stats)
+            for e in reversed(self._entities):
+                try:
+                    e.undeclare()
+                except Exception:
+                    pass
+            self._token.undeclare()
+        finally:
+            self.session.close()
+            self.log.info("stopped", extra={"fields": {"frames_in": self.counters.frames_in,
+                                                       "frames_out": self.counters.frames_out,
+                                                       "invalid": self.counters.invalid}})
+
+    def __enter__(self) -> Service:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def service_from_args(node: str, args: argparse.Namespace) -> Service:
+    setup_logging(args.log_level)
+    return Service(node, robot=args.robot, fleet=args.fleet, settings=settings_from_args(args))

@@ -1,0 +1,59 @@
+"""Zenoh configuration.
+
+The embedded default needs no configuration: one router per robot listening on ``tcp/127.0.0.1:7447``;
+services connect to it as clients; multicast scouting and gossip are off and endpoints are explicit.
+Overrides, weakest first: a JSON5 config file (``--zenoh-config`` or ``ARTRACK_ZENOH_CONFIG``), the
+``ARTRACK_ZENOH_CONNECT`` / ``ARTRACK_ZENOH_LISTEN`` environment variables, then command-line flags.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class ZenohSettings:
+    mode: str = "client"  # "client" for services, "router" for `artrack router`, "peer" for tools
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+
+    @classmethod
+    def from_env(cls, mode: str = "client") -> ZenohSettings:
+        s = cls(mode=mode)
+        if mode == "router":
+            s.listen, s.connect = [DEFAULT_ENDPOINT], []
+        s.config_file = os.environ.get("ARTRACK_ZENOH_CONFIG") or None
+        if os.environ.get("ARTRACK_ZENOH_CONNECT"):
+            s.connect = [e for e in os.environ["ARTRACK_ZENOH_CONNECT"].split(",") if e]
+        if os.environ.get("ARTRACK_ZENOH_LISTEN"):
+            s.listen = [e for e in os.environ["ARTRACK_ZENOH_LISTEN"].split(",") if e]
+        return s
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    """Build a zenoh.Config: the file (if any) first, then the explicit settings on top of it."""
+    conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    if settings.connect or not settings.config_file:
+        conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    if settings.listen or not settings.config_file:
+        conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    if not settings.config_file:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    # Clients keep trying to reach their router rather than failing at start (robot boot order).
+    if settings.mode == "client":
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    return zenoh.open(make_config(settings))
