@@ -22,10 +22,17 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check common services tests
 
+# The pure cores (no Zenoh, no I/O) are type-checked; the thin service modules are linted only.
+PURE := common $(wildcard services/driver/s300.py services/driver/beams.py services/driver/recordings.py \
+  services/sim/scenario.py services/sim/world.py services/sim/raycast.py services/sim/simulator.py \
+  services/background/attenuation.py services/background/registration.py services/background/pipeline.py \
+  services/classifier/clustering.py services/classifier/features.py services/classifier/fuzzy_art.py \
+  services/classifier/voting.py services/classifier/model.py services/classifier/pipeline.py \
+  services/tracker/models.py services/tracker/imm.py services/tracker/jpda.py services/tracker/management.py \
+  services/tracker/metrics.py services/tracker/pipeline.py services/eval/scoring.py services/eval/chain.py)
+
 typecheck: $(STAMP)
-	$(BIN)/mypy common services/driver/s300.py services/background/attenuation.py \
-	  services/classifier/fuzzy_art.py services/classifier/features.py services/tracker/imm.py \
-	  services/tracker/jpda.py
+	$(BIN)/mypy $(PURE)
 
 test: lint typecheck
 	$(BIN)/python -m pytest -q $(ARGS)

@@ -161,8 +161,8 @@ class Odom(Message):
     x: float = scalar("float")
     y: float = scalar("float")
     theta: float = scalar("float")
-    v: float = scalar("float", 0.0)
-    w: float = scalar("float", 0.0)
+    speed: float = scalar("float", 0.0)
+    turn_rate: float = scalar("float", 0.0)
 
 
 @dataclass
@@ -305,7 +305,10 @@ def encode(msg: Message) -> bytes:
             out[name] = _encode_array(arr, spec.dtype)
         else:
             out[name] = _check_scalar(name, value, spec.kind)
-    return msgpack.packb(out, use_bin_type=True)
+    try:
+        return msgpack.packb(out, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError) as exc:  # e.g. an int beyond 64 bits in a map
+        raise SchemaError(f"cannot encode {msg.TYPE}: {exc}") from None
 
 
 def peek_type(payload: bytes) -> str:

@@ -1,0 +1,150 @@
+"""The wire schema (DESIGN §3): round trips, validation, and that arbitrary bytes only raise SchemaError."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import schema
+from common.schema import SchemaError
+
+finite = st.floats(allow_nan=True, allow_infinity=True, width=64)
+names = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=12)
+
+
+def _array(dtype: str, shape: tuple[int, ...], draw: st.DrawFn) -> np.ndarray:
+    n = int(np.prod(shape))
+    dt = np.dtype(dtype)
+    if dt.kind == "f":
+        vals = draw(st.lists(st.floats(width=32 if dt.itemsize == 4 else 64, allow_nan=True),
+                             min_size=n, max_size=n))
+    elif dt.kind == "b":
+        vals = draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    else:
+        info = np.iinfo(dt)
+        vals = draw(st.lists(st.integers(int(info.min), int(info.max)), min_size=n, max_size=n))
+    return np.array(vals, dtype=dt).reshape(shape)
+
+
+@st.composite
+def messages(draw: st.DrawFn, cls: type[schema.Message]) -> schema.Message:
+    dims: dict[str, int] = {}
+    kwargs: dict[str, object] = {}
+    for f in dataclasses.fields(cls):
+        spec = f.metadata["spec"]
+        if spec.optional and draw(st.booleans()):
+            continue
+        if spec.kind == "array":
+            shape = []
+            for d in spec.shape:
+                if isinstance(d, int):
+                    shape.append(d)
+                elif isinstance(d, str):
+                    shape.append(dims.setdefault(d, draw(st.integers(0, 6))))
+                else:
+                    shape.append(draw(st.integers(0, 6)))
+            kwargs[f.name] = _array(spec.dtype, tuple(shape), draw)
+        elif spec.kind == "float":
+            kwargs[f.name] = draw(finite)
+        elif spec.kind == "int":
+            kwargs[f.name] = draw(st.integers(-(2**62), 2**62))
+        elif spec.kind == "str":
+            kwargs[f.name] = draw(names)
+        elif spec.kind == "bool":
+            kwargs[f.name] = draw(st.booleans())
+        elif spec.kind == "strlist":
+            kwargs[f.name] = draw(st.lists(names, max_size=4))
+        elif spec.kind == "map":
+            values = st.integers(-(2**63), 2**63 - 1) | st.text(max_size=5)
+            kwargs[f.name] = draw(st.dictionaries(names, values, max_size=3))
+    return cls(**kwargs)
+
+
+@pytest.mark.parametrize("cls", list(schema.MESSAGE_TYPES.values()), ids=list(schema.MESSAGE_TYPES))
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_every_valid_message_survives_round_trip(cls: type[schema.Message], data: st.DataObject) -> None:
+    msg = data.draw(messages(cls))
+    back = schema.decode(schema.encode(msg), cls)
+    assert schema.messages_equal(msg, back)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=600))
+def test_arbitrary_bytes_raise_only_schema_error(payload: bytes) -> None:
+    for cls in schema.MESSAGE_TYPES.values():
+        try:
+            schema.decode(payload, cls)
+        except SchemaError:
+            pass
+
+
+ANY_VALUE = (st.none() | st.integers(-(2**63), 2**63 - 1) | st.text(max_size=4) | st.binary(max_size=8)
+             | st.lists(st.integers(0, 9), max_size=3)
+             | st.dictionaries(st.text(max_size=3), st.integers(0, 9)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=8), ANY_VALUE, max_size=8))
+def test_arbitrary_maps_raise_only_schema_error(obj: dict) -> None:
+    obj = {**obj, "v": "1.0", "type": "scan"}
+    with pytest.raises(SchemaError):
+        schema.decode(msgpack.packb(obj), schema.Scan)
+
+
+def _scan(n: int = 361) -> schema.Scan:
+    return schema.Scan(robot="r", seq=3, stamp=1.5, ranges=np.linspace(0.5, 9.0, n, dtype=np.float32),
+                       angle_min=-np.pi / 2, angle_increment=np.pi / (n - 1), range_max=9.6)
+
+
+def test_arrays_travel_as_little_endian_bin_with_dtype_and_shape() -> None:
+    raw = msgpack.unpackb(schema.encode(_scan()))
+    assert raw["v"] == schema.SCHEMA_VERSION and raw["type"] == "scan"
+    assert raw["ranges"]["dtype"] == "<f4" and raw["ranges"]["shape"] == [361]
+    assert isinstance(raw["ranges"]["data"], bytes) and len(raw["ranges"]["data"]) == 361 * 4
+    assert {"robot", "seq", "stamp"} <= raw.keys()
+
+
+def _tampered(**changes: object) -> bytes:
+    raw = msgpack.unpackb(schema.encode(_scan()))
+    raw.update(changes)
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"v": "2.0"}, "newer"),
+    ({"v": "0.9"}, "older"),
+    ({"v": 1}, "version string"),
+    ({"type": "odom"}, "expected 'scan'"),
+    ({"seq": "three"}, "seq: expected an int"),
+    ({"stamp": None}, "stamp: missing"),
+    ({"ranges": {"dtype": "<f8", "shape": [361], "data": b"\0" * 361 * 8}}, "dtype"),
+    ({"ranges": {"dtype": "<f4", "shape": [360], "data": b"\0" * 361 * 4}}, "bytes for shape"),
+    ({"ranges": {"dtype": "<f4", "shape": [19, 19], "data": b"\0" * 361 * 4}}, "dimensions"),
+    ({"flags": {"dtype": "|u1", "shape": [10], "data": b"\0" * 10}}, "n = 361 elsewhere"),
+])
+def test_malformed_messages_are_rejected_with_a_reason(changes: dict, message: str) -> None:
+    with pytest.raises(SchemaError, match=message):
+        schema.decode(_tampered(**changes), schema.Scan)
+
+
+def test_unknown_keys_are_ignored_and_minor_versions_accepted() -> None:
+    msg = schema.decode(_tampered(extra_field=[1, 2, 3], v="1.7"), schema.Scan)
+    assert msg.seq == 3 and msg.ranges.shape == (361,)
+
+
+def test_encoder_refuses_inconsistent_shapes() -> None:
+    bad = _scan()
+    bad.flags = np.zeros(5, np.uint8)
+    with pytest.raises(SchemaError, match="flags"):
+        schema.encode(bad)
+
+
+def test_oversized_payload_is_refused_before_unpacking() -> None:
+    with pytest.raises(SchemaError, match="exceeds"):
+        schema.decode(b"\0" * (schema.MAX_PAYLOAD_BYTES + 1), schema.Scan)
