@@ -105,10 +105,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace, mode: str = "client") -> ZenohSettings:
-    s = ZenohSettings.from_env(mode)
-    if getattr(args, "zenoh_config", None):
-        s.config_file = args.zenoh_config
-        s.connect = [] if mode == "router" else s.connect
+    """Embedded default < config file < environment < flags."""
+    s = ZenohSettings.from_env(mode, getattr(args, "zenoh_config", None))
     if getattr(args, "connect", None):
         s.connect = list(args.connect)
     if getattr(args, "listen", None):

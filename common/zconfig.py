@@ -25,11 +25,14 @@ class ZenohSettings:
     config_file: str | None = None
 
     @classmethod
-    def from_env(cls, mode: str = "client") -> ZenohSettings:
-        s = cls(mode=mode)
-        if mode == "router":
+    def from_env(cls, mode: str = "client", config_file: str | None = None) -> ZenohSettings:
+        """The embedded default for ``mode``, unless a config file is given (argument or
+        ``ARTRACK_ZENOH_CONFIG``): then its endpoints rule, and only explicit overrides are applied."""
+        s = cls(mode=mode, config_file=config_file or os.environ.get("ARTRACK_ZENOH_CONFIG") or None)
+        if s.config_file:
+            s.connect, s.listen = [], []
+        elif mode == "router":
             s.listen, s.connect = [DEFAULT_ENDPOINT], []
-        s.config_file = os.environ.get("ARTRACK_ZENOH_CONFIG") or None
         if os.environ.get("ARTRACK_ZENOH_CONNECT"):
             s.connect = [e for e in os.environ["ARTRACK_ZENOH_CONNECT"].split(",") if e]
         if os.environ.get("ARTRACK_ZENOH_LISTEN"):
@@ -49,7 +52,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
     # Clients keep trying to reach their router rather than failing at start (robot boot order).
-    if settings.mode == "client":
+    if settings.mode == "client" and not settings.config_file:
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/exit_on_failure", "false")
     return conf

@@ -66,6 +66,9 @@ def test_service_survives_100_malformed_payloads_and_counts_exactly_100(router: 
             keys.stats_key("artrack", "peer", "background"),
             lambda s: stats.append(schema.decode(s.payload.to_bytes(), schema.Stats)))
         pub = zenoh_client.declare_publisher("artrack/peer/driver/scan")
+        deadline = time.monotonic() + 10
+        while not stats and time.monotonic() < deadline:  # stats flow once it is subscribed and running
+            time.sleep(0.05)
         time.sleep(0.3)
         for payload in _malformed_payloads(np.random.default_rng(7)):
             pub.put(payload)
