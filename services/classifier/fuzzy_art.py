@@ -1,0 +1,182 @@
+"""On-line Fuzzy ART (Carpenter, Grossberg & Rosen 1991), vectorised over categories (paper section III).
+
+Inputs x ∈ [0, 1]^M are complement coded, I = (x, 1 − x), so |I| = M. For the categories j with weights
+w_j (all at once, one numpy expression):
+
+- choice T_j = |I ∧ w_j| / (α + |w_j|)        (∧ the element-wise minimum, |·| the L1 norm)
+- match  M_j = |I ∧ w_j| / M                  (vigilance test M_j ≥ ρ)
+- the categories are tried in order of decreasing T_j; equal T_j are tried lowest index first; the first
+  one that passes vigilance resonates; fast learning w_j ← β (I ∧ w_j) + (1 − β) w_j (β = 1);
+- if none resonates, a new category w = I is created.
+
+This is exactly the order and arithmetic of artlib's ``FuzzyART.step_fit`` (``np.lexsort((idx, -T))``,
+``operator.ge`` on the match, match divided by the original dimension M, sums taken left to right like its
+numba ``l1norm``, which is why the sums here are ``cumsum(...)[:, -1]``): on the same complement-coded
+inputs, labels and weights are identical until the cap binds.
+
+The cap (at most ``max_categories``, 10 in the paper): when an input resonates with no category and the
+cap is reached, it is assigned to the category with the highest match M_j (ties: lowest index) and the
+weights are NOT changed, so a stable category is never stretched by an input it does not match.
+:attr:`FuzzyART.last_created` and :attr:`FuzzyART.last_resonated` tell what the last :meth:`learn` did.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FuzzyARTConfig:
+    rho: float = 0.85  # vigilance ρ
+    alpha: float = 1e-6  # choice parameter α
+    beta: float = 1.0  # learning rate β (1: fast learning)
+    max_categories: int = 10
+
+
+def complement_code(x: F64) -> F64:
+    """I = (x, 1 − x) for one input (M,) or a batch (n, M)."""
+    x = np.asarray(x, dtype=float)
+    return np.concatenate([x, 1.0 - x], axis=-1)
+
+
+def l1_rows(a: F64) -> F64:
+    """Row L1 norms of non-negative rows, summed left to right (bit-identical to a sequential loop)."""
+    if a.shape[-1] == 0:
+        return np.zeros(a.shape[:-1])
+    return np.cumsum(a, axis=-1)[..., -1]
+
+
+def choice_and_match(i: F64, w: F64, w_norm: F64, alpha: float, dim: int) -> tuple[F64, F64]:
+    """T_j and M_j for every category at once (see the module docstring)."""
+    s = l1_rows(np.minimum(i, w))
+    return s / (alpha + w_norm), s / dim
+
+
+def resonant_category(t: F64, m: F64, rho: float) -> int:
+    """The first category in order of decreasing choice (ties: lowest index) whose match ≥ ρ, or -1.
+
+    Searching in that order and stopping at the first that passes vigilance picks the passing category
+    of largest T, the lowest index among equal T: one masked ``argmax`` (which returns the first maximum).
+    """
+    if len(t) == 0:
+        return -1
+    masked = np.where(m >= rho, t, -np.inf)
+    j = int(np.argmax(masked))
+    return j if masked[j] > -np.inf else -1
+
+
+class FuzzyART:
+    """On-line Fuzzy ART with complement coding and a category cap. Inputs are vectors in [0, 1]^M."""
+
+    def __init__(self, rho: float = 0.85, alpha: float = 1e-6, beta: float = 1.0,
+                 max_categories: int = 10, dim: int = 14) -> None:
+        if not (0.0 <= rho <= 1.0 and alpha >= 0.0 and 0.0 < beta <= 1.0 and max_categories >= 1):
+            raise ValueError("need 0 ≤ ρ ≤ 1, α ≥ 0, 0 < β ≤ 1 and max_categories ≥ 1")
+        self.rho, self.alpha, self.beta = float(rho), float(alpha), float(beta)
+        self.max_categories, self.dim = int(max_categories), int(dim)
+        self._w = np.zeros((self.max_categories, 2 * self.dim))
+        self._w_norm = np.zeros(self.max_categories)
+        self.n_categories = 0
+        self.last_created = False
+        self.last_resonated = False
+
+    @classmethod
+    def from_config(cls, cfg: FuzzyARTConfig, dim: int = 14) -> FuzzyART:
+        return cls(cfg.rho, cfg.alpha, cfg.beta, cfg.max_categories, dim)
+
+    # ---- state
+
+    @property
+    def weights(self) -> F64:
+        """Complement-coded weights of the categories, (c, 2M) (a copy)."""
+        return self._w[: self.n_categories].copy()
+
+    def set_weights(self, weights: F64) -> None:
+        w = np.asarray(weights, dtype=float).reshape(-1, 2 * self.dim)
+        if len(w) > self.max_categories:
+            raise ValueError(f"{len(w)} categories exceed the cap of {self.max_categories}")
+        if np.any(~np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
+            raise ValueError("weights must lie in [0, 1]")
+        self._w[:] = 0.0
+        self._w[: len(w)] = w
+        self.n_categories = len(w)
+        self._w_norm[:] = 0.0
+        self._w_norm[: len(w)] = l1_rows(w)
+
+    def _check(self, x: F64) -> F64:
+        x = np.asarray(x, dtype=float).ravel()
+        if x.shape[0] != self.dim:
+            raise ValueError(f"input of length {x.shape[0]}, expected {self.dim}")
+        i = complement_code(x)
+        if not i.min() >= 0.0:  # x ≥ 0 and 1 − x ≥ 0, and no NaN
+            raise ValueError("inputs must lie in [0, 1] (normalise first)")
+        return i
+
+    def _tm(self, i: F64) -> tuple[F64, F64]:
+        c = self.n_categories
+        return choice_and_match(i, self._w[:c], self._w_norm[:c], self.alpha, self.dim)
+
+    # ---- classify and learn
+
+    def classify(self, x: F64) -> int:
+        """The resonant category of x without learning, or -1 when none passes vigilance."""
+        t, m = self._tm(self._check(x))
+        return resonant_category(t, m, self.rho)
+
+    def classify_batch(self, x: F64) -> NDArray[np.int64]:
+        """:meth:`classify` for each row of (n, M)."""
+        x = np.asarray(x, dtype=float).reshape(-1, self.dim)
+        return np.array([self.classify(row) for row in x], dtype=np.int64)
+
+    def learn(self, x: F64) -> int:
+        """One on-line step: resonate and learn, or create a category, or (at the cap) assign only."""
+        i = self._check(x)
+        c = self.n_categories
+        self.last_created = self.last_resonated = False
+        if c == 0:
+            return self._create(i)
+        w_all = self._w[:c]
+        fuzzy_and = np.minimum(i, w_all)
+        s = l1_rows(fuzzy_and)
+        t, m = s / (self.alpha + self._w_norm[:c]), s / self.dim
+        j = resonant_category(t, m, self.rho)
+        if j >= 0:
+            if self.beta == 1.0:  # fast learning: β(I∧w) + 0·w is exactly I∧w, whose norm is s_j
+                self._w[j] = fuzzy_and[j]
+                self._w_norm[j] = s[j]
+            else:
+                w = self._w[j]
+                self._w[j] = self.beta * fuzzy_and[j] + (1.0 - self.beta) * w
+                self._w_norm[j] = l1_rows(self._w[j][None, :])[0]
+            self.last_resonated = True
+            return j
+        if c < self.max_categories:
+            return self._create(i)
+        return int(np.argmax(m))  # the cap binds: best match, lowest index on ties, weights unchanged
+
+    def fit(self, x: F64, max_epochs: int = 100) -> NDArray[np.int64]:
+        """Off-line training (the paper's "up to 100 epochs"): present the rows of ``x`` in order, epoch
+        after epoch, from the current weights, until an epoch changes nothing or ``max_epochs`` is reached.
+        Returns the labels of the last epoch. From empty weights this equals artlib's
+        ``fit(X, max_iter=max_epochs)`` (an epoch that changes nothing repeats itself exactly)."""
+        x = np.asarray(x, dtype=float).reshape(-1, self.dim)
+        labels = np.zeros(len(x), dtype=np.int64)
+        for _ in range(max_epochs):
+            before = self.weights
+            labels = np.array([self.learn(row) for row in x], dtype=np.int64)
+            if self.n_categories == len(before) and np.array_equal(self.weights, before):
+                break
+        return labels
+
+    def _create(self, i: F64) -> int:
+        j = self.n_categories
+        self._w[j] = i
+        self._w_norm[j] = l1_rows(i[None, :])[0]
+        self.n_categories += 1
+        self.last_created = True
+        return j

@@ -1,0 +1,191 @@
+"""The classifier stage (paper sections II–III), one scan at a time, messages in and out.
+
+    on_moving(Moving k)   -> Clusters k:  forgetting tick, distance clusters, eq. 7 filter, 14 features,
+                                          Fuzzy ART classification with the current (fleet) model, no
+                                          learning; category and dominance (eq. 8) per cluster
+    on_verified(Verified) -> None:        the clusters of scan ``scan_seq`` that the tracker verified are
+                                          learned by Fuzzy ART and voted for; per-track histograms
+    on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
+
+Learning changes only this robot's own model (at most 10 categories). Classification uses the fleet view:
+the own categories first (so their numbers are the own model's), then the other robots' categories
+(``model.merge_models``). Without other robots the view is the own model.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common import schema
+from services.classifier.clustering import ClusteringConfig, cluster_moving_points
+from services.classifier.features import (
+    N_FEATURES,
+    FeatureConfig,
+    align_previous_scan,
+    compute_features,
+    normalise_features,
+)
+from services.classifier.fuzzy_art import (
+    FuzzyART,
+    FuzzyARTConfig,
+    choice_and_match,
+    complement_code,
+    l1_rows,
+)
+from services.classifier.model import FleetModels, FleetView, check_model
+from services.classifier.voting import VotingConfig, VotingVector, dominant_mask
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    art: FuzzyARTConfig = field(default_factory=FuzzyARTConfig)
+    voting: VotingConfig = field(default_factory=VotingConfig)
+    #: range read for beams without a return when smoothing for eq. 7 (paper: 9.6 m maximum range)
+    no_return_range_m: float = 9.6
+    #: features of this many recent scans are kept for the Verified messages that refer to them
+    feature_history: int = 8
+
+
+def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTConfig) -> NDArray[np.int32]:
+    """Fuzzy ART classification (no learning) of each row of normalised features against the view."""
+    if len(view_w) == 0 or len(x) == 0:
+        return np.full(len(x), -1, dtype=np.int32)
+    # all clusters × all categories at once: T, M of shape (q, c), the same arithmetic as FuzzyART.classify
+    t, m = choice_and_match(complement_code(x)[:, None, :], view_w[None], view_norm[None], cfg.alpha,
+                            x.shape[1])
+    passing = m >= cfg.rho
+    best = np.argmax(np.where(passing, t, -np.inf), axis=1)  # largest T, lowest index on ties
+    return np.where(passing.any(axis=1), best, -1).astype(np.int32)
+
+
+class ClassifierStage:
+    def __init__(self, config: ClassifierConfig | None = None, robot: str = "robot") -> None:
+        self.config = config or ClassifierConfig()
+        self.robot = robot
+        self.art = FuzzyART.from_config(self.config.art, N_FEATURES)
+        self.voting = VotingVector(self.config.voting)
+        self.category_origins: list[str] = []
+        self.fleet = FleetModels(robot, N_FEATURES)
+        self._version = 0
+        self._seq = -1
+        self._stamp = 0.0
+        self._prev: schema.Moving | None = None
+        self._history: OrderedDict[int, F64] = OrderedDict()
+        self._histograms: dict[int, NDArray[np.float64]] = {}
+        self._view: FleetView | None = None
+        self._view_norm = np.zeros(0)
+        self.missing_verified = 0
+
+    # ---- model
+
+    @property
+    def model_version(self) -> int:
+        return self._version
+
+    def _changed(self) -> None:
+        self._version += 1
+        self._view = None
+
+    def model(self) -> schema.Model:
+        c = self.art.n_categories
+        self.voting.resize(c)
+        return schema.Model(robot=self.robot, seq=self._version, stamp=self._stamp, origin=self.robot,
+                            version=self._version, weights=self.art.weights.reshape(c, 2 * N_FEATURES),
+                            votes=self.voting.b[:c].copy(), origins=list(self.category_origins),
+                            iteration=self.voting.iteration)
+
+    def load_model(self, msg: schema.Model) -> None:
+        """Restore this robot's own model (e.g. from its file)."""
+        check_model(msg, N_FEATURES)
+        self.art.set_weights(msg.weights)
+        c = self.art.n_categories
+        self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
+        self.category_origins = list(msg.origins) if msg.origins else [msg.origin] * c
+        self._version = int(msg.version)
+        self._stamp = float(msg.stamp)
+        self._view = None
+
+    def on_fleet_model(self, msg: schema.Model) -> bool:
+        """Merge another robot's model; True if the fleet view changed."""
+        before = self.view()
+        if not self.fleet.offer(msg):
+            return False
+        self._view = None
+        return not self.view().same_as(before)
+
+    def view(self) -> FleetView:
+        if self._view is None:
+            self._view = self.fleet.view(self.model())
+            self._view_norm = l1_rows(self._view.weights)
+        return self._view
+
+    # ---- one iteration
+
+    def on_moving(self, msg: schema.Moving) -> schema.Clusters:
+        cfg = self.config
+        self._stamp = float(msg.stamp)
+        if self.voting.tick():  # forgetting: one count every 10 iterations
+            self._changed()
+        ranges = np.asarray(msg.ranges, dtype=float)
+        finite = ranges[np.isfinite(ranges)]
+        no_return = max(cfg.no_return_range_m, float(finite.max()) if finite.size else 0.0)
+        cs = cluster_moving_points(msg.points, msg.beams, ranges, no_return, cfg.clustering)
+        prev_aligned = None
+        dt = cfg.features.default_scan_period_s
+        if self._prev is not None:
+            p = self._prev
+            prev_aligned = align_previous_scan(p.ranges, p.angle_min, p.angle_increment, p.pose, len(ranges),
+                                               msg.angle_min, msg.angle_increment, msg.pose)
+            if msg.stamp > p.stamp:
+                dt = float(msg.stamp - p.stamp)
+        raw = compute_features(cs.points, cs.offsets, cs.beams, ranges, msg.angle_min, msg.angle_increment,
+                               prev_aligned, dt)
+        x = normalise_features(raw, cfg.features.bounds)
+        view = self.view()
+        category = classify_with(view.weights, self._view_norm, x, cfg.art)
+        dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
+        self._prev = msg
+        self._history[int(msg.scan_seq)] = x
+        while len(self._history) > cfg.feature_history:
+            self._history.popitem(last=False)
+        self._seq += 1
+        return schema.Clusters(
+            robot=self.robot, seq=self._seq, stamp=float(msg.stamp), scan_seq=int(msg.scan_seq),
+            pose=np.asarray(msg.pose, dtype=float), points=cs.points, offsets=cs.offsets.astype(np.int32),
+            cog=cs.cog, features=x, category=category, dominant=dominant,
+            beam_span=cs.beam_span.astype(np.int32), votes=view.votes.copy(),
+        )
+
+    def on_verified(self, msg: schema.Verified) -> None:
+        """Learn the verified clusters of scan ``msg.scan_seq`` and vote for their categories."""
+        x = self._history.get(int(msg.scan_seq))
+        if x is None:
+            if len(msg.clusters):
+                self.missing_verified += 1
+            return
+        changed = False
+        for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
+            if not 0 <= int(idx) < len(x):
+                continue
+            c = self.art.learn(x[int(idx)])
+            if self.art.last_created:
+                self.category_origins.append(self.robot)
+            self.voting.resize(self.art.n_categories)
+            self.voting.vote(c)
+            changed = True
+            h = self._histograms.setdefault(int(track), np.zeros(self.config.art.max_categories))
+            h[c] += 1.0
+        if changed:
+            self._changed()
+
+    def track_histograms(self) -> dict[int, NDArray[np.float64]]:
+        """Per-track counts of the categories its verified clusters were learned into (Fig. 3)."""
+        return {k: v.copy() for k, v in self._histograms.items()}

@@ -1,0 +1,220 @@
+"""`artrack classifier`: clustering, features and on-line Fuzzy ART on the bus (paper sections II–III).
+
+Subscribes ``…/background/moving``, ``…/tracker/verified`` and the fleet's models
+``<fleet>/*/classifier/model`` (its own is ignored); publishes ``…/classifier/clusters`` for every scan
+and its own ``…/classifier/model`` on change (at most 2 Hz), and answers queries on that key.
+
+At start it restores its model file (default ``$ARTRACK_STATE_DIR/<robot>/model.msgpack``, else
+``~/.local/state/artrack/<robot>/model.msgpack``), then asks the fleet for its models and merges them.
+The file is saved atomically whenever the published model changes and at shutdown; a bad file is refused
+and kept aside, and a failing save is logged while the service keeps running.
+
+Determinism with ``artrack eval``: scan k is processed only after the Verified of scan k−1 arrived, waiting
+at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a Verified before.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import zenoh
+
+from common import keys, schema
+from common.runtime import Service, add_common_arguments, service_from_args
+from services.classifier.model import ModelFileError, ModelStore
+from services.classifier.pipeline import ClassifierStage
+
+MODEL_PERIOD_S = 0.5  # publish and save the model at most at 2 Hz
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p)
+    p.add_argument("--state-dir", default=os.environ.get("ARTRACK_STATE_DIR") or "~/.local/state/artrack",
+                   help="folder of per-robot state; the model is <state-dir>/<robot>/model.msgpack "
+                        "(default: $ARTRACK_STATE_DIR or ~/.local/state/artrack)")
+    p.add_argument("--model-file", default=None, metavar="PATH",
+                   help="the model file (overrides --state-dir)")
+    p.add_argument("--feedback-wait-ms", type=float, default=50.0,
+                   help="longest wait for the tracker's Verified of the previous scan (default 50)")
+    p.add_argument("--fleet-query-s", type=float, default=2.0,
+                   help="how long to wait for the fleet's models at start (default 2)")
+
+
+def model_path(args: argparse.Namespace) -> Path:
+    if args.model_file:
+        return Path(args.model_file).expanduser()
+    return Path(args.state_dir).expanduser() / args.robot / "model.msgpack"
+
+
+class ClassifierService:
+    """Wires a :class:`ClassifierStage` to the bus (all methods run in the dispatch thread)."""
+
+    def __init__(self, service: Service, store: ModelStore, feedback_wait_s: float) -> None:
+        self.service, self.store, self.wait_s = service, store, feedback_wait_s
+        self.stage = ClassifierStage(robot=service.robot)
+        self.publish_clusters = service.publisher(keys.CLUSTERS)
+        self.publish_model = service.publisher(keys.MODEL)
+        self.pending: deque[tuple[schema.Moving, float]] = deque()
+        self.last_verified = -1
+        self.verified_seen = False
+        self.tracker_alive = False
+        self.published_version = -1
+        self.saved_version = -1
+        self.last_model_pub = 0.0
+        self.model_bytes = schema.encode(self.stage.model())
+        self.counters = service.counters.extra
+        self.counters.update(feedback_timeouts=0, fleet_models=0, fleet_invalid=0, save_errors=0)
+
+    # ---- start
+
+    def restore(self) -> None:
+        log = self.service.log
+        try:
+            msg = self.store.load()
+        except ModelFileError as exc:
+            log.error(str(exc))
+            msg = None
+        if msg is not None:
+            try:
+                self.stage.load_model(msg)
+                log.info("model restored", extra={"fields": {"file": str(self.store.path),
+                                                             "categories": len(msg.votes),
+                                                             "version": msg.version}})
+            except ValueError as exc:  # e.g. more categories than this classifier's cap
+                try:
+                    log.error(f"{self.store.reject(str(exc))}; starting empty")
+                except ModelFileError as err:
+                    log.error(str(err))
+        self.saved_version = self.stage.model_version
+        self.model_bytes = schema.encode(self.stage.model())
+
+    def query_fleet(self, timeout_s: float) -> None:
+        selector = keys.fleet_model_selector(self.service.fleet)
+        for reply in self.service.session.get(selector, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            self.on_fleet_model(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+
+    # ---- handlers
+
+    def on_moving(self, msg: schema.Moving) -> None:
+        self.pending.append((msg, time.monotonic()))
+        if self._must_wait():
+            threading.Timer(self.wait_s, lambda: self.service.call_soon(self.drain)).start()
+        self.drain()
+
+    def _must_wait(self) -> bool:
+        if not self.pending or not (self.tracker_alive and self.verified_seen):
+            return False
+        msg, _ = self.pending[0]
+        return self.last_verified < msg.scan_seq - 1
+
+    def drain(self) -> None:
+        while self.pending:
+            msg, arrived = self.pending[0]
+            if self._must_wait():
+                if time.monotonic() - arrived < self.wait_s:
+                    return
+                self.counters["feedback_timeouts"] += 1
+            self.pending.popleft()
+            self.publish_clusters(self.stage.on_moving(msg))
+        self.counters["categories"] = self.stage.art.n_categories
+
+    def on_verified(self, msg: schema.Verified) -> None:
+        self.stage.on_verified(msg)
+        self.last_verified = max(self.last_verified, msg.scan_seq)
+        self.verified_seen = True
+        self.drain()
+
+    def on_fleet_sample(self, key_expr: str, msg: schema.Model) -> None:
+        self._merge(key_expr, msg)
+
+    def on_fleet_model(self, key_expr: str, payload: bytes) -> None:
+        try:
+            msg = schema.decode(payload, schema.Model)
+        except schema.SchemaError as exc:
+            self.counters["fleet_invalid"] += 1
+            self.service.rlog.warning("fleet_invalid", "invalid fleet model", key=key_expr, error=str(exc))
+            return
+        self._merge(key_expr, msg)
+
+    def _merge(self, key_expr: str, msg: schema.Model) -> None:
+        try:
+            robot = keys.split(key_expr)[1]
+        except ValueError:
+            return
+        if robot == self.service.robot or msg.origin == self.service.robot:
+            return
+        try:
+            changed = self.stage.on_fleet_model(msg)
+        except ValueError as exc:
+            self.counters["fleet_invalid"] += 1
+            self.service.rlog.warning("fleet_invalid", "unusable fleet model", key=key_expr, error=str(exc))
+            return
+        self.counters["fleet_models"] = len(self.stage.fleet.latest)
+        if changed:
+            self.service.log.info("fleet view changed", extra={"fields": {
+                "from": msg.origin, "version": msg.version, "categories": self.stage.view().count}})
+
+    def on_tracker_alive(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.service.call_soon(lambda: self._set_tracker_alive(alive))
+
+    def _set_tracker_alive(self, alive: bool) -> None:
+        self.tracker_alive = alive
+        if not alive:
+            self.verified_seen = False
+            self.drain()
+
+    def answer_query(self, query: zenoh.Query) -> None:
+        query.reply(self.service.key(keys.MODEL), self.model_bytes)
+
+    # ---- model out
+
+    def model_tick(self, force: bool = False) -> None:
+        now = time.monotonic()
+        version = self.stage.model_version
+        if version == self.published_version and version == self.saved_version:
+            return
+        if not force and now - self.last_model_pub < MODEL_PERIOD_S:
+            return
+        model = self.stage.model()
+        self.model_bytes = schema.encode(model)
+        if version != self.published_version:
+            self.publish_model(model)
+            self.published_version = version
+            self.last_model_pub = now
+        self.counters["model_version"] = version
+        if version != self.saved_version:
+            try:
+                self.store.save(model)
+                self.saved_version = version
+            except ModelFileError as exc:
+                self.counters["save_errors"] += 1
+                self.service.rlog.warning("save_error", str(exc))
+
+
+def run(args: argparse.Namespace) -> int:
+    with service_from_args("classifier", args) as service:
+        node = ClassifierService(service, ModelStore(model_path(args)), args.feedback_wait_ms / 1e3)
+        node.restore()
+        service.subscribe(service.key(keys.MOVING), schema.Moving, node.on_moving)
+        service.subscribe(service.key(keys.VERIFIED), schema.Verified, node.on_verified)
+        service.subscribe(keys.fleet_model_selector(service.fleet), schema.Model,
+                          node.on_fleet_sample,  # type: ignore[arg-type]  # with_key: (key, msg)
+                          counts_as_frame=False, with_key=True)
+        service.declare(service.session.declare_queryable(service.key(keys.MODEL), node.answer_query))
+        service.declare(service.session.liveliness().declare_subscriber(
+            keys.alive_key(service.fleet, service.robot, "tracker"), node.on_tracker_alive, history=True))
+        node.query_fleet(args.fleet_query_s)
+        service.every(0.1, node.model_tick)
+        try:
+            service.run()
+        finally:
+            node.model_tick(force=True)
+    return 0

@@ -1,0 +1,75 @@
+"""The voting vector B_vote(k) = {b_1 … b_r} of the paper (section III, eq. 8).
+
+- b_j counts, from 0 to 50, how often a verified target was classified into category j (+1 each time).
+- Category j is dominant when b_higher(k) − 15 ≤ b_j(k) ≤ b_higher(k) (eq. 8), b_higher the largest b.
+- Forgetting: every 10 algorithm iterations all beliefs drop by one count, never below 0.
+
+A cluster without a category (-1) is never dominant. With no votes at all (b_higher = 0), eq. 8 as
+written makes every existing category dominant; that is kept (nothing has been ruled out yet).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class VotingConfig:
+    b_min: float = 0.0
+    b_max: float = 50.0
+    dominance_margin: float = 15.0  # eq. 8
+    forget_every: int = 10  # iterations per forgotten count
+    forget_amount: float = 1.0
+
+
+def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 15.0) -> NDArray[np.bool_]:
+    """Eq. 8 for each cluster's category: b_higher − margin ≤ b_c ≤ b_higher; False for c = -1."""
+    b = np.asarray(votes, dtype=float)
+    c = np.asarray(categories, dtype=np.int64)
+    if b.size == 0:
+        return np.zeros(c.shape, dtype=bool)
+    b_higher = b.max()
+    known = (c >= 0) & (c < b.size)
+    bc = b[np.where(known, c, 0)]
+    return known & (bc >= b_higher - margin) & (bc <= b_higher)
+
+
+class VotingVector:
+    """Beliefs per category with saturation and the forgetting factor."""
+
+    def __init__(self, config: VotingConfig | None = None, votes: F64 | None = None,
+                 iteration: int = 0) -> None:
+        self.config = config or VotingConfig()
+        self.b = np.zeros(0) if votes is None else np.asarray(votes, dtype=float).copy()
+        self.iteration = int(iteration)
+
+    def resize(self, n: int) -> None:
+        """Make room for ``n`` categories (new categories start at b_min)."""
+        if n > self.b.size:
+            self.b = np.concatenate([self.b, np.full(n - self.b.size, self.config.b_min)])
+
+    def vote(self, category: int) -> bool:
+        """+1 for a verified target classified into ``category``, saturating at b_max. True if b changed."""
+        if category < 0:
+            return False
+        self.resize(category + 1)
+        old = self.b[category]
+        self.b[category] = min(old + 1.0, self.config.b_max)
+        return bool(self.b[category] != old)
+
+    def tick(self) -> bool:
+        """One algorithm iteration; every ``forget_every``-th forgets one count. True if b changed."""
+        self.iteration += 1
+        if self.iteration % self.config.forget_every != 0 or self.b.size == 0:
+            return False
+        old = self.b.copy()
+        self.b = np.maximum(self.b - self.config.forget_amount, self.config.b_min)
+        return bool(np.any(self.b != old))
+
+    def dominant(self, categories: NDArray[np.integer]) -> NDArray[np.bool_]:
+        return dominant_mask(self.b, categories, self.config.dominance_margin)

@@ -1,0 +1,199 @@
+"""The 14 features against hand-computed values, clustering and the local-minima filter (eq. 7)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.classifier.clustering import (
+    ClusteringConfig,
+    cluster_moving_points,
+    local_minima,
+    smooth_scan,
+)
+from services.classifier.features import (
+    DEFAULT_BOUNDS,
+    align_previous_scan,
+    compute_features,
+    normalise_features,
+)
+
+INC = np.deg2rad(0.5)
+
+
+def scan_with(points_by_beam: dict[int, tuple[float, float]], n: int = 361,
+              angle_min: float = -np.pi / 2) -> np.ndarray:
+    """Ranges of a scan whose beam b returns the given laser-frame point's range (others NaN)."""
+    r = np.full(n, np.nan)
+    for b, (x, y) in points_by_beam.items():
+        r[b] = np.hypot(x, y)
+    return r
+
+
+def features_of(pts: np.ndarray, beams: np.ndarray | None = None, ranges: np.ndarray | None = None,
+                **kw: object) -> np.ndarray:
+    pts = np.asarray(pts, dtype=float)
+    beams = np.arange(len(pts)) + 10 if beams is None else beams
+    ranges = np.full(400, np.nan) if ranges is None else ranges
+    out = compute_features(pts, np.array([0, len(pts)]), beams, ranges, -np.pi / 2, INC, **kw)  # type: ignore[arg-type]
+    return out[0]
+
+
+def test_circle_arc_radius_and_circularity() -> None:
+    r, c = 0.12, np.array([2.0, 1.0])
+    t = np.linspace(-np.pi / 3, np.pi / 3, 15) + np.pi
+    pts = c + r * np.stack([np.cos(t), np.sin(t)], axis=1)
+    f = features_of(pts)
+    assert f[0] == 15
+    assert f[8] == pytest.approx(r, abs=1e-9)  # radius
+    assert f[7] == pytest.approx(0.0, abs=1e-15)  # circularity: residual of the circle fit
+    step = 2 * r * np.sin((2 * np.pi / 3 / 14) / 2)  # chord between neighbours
+    assert f[9] == pytest.approx(14 * step, rel=1e-12)  # boundary length
+    assert f[10] == pytest.approx(0.0, abs=1e-12)  # regular spacing
+    assert f[11] == pytest.approx(1 / r, rel=1e-9)  # Menger curvature of points on a circle
+    assert f[12] == pytest.approx(2 * np.pi / 3 / 14, rel=1e-9)  # turning angle per point
+    assert f[5] == pytest.approx(2 * r * np.sin(np.pi / 3), rel=1e-12)  # width: chord of 120°
+    assert f[6] > 0.0  # an arc is not a line
+
+
+def test_straight_line_linearity_zero() -> None:
+    pts = np.stack([np.linspace(1.0, 1.6, 7), 0.5 * np.linspace(1.0, 1.6, 7) + 0.3], axis=1)
+    f = features_of(pts)
+    assert f[6] == pytest.approx(0.0, abs=1e-15)  # linearity
+    assert f[8] == np.inf and normalise_features(f[None])[0, 8] == 1.0  # no finite circle
+    assert f[7] == pytest.approx(0.0, abs=1e-15)
+    assert f[11] == pytest.approx(0.0, abs=1e-9) and f[12] == pytest.approx(0.0, abs=1e-7)
+    length = np.hypot(0.6, 0.3)
+    assert f[5] == pytest.approx(length) and f[9] == pytest.approx(length)
+    # std with 1/(n-1): points at ±k·h along the line, h = length/6
+    h = length / 6
+    assert f[1] == pytest.approx(np.sqrt(h**2 * (9 + 4 + 1 + 0 + 1 + 4 + 9) * 2 / 2 / 6), rel=1e-12)
+
+
+def test_std_and_median_deviation_hand_computed() -> None:
+    pts = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [4.0, 3.0]])
+    f = features_of(pts)
+    mean = pts.mean(axis=0)
+    assert f[1] == pytest.approx(np.sqrt(((pts - mean) ** 2).sum() / 3))
+    median = np.array([2.0, 0.0])  # coordinate-wise
+    assert f[2] == pytest.approx(np.linalg.norm(pts - median, axis=1).mean())
+    gaps = np.array([1.0, 2.0, np.hypot(1, 3)])
+    assert f[9] == pytest.approx(gaps.sum())
+    assert f[10] == pytest.approx(np.std(gaps, ddof=1))
+
+
+def test_known_jump_distances_from_the_raw_scan() -> None:
+    # raw scan: beam 100 at (2, y0), cluster on beams 103-105, beam 108 behind; NaN between
+    a = -np.pi / 2 + INC * np.arange(361)
+    ranges = np.full(361, np.nan)
+    ranges[100], ranges[103:106], ranges[108] = 3.0, 2.0, 5.0
+    raw = np.stack([ranges * np.cos(a), ranges * np.sin(a)], axis=1)
+    beams = np.arange(103, 106)
+    f = compute_features(raw[beams], np.array([0, 3]), beams, ranges, -np.pi / 2, INC)[0]
+    assert f[3] == pytest.approx(np.linalg.norm(raw[103] - raw[100]), rel=1e-12)
+    assert f[4] == pytest.approx(np.linalg.norm(raw[105] - raw[108]), rel=1e-12)
+    # law of cosines by hand: |2∠(103) − 3∠(100)| with 1.5° between them
+    assert f[3] == pytest.approx(np.sqrt(4 + 9 - 12 * np.cos(3 * INC)), rel=1e-12)
+    # no return beyond the cluster on one side: +inf, normalised to 1
+    ranges[108] = np.nan
+    f2 = compute_features(raw[beams], np.array([0, 3]), beams, ranges, -np.pi / 2, INC)[0]
+    assert f2[4] == np.inf and normalise_features(f2[None])[0, 4] == 1.0
+
+
+def test_small_clusters_have_defined_features() -> None:
+    one = features_of(np.array([[1.0, 1.0]]))
+    assert one[0] == 1 and np.all(one[[1, 2, 5, 6, 7, 8, 9, 10, 11, 12]] == 0.0)
+    two = features_of(np.array([[1.0, 1.0], [1.0, 1.1]]))
+    assert two[1] == pytest.approx(np.sqrt(2 * 0.05**2 / 1)) and two[5] == pytest.approx(0.1)
+    assert two[8] == pytest.approx(0.05) and two[6] == 0.0 and two[7] == 0.0
+    assert two[9] == pytest.approx(0.1) and two[10] == 0.0 and two[11] == 0.0 and two[12] == 0.0
+    x = normalise_features(np.stack([one, two]))
+    assert np.all((x >= 0) & (x <= 1)) and np.all(np.isfinite(x))
+
+
+def test_batched_equals_one_by_one() -> None:
+    rng = np.random.default_rng(3)
+    clusters = [rng.normal(size=(n, 2)) * 0.1 + rng.uniform(1, 4, 2) for n in (1, 2, 3, 7, 20)]
+    pts = np.concatenate(clusters)
+    offsets = np.concatenate([[0], np.cumsum([len(c) for c in clusters])])
+    beams = np.arange(len(pts)) * 2 + 5
+    ranges = rng.uniform(1, 5, 361)
+    prev = rng.uniform(1, 5, 361)
+    batch = compute_features(pts, offsets, beams, ranges, -np.pi / 2, INC, prev, 0.08)
+    for k, c in enumerate(clusters):
+        single = compute_features(c, np.array([0, len(c)]), beams[offsets[k]:offsets[k + 1]], ranges,
+                                  -np.pi / 2, INC, prev, 0.08)[0]
+        np.testing.assert_allclose(batch[k], single, rtol=1e-12, atol=1e-12)
+
+
+def test_mean_speed_against_the_aligned_previous_scan() -> None:
+    n = 361
+    prev = np.full(n, 4.0)
+    cur = prev.copy()
+    cur[50:55] = 3.9  # moved 0.1 m toward the scanner in 0.08 s
+    a = -np.pi / 2 + INC * np.arange(n)
+    pts = np.stack([cur * np.cos(a), cur * np.sin(a)], axis=1)[50:55]
+    aligned = align_previous_scan(prev, -np.pi / 2, INC, np.zeros(3), n, -np.pi / 2, INC, np.zeros(3))
+    np.testing.assert_allclose(aligned, prev, atol=1e-12)
+    f = compute_features(pts, np.array([0, 5]), np.arange(50, 55), cur, -np.pi / 2, INC, aligned, 0.08)[0]
+    assert f[13] == pytest.approx(0.1 / 0.08, rel=1e-6)
+    # the robot drove 0.5 m forward: the previous scan, aligned, is 0.5 m closer straight ahead
+    moved = align_previous_scan(prev, -np.pi / 2, INC, np.zeros(3), n, -np.pi / 2, INC,
+                                np.array([0.5, 0.0, 0.0]))
+    assert moved[180] == pytest.approx(3.5, abs=1e-9)
+    # no previous scan: speed 0
+    f0 = compute_features(pts, np.array([0, 5]), np.arange(50, 55), cur, -np.pi / 2, INC)[0]
+    assert f0[13] == 0.0
+
+
+def test_normalisation_bounds() -> None:
+    raw = np.stack([DEFAULT_BOUNDS[:, 0], DEFAULT_BOUNDS[:, 1], DEFAULT_BOUNDS[:, 1] * 10,
+                    np.full(14, np.inf), 0.5 * DEFAULT_BOUNDS.sum(axis=1)])
+    x = normalise_features(raw)
+    np.testing.assert_array_equal(x[0], 0.0)
+    np.testing.assert_array_equal(x[1], 1.0)
+    np.testing.assert_array_equal(x[2], 1.0)
+    np.testing.assert_array_equal(x[3], 1.0)
+    np.testing.assert_allclose(x[4], 0.5)
+
+
+def test_distance_clustering_and_local_minima_filter() -> None:
+    n = 181
+    ranges = np.full(n, 5.0)
+    ranges[40:46] = 2.0  # a leg in front of the wall: a dip (local minimum)
+    ranges[100:110] = np.linspace(3.0, 4.0, 10)  # a slope that ends at a step up: no interior minimum...
+    ranges[99] = 4.5  # ...and rises on the left too: the slope's first beam is a minimum -> kept
+    ranges[150:160] = np.linspace(4.9, 4.0, 10)  # falls into the next beam: no minimum inside
+    ranges[160:170] = 3.5
+    a = -np.pi / 2 + INC * np.arange(n)
+    moving = np.r_[40:46, 100:110, 150:160]
+    pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
+    unfiltered = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringConfig(local_minima_filter=False))
+    assert unfiltered.count == 3
+    np.testing.assert_array_equal(unfiltered.beam_span, [[40, 45], [100, 109], [150, 159]])
+    kept = cluster_moving_points(pts, moving, ranges, 9.6)
+    np.testing.assert_array_equal(kept.beam_span, [[40, 45], [100, 109]])
+    np.testing.assert_allclose(kept.cog[0], pts[:6].mean(axis=0))
+    minima = local_minima(smooth_scan(ranges, 9.6, 5))
+    assert minima[40:46].any() and not minima[150:160].any()
+
+
+def test_distance_break_threshold() -> None:
+    pts = np.array([[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [1.0, 0.55], [1.0, 0.6]])
+    cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
+                               ClusteringConfig(local_minima_filter=False))
+    np.testing.assert_array_equal(cs.offsets, [0, 3, 5])
+    cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
+                               ClusteringConfig(break_distance_m=0.4, local_minima_filter=False))
+    np.testing.assert_array_equal(cs.offsets, [0, 5])
+
+
+def test_alignment_with_the_s300_geometry_and_negative_increment() -> None:
+    n, a0, inc = 541, 2.356194496154785, -0.008726646192371845  # mir_legs_test_front.npz
+    prev = np.full(n, 4.0)
+    aligned = align_previous_scan(prev, a0, inc, np.zeros(3), n, a0, inc, np.zeros(3))
+    np.testing.assert_allclose(aligned, prev, atol=1e-12)
+    # turning the laser by +10 beams' worth of angle shifts the previous returns by 10 beams
+    turned = align_previous_scan(np.linspace(1, 5, n), a0, inc, np.zeros(3), n, a0, inc,
+                                 np.array([0.0, 0.0, 10 * inc]))
+    np.testing.assert_allclose(turned[:-10], np.linspace(1, 5, n)[10:], atol=1e-9)

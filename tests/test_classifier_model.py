@@ -1,0 +1,234 @@
+"""The category model: file persistence, refusal of bad files, the fleet merge rule, and the stage."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import schema
+from services.classifier.model import FleetModels, ModelFileError, ModelStore, merge_models
+from services.classifier.pipeline import ClassifierStage
+
+
+def make_model(origin: str, version: int, c: int, seed: int) -> schema.Model:
+    rng = np.random.default_rng(seed)
+    x = rng.random((c, 14))
+    return schema.Model(robot=origin, seq=version, stamp=0.0, origin=origin, version=version,
+                        weights=np.concatenate([x, 1 - x], axis=1).reshape(c, 28),
+                        votes=rng.integers(0, 51, c).astype(float), origins=[origin] * c, iteration=3)
+
+
+# --------------------------------------------------------------------------- persistence
+
+
+def test_save_and_load_round_trip(tmp_path: Path) -> None:
+    store = ModelStore(tmp_path / "robot" / "model.msgpack")
+    assert store.load() is None
+    m = make_model("a", 7, 4, 1)
+    store.save(m)
+    got = store.load()
+    assert got is not None and schema.messages_equal(got, m)
+    assert [p.name for p in (tmp_path / "robot").iterdir()] == ["model.msgpack"]  # no temp file left
+
+
+def test_corrupt_file_refused_and_kept_aside(tmp_path: Path) -> None:
+    path = tmp_path / "model.msgpack"
+    path.write_bytes(b"\x93not a model at all")
+    store = ModelStore(path)
+    with pytest.raises(ModelFileError, match="refused"):
+        store.load()
+    aside = list(tmp_path.glob("model.msgpack.rejected-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == b"\x93not a model at all"
+    assert not path.exists()
+    store.save(make_model("a", 1, 1, 2))  # a new model does not overwrite the rejected file
+    assert aside[0].read_bytes() == b"\x93not a model at all"
+
+
+def test_foreign_version_refused(tmp_path: Path) -> None:
+    obj = msgpack.unpackb(schema.encode(make_model("a", 1, 2, 3)), raw=False)
+    obj["v"] = "2.0"
+    path = tmp_path / "model.msgpack"
+    path.write_bytes(msgpack.packb(obj, use_bin_type=True))
+    with pytest.raises(ModelFileError, match="newer"):
+        ModelStore(path).load()
+    assert len(list(tmp_path.glob("*.rejected-*"))) == 1
+
+
+def test_bad_model_never_replaces_a_good_file(tmp_path: Path) -> None:
+    store = ModelStore(tmp_path / "model.msgpack")
+    good = make_model("a", 3, 2, 4)
+    store.save(good)
+    bad = make_model("a", 4, 2, 5)
+    bad.weights = bad.weights * 3.0  # outside [0, 1]
+    with pytest.raises(ModelFileError, match="invalid"):
+        store.save(bad)
+    got = store.load()
+    assert got is not None and schema.messages_equal(got, good)
+
+
+def test_unwritable_folder_gives_a_clear_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("x")
+    store = ModelStore(blocker / "model.msgpack")
+    with pytest.raises(ModelFileError, match="cannot save model"):
+        store.save(make_model("a", 1, 1, 6))
+    if os.geteuid() != 0:  # root ignores permissions
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        with pytest.raises(ModelFileError, match="permission denied"):
+            ModelStore(ro / "model.msgpack").save(make_model("a", 1, 1, 6))
+
+
+# --------------------------------------------------------------------------- fleet merge
+
+models_strategy = st.lists(
+    st.tuples(st.sampled_from(["own", "r1", "r2", "r3"]), st.integers(0, 4), st.integers(0, 3),
+              st.integers(0, 5)),
+    min_size=1, max_size=12,
+)
+
+
+def view_after(offers: list[schema.Model], own: schema.Model | None) -> tuple[bytes, bytes, list[str]]:
+    fleet = FleetModels("own")
+    for m in offers:
+        fleet.offer(m)
+    v = fleet.view(own)
+    return v.weights.tobytes(), v.votes.tobytes(), v.origins
+
+
+@settings(max_examples=150, deadline=None)
+@given(specs=models_strategy, perm_seed=st.integers(0, 2**31 - 1))
+def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, int, int]],
+                                                   perm_seed: int) -> None:
+    offers = [make_model(o, v, c, s) for o, v, c, s in specs]
+    own = make_model("own", 0, 2, 99)
+    ref = view_after(offers, own)
+    rng = np.random.default_rng(perm_seed)
+    shuffled = [offers[i] for i in rng.permutation(len(offers))]
+    assert view_after(shuffled, own) == ref
+    assert view_after(offers + offers, own) == ref  # merging the same models again changes nothing
+    # the view is a function of the latest model per origin only
+    latest: dict[str, schema.Model] = {}
+    for m in offers:
+        if m.origin == "own":
+            continue
+        k = (m.version, m.weights.tobytes() + b"|" + m.votes.tobytes())
+        cur = latest.get(m.origin)
+        if cur is None or k > (cur.version, cur.weights.tobytes() + b"|" + cur.votes.tobytes()):
+            latest[m.origin] = m
+    assert view_after(list(latest.values()), own) == ref
+
+
+def test_merge_rule_own_first_duplicates_once_with_max_vote() -> None:
+    a = make_model("a", 1, 3, 10)
+    b = make_model("b", 1, 2, 11)
+    b.weights = np.concatenate([a.weights[1:2], b.weights[1:2]])  # b's first category equals a's second
+    b.votes = np.array([50.0, 1.0])
+    v = merge_models({"b": b, "a": a, "own": make_model("own", 1, 1, 12)}, own="own")
+    assert v.count == 1 + 3 + 1
+    assert v.origins == ["own", "a", "a", "a", "b"]
+    assert v.votes[2] == 50.0  # the duplicate kept once, with the larger vote
+    np.testing.assert_array_equal(v.weights[4], b.weights[1])
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def arc_scan(seq: int, centre: tuple[float, float], radius: float = 0.06) -> schema.Moving:
+    """A stationary scanner's scan with one leg-like arc in front of a 5 m wall."""
+    n, amin, inc = 361, -np.pi / 2, np.deg2rad(0.5)
+    a = amin + inc * np.arange(n)
+    ranges = np.full(n, 5.0)
+    cx, cy = centre
+    d = np.hypot(cx, cy)
+    half = np.arcsin(radius / d)
+    hit = np.abs(a - np.arctan2(cy, cx)) < half
+    # range to the near side of the circle along each beam
+    proj = cx * np.cos(a) + cy * np.sin(a)
+    disc = proj**2 - (d**2 - radius**2)
+    ranges[hit] = proj[hit] - np.sqrt(np.maximum(disc[hit], 0.0))
+    beams = np.flatnonzero(hit).astype(np.int32)
+    pts = np.stack([ranges[beams] * np.cos(a[beams]), ranges[beams] * np.sin(a[beams])], axis=1)
+    return schema.Moving(robot="r", seq=seq, stamp=seq * 0.08, scan_seq=seq, ranges=ranges.astype(np.float32),
+                         angle_min=amin, angle_increment=inc, moving=hit, points=pts, beams=beams,
+                         pose=np.zeros(3))
+
+
+def verified(seq: int, clusters: list[int], tracks: list[int]) -> schema.Verified:
+    return schema.Verified(robot="r", seq=seq, stamp=0.0, scan_seq=seq, clusters=np.array(clusters, np.int32),
+                           track_ids=np.array(tracks, np.int32), occluded=np.zeros((0, 2), np.int32))
+
+
+def test_stage_learns_only_verified_and_votes() -> None:
+    stage = ClassifierStage(robot="a")
+    c0 = stage.on_moving(arc_scan(0, (2.0, 0.3)))
+    assert c0.category.tolist() == [-1] and c0.dominant.tolist() == [False]
+    assert c0.beam_span[0, 0] <= c0.beam_span[0, 1]
+    assert stage.model_version == 0
+    stage.on_verified(verified(0, [0], [7]))
+    assert stage.art.n_categories == 1 and stage.model_version == 1
+    c1 = stage.on_moving(arc_scan(1, (2.0, 0.31)))
+    assert c1.category.tolist() == [0] and c1.dominant.tolist() == [True]
+    assert c1.votes.tolist() == [1.0]
+    stage.on_verified(verified(1, [0], [7]))
+    assert stage.track_histograms()[7].tolist()[:2] == [2.0, 0.0]
+    stage.on_verified(verified(99, [0], [7]))  # a scan whose features are gone: ignored
+    assert stage.missing_verified == 1 and stage.voting.b.tolist() == [2.0]
+
+
+def test_model_round_trip_and_fleet_join() -> None:
+    a = ClassifierStage(robot="a")
+    for k in range(20):
+        a.on_moving(arc_scan(k, (2.0, 0.3 + 0.01 * k)))
+        a.on_verified(verified(k, [0], [1]))
+    model = schema.decode(schema.encode(a.model()), schema.Model)
+    restored = ClassifierStage(robot="a")
+    restored.load_model(model)
+    assert restored.model_version == a.model_version
+    assert schema.messages_equal(restored.model(), a.model())
+    # robot b joins with a's model: the leg is recognised (and dominant) on its first frame
+    b = ClassifierStage(robot="b")
+    assert b.on_fleet_model(model) is True
+    assert b.on_fleet_model(model) is False  # the same model again: no change
+    first = b.on_moving(arc_scan(0, (2.5, -0.4)))
+    assert first.category[0] >= 0 and bool(first.dominant[0])
+    assert b.view().origins[int(first.category[0])] == "a"
+    own = ClassifierStage(robot="a")
+    assert own.on_fleet_model(model) is False  # its own model is not merged as a foreign one
+
+
+def test_batched_classification_equals_fuzzy_art_classify() -> None:
+    from services.classifier.fuzzy_art import FuzzyART, l1_rows
+    from services.classifier.pipeline import classify_with
+
+    rng = np.random.default_rng(8)
+    art = FuzzyART(max_categories=10)
+    centres = rng.random((6, 14))
+    for v in np.clip(centres[rng.integers(0, 6, 200)] + rng.normal(0, 0.03, (200, 14)), 0, 1):
+        art.learn(v)
+    probes = np.clip(centres[rng.integers(0, 6, 300)] + rng.normal(0, 0.06, (300, 14)), 0, 1)
+    probes[:5] = centres[0]
+    got = classify_with(art.weights, l1_rows(art.weights), probes, ClassifierStage().config.art)
+    want = np.array([art.classify(p) for p in probes])
+    assert (want == -1).any() and (want >= 0).any()
+    np.testing.assert_array_equal(got, want)
+
+
+def test_model_over_the_cap_is_refused_and_can_be_kept_aside(tmp_path: Path) -> None:
+    big = make_model("a", 2, 11, 13)
+    stage = ClassifierStage(robot="a")
+    with pytest.raises(ValueError, match="cap"):
+        stage.load_model(big)
+    assert stage.art.n_categories == 0 and stage.model_version == 0
+    store = ModelStore(tmp_path / "model.msgpack")
+    store.save(big)  # a valid model file, just not usable by a classifier capped at 10
+    err = store.reject("11 categories")
+    assert "kept aside" in str(err) and not store.path.exists()
+    assert len(list(tmp_path.glob("model.msgpack.rejected-*"))) == 1

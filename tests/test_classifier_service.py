@@ -1,0 +1,199 @@
+"""`artrack classifier` as a real process on a real router: persistence across kill -9, fleet join,
+a corrupt model file, and waiting for the tracker's feedback."""
+
+from __future__ import annotations
+
+import queue
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import schema
+from services.classifier.model import ModelStore
+from tests.conftest import ROOT, Router, artrack_cmd, stop_process
+from tests.test_classifier_model import arc_scan, verified
+
+
+def start_classifier(router: Router, robot: str, model_file: Path, *extra: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        artrack_cmd("classifier", "--robot", robot, "--model-file", str(model_file), "--fleet-query-s", "1.0",
+                    *extra),
+        cwd=ROOT, env=router.env(ARTRACK_LOG_FORMAT="text"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+class Bus:
+    """The test's side of the bus for one robot: publish moving/verified, collect clusters/models."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.s, self.robot = session, robot
+        self.moving = session.declare_publisher(f"artrack/{robot}/background/moving")
+        self.verified = session.declare_publisher(f"artrack/{robot}/tracker/verified")
+        self.clusters: queue.Queue[schema.Clusters] = queue.Queue()
+        self.models: queue.Queue[schema.Model] = queue.Queue()
+        self._subs = [
+            session.declare_subscriber(f"artrack/{robot}/classifier/clusters", lambda s: self.clusters.put(
+                schema.decode(s.payload.to_bytes(), schema.Clusters))),
+            session.declare_subscriber(f"artrack/{robot}/classifier/model", lambda s: self.models.put(
+                schema.decode(s.payload.to_bytes(), schema.Model))),
+        ]
+
+    def scan(self, msg: schema.Moving, timeout: float = 10.0) -> schema.Clusters:
+        """Publish a scan and wait for its clusters (re-publishing until the service is up)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.moving.put(schema.encode(msg))
+            try:
+                while True:
+                    c = self.clusters.get(timeout=0.3)
+                    if c.scan_seq == msg.scan_seq:
+                        return c
+            except queue.Empty:
+                continue
+        raise TimeoutError(f"no clusters for scan {msg.scan_seq}")
+
+    def query_model(self, timeout: float = 10.0) -> schema.Model:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for reply in self.s.get(f"artrack/{self.robot}/classifier/model", timeout=1.0):
+                if reply.ok is not None:
+                    return schema.decode(reply.ok.payload.to_bytes(), schema.Model)
+            time.sleep(0.1)
+        raise TimeoutError("no model reply")
+
+    def wait_model(self, version: int, timeout: float = 10.0) -> schema.Model:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                m = self.models.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if m.version >= version:
+                return m
+        raise TimeoutError(f"no model of version {version}")
+
+
+def learn_legs(bus: Bus, n: int) -> None:
+    for k in range(n):
+        c = bus.scan(arc_scan(k, (2.0, 0.3 + 0.01 * k)))
+        assert len(c.category) == 1
+        bus.verified.put(schema.encode(verified(k, [0], [1])))
+
+
+def wait_file_version(path: Path, version: int, timeout: float = 10.0) -> schema.Model:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            m = ModelStore(path).load()
+            if m is not None and m.version >= version:
+                return m
+        time.sleep(0.05)
+    raise TimeoutError(f"model file never reached version {version}")
+
+
+def test_model_survives_kill_9(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
+    path = tmp_path / "r1" / "model.msgpack"
+    proc = start_classifier(router, "r1", path)
+    bus = Bus(zenoh_client, "r1")
+    try:
+        learn_legs(bus, 12)
+        last = bus.scan(arc_scan(12, (2.0, 0.42)))  # processed after the last verified: all learned
+        assert last.category.tolist() == [0]
+        published = bus.wait_model(12)
+        on_disk = wait_file_version(path, published.version)
+        assert on_disk.weights.shape == (1, 28) and on_disk.votes[0] >= 10.0  # 12 votes, ≥ 1 forgotten
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc = start_classifier(router, "r1", path)
+        restored = bus.query_model()
+        assert restored.version == on_disk.version
+        np.testing.assert_array_equal(restored.weights, on_disk.weights)
+        np.testing.assert_array_equal(restored.votes, on_disk.votes)
+        c = bus.scan(arc_scan(100, (2.0, 0.35)))
+        assert c.category.tolist() == [0] and c.dominant.tolist() == [True]
+    finally:
+        stop_process(proc)
+
+
+def test_new_robot_recognises_fleet_shapes_from_first_frame(router: Router, zenoh_client: zenoh.Session,
+                                                            tmp_path: Path) -> None:
+    p1 = start_classifier(router, "r1", tmp_path / "r1.msgpack")
+    procs = [p1]
+    try:
+        bus1 = Bus(zenoh_client, "r1")
+        learn_legs(bus1, 6)
+        bus1.wait_model(6)
+        procs.append(start_classifier(router, "r2", tmp_path / "r2.msgpack"))
+        bus2 = Bus(zenoh_client, "r2")
+        first = bus2.scan(arc_scan(0, (2.5, -0.4)))
+        assert first.category.tolist() == [0] and first.dominant.tolist() == [True]
+        assert first.votes.tolist() == bus1.query_model().votes.tolist() and first.votes[0] >= 5.0
+        assert bus2.query_model().weights.shape == (0, 28)  # r2's own model is still empty
+    finally:
+        for p in procs:
+            stop_process(p)
+
+
+def test_corrupt_model_file_is_kept_aside_and_service_runs(router: Router, zenoh_client: zenoh.Session,
+                                                           tmp_path: Path) -> None:
+    path = tmp_path / "model.msgpack"
+    path.write_bytes(b"garbage")
+    proc = start_classifier(router, "r3", path)
+    try:
+        bus = Bus(zenoh_client, "r3")
+        c = bus.scan(arc_scan(0, (2.0, 0.3)))
+        assert c.category.tolist() == [-1]
+        aside = list(tmp_path.glob("model.msgpack.rejected-*"))
+        assert len(aside) == 1 and aside[0].read_bytes() == b"garbage"
+    finally:
+        stop_process(proc)
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert "refused" in err
+
+
+def test_waits_for_feedback_of_the_previous_scan(router: Router, zenoh_client: zenoh.Session,
+                                                 tmp_path: Path) -> None:
+    """With a live tracker that has sent Verified before, scan k is classified only after Verified k−1
+    (here it arrives 0.3 s late, inside a 5 s wait), so scan k already sees what k−1 taught."""
+    proc = start_classifier(router, "r4", tmp_path / "m.msgpack", "--feedback-wait-ms", "5000")
+    token: Any = zenoh_client.liveliness().declare_token("artrack/r4/tracker/alive")
+    try:
+        bus = Bus(zenoh_client, "r4")
+        bus.scan(arc_scan(0, (2.0, 0.3)))
+        bus.verified.put(schema.encode(verified(0, [], [])))  # the tracker has spoken: gating on
+        time.sleep(0.3)
+        bus.moving.put(schema.encode(arc_scan(1, (2.0, 0.3))))
+        bus.moving.put(schema.encode(arc_scan(2, (2.0, 0.31))))  # must wait for Verified 1
+        time.sleep(0.3)
+        assert bus.clusters.get(timeout=5).scan_seq == 1
+        assert bus.clusters.empty()
+        bus.verified.put(schema.encode(verified(1, [0], [5])))
+        c2 = bus.clusters.get(timeout=5)
+        assert c2.scan_seq == 2 and c2.category.tolist() == [0]
+    finally:
+        token.undeclare()
+        stop_process(proc)
+
+
+def test_model_saved_at_shutdown(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
+    path = tmp_path / "model.msgpack"
+    proc = start_classifier(router, "r5", path, "--feedback-wait-ms", "5000")
+    token: Any = zenoh_client.liveliness().declare_token("artrack/r5/tracker/alive")
+    try:
+        bus = Bus(zenoh_client, "r5")
+        learn_legs(bus, 3)
+        final = bus.scan(arc_scan(3, (2.0, 0.33)))  # gated: processed after Verified 2 was learned
+        assert final.votes[0] >= 2.0
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
+        token.undeclare()
+    saved = ModelStore(path).load()
+    assert saved is not None and saved.weights.shape == (1, 28)
+    # every learned step is in the file: 3 verified clusters, at most one count forgotten meanwhile
+    assert saved.version >= 3 and saved.votes[0] >= 2.0
+    assert bus.wait_model(saved.version).version == saved.version  # the last publish matches the file

@@ -1,0 +1,58 @@
+"""The voting vector (eq. 8): dominance margin, forgetting rate, saturation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.classifier.voting import VotingVector, dominant_mask
+
+
+def test_dominance_margin_eq8() -> None:
+    votes = np.array([40.0, 25.0, 24.0, 0.0, 39.0])
+    cats = np.array([0, 1, 2, 3, 4, -1])
+    np.testing.assert_array_equal(dominant_mask(votes, cats), [True, True, False, False, True, False])
+    # the margin is inclusive on both ends: b_max − 15 ≤ b ≤ b_max
+    assert dominant_mask(np.array([15.0, 0.0]), np.array([1]))[0]
+    assert not dominant_mask(np.array([15.5, 0.0]), np.array([1]))[0]
+    assert not dominant_mask(np.zeros(0), np.array([0]))[0]  # no categories, nothing dominant
+
+
+def test_saturation_at_50() -> None:
+    v = VotingVector()
+    changed = [v.vote(2) for _ in range(60)]
+    assert v.b.tolist() == [0.0, 0.0, 50.0]
+    assert sum(changed) == 50 and not changed[-1]
+    assert not v.vote(-1)
+
+
+def test_forgetting_one_count_per_ten_iterations_floor_zero() -> None:
+    v = VotingVector()
+    for _ in range(5):
+        v.vote(0)
+    for _ in range(20):
+        v.vote(1)
+    history = []
+    for _ in range(100):
+        v.tick()
+        history.append(v.b.copy())
+    h = np.array(history)
+    # after 10·k iterations both lost k counts; between multiples of 10 nothing changes
+    np.testing.assert_array_equal(h[9], [4, 19])
+    np.testing.assert_array_equal(h[18], [4, 19])
+    np.testing.assert_array_equal(h[19], [3, 18])
+    np.testing.assert_array_equal(h[49], [0, 15])
+    np.testing.assert_array_equal(h[99], [0, 10])
+    assert h.min() == 0.0
+
+
+def test_dominance_follows_votes_and_forgetting() -> None:
+    v = VotingVector()
+    for _ in range(30):
+        v.vote(0)
+    for _ in range(14):
+        v.vote(1)
+    assert v.dominant(np.array([0, 1])).tolist() == [True, False]
+    for _ in range(150):  # 15 counts forgotten: b0 = 15, b1 = 0, margin 15 -> both dominant
+        v.tick()
+    assert v.b.tolist() == [15.0, 0.0]
+    assert v.dominant(np.array([0, 1])).tolist() == [True, True]
