@@ -1,0 +1,388 @@
+"""Scenario files (DESIGN §5): the TOML format of a simulated run, parsed into frozen dataclasses and
+validated with messages that name the offending field.
+
+Every field, with its default (units in the name):
+
+Top level
+    ``name`` (str, default: the file stem, or ``"scenario"`` for inline text) — label of the run.
+    ``duration_s`` (float in (0, 1e6], default 60.0) — simulated time; the run has
+    ``round(duration_s * rate_hz)`` frames (at least one).
+    ``seed`` (int ≥ 0, default 0) — seeds the one numpy Generator of the run (range noise, odometry
+    noise): the same seed gives byte-identical telegrams.
+
+``[scanner]`` — the S300 as set up in the paper (section II-A).
+    ``rate_hz`` (float in (0, 100], default 12.5) — frames per second.
+    ``fov_deg`` (float in (0, 270], default 180.0) — the central span the pipeline uses (beam_hit covers
+    it). The telegram always carries the full 270° S300 span.
+    ``resolution_deg`` (float > 0, default 0.5) — angular step; 270 and ``fov_deg`` must be whole
+    multiples of it (0.5° gives 541 readings, 361 of them in the central 180°), and a telegram carries at
+    most 2048 readings.
+    ``max_range_m`` (float in (0, 81.9], default 9.6) — beyond it the scanner reports no return.
+    ``range_sigma_m`` (float ≥ 0, default 0.05) — standard deviation of the Gaussian range noise
+    (30–70 mm in the paper).
+
+``[world]`` — the static world.
+    ``walls`` (list of [x1, y1, x2, y2] m, default []) — line segments of non-zero length.
+    ``boxes`` (list of [cx, cy, w, h, yaw_deg], default []) — oriented rectangles; ``w`` along the box's
+    own x axis (rotated by ``yaw_deg``), ``h`` across it; both > 0.
+
+``[observer]`` — the robot carrying the scanner; the laser sits at its pose (x forward, y left).
+    ``start`` ([x, y, yaw_deg], default [0, 0, 0]) — initial pose; the odometry frame equals the world
+    frame at t = 0.
+    ``waypoints`` (list of [x, y], default: none, the observer stands still) — visited in order; the
+    observer stops at the last one. If the key is given, the list must not be empty.
+    ``max_speed_mps`` (float in [0, 3], default 0.3) and ``max_turn_dps`` (float in [0, 360], default
+    10.0) — the paper's limits (section IV).
+    ``odom_noise`` ([translation, rotation], each in [0, 1], default [0.02, 0.01]) — fractional
+    odometry error: per frame the travelled distance d gets noise of standard deviation
+    ``translation * |d|`` and the heading change Δθ gets ``rotation * (|Δθ| + |d| * 1 rad/m)``, so the
+    odometry drifts also on straight runs.
+
+``[[targets]]`` — moving objects, numbered 1, 2, … in file order (the truth ids).
+    ``kind`` (``"person"``, ``"robot"`` or ``"disc"``, default ``"person"``) — a person is two legs with
+    a walking gait, a robot an oriented rectangle heading along its path, a disc a circle.
+    ``waypoints`` (list of [x, y], required, not empty) — the target starts at the first one.
+    ``speed_mps`` (float in [0, 3], default 1.0) — along the path.
+    ``start_s`` (float ≥ 0, default 0.0) — the target appears at this time (absent before).
+    ``loop`` (bool, default true) — after the last waypoint go back to the first and repeat (two
+    waypoints: back and forth); false: stop at the last waypoint and stay there.
+    ``size`` ([a, b] > 0) — robot: [length, width] m, default [0.6, 0.45]; person: [leg_radius,
+    leg_separation] m (leg radius and the distance between the two leg centres), default [0.06, 0.2].
+    Not allowed for discs.
+    ``radius`` (float > 0, default 0.2) — discs only.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+#: The full S300 span (section II-A of the paper): the telegram always covers it.
+S300_SPAN_DEG = 270.0
+#: No target or observer may be faster than this (m/s).
+MAX_SPEED_MPS = 3.0
+#: Largest range an S300 word can carry below the "no return" code 0x1FFF (81.91 m).
+MAX_RANGE_LIMIT_M = 81.9
+#: Readings one S300 telegram can carry (the driver's codec limit).
+MAX_READINGS = 2048
+#: Longest scenario (s): about 11.6 days.
+MAX_DURATION_S = 1e6
+KINDS = ("person", "robot", "disc")
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the text names the file and field and says what is wrong."""
+
+
+@dataclass(frozen=True)
+class ScannerSpec:
+    rate_hz: float = 12.5
+    fov_deg: float = 180.0
+    resolution_deg: float = 0.5
+    max_range_m: float = 9.6
+    range_sigma_m: float = 0.05
+
+    @property
+    def n_span(self) -> int:
+        """Readings in one telegram: the full 270° span (541 at 0.5°)."""
+        return round(S300_SPAN_DEG / self.resolution_deg) + 1
+
+    @property
+    def n_fov(self) -> int:
+        """Readings in the central field of view (361 for 180° at 0.5°)."""
+        return round(self.fov_deg / self.resolution_deg) + 1
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    walls: tuple[tuple[float, float, float, float], ...] = ()
+    boxes: tuple[tuple[float, float, float, float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class ObserverSpec:
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    waypoints: tuple[tuple[float, float], ...] = ()
+    max_speed_mps: float = 0.3
+    max_turn_dps: float = 10.0
+    odom_noise: tuple[float, float] = (0.02, 0.01)
+
+
+DEFAULT_SIZE = {"person": (0.06, 0.2), "robot": (0.6, 0.45)}
+DEFAULT_RADIUS = 0.2
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    waypoints: tuple[tuple[float, float], ...]
+    kind: str = "person"
+    speed_mps: float = 1.0
+    start_s: float = 0.0
+    loop: bool = True
+    size: tuple[float, float] = DEFAULT_SIZE["person"]
+    radius: float = DEFAULT_RADIUS
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "scenario"
+    duration_s: float = 60.0
+    seed: int = 0
+    scanner: ScannerSpec = ScannerSpec()
+    world: WorldSpec = WorldSpec()
+    observer: ObserverSpec = ObserverSpec()
+    targets: tuple[TargetSpec, ...] = ()
+
+    @property
+    def n_frames(self) -> int:
+        return round(self.duration_s * self.scanner.rate_hz)
+
+
+# --------------------------------------------------------------------------- checking helpers
+
+
+class _Checker:
+    """Type checks that raise ScenarioError with the source and field in the text."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, where: str, what: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {where}: {what}")
+
+    def keys(self, table: Any, allowed: tuple[str, ...], where: str) -> dict[str, Any]:
+        if not isinstance(table, dict):
+            raise self.fail(where, f"expected a table, got {_tname(table)}")
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise self.fail(where, f"unknown key{'s' if len(unknown) > 1 else ''} "
+                            f"{', '.join(repr(k) for k in unknown)} (allowed: {', '.join(allowed)})")
+        return table
+
+    def number(self, v: Any, where: str, *, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False, what: str = "") -> float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(where, f"expected a number, got {_tname(v)} {v!r}")
+        x = float(v)
+        if not math.isfinite(x):
+            raise self.fail(where, f"must be finite, got {x}")
+        if lo is not None and (x < lo or (lo_open and x == lo)):
+            rel = ">" if lo_open else "≥"
+            raise self.fail(where, f"{what or 'value'} {x:g} must be {rel} {lo:g}")
+        if hi is not None and x > hi:
+            raise self.fail(where, f"{what or 'value'} {x:g} is above the limit {hi:g}")
+        return x
+
+    def speed(self, v: Any, where: str) -> float:
+        x = self.number(v, where, lo=0.0, what="speed")
+        if x > MAX_SPEED_MPS:
+            raise self.fail(where, f"speed {x:g} m/s is above the {MAX_SPEED_MPS:g} m/s limit")
+        return x
+
+    def integer(self, v: Any, where: str, *, lo: int = 0) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(where, f"expected an integer, got {_tname(v)} {v!r}")
+        if v < lo:
+            raise self.fail(where, f"must be ≥ {lo}, got {v}")
+        return v
+
+    def string(self, v: Any, where: str) -> str:
+        if not isinstance(v, str):
+            raise self.fail(where, f"expected a string, got {_tname(v)} {v!r}")
+        if not v.strip():
+            raise self.fail(where, "must not be empty")
+        return v
+
+    def boolean(self, v: Any, where: str) -> bool:
+        if not isinstance(v, bool):
+            raise self.fail(where, f"expected true or false, got {_tname(v)} {v!r}")
+        return v
+
+    def vector(self, v: Any, n: int, where: str) -> tuple[float, ...]:
+        if not isinstance(v, list) or len(v) != n:
+            raise self.fail(where, f"expected a list of {n} numbers, got {_show(v)}")
+        return tuple(self.number(x, f"{where}[{i}]") for i, x in enumerate(v))
+
+    def vectors(self, v: Any, n: int, where: str, *, allow_empty: bool) -> tuple[tuple[float, ...], ...]:
+        if not isinstance(v, list):
+            raise self.fail(where, f"expected a list of [{n} numbers] entries, got {_tname(v)}")
+        if not v and not allow_empty:
+            raise self.fail(where, "the waypoint list is empty; give at least one [x, y]")
+        return tuple(self.vector(x, n, f"{where}[{i}]") for i, x in enumerate(v))
+
+    def positive_size(self, v: Any, where: str) -> tuple[float, float]:
+        a, b = self.vector(v, 2, where)
+        for i, x in enumerate((a, b)):
+            if x <= 0:
+                raise self.fail(f"{where}[{i}]", f"size {x:g} must be > 0")
+        return a, b
+
+
+def _tname(v: Any) -> str:
+    return {bool: "bool", int: "integer", float: "number", str: "string", list: "list",
+            dict: "table"}.get(type(v), type(v).__name__)
+
+
+def _show(v: Any) -> str:
+    return f"{_tname(v)} {v!r}" if not isinstance(v, list) else f"a list of {len(v)}"
+
+
+def _multiple(c: _Checker, value: float, step: float, where: str, what: str) -> None:
+    q = value / step
+    if abs(q - round(q)) > 1e-6:
+        raise c.fail(where, f"{what} {value:g}° is not a whole multiple of resolution_deg {step:g}°")
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def _scanner(c: _Checker, t: Any) -> ScannerSpec:
+    d = ScannerSpec()
+    t = c.keys(t, ("rate_hz", "fov_deg", "resolution_deg", "max_range_m", "range_sigma_m"), "[scanner]")
+    rate = c.number(t.get("rate_hz", d.rate_hz), "[scanner] rate_hz", lo=0.0, lo_open=True, hi=100.0)
+    res = c.number(t.get("resolution_deg", d.resolution_deg), "[scanner] resolution_deg", lo=0.0,
+                   lo_open=True, hi=S300_SPAN_DEG)
+    fov = c.number(t.get("fov_deg", d.fov_deg), "[scanner] fov_deg", lo=0.0, lo_open=True, hi=S300_SPAN_DEG)
+    _multiple(c, S300_SPAN_DEG, res, "[scanner] resolution_deg", "the S300 span")
+    if round(S300_SPAN_DEG / res) + 1 > MAX_READINGS:
+        raise c.fail("[scanner] resolution_deg", f"{res:g}° gives {round(S300_SPAN_DEG / res) + 1} readings "
+                     f"per telegram; an S300 telegram carries at most {MAX_READINGS}")
+    _multiple(c, fov, res, "[scanner] fov_deg", "fov_deg")
+    max_range = c.number(t.get("max_range_m", d.max_range_m), "[scanner] max_range_m", lo=0.0, lo_open=True,
+                         hi=MAX_RANGE_LIMIT_M)
+    sigma = c.number(t.get("range_sigma_m", d.range_sigma_m), "[scanner] range_sigma_m", lo=0.0, hi=1.0)
+    return ScannerSpec(rate, fov, res, max_range, sigma)
+
+
+def _world(c: _Checker, t: Any) -> WorldSpec:
+    t = c.keys(t, ("walls", "boxes"), "[world]")
+    walls = c.vectors(t.get("walls", []), 4, "[world] walls", allow_empty=True)
+    for i, (x1, y1, x2, y2) in enumerate(walls):
+        if x1 == x2 and y1 == y2:
+            raise c.fail(f"[world] walls[{i}]", "a wall has zero length")
+    boxes = c.vectors(t.get("boxes", []), 5, "[world] boxes", allow_empty=True)
+    for i, b in enumerate(boxes):
+        for j, name in ((2, "w"), (3, "h")):
+            if b[j] <= 0:
+                raise c.fail(f"[world] boxes[{i}]", f"size {name} = {b[j]:g} must be > 0")
+    return WorldSpec(walls=walls, boxes=boxes)  # type: ignore[arg-type]
+
+
+def _observer(c: _Checker, t: Any) -> ObserverSpec:
+    d = ObserverSpec()
+    t = c.keys(t, ("start", "waypoints", "max_speed_mps", "max_turn_dps", "odom_noise"), "[observer]")
+    start = c.vector(t.get("start", list(d.start)), 3, "[observer] start")
+    waypoints = c.vectors(t["waypoints"], 2, "[observer] waypoints", allow_empty=False) \
+        if "waypoints" in t else ()
+    speed = c.speed(t.get("max_speed_mps", d.max_speed_mps), "[observer] max_speed_mps")
+    turn = c.number(t.get("max_turn_dps", d.max_turn_dps), "[observer] max_turn_dps", lo=0.0, hi=360.0,
+                    what="turn rate")
+    noise = c.vector(t.get("odom_noise", list(d.odom_noise)), 2, "[observer] odom_noise")
+    for i, x in enumerate(noise):
+        c.number(x, f"[observer] odom_noise[{i}]", lo=0.0, hi=1.0, what="fractional noise")
+    return ObserverSpec(start, waypoints, speed, turn, noise)  # type: ignore[arg-type]
+
+
+def _target(c: _Checker, t: Any, i: int) -> TargetSpec:
+    where = f"targets[{i}]"
+    t = c.keys(t, ("kind", "waypoints", "speed_mps", "start_s", "loop", "size", "radius"), where)
+    kind = c.string(t.get("kind", "person"), f"{where}.kind")
+    if kind not in KINDS:
+        raise c.fail(f"{where}.kind", f"unknown kind {kind!r} (allowed: {', '.join(KINDS)})")
+    if "waypoints" not in t:
+        raise c.fail(f"{where}.waypoints", "missing; every target needs at least one [x, y]")
+    waypoints = c.vectors(t["waypoints"], 2, f"{where}.waypoints", allow_empty=False)
+    speed = c.speed(t.get("speed_mps", 1.0), f"{where}.speed_mps")
+    start_s = c.number(t.get("start_s", 0.0), f"{where}.start_s", lo=0.0, what="start time")
+    loop = c.boolean(t.get("loop", True), f"{where}.loop")
+    if kind == "disc":
+        if "size" in t:
+            raise c.fail(f"{where}.size", "a disc has no size; give its radius")
+        radius = c.number(t.get("radius", DEFAULT_RADIUS), f"{where}.radius", lo=0.0, lo_open=True,
+                          what="radius")
+        size = (2 * radius, 2 * radius)
+    else:
+        if "radius" in t:
+            raise c.fail(f"{where}.radius", f"radius applies to discs only; a {kind} takes size = [a, b]")
+        size = c.positive_size(t.get("size", list(DEFAULT_SIZE[kind])), f"{where}.size")
+        radius = DEFAULT_RADIUS
+    return TargetSpec(waypoints=waypoints, kind=kind, speed_mps=speed, start_s=start_s,  # type: ignore[arg-type]
+                      loop=loop, size=size, radius=radius)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def scenario_path(name: str) -> Path:
+    """The file of a bundled scenario (``"paper"``, ``"static"``, ``"crowded_lab"``, ``"new_shape"``)."""
+    p = SCENARIO_DIR / (name if name.endswith(".toml") else f"{name}.toml")
+    try:
+        is_file = p.is_file()
+    except (OSError, ValueError):
+        is_file = False
+    if not is_file:
+        known = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
+        raise ScenarioError(f"no bundled scenario {name!r} (bundled: {known})")
+    return p
+
+
+def bundled_scenarios() -> list[str]:
+    return sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(path_or_toml_text: str | Path) -> Scenario:
+    """Parse and validate a scenario from a file path, a bundled name or TOML text (a string containing a
+    newline or ``=``). Raises :class:`ScenarioError` on anything wrong."""
+    src = path_or_toml_text
+    default_name = "scenario"
+    if isinstance(src, Path) or ("\n" not in src and "=" not in src):
+        p = Path(src)
+        try:
+            is_file = p.is_file()
+        except (OSError, ValueError):  # a name too long, a NUL byte
+            is_file = False
+        if not is_file:
+            if isinstance(src, str) and not src.endswith(".toml") and "/" not in src:
+                p = scenario_path(src)
+            else:
+                raise ScenarioError(f"{src}: no such scenario file")
+        source, default_name = str(p), p.stem
+        try:
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"{p}: not UTF-8 text: {exc}") from None
+        except OSError as exc:
+            raise ScenarioError(f"{p}: cannot read: {exc}") from None
+    else:
+        source, text = "<scenario text>", src
+    return parse_scenario(text, source=source, default_name=default_name)
+
+
+def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario") -> Scenario:
+    c = _Checker(source)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    c.keys(doc, ("name", "duration_s", "seed", "scanner", "world", "observer", "targets"), "top level")
+    name = c.string(doc.get("name", default_name), "name")
+    duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True, hi=MAX_DURATION_S,
+                        what="duration")
+    seed = c.integer(doc.get("seed", 0), "seed")
+    scanner = _scanner(c, doc.get("scanner", {}))
+    world = _world(c, doc.get("world", {}))
+    observer = _observer(c, doc.get("observer", {}))
+    raw_targets = doc.get("targets", [])
+    if not isinstance(raw_targets, list):
+        raise c.fail("targets", "expected an array of tables ([[targets]]), got a single table"
+                     if isinstance(raw_targets, dict) else f"expected [[targets]] tables, got {_tname(raw_targets)}")
+    targets = tuple(_target(c, t, i) for i, t in enumerate(raw_targets))
+    sc = Scenario(name, duration, seed, scanner, world, observer, targets)
+    if sc.n_frames < 1:
+        raise c.fail("duration_s", f"{duration:g} s at {scanner.rate_hz:g} Hz gives no frame")
+    return sc

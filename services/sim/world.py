@@ -1,0 +1,280 @@
+"""The simulated world: static walls and boxes, moving targets (people, robots, discs) on waypoint paths,
+and the observer robot with its drifting odometry. Pure: numpy in and out, no I/O, no clock.
+
+Geometry handed to the ray caster is two arrays, :class:`Shapes`: line segments (walls, box sides, robot
+sides) and circles (legs, discs), each with an owner id (0 the static world, k > 0 target k).
+
+Targets move along their waypoint polyline at constant speed from ``start_s`` (arc length
+``s = speed · (t − start_s)``), looping (closed polygon; two waypoints = back and forth) or stopping at the
+last waypoint. Robots and discs head along the current path segment.
+
+People are two legs (discs of ``leg_radius``, centres ``leg_separation`` apart across the walking
+direction). The walking gait swings the legs alternately along the heading, in anti-phase:
+``offset_left = +A sin φ``, ``offset_right = −A sin φ`` with phase ``φ = 2π s / STRIDE_M`` tied to the
+distance walked, so a standing person does not swing. With ``A = STRIDE_M / 2π`` the leg at the rear
+extreme is momentarily at rest in the world (stance) while the other swings forward at twice the body
+speed, as in human walking.
+
+The observer follows its waypoints like a differential-drive base: it turns towards the next waypoint at
+up to ``max_turn_dps``, drives at up to ``max_speed_mps`` (slowing with the heading error so that the arc
+it can turn on passes through the waypoint, turning on the spot when the error exceeds 30°, never
+overshooting the waypoint), and stops at the last one.
+Odometry integrates the true motion increments with fractional noise (see ``scenario`` docs).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.sim.scenario import ObserverSpec, TargetSpec, WorldSpec
+
+F64 = NDArray[np.float64]
+I32 = NDArray[np.int32]
+
+#: One full gait cycle (two steps) in metres walked.
+STRIDE_M = 1.2
+#: Fore-aft swing amplitude of each leg about the body centre: the stance leg is at rest in the world.
+SWING_AMPLITUDE_M = STRIDE_M / (2.0 * math.pi)
+#: The observer turns on the spot when its heading error exceeds this.
+TURN_ON_SPOT_RAD = math.radians(30.0)
+#: A waypoint counts as reached within this distance (m), or within PASSED_M once it is behind the robot.
+REACH_M = 0.05
+PASSED_M = 0.3
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class Shapes:
+    """What the rays can hit. ``segments`` (m, 4) x1, y1, x2, y2 and ``circles`` (c, 3) x, y, r, in the
+    world frame; ``*_owner`` the id of what each belongs to (0 static world, k > 0 target k)."""
+
+    segments: F64
+    segment_owner: I32
+    circles: F64
+    circle_owner: I32
+
+    @staticmethod
+    def empty() -> Shapes:
+        return Shapes(np.zeros((0, 4)), np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0, np.int32))
+
+    @staticmethod
+    def concat(parts: list[Shapes]) -> Shapes:
+        if not parts:
+            return Shapes.empty()
+        return Shapes(np.concatenate([p.segments for p in parts]),
+                      np.concatenate([p.segment_owner for p in parts]),
+                      np.concatenate([p.circles for p in parts]),
+                      np.concatenate([p.circle_owner for p in parts]))
+
+
+def rectangle_corners(cx: float, cy: float, length: float, width: float,
+                      yaw: float) -> list[tuple[float, float]]:
+    """The 4 corners of a rectangle centred at (cx, cy), ``length`` along its heading ``yaw`` (rad)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = 0.5 * length, 0.5 * width
+    return [(cx + c * u - s * v, cy + s * u + c * v) for u, v in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]
+
+
+def rectangle_sides(cx: float, cy: float, length: float, width: float,
+                    yaw: float) -> list[tuple[float, float, float, float]]:
+    """The 4 sides x1, y1, x2, y2 of a rectangle (see :func:`rectangle_corners`)."""
+    p = rectangle_corners(cx, cy, length, width, yaw)
+    return [(*p[i], *p[(i + 1) % 4]) for i in range(4)]
+
+
+def rectangle_segments(cx: float, cy: float, length: float, width: float, yaw: float) -> F64:
+    """The 4 sides (4, 4) of a rectangle as an array."""
+    return np.array(rectangle_sides(cx, cy, length, width, yaw), dtype=float)
+
+
+def static_shapes(world: WorldSpec) -> Shapes:
+    """Walls and the sides of the boxes, all owned by the static world (0)."""
+    segs = [np.asarray(world.walls, dtype=float).reshape(-1, 4)]
+    segs += [rectangle_segments(cx, cy, w, h, math.radians(yaw)) for cx, cy, w, h, yaw in world.boxes]
+    seg = np.concatenate(segs)
+    return Shapes(seg, np.zeros(len(seg), np.int32), np.zeros((0, 3)), np.zeros(0, np.int32))
+
+
+# --------------------------------------------------------------------------- paths and targets
+
+
+class WaypointPath:
+    """Constant-speed motion along a polyline; ``at(s)`` gives (x, y, heading) after arc length s."""
+
+    def __init__(self, waypoints: tuple[tuple[float, float], ...], loop: bool) -> None:
+        pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        keep = np.ones(len(pts), bool)
+        keep[1:] = np.any(np.diff(pts, axis=0) != 0.0, axis=1)  # drop repeated points
+        pts = pts[keep]
+        if loop and len(pts) > 1 and np.any(pts[0] != pts[-1]):
+            pts = np.vstack([pts, pts[:1]])
+        self.points = pts
+        self.loop = loop
+        d = np.diff(pts, axis=0)
+        self.headings = np.arctan2(d[:, 1], d[:, 0]) if len(d) else np.zeros(1)
+        self.cum = np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])
+        self.length = float(self.cum[-1])
+        self._pts = [(float(p[0]), float(p[1])) for p in pts]
+        self._cum = [float(c) for c in self.cum]
+        self._headings = [float(h) for h in self.headings]
+        self._start = (self._pts[0][0], self._pts[0][1], 0.0)
+
+    def arc(self, s: float) -> float:
+        """Arc length along the polyline actually reached after travelling s (wrapped or clipped)."""
+        if self.length == 0.0:
+            return 0.0
+        return s % self.length if self.loop else min(s, self.length)
+
+    def at(self, s: float) -> tuple[float, float, float]:
+        # scalar math: called per target per frame, where numpy's per-call overhead would dominate
+        if self.length == 0.0:
+            return self._start
+        a = self.arc(s)
+        i = min(bisect.bisect_right(self._cum, a) - 1, len(self._headings) - 1)
+        (x0, y0), (x1, y1) = self._pts[i], self._pts[i + 1]
+        f = (a - self._cum[i]) / (self._cum[i + 1] - self._cum[i])
+        return x0 + f * (x1 - x0), y0 + f * (y1 - y0), self._headings[i]
+
+
+def leg_centres(x: float, y: float, heading: float, walked: float,
+                leg_separation: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Left and right leg centres of a person at (x, y, heading) who has walked ``walked`` metres: the
+    legs swing in anti-phase along the heading (the gait), ``leg_separation`` apart across it."""
+    swing = SWING_AMPLITUDE_M * math.sin(2.0 * math.pi * walked / STRIDE_M)
+    fx, fy = math.cos(heading), math.sin(heading)  # forward; left is (-fy, fx)
+    half = 0.5 * leg_separation
+    left = (x - half * fy + swing * fx, y + half * fx + swing * fy)
+    right = (x + half * fy - swing * fx, y - half * fx - swing * fy)
+    return left, right
+
+
+@dataclass(frozen=True)
+class TargetTruth:
+    """The targets present at one instant: ids from 1 in file order, kinds, poses (t, 3) x, y, heading
+    and sizes (t, 2): person (leg_radius, leg_separation), robot (length, width), disc (2r, 2r)."""
+
+    ids: NDArray[np.int64]
+    kinds: list[str]
+    poses: F64
+    sizes: F64
+
+
+class Targets:
+    """All targets of a scenario; :meth:`at` gives their truth and shapes at time t."""
+
+    def __init__(self, specs: tuple[TargetSpec, ...]) -> None:
+        self.specs = specs
+        self.paths = [WaypointPath(t.waypoints, t.loop) for t in specs]
+
+    def at(self, t: float) -> tuple[TargetTruth, Shapes]:
+        ids: list[int] = []
+        kinds: list[str] = []
+        poses: list[tuple[float, float, float]] = []
+        sizes: list[tuple[float, float]] = []
+        segs: list[tuple[float, float, float, float]] = []
+        seg_owner: list[int] = []
+        circ: list[tuple[float, float, float]] = []
+        circ_owner: list[int] = []
+        for k, (spec, path) in enumerate(zip(self.specs, self.paths, strict=True), start=1):
+            if t < spec.start_s:
+                continue
+            s = spec.speed_mps * (t - spec.start_s)
+            x, y, h = path.at(s)
+            ids.append(k)
+            kinds.append(spec.kind)
+            poses.append((x, y, h))
+            sizes.append(spec.size)
+            if spec.kind == "person":
+                r, sep = spec.size
+                (lx, ly), (rx, ry) = leg_centres(x, y, h, path.arc(s), sep)
+                circ += [(lx, ly, r), (rx, ry, r)]
+                circ_owner += [k, k]
+            elif spec.kind == "robot":
+                segs += rectangle_sides(x, y, spec.size[0], spec.size[1], h)
+                seg_owner += [k] * 4
+            else:
+                circ.append((x, y, spec.radius))
+                circ_owner.append(k)
+        truth = TargetTruth(np.array(ids, dtype=np.int64), kinds, np.array(poses, float).reshape(-1, 3),
+                            np.array(sizes, float).reshape(-1, 2))
+        shapes = Shapes(np.array(segs, float).reshape(-1, 4), np.array(seg_owner, np.int32),
+                        np.array(circ, float).reshape(-1, 3), np.array(circ_owner, np.int32))
+        return truth, shapes
+
+
+# --------------------------------------------------------------------------- the observer
+
+
+class Observer:
+    """The robot carrying the scanner, stepping by ``dt`` towards its waypoints under its limits."""
+
+    def __init__(self, spec: ObserverSpec, dt: float) -> None:
+        self.spec, self.dt = spec, dt
+        x, y, yaw_deg = spec.start
+        self.pose = np.array([x, y, math.radians(yaw_deg)])
+        self.v_max = spec.max_speed_mps
+        self.w_max = math.radians(spec.max_turn_dps)
+        self.next_waypoint = 0
+
+    @property
+    def done(self) -> bool:
+        return self.next_waypoint >= len(self.spec.waypoints)
+
+    def command(self) -> tuple[float, float]:
+        """Speed and turn rate (v, w) for the next step, within the limits."""
+        x, y, th = self.pose
+        while not self.done:
+            gx, gy = self.spec.waypoints[self.next_waypoint]
+            dist = math.hypot(gx - x, gy - y)
+            behind = abs(_wrap(math.atan2(gy - y, gx - x) - th)) > 0.5 * math.pi
+            if dist > REACH_M and not (behind and dist < PASSED_M):
+                break
+            self.next_waypoint += 1
+        if self.done:
+            return 0.0, 0.0
+        err = _wrap(math.atan2(gy - y, gx - x) - th)
+        w = max(-self.w_max, min(self.w_max, err / self.dt))
+        if abs(err) > TURN_ON_SPOT_RAD:
+            return 0.0, w
+        v = min(self.v_max * math.cos(err), dist / self.dt)
+        if abs(math.sin(err)) > 1e-9:  # the arc through the waypoint has radius dist / (2 sin err)
+            v = min(v, self.w_max * dist / (2.0 * abs(math.sin(err))))
+        return v, w
+
+    def step(self) -> tuple[float, float]:
+        """Advance one step; returns the true increments (distance d, heading change dθ)."""
+        v, w = self.command()
+        d, dth = v * self.dt, w * self.dt
+        self.pose = integrate(self.pose, d, dth)
+        return d, dth
+
+
+def integrate(pose: F64, d: float, dth: float) -> F64:
+    """Unicycle step: move d along the mid-step heading, then turn by dθ."""
+    mid = pose[2] + 0.5 * dth
+    return np.array([pose[0] + d * math.cos(mid), pose[1] + d * math.sin(mid), _wrap(pose[2] + dth)])
+
+
+class Odometry:
+    """Dead reckoning of the laser pose from noisy increments (fractional noise, see ``scenario``)."""
+
+    def __init__(self, start: F64, noise: tuple[float, float], rng: np.random.Generator) -> None:
+        self.pose = np.array(start, dtype=float)
+        self.sigma_t, self.sigma_r = noise
+        self.rng = rng
+
+    def update(self, d: float, dth: float) -> tuple[float, float]:
+        """Integrate one true increment with noise; returns the noisy (d, dθ)."""
+        n_t, n_r = self.rng.standard_normal(2)
+        d_noisy = d + self.sigma_t * abs(d) * float(n_t)
+        dth_noisy = dth + self.sigma_r * (abs(dth) + abs(d)) * float(n_r)
+        self.pose = integrate(self.pose, d_noisy, dth_noisy)
+        return d_noisy, dth_noisy
