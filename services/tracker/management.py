@@ -1,0 +1,233 @@
+"""Track initiation, confirmation and deletion (paper sections II and IV, after [3]).
+
+The rules, per frame, with the window of the last N = ``confirm_n`` frames of each track:
+
+- **Initiation**: a cluster whose total association probability to existing tracks Σ_t β_tm is below
+  ``init_beta_max`` and that lies at least ``init_min_separation`` from every track and from every other
+  new cluster (greedy, in cluster order) starts a *tentative* track: position = its centre of gravity,
+  velocity 0 with standard deviation ``init_velocity_std`` (targets with small initial velocities, paper
+  section V), ω = 0 with ``init_omega_std``, IMM mode probabilities μ0.
+- **Detection**: a track counts a hit in a frame when P(detected) = 1 − β_t0 ≥ ``hit_beta``; its cluster
+  of that frame is the one with the highest β_tm.
+- **Confirmation** (a tentative track becomes confirmed, once, and stays confirmed), all of:
+  1. M-of-N: at least ``confirm_m`` hits in the last ``confirm_n`` frames;
+  2. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
+     was born on and its cluster of this frame (measured positions, not predictions) is at least
+     ``min_displacement``, and d / age ≥ ``min_speed``. Confirmation happens only in a frame with a hit.
+     A static object (only noise, or a wall end seen from a moving robot, moves its centre of gravity
+     within its own extent) does not pass 2, so the static world yields no confirmed track;
+  3. dominant categories (paper section III, eq. 8): once the voting vector is mature (its highest belief
+     ≥ ``vote_mature``), at least a fraction ``category_min_fraction`` of the track's hits in the window
+     must have clusters of a dominant category, of category −1 (no category fits) or of a category that has
+     no vote yet (just created). While the voting vector is immature no category is dominant in a
+     meaningful way, and rules 1–2 alone confirm: the first targets teach the classifier.
+- **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
+  ``confirmed_max_misses``; any track whose position standard deviation (largest eigenvalue of the 2×2
+  position covariance) exceeds ``max_position_std``, whose state is not finite, or (tentative only) that
+  lies within ``merge_distance`` of a confirmed track.
+
+At most ``max_tracks`` tracks exist; initiation beyond it is refused (counted). Track ids increase from 1
+and are never reused. Everything is batched over tracks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.tracker import models
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+B1 = NDArray[np.bool_]
+
+#: Category recorded for a frame in which the track had no hit.
+NO_CLUSTER = -2
+
+
+@dataclass
+class ManagementConfig:
+    confirm_m: int = 4
+    confirm_n: int = 6
+    #: m/s; people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
+    min_speed: float = 0.1
+    max_speed: float = 3.0
+    #: m, net measured motion since birth before a track can be confirmed: 10σ of centre-of-gravity noise,
+    #: and more than the wander of a static object's centre of gravity as the robot's view of it changes
+    min_displacement: float = 0.5
+    hit_beta: float = 0.5
+    #: highest belief at which the voting vector counts as mature (the eq. 8 margin)
+    vote_mature: float = 15.0
+    category_min_fraction: float = 0.5
+    tentative_max_misses: int = 3
+    #: ≈ 1 s at 12.5 Hz: a person passing behind another
+    confirmed_max_misses: int = 12
+    max_position_std: float = 1.5
+    merge_distance: float = 0.3
+    init_beta_max: float = 0.1
+    init_min_separation: float = 0.4
+    init_velocity_std: float = 1.0
+    init_omega_std: float = 0.5
+    #: no new tracks beyond this many (a flood of clutter must not stall the tracker)
+    max_tracks: int = 200
+
+
+@dataclass
+class TrackTable:
+    """All tracks, one row each; x, P, μ are the IMM's mode-matched estimates."""
+
+    ids: I64  # (T,)
+    x: F64  # (T, r, 5)
+    P: F64  # (T, r, 5, 5)
+    mu: F64  # (T, r)
+    confirmed: B1  # (T,)
+    hits: B1  # (T, N) last N frames, newest last
+    categories: I64  # (T, N) category of the frame's cluster, NO_CLUSTER without a hit
+    category_ok: B1  # (T, N) that cluster was dominant / new / −1
+    misses: I64  # (T,) consecutive misses
+    birth: F64  # (T, 2) position at initiation
+    birth_stamp: F64  # (T,)
+    last_z: F64  # (T, 2) the cluster of its latest hit
+
+    @property
+    def count(self) -> int:
+        return int(self.ids.size)
+
+    def select(self, keep: B1 | I64) -> TrackTable:
+        return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
+                          self.hits[keep], self.categories[keep], self.category_ok[keep], self.misses[keep],
+                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep])
+
+    def extend(self, other: TrackTable) -> TrackTable:
+        c = np.concatenate
+        return TrackTable(c([self.ids, other.ids]), c([self.x, other.x]), c([self.P, other.P]),
+                          c([self.mu, other.mu]), c([self.confirmed, other.confirmed]), c([self.hits, other.hits]),
+                          c([self.categories, other.categories]), c([self.category_ok, other.category_ok]),
+                          c([self.misses, other.misses]), c([self.birth, other.birth]),
+                          c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]))
+
+
+def empty_table(n_modes: int, window: int) -> TrackTable:
+    d = models.STATE_DIM
+    return TrackTable(np.zeros(0, np.int64), np.zeros((0, n_modes, d)), np.zeros((0, n_modes, d, d)),
+                      np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
+                      np.zeros((0, window), np.int64), np.zeros((0, window), bool), np.zeros(0, np.int64),
+                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
+
+
+def initial_covariance(n: int, position_std: float, cfg: ManagementConfig) -> F64:
+    """P of a new (or reset) track, (n, 5, 5)."""
+    diag = np.array([position_std**2, cfg.init_velocity_std**2, position_std**2, cfg.init_velocity_std**2,
+                     cfg.init_omega_std**2])
+    return np.broadcast_to(np.diag(diag), (n, models.STATE_DIM, models.STATE_DIM)).copy()
+
+
+def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
+               category_ok: B1, cfg: ManagementConfig) -> TrackTable:
+    """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit."""
+    n, r, N = z.shape[0], mu0.size, cfg.confirm_n
+    x = np.zeros((n, models.STATE_DIM))
+    x[:, models.IX], x[:, models.IY] = z[:, 0], z[:, 1]
+    P = initial_covariance(n, position_std, cfg)
+    hits = np.zeros((n, N), bool)
+    hits[:, -1] = True
+    cats = np.full((n, N), NO_CLUSTER, np.int64)
+    cats[:, -1] = category
+    ok = np.zeros((n, N), bool)
+    ok[:, -1] = category_ok
+    return TrackTable(np.arange(first_id, first_id + n, dtype=np.int64),
+                      np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
+                      np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ok,
+                      np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy())
+
+
+def category_is_acceptable(category: I64, dominant: B1, votes: F64) -> B1:
+    """Per cluster: in a dominant category (eq. 8), category −1 (nothing fits) or a category with no vote
+    yet (just created)."""
+    known = (category >= 0) & (category < votes.size)
+    voted = np.zeros(category.shape, bool)
+    voted[known] = votes[category[known]] > 0
+    return dominant | (category < 0) | ~voted
+
+
+def votes_mature(votes: F64, cfg: ManagementConfig) -> bool:
+    return bool(votes.size > 0 and np.max(votes) >= cfg.vote_mature)
+
+
+def record_frame(table: TrackTable, hit: B1, category: I64, category_ok: B1, z: F64) -> None:
+    """Shift the windows by one frame and record this frame's hits and their clusters z (T, 2) (in place)."""
+    table.last_z = np.where(hit[:, None], z, table.last_z)
+    table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
+    table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],
+                                      axis=1)
+    table.category_ok = np.concatenate([table.category_ok[:, 1:], (hit & category_ok)[:, None]], axis=1)
+    table.misses = np.where(hit, 0, table.misses + 1)
+
+
+def confirmable(table: TrackTable, xbar: F64, stamp: float, mature: bool, cfg: ManagementConfig) -> B1:
+    """Tentative tracks that pass rules 1–3 of the module docstring."""
+    hits = table.hits.sum(axis=1)
+    speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
+    moved = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    age = np.maximum(stamp - table.birth_stamp, 1e-9)
+    ok = (table.hits[:, -1] & (hits >= cfg.confirm_m) & (speed >= cfg.min_speed) & (speed <= cfg.max_speed)
+          & (moved >= cfg.min_displacement) & (moved / age >= cfg.min_speed))
+    if mature:
+        good = table.category_ok.sum(axis=1)
+        ok &= good >= cfg.category_min_fraction * np.maximum(hits, 1)
+    return ok & ~table.confirmed
+
+
+def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementConfig) -> B1:
+    """Tracks to delete this frame (module docstring)."""
+    a, b, d = Pbar[:, models.IX, models.IX], Pbar[:, models.IX, models.IY], Pbar[:, models.IY, models.IY]
+    largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # largest eigenvalue of the 2×2 block
+    finite = np.isfinite(xbar).all(axis=1) & np.isfinite(Pbar).all(axis=(1, 2))
+    misses = np.where(table.confirmed, table.misses > cfg.confirmed_max_misses - 1,
+                      table.misses > cfg.tentative_max_misses - 1)
+    delete = misses | ~finite | ~(largest <= cfg.max_position_std**2)
+    if table.confirmed.any():
+        pos = xbar[:, [models.IX, models.IY]]
+        conf_pos = pos[table.confirmed]
+        dist = np.sqrt(((pos[:, None, :] - conf_pos[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+        delete |= ~table.confirmed & (dist < cfg.merge_distance)
+    return delete
+
+
+def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: ManagementConfig) -> I64:
+    """Indices of measurements that start tentative tracks: Σ_t β_tm < init_beta_max (``assigned`` (M,)),
+    at least init_min_separation from every track position (T, 2) and from each other (greedy)."""
+    cand = np.flatnonzero(assigned < cfg.init_beta_max)
+    if cand.size == 0:
+        return cand
+    if track_pos.shape[0]:
+        d = np.sqrt(((z[cand, None, :] - track_pos[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+        cand = cand[d >= cfg.init_min_separation]
+    if cand.size <= 1:
+        return cand
+    zc = z[cand]
+    close = np.sqrt(((zc[:, None, :] - zc[None, :, :]) ** 2).sum(axis=-1)) < cfg.init_min_separation
+    keep = np.ones(cand.size, bool)
+    for i in range(cand.size):  # greedy over the few new clusters of one frame
+        if keep[i]:
+            later = close[i].copy()
+            later[: i + 1] = False
+            keep &= ~later
+    return cand[keep]
+
+
+def frequent_category(categories: I64) -> I64:
+    """The most frequent recent category of each track (T,), −1 when it had no categorised cluster; ties go
+    to the lowest category."""
+    T = categories.shape[0]
+    valid = categories >= 0
+    if T == 0 or not valid.any():
+        return np.full(T, -1, np.int64)
+    n_cat = int(categories.max()) + 1
+    counts = np.zeros((T, n_cat), np.int64)
+    rows = np.broadcast_to(np.arange(T)[:, None], categories.shape)
+    np.add.at(counts, (rows[valid], categories[valid]), 1)
+    best = counts.argmax(axis=1)
+    return np.where(counts.max(axis=1) > 0, best, -1).astype(np.int64)

@@ -1,0 +1,141 @@
+"""Live tracking metrics of the paper's appendix: RMS prediction error (eq. 9) and the time-averaged
+normalised innovation squared (eq. 10–11) with its chi-square band.
+
+Notation for N tracks (the confirmed tracks with at least one gated measurement this frame), modes j and
+measurements m: v_m^j innovation of measurement m against mode j's predicted measurement, μ^j the updated
+mode probability, β_m^j the mode-conditioned association probability
+(:func:`services.tracker.imm.mode_association_probabilities`) and c^j = Σ_{m≥1} β_m^j, so the weights
+μ^j β_m^j / c^j of a track sum to one over (m, j).
+
+- eq. 9:  σ_RMS(k) = sqrt( (1/N) Σ_n Σ_m Σ_j μ^j β_m^j / c^j ‖v_m^j‖² )
+- eq. 11: ε^n(k) = v̄ᵀ S̄⁻¹ v̄ with v̄ = Σ_m Σ_j μ^j β_m^j / c^j v_m^j and S̄ = Σ_j μ^j S^j
+- eq. 10: ε̄(k) = Σ_{K frames} Σ_n ε^n / Σ_{K frames} N_k, the mean over the last K = 20 frames (the
+  appendix's (1/K)(1/N) ΣΣ when N is constant).
+
+For a consistent filter each ε^n is χ² with 2 degrees of freedom (the measurement dimension), so
+(Σ N_k) ε̄ is χ² with dof = 2 Σ_k N_k (= 2·N·K for constant N). The paper's one-sided 95 % bound is
+``upper = χ²⁻¹_dof(0.95) / Σ N_k``; ``lower = χ²⁻¹_dof(0.05) / Σ N_k`` is its mirror, so [lower, upper] is
+the two-sided band with 5 % in each tail (metrics.json ``nis.lower`` / ``nis.upper``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import gammaincinv
+from scipy.stats import chi2
+
+F64 = NDArray[np.float64]
+B1 = NDArray[np.bool_]
+
+NIS_WINDOW = 20
+MEAS_DIM = 2
+
+
+def innovation_weights(mu: F64, beta_mode: F64) -> F64:
+    """μ^j β_m^j / c^j (T, r, M), normalised so each track's weights sum to one (0 for a track with no
+    measurement)."""
+    b = beta_mode[..., 1:]
+    c = b.sum(axis=2, keepdims=True)
+    w = mu[:, :, None] * np.divide(b, c, out=np.zeros_like(b), where=c > 0)
+    total = w.sum(axis=(1, 2), keepdims=True)
+    return np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+
+
+def rms_prediction_error(mu: F64, beta_mode: F64, v: F64, tracks: B1) -> float:
+    """σ_RMS of eq. 9 over the selected tracks (bool (T,)); NaN when no track is selected."""
+    if not tracks.any():
+        return float("nan")
+    return frame_metrics(mu[tracks], beta_mode[tracks], v[tracks], None)[0]
+
+
+def nis_per_track(mu: F64, beta_mode: F64, v: F64, S: F64) -> F64:
+    """ε^n of eq. 11 for every track (T,)."""
+    return frame_metrics(mu, beta_mode, v, S)[1]
+
+
+def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float, F64]:
+    """σ_RMS of eq. 9 and ε^n of eq. 11 (T,) of the given tracks in one pass (ε empty without S)."""
+    if mu.shape[0] == 0:
+        return float("nan"), np.zeros(0)
+    T, r, M = beta_mode.shape[0], beta_mode.shape[1], beta_mode.shape[2] - 1
+    w = innovation_weights(mu, beta_mode).reshape(T, 1, r * M)
+    vf = v.reshape(T, r * M, 2)
+    rms = float(np.sqrt(np.mean(w[:, 0, :] * (vf * vf).sum(axis=-1)) * r * M))
+    if S is None:
+        return rms, np.zeros(0)
+    vbar = (w @ vf)[:, 0, :]
+    Sbar = (mu[:, None, :] @ S.reshape(T, r, 4)).reshape(T, 2, 2)
+    a, b, d = Sbar[:, 0, 0], Sbar[:, 0, 1], Sbar[:, 1, 1]
+    eps = (d * vbar[:, 0] ** 2 - 2.0 * b * vbar[:, 0] * vbar[:, 1] + a * vbar[:, 1] ** 2) / (a * d - b * b)
+    return rms, eps
+
+
+@lru_cache(maxsize=4096)
+def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
+    """(lower, upper) of the time-averaged NIS over ``n_terms`` = Σ_k N_k track-frames: the one-sided
+    ``confidence`` bounds χ²⁻¹_dof(1 − confidence) / n and χ²⁻¹_dof(confidence) / n, dof = dim · n.
+
+    χ²⁻¹_dof(p) = 2 P⁻¹(dof/2, p) with P the regularised lower incomplete gamma function: the same number
+    as ``scipy.stats.chi2.ppf`` without its per-call overhead (tests compare the two)."""
+    if n_terms <= 0:
+        return float("nan"), float("nan")
+    half_dof = 0.5 * dim * n_terms
+    lower, upper = 2.0 * gammaincinv(half_dof, np.array([1.0 - confidence, confidence])) / n_terms
+    return float(lower), float(upper)
+
+
+def nis_band_scipy(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
+    """:func:`nis_band` through ``scipy.stats.chi2.ppf`` (the reference)."""
+    dof = dim * n_terms
+    return float(chi2.ppf(1.0 - confidence, dof) / n_terms), float(chi2.ppf(confidence, dof) / n_terms)
+
+
+@dataclass
+class NisWindow:
+    """Sums of ε^n and counts N_k of the last K frames, for eq. 10."""
+
+    K: int = NIS_WINDOW
+    confidence: float = 0.95
+    sums: deque[float] = field(default_factory=deque)
+    counts: deque[int] = field(default_factory=deque)
+
+    def add(self, eps: F64) -> None:
+        """Add the ε^n of one frame (any number of tracks, possibly none)."""
+        self.sums.append(float(np.sum(eps)))
+        self.counts.append(int(np.size(eps)))
+        while len(self.sums) > self.K:
+            self.sums.popleft()
+            self.counts.popleft()
+
+    def value(self) -> tuple[float, float, float]:
+        """(ε̄ of eq. 10, lower, upper); NaN when the window holds no track."""
+        n = sum(self.counts)
+        if n == 0:
+            return float("nan"), float("nan"), float("nan")
+        lower, upper = nis_band(n, self.confidence)
+        return sum(self.sums) / n, lower, upper
+
+
+def summarize_rms(per_frame: F64) -> dict[str, float]:
+    """metrics.json ``rms_pred_error_m``: mean, std and max of the per-frame σ_RMS (NaN frames skipped)."""
+    r = np.asarray(per_frame, dtype=float)
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return {"mean": float("nan"), "std": float("nan"), "max": float("nan")}
+    return {"mean": float(r.mean()), "std": float(r.std()), "max": float(r.max())}
+
+
+def summarize_nis(nis: F64, lower: F64, upper: F64) -> dict[str, float]:
+    """metrics.json ``nis``: mean ε̄, mean band and the fraction of frames with ε̄ inside its band."""
+    e, lo, up = (np.asarray(a, dtype=float) for a in (nis, lower, upper))
+    ok = np.isfinite(e) & np.isfinite(lo) & np.isfinite(up)
+    if not ok.any():
+        return {"mean": float("nan"), "lower": float("nan"), "upper": float("nan"), "inside_fraction": float("nan")}
+    e, lo, up = e[ok], lo[ok], up[ok]
+    return {"mean": float(e.mean()), "lower": float(lo.mean()), "upper": float(up.mean()),
+            "inside_fraction": float(np.mean((e >= lo) & (e <= up)))}

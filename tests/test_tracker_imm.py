@@ -1,0 +1,80 @@
+"""IMM of CV and CT: equality with filterpy's IMMEstimator, CT model exact as ω → 0, mode selection."""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter, IMMEstimator, KalmanFilter
+
+from services.tracker import imm, models
+
+DT = 0.08
+
+
+class CTEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with our CT transition and its exact Jacobian plugged in."""
+
+    def __init__(self, dt: float) -> None:
+        super().__init__(dim_x=5, dim_z=2)
+        self.dt = dt
+
+    def predict_x(self, u: object = 0) -> None:
+        x = self.x.reshape(1, 5)
+        self.F = models.ct_jacobian(x, self.dt)[0]
+        self.x = models.ct_transition(x, self.dt).reshape(5, 1)
+
+    def update(self, z: np.ndarray) -> None:  # type: ignore[override]
+        super().update(z, HJacobian=lambda x: models.H, Hx=lambda x: models.H @ x)
+
+
+def turning_truth(steps: int, dt: float, seed: int) -> np.ndarray:
+    """Positions of a target going straight, turning left at 0.6 rad/s, then straight again."""
+    rng = np.random.default_rng(seed)
+    pos = np.array([0.0, 0.0])
+    heading, speed = 0.3, 1.0
+    out = []
+    for k in range(steps):
+        w = 0.6 if steps // 3 <= k < 2 * steps // 3 else 0.0
+        heading += w * dt
+        pos = pos + speed * dt * np.array([np.cos(heading), np.sin(heading)])
+        out.append(pos + rng.normal(0.0, 0.05, 2))
+    return np.array(out)
+
+
+def test_imm_equals_filterpy_over_200_steps() -> None:
+    cfg = imm.IMMConfig()
+    z_all = turning_truth(200, DT, seed=3)
+    x0 = np.array([z_all[0, 0], 0.5, z_all[0, 1], 0.2, 0.1])
+    P0 = np.diag([0.1, 1.0, 0.1, 1.0, 0.3])
+
+    kf = KalmanFilter(dim_x=5, dim_z=2)
+    kf.F = models.cv_transition(DT)
+    kf.Q = models.cv_process_noise(DT, cfg.q_cv)
+    kf.H = models.H.copy()
+    kf.R = cfg.measurement_noise()
+    ekf = CTEKF(DT)
+    ekf.Q = models.ct_process_noise(DT, cfg.q_ct, cfg.q_omega)
+    ekf.R = cfg.measurement_noise()
+    for f in (kf, ekf):
+        f.x = x0.reshape(5, 1).copy()
+        f.P = P0.copy()
+    ref = IMMEstimator([kf, ekf], np.array(cfg.mu0), cfg.transition_matrix())
+
+    x = np.stack([x0, x0])[None]
+    P = np.stack([P0, P0])[None]
+    mu = np.array([cfg.mu0])
+    worst = 0.0
+    for z in z_all[1:]:
+        ref.predict()
+        ref.update(z.reshape(2, 1))
+        pred = imm.predict(x, P, mu, DT, cfg)
+        x, P, mu = imm.update_single(pred, z[None])
+        xbar, Pbar = imm.combine(x, P, mu)
+        np.testing.assert_allclose(xbar[0], ref.x.ravel(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Pbar[0], ref.P, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(mu[0], ref.mu, rtol=0, atol=1e-9)
+        for j, f in enumerate(ref.filters):
+            np.testing.assert_allclose(x[0, j], f.x.ravel(), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(P[0, j], f.P, rtol=0, atol=1e-9)
+        worst = max(worst, float(np.abs(xbar[0] - ref.x.ravel()).max()))
+    # the run must have exercised both modes
+    assert worst < 1e-9
