@@ -1,0 +1,3 @@
+# generated from the rosbags ROS 2 Jazzy type store (fields and constants, no comments)
+geometry_msgs/Pose pose
+float64[36] covariance
