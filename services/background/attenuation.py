@@ -1,0 +1,458 @@
+"""Stationary background attenuation: the 1D range map of the paper, section I.B–C (eq. 2–6).
+
+The background is one range per bin (bin l looks along the bearing of beam l of the scanner), a weight per
+bin (eq. 6) and a ring buffer of the last ``sigma_window`` background values of each bin, from which the
+adaptive σ of eq. 4 is taken. One frame is:
+
+1. eq. 2  :func:`propagate_background`: the background points of frame k-1 moved into the laser frame of
+   frame k by the frame-to-frame rigid motion (odometry refined by ICP, see ``registration.py``);
+2. eq. 3  :func:`rebin_by_bearing`: the moved points put back into bins by their new bearing, for any
+   scanner geometry (angle_min, angle_increment of either sign, n beams); weights travel with their points;
+3. eq. 4  :func:`update_background` with the eq. 6 weights, the refresh at weight 1 and the occlusion freeze;
+4. eq. 5  :func:`moving_points`: the moving beams in absolute coordinates.
+
+:func:`attenuate_background` chains 1–3 on a :class:`BackgroundMap` and returns the next map. Everything is
+batched numpy over bins; there is no loop over beams.
+
+Conventions the paper leaves open, chosen here (each has a switch in :class:`BackgroundConfig`):
+
+- No return (NaN, inf, ≤ 0, beyond ``max_range_m``) reads as "free up to ``max_range_m``" (the paper
+  ignores readings beyond 9.6 m; the background holds the maximum distance seen free). It is weak evidence:
+  behind a background surface it only lowers that bin's weight (dropouts on dark or shiny surfaces are
+  common in real scans), and a return just inside the range limit, in a bin that was free, is not yet a
+  surface (see :func:`update_background`).
+- eq. 3 leaves holes where propagated points spread apart (the robot approaching a surface); then farther
+  points fill them and the near surface looks "moving". Consecutive background points closer than
+  ``rebin_connect_m`` are therefore one surface and also fill the bins between them. Among several
+  candidates for a bin the nearest wins (it is what that bin sees). A bin nothing lands in is unknown: it
+  takes the current reading with weight ``w_init`` and is not moving.
+- The paper finds "non-static objects by detecting occupation of previously unoccupied space". A nearer
+  reading (case 3) is moving only if frame k-1 had seen its place free: the background of k-1 must reach
+  beyond the point (moved into the frame of k-1) on both beams that bracket it there. Otherwise, if the
+  background there was stable (σ ≤ ``reveal_stable_sigma_m``), the reading is revealed static structure (a
+  box side coming into view behind its corner, an edge sliding over a far wall as the robot moves): case
+  4, the bin takes it with weight ``w_init``. The σ gate keeps a moving object that the background has
+  absorbed (one present in the first scan, say) from hiding its own motion. ``free_space_check=False``
+  gives eq. 4 alone.
+- Boundary readings: ``r == r* - δ - σ`` is consistent (case 1, as the paper's ``≥``); ``r == r* + δ + σ``
+  counts as farther (case 2).
+- The refresh: a case 3 bin whose weight is ``w_min`` after the decrement takes the current reading (it is
+  still reported moving in that frame, as eq. 5 reads). Frozen bins never decrement, so never refresh.
+- σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
+  than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
+  moves, as the paper intends ("additional uncertainty when the robotic observer is moving").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+I32 = NDArray[np.int32]
+I64 = NDArray[np.int64]
+B = NDArray[np.bool_]
+
+#: case codes per bin (returned by :func:`update_background`): eq. 4's three, unknown, and revealed
+CASE_UNKNOWN, CASE_CONSISTENT, CASE_FARTHER, CASE_NEARER, CASE_REVEALED = 0, 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """Every parameter of the background stage. Defaults are the paper's values where it gives one."""
+
+    # eq. 4
+    delta_m: float = 0.4  # δ, range tolerance
+    sigma_window: int = 10  # background values per bin for σ
+    sigma_max_m: float = math.inf  # optional cap on σ (not in the paper; inf = the paper)
+    # eq. 6
+    w_min: int = 1
+    w_max: int = 20
+    w_init: int = 10  # weight of a bin seen for the first time (the paper gives none)
+    w_no_return: int = 2  # ... when what it saw was a no return (weak evidence of free space)
+    # section I.A: readings beyond this are ignored (no return = free up to here)
+    max_range_m: float = 9.6
+    # eq. 3: consecutive background points closer than this are one surface (0 = points only)
+    rebin_connect_m: float = 0.5
+    rebin_max_fill_bins: int = 32  # at most this many bins filled between two points
+    # "occupation of previously unoccupied space" (module docstring); False = eq. 4 alone
+    free_space_check: bool = True
+    reveal_stable_sigma_m: float = 0.5  # ... only behind surfaces this stable (σ); inf = always
+    # ICP (kiss-icp registration, frame to frame)
+    icp_enabled: bool = True
+    icp_voxel_size_m: float = 0.2
+    icp_max_correspondence_m: float = 0.6
+    icp_kernel_m: float = 0.066
+    icp_max_iterations: int = 20
+    icp_convergence: float = 1e-3
+    icp_threads: int = 1
+    icp_densify_step_m: float = 0.03  # the reference scan gets points this close along its surfaces ...
+    icp_source_voxel_m: float = 0.0  # the current scan is voxel-downsampled to this for ICP (0 = all points)
+    icp_densify_gap_m: float = 0.5  # ... between neighbours closer than this (see registration.densify)
+    # ICP checks: kiss-icp reports no failure, so these decide when to fall back to odometry
+    icp_min_points: int = 30  # valid returns needed in both frames
+    icp_inlier_distance_m: float = 0.1  # a point is an inlier if its nearest neighbour is nearer
+    icp_min_inlier_fraction: float = 0.5
+    icp_max_residual_m: float = 0.05  # RMS nearest-neighbour distance of the inliers
+    icp_inlier_loss: float = 0.05  # fall back if ICP has this much smaller an inlier fraction than the guess
+    icp_max_correction_m: float = 0.5  # largest ICP change of the odometry motion, translation
+    icp_max_correction_rad: float = math.radians(10.0)  # ... and rotation
+    # odometry pairing (pipeline)
+    odom_match_s: float = 0.002  # an Odom this close to a scan stamp is "its" odometry
+    odom_max_gap_s: float = 0.5  # interpolate only between Odoms at most this far apart
+    odom_buffer_s: float = 5.0  # how much odometry history to keep
+    geometry_tol: float = 1e-6  # angle_min / angle_increment change beyond this resets the map
+
+    def __post_init__(self) -> None:
+        lo, hi = min(self.w_init, self.w_no_return), max(self.w_init, self.w_no_return)
+        if not (1 <= self.w_min <= lo and hi <= self.w_max):
+            raise ValueError("weights must satisfy 1 <= w_min <= w_init, w_no_return <= w_max")
+        if self.sigma_window < 1 or self.delta_m < 0 or self.max_range_m <= 0:
+            raise ValueError("sigma_window >= 1, delta_m >= 0 and max_range_m > 0 are required")
+
+
+@dataclass
+class BackgroundMap:
+    """The state of eq. 3–6 for one scanner geometry (n bins).
+
+    ``r_back`` background range per bin (m, eq. 4); ``weight`` eq. 6 weights; ``history`` (sigma_window, n)
+    ring buffer of the last background values, rows filled in order from 0; ``is_free`` bins whose
+    background came from a no return; ``head`` the next row to write; ``frames`` the frames seen.
+    """
+
+    angle_min: float
+    angle_increment: float
+    r_back: F64
+    weight: I32
+    history: F64
+    is_free: B | None = None  # bins whose background value is a no return (free to the range limit)
+    trig: tuple[F64, F64, F64] | None = None  # bearings, their cos and sin (computed once per geometry)
+    sums: tuple[F64, F64] | None = None  # running Σr and Σr² of the ring buffer's columns (for σ)
+    head: int = 0
+    frames: int = 0
+
+    @property
+    def n(self) -> int:
+        return int(self.r_back.shape[0])
+
+    def same_geometry(self, n: int, angle_min: float, angle_increment: float, tol: float = 1e-6) -> bool:
+        return (n == self.n and abs(angle_min - self.angle_min) <= tol
+                and abs(angle_increment - self.angle_increment) <= tol)
+
+
+@dataclass
+class FrameResult:
+    """What one frame of :func:`attenuate_background` found (all (n,))."""
+
+    moving: B  # eq. 5 condition per beam
+    case: NDArray[np.int8]  # CASE_* per bin
+    sigma: F64  # σ used
+    r_prior: F64  # r*(k|k-1), NaN in holes
+    w_prior: I32  # propagated weights
+    refreshed: B  # bins that took the current reading at weight w_min
+    frozen: B  # bins whose weights were held (occluded by verified targets)
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def beam_bearings(n: int, angle_min: float, angle_increment: float) -> F64:
+    """φ_l of beam l in the laser frame."""
+    return angle_min + angle_increment * np.arange(n, dtype=np.float64)
+
+
+def returns_mask(ranges: NDArray[np.floating], max_range_m: float) -> B:
+    """Beams with a real return (finite, positive, below ``max_range_m``)."""
+    r = np.asarray(ranges, dtype=np.float64)
+    return (r > 0.0) & (r < max_range_m)  # False for NaN; inf is not < max_range_m
+
+
+def clean_ranges(ranges: NDArray[np.floating], max_range_m: float) -> F64:
+    """Ranges with every kind of no return (NaN, inf, ≤ 0, beyond ``max_range_m``) set to ``max_range_m``."""
+    r = np.asarray(ranges, dtype=np.float64)
+    return np.where(returns_mask(r, max_range_m), r, max_range_m)
+
+
+def occlusion_mask(spans: NDArray[np.integer] | None, n: int) -> B:
+    """Bins inside any of the beam spans ``[first, last]`` (inclusive, (v, 2)); spans are clipped to the
+    scan; empty or reversed spans are ignored."""
+    if spans is None:
+        return np.zeros(n, dtype=bool)
+    s = np.asarray(spans, dtype=np.int64).reshape(-1, 2)
+    first, last = np.maximum(s[:, 0], 0), np.minimum(s[:, 1], n - 1)
+    ok = first <= last
+    edges = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(edges, first[ok], 1)
+    np.add.at(edges, last[ok] + 1, -1)
+    return np.cumsum(edges[:n]) > 0
+
+
+def background_sigma(history: F64, count: int, sigma_max_m: float = math.inf) -> F64:
+    """σ of eq. 4 per bin: the standard deviation of the first ``count`` rows of the ring buffer (all of it
+    once full); 0 with fewer than two values."""
+    count = min(int(count), history.shape[0])
+    if count < 2:
+        return np.zeros(history.shape[1])
+    sigma = history[:count].std(axis=0)
+    return np.minimum(sigma, sigma_max_m) if math.isfinite(sigma_max_m) else sigma
+
+
+def _fractional_bin(x: F64, y: F64, angle_min: float, angle_increment: float, n: int) -> F64:
+    """Bearing of points as a fractional beam index. The bearing is wrapped around the middle of the field
+    of view, so any field of view up to 360° and either sign of increment works."""
+    half = 0.5 * angle_increment * (n - 1)
+    rel = np.arctan2(y, x) - (angle_min + half)
+    rel = (rel + np.pi) % (2.0 * np.pi) - np.pi
+    return (rel + half) / angle_increment
+
+
+# --------------------------------------------------------------------------- eq. 2, 3
+
+
+def propagate_background(r_back: F64, bearings: F64, delta: F64,
+                         trig: tuple[F64, F64] | None = None) -> F64:
+    """eq. 2 (and eq. 1 for scan points): the background points ``[r_back, φ]`` of frame k-1 as (n, 2)
+    Cartesian points in the laser frame of frame k.
+
+    ``delta`` = (x, y, θ) is the pose of the laser at k in the laser frame at k-1 (the frame-to-frame motion,
+    odometry refined by ICP). A point p of k-1 is ``R(θ)ᵀ (p - t)`` at k: eq. 2's ``R p + T`` with
+    ``R = R(θ)ᵀ`` and ``T = -R(θ)ᵀ t``. ``trig`` = (cos φ, sin φ) if already known.
+    """
+    cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
+    c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+    px = r_back * cos_b - float(delta[0])
+    py = r_back * sin_b - float(delta[1])
+    return np.stack([c * px + s * py, -s * px + c * py], axis=-1)
+
+
+def rebin_by_bearing(points: F64, n: int, angle_min: float, angle_increment: float,
+                     max_range_m: float = math.inf, connect_m: float = 0.0,
+                     max_fill_bins: int = 32) -> tuple[F64, I64]:
+    """eq. 3: put Cartesian points (m, 2) back into the n bins of a scanner whose beam l points at
+    ``angle_min + l·angle_increment`` (the increment may be negative). Returns ``r`` (n,), the range of the
+    nearest candidate of each bin (NaN: none), and ``source`` (n,), the index of the point it came from
+    (-1: none). Ranges beyond ``max_range_m`` are clipped to it (free space up to the range limit).
+
+    With ``connect_m > 0`` consecutive points (i, i+1) closer than ``connect_m`` are one surface: each bin
+    whose beam passes between them also gets a range interpolated between theirs (linear in bearing; at
+    most ``max_fill_bins`` bins per pair; source: the nearer end).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    x, y = pts[:, 0], pts[:, 1]
+    r = np.hypot(x, y)
+    f = _fractional_bin(x, y, angle_min, angle_increment, n)
+    cand_bin = np.rint(f).astype(np.int64)
+    cand_r = r
+    cand_src = np.arange(pts.shape[0], dtype=np.int64)
+    if connect_m > 0.0 and pts.shape[0] > 1:
+        dx, dy = np.diff(x), np.diff(y)
+        fa, fb = f[:-1], f[1:]
+        lo = np.ceil(np.minimum(fa, fb))
+        span = np.floor(np.maximum(fa, fb)) - lo + 1.0
+        pair = np.flatnonzero((span >= 1.0) & (span <= max_fill_bins)
+                              & (dx * dx + dy * dy < connect_m * connect_m))
+        if pair.size:
+            k = int(span[pair].max())
+            if k == 1:  # the usual case: at most one bin between neighbours
+                rep, bins = pair, lo[pair]
+            else:
+                valid = np.arange(k)[None, :] < span[pair, None]
+                bins = (lo[pair, None] + np.arange(k)[None, :])[valid]
+                rep = np.broadcast_to(pair[:, None], valid.shape)[valid]
+            r_a, r_b = r[rep], r[rep + 1]
+            t = (bins - fa[rep]) / (fb[rep] - fa[rep])  # span >= 1 means fa != fb
+            cand_bin = np.concatenate([cand_bin, bins.astype(np.int64)])
+            cand_r = np.concatenate([cand_r, r_a + t * (r_b - r_a)])
+            cand_src = np.concatenate([cand_src, np.where(r_a <= r_b, rep, rep + 1)])
+    ok = (cand_bin >= 0) & (cand_bin < n)
+    cb, cr, cs = cand_bin[ok], cand_r[ok], cand_src[ok]
+    best = np.full(n, np.inf)
+    np.minimum.at(best, cb, cr)
+    source = np.full(n, -1, dtype=np.int64)
+    win = cr == best[cb]
+    source[cb[win]] = cs[win]
+    out = np.minimum(best, max_range_m)
+    out[source < 0] = np.nan
+    return out, source
+
+
+def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angle_min: float,
+                  angle_increment: float, margin_m: float, sigma_prev: F64 | None = None,
+                  stable_sigma_m: float = math.inf, trig: tuple[F64, F64] | None = None) -> B:
+    """Which current readings lie where frame k-1 saw free space: the point of beam l, moved into the laser
+    frame of k-1 (``delta`` = pose of laser k in laser k-1), is more than ``margin_m`` nearer than the
+    background of k-1 on both beams whose bearings bracket it there. Points outside the field of view of k-1
+    were not observed (False). With ``sigma_prev`` (σ per bin of k-1), a place counts as not seen free only
+    where the surface there was stable (σ ≤ ``stable_sigma_m`` on one of the two beams); a changing surface
+    (a moving object in the background) does not hide motion."""
+    n = r_back_prev.shape[0]
+    cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
+    c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+    x, y = ranges * cos_b, ranges * sin_b
+    px, py = c * x - s * y + float(delta[0]), s * x + c * y + float(delta[1])
+    f = _fractional_bin(px, py, angle_min, angle_increment, n)
+    near = np.rint(f)
+    f = np.where(np.abs(f - near) < 1e-6, near, f)  # on a beam (up to rounding): that beam alone
+    lo, hi = np.floor(f).astype(np.int64), np.ceil(f).astype(np.int64)
+    inside = (lo >= 0) & (hi <= n - 1)
+    lo, hi = np.minimum(np.maximum(lo, 0), n - 1), np.minimum(np.maximum(hi, 0), n - 1)
+    reach = np.minimum(r_back_prev[lo], r_back_prev[hi])
+    free = inside & (np.hypot(px, py) < reach - margin_m)
+    if sigma_prev is not None:
+        free |= inside & (np.minimum(sigma_prev[lo], sigma_prev[hi]) > stable_sigma_m)
+    return free
+
+
+# --------------------------------------------------------------------------- eq. 4, 6
+
+
+def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sigma: F64, frozen: B,
+                      config: BackgroundConfig, unobserved: B | None = None, prior_free: B | None = None
+                      ) -> tuple[F64, I32, B, NDArray[np.int8], B]:
+    """eq. 4 (background ranges) and eq. 6 (weights) for one frame.
+
+    ``r_prior`` r*(k|k-1) (NaN = unknown bin), ``w_prior`` the propagated weights, ``ranges`` r(k) cleaned by
+    :func:`clean_ranges` (no return = ``max_range_m``), ``no_return`` the beams without a return, ``sigma``
+    σ per bin, ``frozen`` bins occluded by verified targets (their weights keep their value). Returns
+    ``(r_back, weight, moving, case, refreshed)``:
+
+    - case 1, r* - δ - σ ≤ r < r* + δ + σ (consistent): r_back = r, w = min(w + 1, w_max);
+    - case 2, r ≥ r* + δ + σ (space now free): r_back = r, w = w_max;
+    - case 3, r < r* - δ - σ (something in front: moving, eq. 5): r_back = r*, w = max(w - 1, w_min); a bin
+      whose weight is then w_min takes the current reading (the refresh of section I.C);
+    - unknown bins take r with weight ``w_init`` (``w_no_return`` if r is a no return).
+
+    Weak evidence, handled like case 3 for the weight but never moving (r_back = r*, w - 1, refresh at
+    w_min): a no return where case 2 would apply (a dropout behind a surface), and a return within δ + σ of
+    the range limit in a bin that was free (something coming into range is not yet a surface).
+
+    ``unobserved`` (optional, see :func:`observed_free`) marks readings where frame k-1 had not seen free
+    space; a case 3 reading there is case 4 (revealed): the bin takes r with weight ``w_init``, not moving.
+    ``prior_free`` (optional) marks bins whose background is a no return (for the range-limit rule).
+    """
+    tol = config.delta_m + sigma
+    known = np.isfinite(r_prior)  # comparisons with NaN are False: unknown bins fall in no case
+    nearer = ranges < r_prior - tol
+    farther = ranges >= r_prior + tol
+    consistent = known & ~nearer & ~farther
+    if unobserved is not None:
+        revealed = nearer & unobserved
+        nearer &= ~unobserved
+    else:
+        revealed = np.zeros_like(nearer)
+    # weak evidence: a dropout behind a surface; a first return at the range limit where all was free
+    weak = farther & no_return
+    if prior_free is not None:
+        weak |= consistent & ~no_return & prior_free
+    w_prev = w_prior.astype(np.int32)
+    w = np.where(farther, config.w_max, np.minimum(w_prev + 1, config.w_max))  # case 2, case 1
+    w = np.where(nearer | weak, np.maximum(w_prev - 1, config.w_min), w)  # case 3
+    fresh = ~known | revealed
+    w = np.where(fresh, np.where(no_return, config.w_no_return, config.w_init), w)
+    w = np.where(frozen & ~fresh, w_prev, w).astype(np.int32)
+    held = (nearer | weak) & ~(~frozen & (w == config.w_min))
+    refreshed = (nearer | weak) & ~held
+    r_back = np.where(held, r_prior, ranges)
+    case = (consistent.astype(np.int8) * CASE_CONSISTENT + farther * np.int8(CASE_FARTHER)
+            + nearer * np.int8(CASE_NEARER) + revealed * np.int8(CASE_REVEALED)).astype(np.int8)
+    return r_back, w, nearer, case, refreshed
+
+
+# --------------------------------------------------------------------------- the map
+
+
+def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_increment: float,
+                          config: BackgroundConfig) -> BackgroundMap:
+    """A new map from the first scan: every bin takes its reading with weight w_init (w_no_return where
+    the beam has no return)."""
+    raw = np.asarray(ranges, dtype=np.float64)
+    r = clean_ranges(raw, config.max_range_m)
+    n = r.shape[0]
+    history = np.zeros((config.sigma_window, n))
+    history[0] = r
+    has_return = returns_mask(raw, config.max_range_m)
+    weight = np.where(has_return, config.w_init, config.w_no_return)
+    return BackgroundMap(angle_min=float(angle_min), angle_increment=float(angle_increment), r_back=r,
+                         weight=weight.astype(np.int32), history=history,
+                         is_free=~has_return, sums=(r.copy(), r * r), head=1 % config.sigma_window, frames=1)
+
+
+def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
+                         config: BackgroundConfig, frozen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+    """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
+    inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
+    laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. Returns the map of frame
+    k and what the frame found."""
+    n = bg.n
+    raw = np.asarray(ranges, dtype=np.float64)
+    if raw.shape != (n,):
+        raise ValueError(f"scan has shape {raw.shape}, the map {n} bins")
+    has_return = returns_mask(raw, config.max_range_m)
+    r = np.where(has_return, raw, config.max_range_m)
+    no_return = ~has_return
+    if bg.trig is None:
+        b = beam_bearings(n, bg.angle_min, bg.angle_increment)
+        bg.trig = (b, np.cos(b), np.sin(b))
+    bearings, cos_b, sin_b = bg.trig
+    trig = (cos_b, sin_b)
+    # eq. 2 then eq. 3; weights travel with the background point they belong to
+    moved = propagate_background(bg.r_back, bearings, delta, trig)
+    r_prior, source = rebin_by_bearing(moved, n, bg.angle_min, bg.angle_increment, config.max_range_m,
+                                       config.rebin_connect_m, config.rebin_max_fill_bins)
+    w_prior = np.where(source >= 0, bg.weight[source], config.w_init).astype(np.int32)
+    prior_free = None if bg.is_free is None else (source >= 0) & bg.is_free[source]
+    count = min(bg.frames, config.sigma_window)
+    if bg.sums is None:
+        filled = bg.history[:count]
+        bg.sums = (filled.sum(axis=0), (filled * filled).sum(axis=0))
+    s1, s2 = bg.sums
+    if count >= 2:  # the same as background_sigma(bg.history, bg.frames), from running sums
+        mean = s1 / count
+        sigma = np.sqrt(np.maximum(s2 / count - mean * mean, 0.0))
+        if math.isfinite(config.sigma_max_m):
+            sigma = np.minimum(sigma, config.sigma_max_m)
+    else:
+        sigma = np.zeros(n)
+    frozen_mask = np.zeros(n, dtype=bool) if frozen is None else np.asarray(frozen, dtype=bool)
+    unobserved = None
+    if config.free_space_check:
+        unobserved = ~observed_free(r, bearings, delta, bg.r_back, bg.angle_min, bg.angle_increment,
+                                    config.delta_m, sigma, config.reveal_stable_sigma_m, trig)
+    r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
+                                                                frozen_mask, config, unobserved, prior_free)
+    held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
+    is_free = np.where(held, False if prior_free is None else prior_free, no_return)
+    history = bg.history.copy()
+    old = history[bg.head] if bg.frames >= config.sigma_window else 0.0  # the value leaving the window
+    sums = (s1 + (r_back - old), s2 + (r_back * r_back - old * old))
+    history[bg.head] = r_back
+    nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, r_back=r_back,
+                        weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
+                        head=(bg.head + 1) % config.sigma_window, frames=bg.frames + 1)
+    counts = np.bincount(case, minlength=5)
+    held = frozen_mask & np.isfinite(r_prior)
+    result = FrameResult(
+        moving=moving, case=case, sigma=sigma, r_prior=r_prior, w_prior=w_prior, refreshed=refreshed,
+        frozen=held,
+        counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
+                "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
+                "frozen": int(held.sum())},
+    )
+    return nxt, result
+
+
+# --------------------------------------------------------------------------- eq. 5
+
+
+def moving_points(ranges: F64, bearings: F64, moving: B, pose: F64) -> tuple[F64, I32]:
+    """eq. 5: the points of the moving beams in absolute coordinates, for the laser pose (x_R, y_R, θ_R).
+    Returns points (s, 2) and their beam indices (s,)."""
+    beams = np.flatnonzero(moving).astype(np.int32)
+    r = np.asarray(ranges, dtype=np.float64)[beams]
+    a = bearings[beams] + float(pose[2])
+    pts = np.stack([r * np.cos(a) + float(pose[0]), r * np.sin(a) + float(pose[1])], axis=-1)
+    return pts.reshape(-1, 2), beams

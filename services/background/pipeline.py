@@ -1,0 +1,235 @@
+"""The background stage: ``schema.Scan`` (+ ``schema.Odom``, ``schema.Verified``) in, ``schema.Moving`` out.
+
+Per scan k (paper section I.B–C):
+
+1. the odometry pose of the laser at the scan stamp: ``Scan.odom`` if the scan carries it, else the
+   buffered ``Odom`` at that stamp, else interpolated between the two buffered Odoms around it (at most
+   ``odom_max_gap_s`` apart); none of these: the step runs on ICP alone (``odom_source = "icp_only"``) from
+   a constant-velocity guess (the previous step's motion);
+2. the frame-to-frame motion Δ_k (pose of laser k in laser k-1): the odometry motion
+   ``odom_{k-1}⁻¹ ⊕ odom_k`` (eq. 1) as initial guess, refined by kiss-icp (``registration.py``); a poor
+   ICP match falls back to the guess (``icp_fallback``);
+3. attenuation (eq. 2–6) with that Δ_k and the occlusion freeze from the ``Verified`` of scan k-1;
+4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
+   ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
+   odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is
+   this pose and ``Moving.points`` are the moving beams in its frame.
+
+Resets (the map starts again from the scan, nothing moving): the first scan, a change of beam count or
+geometry, and a stamp earlier than the previous scan's. ``diagnostics["reset"]`` names the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common import schema
+from common.geometry import compose, relative, wrap_angle
+from services.background.attenuation import (
+    BackgroundConfig,
+    BackgroundMap,
+    attenuate_background,
+    beam_bearings,
+    initialise_background,
+    moving_points,
+    occlusion_mask,
+    returns_mask,
+)
+from services.background.registration import FrameRegistration
+
+F64 = NDArray[np.float64]
+
+ODOM_SOURCES = ("odom", "interpolated", "icp_only")
+
+
+class OdometryBuffer:
+    """Recent odometry poses by stamp; gives the pose at a scan stamp (exact or interpolated)."""
+
+    def __init__(self, config: BackgroundConfig) -> None:
+        self.config = config
+        self._stamps: list[float] = []
+        self._poses: list[F64] = []
+
+    def clear(self) -> None:
+        self._stamps.clear()
+        self._poses.clear()
+
+    @property
+    def latest_stamp(self) -> float:
+        return self._stamps[-1] if self._stamps else -math.inf
+
+    def add(self, stamp: float, pose: F64) -> None:
+        if not all(math.isfinite(float(v)) for v in (stamp, *pose)):
+            return
+        if self._stamps and stamp < self._stamps[-1]:
+            self.clear()  # odometry went back in time (a replay restarted): the old history is void
+        if self._stamps and stamp == self._stamps[-1]:
+            self._poses[-1] = np.asarray(pose, dtype=float)
+            return
+        self._stamps.append(float(stamp))
+        self._poses.append(np.asarray(pose, dtype=float))
+        cut = stamp - self.config.odom_buffer_s
+        drop = 0
+        while drop < len(self._stamps) - 2 and self._stamps[drop] < cut:
+            drop += 1
+        if drop:
+            del self._stamps[:drop], self._poses[:drop]
+
+    def pose_at(self, stamp: float) -> tuple[F64 | None, str]:
+        """The odometry pose at ``stamp`` and how it was found ("odom", "interpolated" or "icp_only")."""
+        if not self._stamps:
+            return None, "icp_only"
+        t = np.asarray(self._stamps)
+        i = int(np.searchsorted(t, stamp))
+        for j in (i - 1, i):
+            if 0 <= j < len(t) and abs(t[j] - stamp) <= self.config.odom_match_s:
+                return self._poses[j].copy(), "odom"
+        if 0 < i < len(t) and t[i] - t[i - 1] <= self.config.odom_max_gap_s:
+            a, b = self._poses[i - 1], self._poses[i]
+            f = (stamp - t[i - 1]) / (t[i] - t[i - 1])
+            dth = float(wrap_angle(b[2] - a[2]))
+            return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
+                             float(wrap_angle(a[2] + f * dth))]), "interpolated"
+        return None, "icp_only"
+
+
+class BackgroundStage:
+    """Stationary background attenuation as a pipeline stage (docs/architecture.md, the stage interface)."""
+
+    def __init__(self, config: BackgroundConfig | None = None) -> None:
+        self.config = config or BackgroundConfig()
+        self.odometry = OdometryBuffer(self.config)
+        self.registration = FrameRegistration(self.config)
+        self.map: BackgroundMap | None = None
+        self.pose = np.zeros(3)
+        self.resets = 0
+        self.icp_fallbacks = 0
+        self.odom_sources: Counter[str] = Counter()
+        self._last_stamp = -math.inf
+        self._last_seq: int | None = None
+        self._last_odom: F64 | None = None
+        self._last_delta = np.zeros(3)
+        self._verified: tuple[int, NDArray[np.int32]] | None = None
+
+    # ---- inputs
+
+    def on_odom(self, msg: schema.Odom) -> None:
+        """Buffer an odometry pose (paired with scans by stamp)."""
+        self.odometry.add(msg.stamp, np.array([msg.x, msg.y, msg.theta], dtype=float))
+
+    def on_verified(self, msg: schema.Verified) -> None:
+        """Keep the occluded beam spans of scan ``scan_seq``; they freeze weights on the next scan."""
+        spans = np.asarray(msg.occluded, dtype=np.int32).reshape(-1, 2)
+        self._verified = (int(msg.scan_seq), spans)
+
+    # ---- the frame
+
+    def _scan_odometry(self, msg: schema.Scan) -> tuple[F64 | None, str]:
+        if msg.odom is not None and np.all(np.isfinite(msg.odom)):
+            return np.asarray(msg.odom, dtype=float).copy(), "odom"
+        return self.odometry.pose_at(msg.stamp)
+
+    def _reset_reason(self, msg: schema.Scan, n: int) -> str:
+        if self.map is None:
+            return "first_scan"
+        if not self.map.same_geometry(n, msg.angle_min, msg.angle_increment, self.config.geometry_tol):
+            return "geometry"
+        if msg.stamp < self._last_stamp:
+            return "time_backwards"
+        return ""
+
+    def reset(self) -> None:
+        """Forget the map (the next scan starts a new one)."""
+        self.map = None
+        self.registration.reset()
+        self._last_odom = None
+        self._last_delta = np.zeros(3)
+        self._verified = None
+
+    def on_scan(self, msg: schema.Scan) -> schema.Moving:
+        """Attenuate the background of one scan and return its moving points (eq. 5)."""
+        c = self.config
+        ranges = np.asarray(msg.ranges, dtype=np.float64)
+        n = int(ranges.shape[0])
+        if n < 2 or not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_increment)
+                         and msg.angle_increment != 0.0 and abs(msg.angle_increment) * (n - 1) <= 2 * math.pi):
+            return self._unusable(msg)
+        max_range = min(c.max_range_m, msg.range_max) if msg.range_max > 0 else c.max_range_m
+        valid = returns_mask(ranges, max_range)
+        bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
+        points = np.stack([ranges[valid] * np.cos(bearings[valid]), ranges[valid] * np.sin(bearings[valid])],
+                          axis=-1)
+        clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
+        odom, source = self._scan_odometry(msg)
+        self.odom_sources[source] += 1
+        diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
+                                "icp_reason": "", "valid": int(valid.sum())}
+        icp_used = icp_fallback = False
+
+        reason = self._reset_reason(msg, n)
+        if reason:
+            if reason != "first_scan":
+                self.resets += 1
+            self.reset()
+            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, c)
+            if odom is not None:
+                self.pose = odom.copy()
+            self.registration.set_reference(points)
+            moving = np.zeros(n, dtype=bool)
+            diag["reset"] = reason
+        else:
+            assert self.map is not None
+            from_odom = odom is not None and self._last_odom is not None
+            guess = relative(self._last_odom, odom) if from_odom else self._last_delta  # type: ignore[arg-type]
+            reg = self.registration.register(points, guess, guess_from_odometry=from_odom)
+            delta = reg.delta
+            icp_used, icp_fallback = reg.icp_used, reg.fallback
+            self.icp_fallbacks += int(icp_fallback)
+            diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
+                        guess="odom" if from_odom else "constant_velocity")
+            frozen = None
+            if self._verified is not None and self._verified[0] == self._last_seq:
+                frozen = occlusion_mask(self._verified[1], n)
+            self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
+            moving = result.moving
+            diag.update(result.counts)
+            self.pose = compose(self.pose, delta)
+            self._last_delta = delta
+        self._last_odom = odom
+        self._last_stamp = msg.stamp
+        self._last_seq = msg.seq
+        self._verified = None
+        pts, beams = moving_points(ranges, bearings, moving, self.pose)
+        diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)
+        return schema.Moving(
+            robot=msg.robot, seq=msg.seq, stamp=msg.stamp, scan_seq=msg.seq,
+            ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
+            angle_increment=msg.angle_increment, moving=moving, points=pts, beams=beams,
+            pose=self.pose.copy(), icp_used=icp_used, icp_fallback=icp_fallback,
+            diagnostics={k: _plain(v) for k, v in diag.items()},
+        )
+
+
+    def _unusable(self, msg: schema.Scan) -> schema.Moving:
+        """A scan whose geometry cannot be a scanner's (fewer than 2 beams, zero or non-finite increment, more
+        than 360°): passed on with nothing moving; the map is left as it was."""
+        n = int(np.asarray(msg.ranges).shape[0])
+        return schema.Moving(
+            robot=msg.robot, seq=msg.seq, stamp=msg.stamp, scan_seq=msg.seq,
+            ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
+            angle_increment=msg.angle_increment, moving=np.zeros(n, dtype=bool), points=np.zeros((0, 2)),
+            beams=np.zeros(0, dtype=np.int32), pose=self.pose.copy(),
+            diagnostics={"reset": "", "skipped": "unusable_geometry", "resets": self.resets,
+                         "icp_fallbacks": self.icp_fallbacks, "moving": 0})
+
+
+def _plain(v: Any) -> Any:
+    """Diagnostics travel in msgpack: plain floats/ints/strings (NaN and inf stay floats)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    return v

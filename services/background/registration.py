@@ -1,0 +1,182 @@
+"""Frame-to-frame scan registration (paper section I.B step 2): kiss-icp's point-to-point ICP on the 2D
+scan points (as 3D points with z = 0), started from the odometry motion, with checks.
+
+kiss-icp's ``Registration.align_points_to_map`` always returns a pose; it never says it failed. So every
+result is checked here: enough points in both frames, the fraction of current points whose nearest
+neighbour in the previous frame is within ``icp_inlier_distance_m`` (scipy cKDTree), the RMS distance of
+those inliers, no loss of inliers against the initial guess, and (when the guess came from odometry) a
+correction no larger than ``icp_max_correction_*``. A poor match falls back to the initial guess and says so.
+
+Poses are planar (x, y, θ); ``delta`` is always the pose of the current laser frame in the previous one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.pybind import kiss_icp_pybind
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from common.geometry import relative
+from services.background.attenuation import BackgroundConfig
+
+F64 = NDArray[np.float64]
+
+
+def pose_to_matrix(pose: F64) -> F64:
+    """(x, y, θ) as a 4x4 homogeneous transform (z = 0, rotation about z)."""
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    m = np.eye(4)
+    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = c, -s, s, c
+    m[0, 3], m[1, 3] = float(pose[0]), float(pose[1])
+    return m
+
+
+def matrix_to_pose(m: F64) -> F64:
+    """The planar part (x, y, yaw) of a 4x4 transform."""
+    return np.array([m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])])
+
+
+def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
+    """The scan points (m, 2), in beam order, with extra points every ``step_m`` along the segments between
+    consecutive points closer than ``max_gap_m``. Point-to-point ICP of one scan against another sampled
+    at the same bearings is biased toward zero motion along walls (each point finds its same-bearing
+    twin); against the densified surface the nearest point is the foot of the perpendicular."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if pts.shape[0] < 2 or step_m <= 0.0:
+        return pts
+    seg = np.diff(pts, axis=0)
+    gap = np.hypot(seg[:, 0], seg[:, 1])
+    extra = np.where(gap < max_gap_m, np.ceil(gap / step_m).astype(np.int64) - 1, 0)
+    extra = np.maximum(extra, 0)
+    if not extra.any():
+        return pts
+    rep = np.repeat(np.arange(seg.shape[0]), extra)
+    k = np.arange(rep.size) - np.repeat(np.cumsum(extra) - extra, extra) + 1
+    t = k / (extra[rep] + 1.0)
+    return np.concatenate([pts, pts[rep] + t[:, None] * seg[rep]])
+
+
+def _as_3d(points: F64) -> F64:
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    return np.ascontiguousarray(np.column_stack([pts, np.zeros(pts.shape[0])]))
+
+
+@dataclass
+class RegistrationResult:
+    """One frame-to-frame registration. ``delta`` is what the caller should use (ICP, or the guess on
+    fallback); ``icp_delta`` what ICP returned; ``inliers`` a fraction of the current points."""
+
+    delta: F64
+    icp_delta: F64
+    icp_used: bool
+    fallback: bool
+    inliers: float
+    inliers_guess: float
+    residual: float
+    n_points: int
+    reason: str = ""
+
+
+class FrameRegistration:
+    """ICP of each scan against the previous one (the paper's frame-to-frame alignment).
+
+    Call :meth:`register` once per frame with the current points (laser frame, (m, 2)) and the initial
+    guess of the motion; it keeps the current frame as the reference for the next call."""
+
+    def __init__(self, config: BackgroundConfig | None = None) -> None:
+        self.config = config or BackgroundConfig()
+        c = self.config
+        self._icp = kiss_icp_pybind._Registration(max_num_iterations=c.icp_max_iterations,
+                                                  convergence_criterion=c.icp_convergence,
+                                                  max_num_threads=c.icp_threads)
+        self._prev: F64 | None = None
+        self._prev_tree: cKDTree | None = None
+        self._prev_map: object | None = None
+
+    def reset(self) -> None:
+        self._prev = self._prev_tree = self._prev_map = None
+
+    @property
+    def has_reference(self) -> bool:
+        return self._prev is not None
+
+    def set_reference(self, points: F64) -> None:
+        """Make ``points`` (laser frame, (m, 2)) the previous frame."""
+        c = self.config
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        self._prev = pts
+        self._prev_map = None
+        self._prev_tree = None
+        if pts.shape[0] >= c.icp_min_points:
+            pts = densify(pts, c.icp_densify_gap_m, c.icp_densify_step_m)
+            self._prev_tree = cKDTree(pts)
+            vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.icp_voxel_size_m,
+                                                 max_distance=1e9, max_points_per_voxel=20)
+            vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(pts)))
+            self._prev_map = vmap
+
+    def _inlier_stats(self, pts: F64, delta: F64) -> tuple[float, float]:
+        """Inlier fraction and RMS inlier distance of ``pts`` moved by ``delta`` into the previous frame."""
+        assert self._prev_tree is not None
+        c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+        moved = pts @ np.array([[c, s], [-s, c]]) + delta[:2]
+        d, _ = self._prev_tree.query(moved, k=1, distance_upper_bound=self.config.icp_inlier_distance_m)
+        inl = np.isfinite(d)
+        frac = float(inl.mean()) if pts.shape[0] else 0.0
+        rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else math.inf
+        return frac, rms
+
+    def register(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
+        """Align ``points`` (the current frame) to the previous frame, starting from ``guess``."""
+        c = self.config
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        guess = np.asarray(guess, dtype=np.float64)
+        result = self._register(pts, guess, guess_from_odometry)
+        if c.icp_enabled:
+            self.set_reference(pts)
+        return result
+
+    def _register(self, pts: F64, guess: F64, from_odom: bool) -> RegistrationResult:
+        c = self.config
+        n = int(pts.shape[0])
+
+        def fallback(reason: str, icp: F64 | None = None, inl: float = 0.0, inl_g: float = 0.0,
+                     res: float = math.inf) -> RegistrationResult:
+            return RegistrationResult(delta=guess.copy(), icp_delta=guess.copy() if icp is None else icp,
+                                      icp_used=False, fallback=True, inliers=inl, inliers_guess=inl_g,
+                                      residual=res, n_points=n, reason=reason)
+
+        if not c.icp_enabled:
+            return RegistrationResult(delta=guess.copy(), icp_delta=guess.copy(), icp_used=False,
+                                      fallback=False, inliers=math.nan, inliers_guess=math.nan,
+                                      residual=math.nan, n_points=n, reason="disabled")
+        if self._prev_map is None or self._prev_tree is None or n < c.icp_min_points:
+            return fallback("too_few_points")
+        source = kiss_icp_pybind._Vector3dVector(_as_3d(pts))
+        if c.icp_source_voxel_m > 0.0:  # as kiss-icp does: register a voxel-downsampled source
+            source = kiss_icp_pybind._voxel_down_sample(source, c.icp_source_voxel_m)
+        out = self._icp._align_points_to_map(points=source,
+                                             voxel_map=self._prev_map, initial_guess=pose_to_matrix(guess),
+                                             max_correspondance_distance=c.icp_max_correspondence_m,
+                                             kernel=c.icp_kernel_m)
+        icp = matrix_to_pose(np.asarray(out))
+        if not np.all(np.isfinite(icp)):
+            return fallback("not_finite")
+        inl, res = self._inlier_stats(pts, icp)
+        inl_g, _ = self._inlier_stats(pts, guess)
+        corr = relative(guess, icp)
+        if inl < c.icp_min_inlier_fraction:
+            return fallback("few_inliers", icp, inl, inl_g, res)
+        if res > c.icp_max_residual_m:
+            return fallback("residual", icp, inl, inl_g, res)
+        if inl < inl_g - c.icp_inlier_loss:
+            return fallback("worse_than_guess", icp, inl, inl_g, res)
+        if from_odom and (math.hypot(corr[0], corr[1]) > c.icp_max_correction_m
+                          or abs(corr[2]) > c.icp_max_correction_rad):
+            return fallback("large_correction", icp, inl, inl_g, res)
+        return RegistrationResult(delta=icp, icp_delta=icp, icp_used=True, fallback=False, inliers=inl,
+                                  inliers_guess=inl_g, residual=res, n_points=n)

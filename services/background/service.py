@@ -1,0 +1,175 @@
+"""`artrack background`: stationary background attenuation on the bus (paper section I.B–C).
+
+Subscribes ``…/driver/scan``, ``…/base/odom`` and ``…/tracker/verified``; publishes
+``…/background/moving`` for every scan.
+
+Determinism with ``artrack eval`` (docs/architecture.md): scan k is processed only after the Verified of
+scan k−1 has arrived, waiting at most ``--feedback-wait-ms``, and only while the tracker is alive and has
+sent a Verified before. Likewise, while odometry is flowing (an Odom arrived in the last second) and the
+scan carries none, it waits at most ``--odom-wait-ms`` for an Odom stamped at or after the scan. Scans are
+processed in arrival order; a wait never reorders them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import replace
+
+import zenoh
+
+from common import keys, schema
+from common.runtime import Service, add_common_arguments, service_from_args
+from services.background.attenuation import BackgroundConfig
+from services.background.pipeline import ODOM_SOURCES, BackgroundStage
+
+ODOM_FLOWING_S = 1.0  # odometry counts as flowing if an Odom arrived this recently
+MAX_PENDING = 100  # scans waiting beyond this are processed without waiting
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p)
+    p.add_argument("--feedback-wait-ms", type=float, default=50.0,
+                   help="longest wait for the tracker's Verified of the previous scan (default 50)")
+    p.add_argument("--odom-wait-ms", type=float, default=50.0,
+                   help="longest wait for odometry at or after the scan stamp while it flows (default 50)")
+    p.add_argument("--no-icp", action="store_true", help="odometry alone, no ICP refinement")
+    p.add_argument("--max-range", type=float, default=BackgroundConfig.max_range_m, metavar="M",
+                   help=f"readings beyond this are no return (default {BackgroundConfig.max_range_m})")
+
+
+class BackgroundService:
+    """Wires a :class:`BackgroundStage` to the bus (all methods run in the dispatch thread)."""
+
+    def __init__(self, service: Service, stage: BackgroundStage, feedback_wait_s: float,
+                 odom_wait_s: float) -> None:
+        self.service, self.stage = service, stage
+        self.feedback_wait_s, self.odom_wait_s = feedback_wait_s, odom_wait_s
+        self.publish_moving = service.publisher(keys.MOVING)
+        self.pending: deque[tuple[schema.Scan, float]] = deque()
+        self.last_processed: int | None = None
+        self.last_done = -math.inf  # monotonic time the last scan was published
+        self.last_verified = -1
+        self.verified_seen = False
+        self.tracker_alive = False
+        self.last_odom_wall = -math.inf
+        self.latest_odom_stamp = -math.inf
+        self._timer_due = math.inf
+        self.frames = 0
+        self.moving_points = 0
+        self.counters = service.counters.extra
+        self.counters.update(icp_fallbacks=0, resets=0, odom_source={s: 0 for s in ODOM_SOURCES},
+                             feedback_timeouts=0, odom_timeouts=0, moving_points_per_frame=0.0,
+                             moving_points_last=0)
+
+    # ---- handlers
+
+    def on_scan(self, msg: schema.Scan) -> None:
+        self.pending.append((msg, time.monotonic()))
+        self.drain()
+
+    def on_odom(self, msg: schema.Odom) -> None:
+        self.stage.on_odom(msg)
+        self.last_odom_wall = time.monotonic()
+        self.latest_odom_stamp = self.stage.odometry.latest_stamp  # follows a restart (stamps going back)
+        self.drain()
+
+    def on_verified(self, msg: schema.Verified) -> None:
+        self.stage.on_verified(msg)
+        self.last_verified = msg.scan_seq
+        self.verified_seen = True
+        self.drain()
+
+    def on_tracker_alive(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.service.call_soon(lambda: self._set_tracker_alive(alive))
+
+    def _set_tracker_alive(self, alive: bool) -> None:
+        self.tracker_alive = alive
+        if not alive:
+            self.verified_seen = False
+        self.drain()
+
+    # ---- waiting and processing
+
+    def _waits(self, scan: schema.Scan, now: float) -> tuple[bool, bool]:
+        """(waiting for the Verified of the previous scan, waiting for odometry)."""
+        feedback = (self.tracker_alive and self.verified_seen and self.last_processed is not None
+                    and self.last_verified < self.last_processed)
+        odom = (scan.odom is None and now - self.last_odom_wall < ODOM_FLOWING_S
+                and self.latest_odom_stamp < scan.stamp)
+        return feedback, odom
+
+    def drain(self) -> None:
+        while self.pending:
+            scan, arrived = self.pending[0]
+            now = time.monotonic()
+            start = max(arrived, self.last_done)  # the wait starts when this scan is next in line
+            feedback, odom = self._waits(scan, now)
+            overflow = len(self.pending) > MAX_PENDING
+            due = math.inf
+            if feedback and not overflow:
+                due = min(due, start + self.feedback_wait_s) if now < start + self.feedback_wait_s else due
+            if odom and not overflow:
+                due = min(due, start + self.odom_wait_s) if now < start + self.odom_wait_s else due
+            if math.isfinite(due):
+                self._wake_at(due)
+                return
+            if feedback:
+                self.counters["feedback_timeouts"] += 1
+            if odom:
+                self.counters["odom_timeouts"] += 1
+            self.pending.popleft()
+            self._process(scan)
+
+    def _wake_at(self, due: float) -> None:
+        if due >= self._timer_due:
+            return
+        self._timer_due = due
+        delay = max(0.0, due - time.monotonic()) + 1e-3
+
+        def fire() -> None:
+            self._timer_due = math.inf
+            self.drain()
+
+        timer = threading.Timer(delay, lambda: self.service.call_soon(fire))
+        timer.daemon = True
+        timer.start()
+
+    def _process(self, scan: schema.Scan) -> None:
+        moving = self.stage.on_scan(scan)
+        self.publish_moving(moving)
+        self.last_processed = scan.seq
+        self.last_done = time.monotonic()
+        d = moving.diagnostics
+        reason = d.get("reset", "")
+        if reason and reason != "first_scan":
+            self.service.log.warning("background map reset", extra={"fields": {
+                "reason": reason, "scan_seq": scan.seq, "stamp": scan.stamp, "beams": int(scan.ranges.shape[0])}})
+        self.frames += 1
+        self.moving_points += int(moving.beams.shape[0])
+        self.counters["icp_fallbacks"] = self.stage.icp_fallbacks
+        self.counters["resets"] = self.stage.resets
+        self.counters["odom_source"] = {s: int(self.stage.odom_sources.get(s, 0)) for s in ODOM_SOURCES}
+        self.counters["moving_points_last"] = int(moving.beams.shape[0])
+        self.counters["moving_points_per_frame"] = round(self.moving_points / self.frames, 3)
+
+
+def stage_config(args: argparse.Namespace) -> BackgroundConfig:
+    return replace(BackgroundConfig(), icp_enabled=not args.no_icp, max_range_m=float(args.max_range))
+
+
+def run(args: argparse.Namespace) -> int:
+    with service_from_args("background", args) as service:
+        node = BackgroundService(service, BackgroundStage(stage_config(args)), args.feedback_wait_ms / 1e3,
+                                 args.odom_wait_ms / 1e3)
+        service.subscribe(service.key(keys.SCAN), schema.Scan, node.on_scan)
+        service.subscribe(service.key(keys.ODOM), schema.Odom, node.on_odom, counts_as_frame=False)
+        service.subscribe(service.key(keys.VERIFIED), schema.Verified, node.on_verified, counts_as_frame=False)
+        service.declare(service.session.liveliness().declare_subscriber(
+            keys.alive_key(service.fleet, service.robot, "tracker"), node.on_tracker_alive, history=True))
+        service.run()
+    return 0

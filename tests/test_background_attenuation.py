@@ -1,0 +1,303 @@
+"""Unit tests of the pure background attenuation (paper eq. 2–6): each case of eq. 4 and eq. 6, the
+refresh at weight 1, the occlusion freeze, σ adapting to a noisy bin and the eq. 3 re-binning under a
+known rotation and translation, for any scanner geometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.background.attenuation import (
+    CASE_CONSISTENT,
+    CASE_FARTHER,
+    CASE_NEARER,
+    CASE_REVEALED,
+    BackgroundConfig,
+    attenuate_background,
+    background_sigma,
+    beam_bearings,
+    clean_ranges,
+    initialise_background,
+    moving_points,
+    observed_free,
+    occlusion_mask,
+    propagate_background,
+    rebin_by_bearing,
+    update_background,
+)
+
+CFG = BackgroundConfig()
+N, AMIN, INC = 361, -math.pi / 2, math.pi / 360
+
+
+def _update(r_prior, w_prior, ranges, *, sigma=0.0, frozen=None, no_return=None, unobserved=None,
+            config=CFG):
+    r_prior = np.asarray(r_prior, float)
+    n = r_prior.shape[0]
+    ranges = np.asarray(ranges, float)
+    return update_background(
+        r_prior, np.asarray(w_prior, np.int32), ranges,
+        np.zeros(n, bool) if no_return is None else np.asarray(no_return, bool),
+        np.full(n, float(sigma)), np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool),
+        config, None if unobserved is None else np.asarray(unobserved, bool))
+
+
+# --------------------------------------------------------------------------- eq. 4 and eq. 6
+
+
+def test_eq4_case1_consistent_takes_reading_and_weight_grows():
+    r_back, w, moving, case, refreshed = _update([5.0, 5.0, 5.0], [10, 20, 1], [5.1, 4.7, 5.39])
+    np.testing.assert_allclose(r_back, [5.1, 4.7, 5.39])
+    assert w.tolist() == [11, 20, 2]  # +1, capped at w_max = 20
+    assert case.tolist() == [CASE_CONSISTENT] * 3
+    assert not moving.any() and not refreshed.any()
+
+
+def test_eq4_case2_farther_takes_reading_and_weight_jumps_to_20():
+    r_back, w, moving, case, _ = _update([5.0, 5.0], [3, 17], [5.4, 8.0])  # 5.4 == r* + δ: case 2
+    np.testing.assert_allclose(r_back, [5.4, 8.0])
+    assert w.tolist() == [20, 20]
+    assert case.tolist() == [CASE_FARTHER] * 2
+    assert not moving.any()
+
+
+def test_eq4_case3_nearer_keeps_background_weight_falls_and_is_moving():
+    r_back, w, moving, case, refreshed = _update([5.0, 5.0], [10, 20], [4.59, 1.0])
+    np.testing.assert_allclose(r_back, [5.0, 5.0])  # the background is kept
+    assert w.tolist() == [9, 19]
+    assert case.tolist() == [CASE_NEARER] * 2
+    assert moving.tolist() == [True, True] and not refreshed.any()
+
+
+def test_eq4_lower_boundary_is_consistent():
+    _, _, moving, case, _ = _update([5.0], [10], [4.6])  # r == r* - δ: the paper's "≥" is case 1
+    assert case.tolist() == [CASE_CONSISTENT] and not moving.any()
+
+
+def test_eq4_sigma_widens_the_band():
+    _, _, moving0, _, _ = _update([5.0], [10], [4.3], sigma=0.0)
+    _, _, moving1, case1, _ = _update([5.0], [10], [4.3], sigma=0.35)
+    assert moving0.tolist() == [True]
+    assert moving1.tolist() == [False] and case1.tolist() == [CASE_CONSISTENT]
+
+
+def test_eq6_weight_refresh_at_one_takes_current_reading():
+    r_back, w, moving, _, refreshed = _update([5.0, 5.0], [2, 3], [2.0, 2.0])
+    assert w.tolist() == [1, 2]
+    assert refreshed.tolist() == [True, False]
+    np.testing.assert_allclose(r_back, [2.0, 5.0])  # weight fell to 1: the bin takes r(k)
+    assert moving.tolist() == [True, True]  # eq. 5 still reports it in this frame
+    # once refreshed, the same reading is consistent background
+    r2, w2, moving2, case2, _ = _update(r_back, w, [2.0, 2.0])
+    assert case2.tolist() == [CASE_CONSISTENT, CASE_NEARER] and moving2.tolist() == [False, True]
+    assert w2.tolist() == [2, 1]
+
+
+def test_eq6_weight_stays_at_one_minimum():
+    _, w, _, _, _ = _update([5.0], [1], [2.0])
+    assert w.tolist() == [1]
+
+
+def test_occlusion_freeze_keeps_weights_and_never_refreshes():
+    frozen = [True, True, True, False]
+    r_back, w, moving, _, refreshed = _update([5.0, 5.0, 5.0, 5.0], [2, 7, 12, 2], [2.0, 5.0, 9.0, 2.0],
+                                              frozen=frozen)
+    assert w.tolist() == [2, 7, 12, 1]  # frozen bins keep w(k-1) whatever the case; the free one falls
+    assert refreshed.tolist() == [False, False, False, True]
+    np.testing.assert_allclose(r_back, [5.0, 5.0, 9.0, 2.0])
+    assert moving.tolist() == [True, False, False, True]
+
+
+def test_no_return_behind_surface_is_weak_evidence():
+    r_back, w, moving, _, refreshed = _update([5.0, 5.0], [10, 2], [9.6, 9.6], no_return=[True, True])
+    np.testing.assert_allclose(r_back, [5.0, 9.6])  # a dropout does not wipe the surface ...
+    assert w.tolist() == [9, 1] and refreshed.tolist() == [False, True]  # ... unless it persists
+    assert not moving.any()
+
+
+def test_unknown_bins_take_the_reading_with_initial_weight():
+    r_back, w, moving, _, _ = _update([np.nan, np.nan], [5, 5], [3.0, 9.6], no_return=[False, True])
+    np.testing.assert_allclose(r_back, [3.0, 9.6])
+    assert w.tolist() == [CFG.w_init, CFG.w_no_return] and not moving.any()
+
+
+def test_revealed_reading_is_not_moving_and_becomes_background():
+    r_back, w, moving, case, _ = _update([5.0, 5.0], [20, 20], [2.0, 2.0], unobserved=[True, False])
+    assert case.tolist() == [CASE_REVEALED, CASE_NEARER]
+    assert moving.tolist() == [False, True]
+    np.testing.assert_allclose(r_back, [2.0, 5.0])
+    assert w.tolist() == [CFG.w_init, 19]
+
+
+def test_clean_ranges_no_return_kinds():
+    r = clean_ranges(np.array([np.nan, np.inf, -1.0, 0.0, 12.0, 3.0]), 9.6)
+    np.testing.assert_allclose(r, [9.6, 9.6, 9.6, 9.6, 9.6, 3.0])
+
+
+# --------------------------------------------------------------------------- σ
+
+
+def test_sigma_is_std_of_last_ten_values_and_zero_when_short():
+    hist = np.zeros((10, 3))
+    hist[:, 1] = np.arange(10.0)
+    np.testing.assert_allclose(background_sigma(hist, 10), [0.0, np.std(np.arange(10.0)), 0.0])
+    assert background_sigma(hist, 1).tolist() == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(background_sigma(hist, 4)[1], np.std([0.0, 1.0, 2.0, 3.0]))
+
+
+def test_sigma_adapts_to_a_noisy_bin():
+    rng = np.random.default_rng(3)
+    n = 50
+    base = np.full(n, 5.0)
+    cfg = BackgroundConfig(free_space_check=False)
+    bg = initialise_background(base, AMIN, INC, cfg)
+    still = np.zeros(3)
+    for _ in range(23):
+        scan = base + rng.normal(0.0, 0.005, n)
+        scan[20] = 5.0 + rng.choice([-0.3, 0.3])  # a bin with ±0.3 m noise
+        prev = bg
+        bg, res = attenuate_background(bg, scan, still, cfg)
+    assert res.sigma[20] > 0.2 and np.max(np.delete(res.sigma, 20)) < 0.02
+    # the running sums used per frame give the ring buffer's σ
+    np.testing.assert_allclose(res.sigma, background_sigma(prev.history, prev.frames), atol=1e-9)
+    # 0.55 m in front of the background: beyond δ alone, inside δ + σ of the noisy bin only
+    scan = bg.r_back.copy()
+    scan[[10, 20]] -= 0.55
+    bg, res = attenuate_background(bg, scan, still, cfg)
+    assert res.moving[10] and not res.moving[20]
+
+
+# --------------------------------------------------------------------------- eq. 2, 3
+
+
+def _wall_ranges(bearings: np.ndarray, x_wall: float) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        r = x_wall / np.cos(bearings)
+    return np.where(np.abs(bearings) < math.radians(80.0), r, np.nan)
+
+
+def test_propagate_background_moves_points_into_the_new_frame():
+    bearings = np.array([0.0, math.pi / 2])
+    pts = propagate_background(np.array([5.0, 2.0]), bearings, np.array([1.0, 0.0, math.pi / 2]))
+    # the laser moved 1 m forward and turned left by 90°: (5, 0) is now at (0, -4), (0, 2) at (2, 1)
+    np.testing.assert_allclose(pts, [[0.0, -4.0], [2.0, 1.0]], atol=1e-12)
+
+
+def test_rebin_pure_rotation_shifts_bins_exactly():
+    bearings = beam_bearings(N, AMIN, INC)
+    r = 3.0 + np.sin(np.arange(N) / 7.0)
+    moved = propagate_background(r, bearings, np.array([0.0, 0.0, 10 * INC]))
+    out, source = rebin_by_bearing(moved, N, AMIN, INC)
+    np.testing.assert_allclose(out[:-10], r[10:], atol=1e-9)
+    assert np.isnan(out[-10:]).all() and (source[-10:] == -1).all()
+    assert (source[:-10] == np.arange(10, N)).all()
+
+
+@pytest.mark.parametrize("negative", [False, True])
+def test_rebin_known_rotation_and_translation(negative: bool):
+    amin, inc = (math.pi / 2, -INC) if negative else (AMIN, INC)
+    bearings = beam_bearings(N, amin, inc)
+    r = _wall_ranges(bearings, 5.0)  # a wall at x = 5 m, seen over ±80°
+    tx, ty, th = 1.0, 0.5, math.radians(5.0)
+    valid = np.isfinite(r)
+    moved = propagate_background(r[valid], bearings[valid], np.array([tx, ty, th]))
+    out, _ = rebin_by_bearing(moved, N, amin, inc, connect_m=0.5)
+    # in the new frame the wall is at range (5 - tx) / cos(φ' + θ)
+    expected = (5.0 - tx) / np.cos(bearings + th)
+    check = np.abs(bearings + th) < math.radians(60.0)
+    assert check.sum() > 200
+    # eq. 3 puts a point in its nearest bin: at most half a beam of bearing error, i.e. half a beam of the
+    # wall's range slope dr/dφ = r·tan(φ' + θ)
+    quantisation = 0.5 * INC * np.abs(expected * np.tan(bearings + th))
+    err = np.abs(out - expected)[check]
+    assert np.all(err <= 0.005 + quantisation[check])
+    assert np.median(err) < 0.02
+    # literal eq. 3 (points only): within the same bound wherever a point landed
+    lit, _ = rebin_by_bearing(moved, N, amin, inc, connect_m=0.0)
+    hit = check & np.isfinite(lit)
+    assert hit.sum() > 150
+    assert np.all(np.abs(lit - expected)[hit] <= 0.005 + quantisation[hit])
+
+
+def test_rebin_nearest_point_wins_a_bin():
+    pts = np.array([[5.0, 0.0], [2.0, 0.001], [7.0, -0.001]])
+    out, source = rebin_by_bearing(pts, 3, -INC, INC)
+    assert out[1] == pytest.approx(math.hypot(2.0, 0.001)) and source[1] == 1
+
+
+def test_rebin_fills_holes_between_spreading_points_but_not_across_jumps():
+    bearings = beam_bearings(N, AMIN, INC)
+    r = _wall_ranges(bearings, 2.0)
+    valid = np.isfinite(r)
+    moved = propagate_background(r[valid], bearings[valid], np.array([1.2, 0.0, 0.0]))  # close in on it
+    lit, _ = rebin_by_bearing(moved, N, AMIN, INC, connect_m=0.0)
+    filled, _ = rebin_by_bearing(moved, N, AMIN, INC, connect_m=0.5)
+    side = np.abs(bearings) < math.radians(75.0)
+    assert np.isnan(lit[side]).sum() > 20  # eq. 3 alone leaves holes near the wall's sides
+    assert np.isnan(filled[side]).sum() == 0
+    # two separate surfaces (a 3 m jump) are not joined
+    pts = np.array([[2.0, 0.0], [5.0, 5 * 4 * INC]])
+    out, _ = rebin_by_bearing(pts, 8, -INC, INC, connect_m=0.5)
+    assert np.isfinite(out).sum() == 2
+
+
+# --------------------------------------------------------------------------- free space, eq. 5, spans
+
+
+def test_observed_free_in_front_of_but_not_behind_the_previous_background():
+    bearings = beam_bearings(N, AMIN, INC)
+    prev = np.full(N, 5.0)
+    ranges = np.full(N, 3.0)
+    ranges[100:110] = 6.0  # behind the wall seen at k-1: never seen free
+    free = observed_free(ranges, bearings, np.zeros(3), prev, AMIN, INC, 0.4)
+    assert free[:100].all() and not free[100:110].any() and free[110:].all()
+    # turned by 10 beams: the last 10 bearings were outside the field of view at k-1 (never seen)
+    turned = observed_free(np.full(N, 3.0), bearings, np.array([0.0, 0.0, 10 * INC]), prev, AMIN, INC, 0.4)
+    assert turned[:-10].all() and not turned[-10:].any()
+    # a point between two beams counts as seen free only if both passed beyond it
+    prev2 = prev.copy()
+    prev2[200] = 2.0
+    half = observed_free(np.full(N, 3.0), bearings, np.array([0.0, 0.0, 0.5 * INC]), prev2, AMIN, INC, 0.4)
+    assert not half[199] and not half[200] and half[198] and half[201]
+
+
+def test_moving_points_eq5_absolute_coordinates():
+    bearings = np.array([0.0, math.pi / 2])
+    pts, beams = moving_points(np.array([3.0, 1.0]), bearings, np.array([True, True]),
+                               np.array([1.0, 2.0, math.pi / 2]))
+    np.testing.assert_allclose(pts, [[1.0, 5.0], [0.0, 2.0]], atol=1e-12)
+    assert beams.tolist() == [0, 1]
+
+
+def test_occlusion_mask_spans_inclusive_and_clipped():
+    m = occlusion_mask(np.array([[2, 4], [10, 10], [-5, 0], [7, 3], [11, 99]]), 12)
+    assert np.flatnonzero(m).tolist() == [0, 2, 3, 4, 10, 11]
+    assert not occlusion_mask(None, 5).any()
+    assert not occlusion_mask(np.zeros((0, 2), np.int32), 5).any()
+
+
+def test_attenuate_freeze_over_frames_versus_absorption():
+    """A target standing still in front of the background: without the freeze it is absorbed once the
+    weight falls to 1; with its bins frozen (verified target) it stays moving."""
+    n = 40
+    base = np.full(n, 6.0)
+    scan = base.copy()
+    scan[18:22] = 2.0
+    frozen = occlusion_mask(np.array([[17, 22]]), n)
+    cfg = BackgroundConfig()
+    out = {}
+    for freeze in (False, True):
+        bg = initialise_background(base, AMIN, INC, cfg)
+        for _ in range(5):
+            bg, _ = attenuate_background(bg, base, np.zeros(3), cfg)  # weights reach 15
+        counts = []
+        for _ in range(30):
+            bg, res = attenuate_background(bg, scan, np.zeros(3), cfg, frozen if freeze else None)
+            counts.append(int(res.moving[18:22].sum()))
+        out[freeze] = (counts, bg.weight[18:22].copy())
+    counts, w = out[False]
+    assert counts[:13] == [4] * 13 and counts[-1] == 0  # 15 -> 1 after 14 frames, then background
+    counts, w = out[True]
+    assert counts == [4] * 30 and (w == 15).all()

@@ -1,0 +1,302 @@
+"""The background stage (schema messages in and out): a synthetic room with a known robot path, bad input,
+odometry pairing, the occlusion freeze from Verified, and the figures measured on real recordings and the
+static-world simulation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common import schema
+from common.geometry import compose, relative, wrap_angle
+from services.background.attenuation import BackgroundConfig, beam_bearings
+from services.background.pipeline import BackgroundStage
+from tests.conftest import need_data
+
+N, AMIN, INC = 361, -math.pi / 2, math.pi / 360
+ROOM = (-2.0, 10.0, -3.0, 4.0)  # xmin, xmax, ymin, ymax
+PILLARS = [(3.0, 2.0, 0.3), (6.0, -1.5, 0.4), (8.0, 2.5, 0.25)]
+
+
+def cast(pose: np.ndarray, discs: list[tuple[float, float, float]], n: int = N, amin: float = AMIN,
+         inc: float = INC, sigma: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Ranges from laser ``pose`` inside ROOM with disc obstacles; beyond 9.6 m: no return (NaN)."""
+    a = pose[2] + beam_bearings(n, amin, inc)
+    dx, dy = np.cos(a), np.sin(a)
+    x0, y0 = pose[0], pose[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(dx > 0, (ROOM[1] - x0) / dx, (ROOM[0] - x0) / dx)
+        ty = np.where(dy > 0, (ROOM[3] - y0) / dy, (ROOM[2] - y0) / dy)
+    t = np.fmin(np.where(tx > 0, tx, np.inf), np.where(ty > 0, ty, np.inf))
+    for cx, cy, rad in discs:
+        ox, oy = x0 - cx, y0 - cy
+        b = dx * ox + dy * oy
+        disc = b * b - (ox * ox + oy * oy - rad * rad)
+        with np.errstate(invalid="ignore"):
+            hit = -b - np.sqrt(disc)
+        t = np.where((disc >= 0) & (hit > 0) & (hit < t), hit, t)
+    if sigma and rng is not None:
+        t = t + rng.normal(0.0, sigma, n)
+    return np.where(t <= 9.6, t, np.nan).astype(np.float32)
+
+
+def scan_msg(seq: int, ranges: np.ndarray, odom: np.ndarray | None = None, stamp: float | None = None,
+             amin: float = AMIN, inc: float = INC) -> schema.Scan:
+    return schema.Scan(robot="r", seq=seq, stamp=seq * 0.08 if stamp is None else stamp, ranges=ranges,
+                       angle_min=amin, angle_increment=inc, range_max=9.6, odom=odom)
+
+
+def odom_msg(seq: int, stamp: float, pose: np.ndarray) -> schema.Odom:
+    return schema.Odom(robot="r", seq=seq, stamp=stamp, x=float(pose[0]), y=float(pose[1]),
+                       theta=float(pose[2]))
+
+
+def drive(stage: BackgroundStage, frames: int, *, person_from: int | None = None, scale: float = 1.0,
+          seed: int = 4, verify: bool = False) -> tuple[list[schema.Moving], list[np.ndarray]]:
+    """The robot drives a curve at 0.3 m/s, 12.5 Hz; odometry is ``scale`` times the true motion. With
+    ``verify``, a stand-in tracker verifies the moving beams of each scan as one occluding target."""
+    rng = np.random.default_rng(seed)
+    true = np.array([0.0, 0.0, 0.0])
+    odom = true.copy()
+    out, truths = [], []
+    for k in range(frames):
+        if k:
+            step = np.array([0.024, 0.0, math.radians(0.6)])
+            true = compose(true, step)
+            odom = compose(odom, np.array([step[0] * scale, 0.0, step[2]]))
+        discs = list(PILLARS)
+        if person_from is not None and k >= person_from:
+            discs.append((4.5, -0.5 + 0.05 * (k - person_from), 0.15))
+        out.append(stage.on_scan(scan_msg(k, cast(true, discs, sigma=0.01, rng=rng), odom=odom)))
+        truths.append(true)
+        b = out[-1].beams
+        if verify and b.size:
+            stage.on_verified(schema.Verified(robot="r", seq=k, stamp=out[-1].stamp, scan_seq=k,
+                                              clusters=np.zeros(1, np.int32), track_ids=np.ones(1, np.int32),
+                                              occluded=np.array([[b.min(), b.max()]], np.int32)))
+    return out, truths
+
+
+# --------------------------------------------------------------------------- behaviour
+
+
+def test_first_scan_initialises_the_map_and_nothing_moves():
+    m = BackgroundStage().on_scan(scan_msg(0, cast(np.zeros(3), PILLARS)))
+    assert m.diagnostics["reset"] == "first_scan" and not m.moving.any()
+    assert m.points.shape == (0, 2) and m.beams.shape == (0,)
+    assert m.scan_seq == 0 and m.ranges.shape == (N,) and m.angle_increment == INC
+    schema.decode(schema.encode(m), schema.Moving)  # a valid wire message
+
+
+def test_static_room_while_driving_has_few_moving_beams():
+    for icp in (True, False):
+        moving, _ = drive(BackgroundStage(BackgroundConfig(icp_enabled=icp)), 80)
+        total = sum(int(m.moving.sum()) for m in moving)
+        # measured 0.6 % (ICP) and 0.3 % (odometry alone, which is exact here), all at the pillars' edges
+        assert total <= 0.01 * 80 * N, (icp, total)
+
+
+def test_person_in_free_space_is_moving_in_absolute_coordinates():
+    # verified by the (stand-in) tracker, so its bins keep their weights: it is never absorbed
+    moving, truths = drive(BackgroundStage(), 40, person_from=20, verify=True)
+    assert sum(int(m.moving.sum()) for m in moving[:20]) <= 0.01 * 20 * N
+    seen = 0
+    for k in range(21, 40):
+        m = moving[k]
+        centre = np.array([4.5, -0.5 + 0.05 * (k - 20)])
+        # eq. 5 points are in the absolute (odometry) frame: on the person's front surface
+        d = np.linalg.norm(m.points - centre, axis=1)
+        seen += int((d < 0.35).sum() >= 3)
+        assert np.all((d < 0.35) | (d > 1.0)), (k, d)  # nothing in between: the rest are pillar edges
+        np.testing.assert_array_equal(np.flatnonzero(m.moving), m.beams)
+    assert seen >= 17
+    # unverified, it occupies the same bins long enough for their weights to fall to 1: absorbed (eq. 6)
+    unverified, _ = drive(BackgroundStage(), 40, person_from=20)
+
+    def on_person(k: int) -> int:
+        centre = np.array([4.5, -0.5 + 0.05 * (k - 20)])
+        return int((np.linalg.norm(unverified[k].points - centre, axis=1) < 0.35).sum())
+
+    assert on_person(25) >= 3 and on_person(39) <= 2
+
+
+def test_pose_is_odometry_corrected_by_icp():
+    """Odometry that over-reports translation by 10 %: the ICP-corrected pose stays near the truth."""
+    moving, truths = drive(BackgroundStage(), 60, scale=1.1)
+    err = np.linalg.norm(moving[-1].pose[:2] - truths[-1][:2])
+    odom_err = 0.1 * 0.024 * 59
+    assert err < 0.4 * odom_err
+    assert sum(m.icp_used for m in moving[1:]) >= 55
+    # without ICP, Moving.pose is the odometry chain itself
+    plain, _ = drive(BackgroundStage(BackgroundConfig(icp_enabled=False)), 60, scale=1.1)
+    assert np.linalg.norm(plain[-1].pose[:2] - truths[-1][:2]) == pytest.approx(odom_err, rel=0.1)
+
+
+def test_nan_and_inf_ranges_are_no_return():
+    stage = BackgroundStage()
+    base = cast(np.zeros(3), PILLARS)
+    stage.on_scan(scan_msg(0, base))
+    bad = base.copy()
+    bad[10:40] = np.nan
+    bad[50:60] = np.inf
+    bad[70:75] = -1.0
+    for k in range(1, 5):
+        m = stage.on_scan(scan_msg(k, bad))
+        assert not m.moving.any()
+        assert np.isnan(m.ranges[10:40]).all()  # the scan is passed on unchanged
+
+
+def test_geometry_change_resets_the_map():
+    stage = BackgroundStage()
+    stage.on_scan(scan_msg(0, cast(np.zeros(3), PILLARS)))
+    stage.on_scan(scan_msg(1, cast(np.zeros(3), PILLARS)))
+    m = stage.on_scan(scan_msg(2, cast(np.zeros(3), PILLARS, n=541, amin=-3 * math.pi / 4), amin=-3 * math.pi / 4))
+    assert m.diagnostics["reset"] == "geometry" and m.diagnostics["resets"] == 1 and not m.moving.any()
+    assert m.moving.shape == (541,)
+    m = stage.on_scan(scan_msg(3, cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.2)], n=541,
+                                       amin=-3 * math.pi / 4), amin=-3 * math.pi / 4))
+    assert m.diagnostics["reset"] == "" and m.moving.sum() >= 3  # the new map works at once
+
+
+def test_unusable_geometry_is_passed_on_without_touching_the_map():
+    stage = BackgroundStage()
+    stage.on_scan(scan_msg(0, cast(np.zeros(3), PILLARS)))
+    for bad in (scan_msg(1, np.full(1, 3.0, np.float32)), scan_msg(1, cast(np.zeros(3), PILLARS), inc=0.0),
+                scan_msg(1, cast(np.zeros(3), PILLARS), inc=float("nan"))):
+        m = stage.on_scan(bad)
+        assert m.diagnostics["skipped"] == "unusable_geometry" and not m.moving.any()
+        schema.decode(schema.encode(m), schema.Moving)
+    m = stage.on_scan(scan_msg(2, cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.2)])))
+    assert m.diagnostics["reset"] == "" and m.moving.sum() >= 3  # the map survived
+
+
+def test_negative_increment_geometry_works():
+    amin, inc = math.pi / 2, -INC
+    stage = BackgroundStage()
+    for k in range(5):
+        stage.on_scan(scan_msg(k, cast(np.zeros(3), PILLARS, amin=amin, inc=inc), amin=amin, inc=inc))
+    m = stage.on_scan(scan_msg(5, cast(np.zeros(3), PILLARS + [(2.0, 1.0, 0.2)], amin=amin, inc=inc),
+                               amin=amin, inc=inc))
+    assert m.moving.sum() >= 3
+    assert np.all(np.linalg.norm(m.points - [2.0, 1.0], axis=1) < 0.25)
+
+
+def test_time_going_back_resets_the_map():
+    stage = BackgroundStage()
+    r = cast(np.zeros(3), PILLARS)
+    for k in range(3):
+        stage.on_scan(scan_msg(k, r, stamp=10.0 + k))
+    m = stage.on_scan(scan_msg(3, cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.2)]), stamp=5.0))
+    assert m.diagnostics["reset"] == "time_backwards" and not m.moving.any()
+    assert stage.resets == 1
+
+
+def test_odometry_sources_scan_buffer_interpolation_and_icp_only():
+    stage = BackgroundStage()
+    poses = [np.array([0.1 * k, 0.0, 0.0]) for k in range(6)]
+    rs = [cast(p, PILLARS) for p in poses]
+    assert stage.on_scan(scan_msg(0, rs[0], odom=poses[0], stamp=0.0)).diagnostics["odom_source"] == "odom"
+    stage.on_odom(odom_msg(0, 0.1, poses[1]))
+    assert stage.on_scan(scan_msg(1, rs[1], stamp=0.1)).diagnostics["odom_source"] == "odom"
+    stage.on_odom(odom_msg(1, 0.15, np.array([0.15, 0.0, 0.0])))
+    stage.on_odom(odom_msg(2, 0.25, np.array([0.25, 0.0, 0.0])))
+    m = stage.on_scan(scan_msg(2, rs[2], stamp=0.2))
+    assert m.diagnostics["odom_source"] == "interpolated" and m.diagnostics["guess"] == "odom"
+    assert m.pose[0] == pytest.approx(0.2, abs=0.02)
+    m = stage.on_scan(scan_msg(3, rs[3], stamp=0.3))  # odometry stopped: late -> ICP alone
+    assert m.diagnostics["odom_source"] == "icp_only" and m.diagnostics["guess"] == "constant_velocity"
+    assert m.pose[0] == pytest.approx(0.3, abs=0.03)
+    assert stage.odom_sources == {"odom": 2, "interpolated": 1, "icp_only": 1}
+
+
+def test_verified_occlusion_freezes_weights_on_the_next_scan():
+    stage = BackgroundStage(BackgroundConfig(icp_enabled=False))  # a standing robot: bins map one to one
+    base = cast(np.zeros(3), PILLARS)
+    for k in range(4):
+        stage.on_scan(scan_msg(k, base))
+    person = cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.25)])
+    m = stage.on_scan(scan_msg(4, person))
+    span = np.array([[int(m.beams.min()), int(m.beams.max())]], np.int32)
+    assert stage.map is not None
+    inner = slice(span[0, 0] + 1, span[0, 1])  # the edge bins may take a neighbour's weight in eq. 3
+    w_before = stage.map.weight[inner].copy()
+    # a Verified for an older scan is ignored; the one for scan 4 freezes the span on scan 5
+    stage.on_verified(schema.Verified(robot="r", seq=0, stamp=0.0, scan_seq=3, clusters=np.zeros(1, np.int32),
+                                      track_ids=np.zeros(1, np.int32), occluded=span))
+    stage.on_verified(schema.Verified(robot="r", seq=1, stamp=0.0, scan_seq=4, clusters=np.zeros(1, np.int32),
+                                      track_ids=np.zeros(1, np.int32), occluded=span))
+    m5 = stage.on_scan(scan_msg(5, person))
+    assert m5.diagnostics["frozen"] == span[0, 1] - span[0, 0] + 1
+    np.testing.assert_array_equal(stage.map.weight[inner], w_before)
+    m6 = stage.on_scan(scan_msg(6, person))  # no Verified for scan 5: weights fall again
+    assert m6.diagnostics["frozen"] == 0
+    assert np.all(stage.map.weight[inner] == w_before - 1)
+
+
+# --------------------------------------------------------------------------- measured on real data
+
+
+def _run_recording(path: str, limit: int | None = None) -> list[schema.Moving]:
+    from services.driver.recordings import read_recording, record_to_scan
+
+    rec = read_recording(path)
+    stage = BackgroundStage()
+    return [stage.on_scan(record_to_scan(s, robot="r", seq=i)) for i, s in enumerate(rec.scans[:limit])]
+
+
+def test_mit_csail_moving_points_per_frame():
+    out = _run_recording(str(need_data("mit-csail.clf.gz")), limit=500)
+    per_frame = np.array([m.beams.shape[0] for m in out])
+    print(f"mit-csail: {per_frame.mean():.2f} moving points/frame (median {np.median(per_frame):.0f}), "
+          f"ICP fallbacks {sum(m.icp_fallback for m in out)}")
+    assert {m.diagnostics["odom_source"] for m in out} == {"odom"}
+    assert per_frame.mean() < 10.0 and np.median(per_frame) <= 5
+    assert sum(m.icp_used for m in out) > 0.9 * len(out)
+
+
+def test_corridor_people_come_out_as_moving():
+    out = _run_recording(str(need_data("corridor_2008_robotlaser1.npz")))
+    with_cluster = 0
+    for m in out:
+        b = m.beams
+        runs = np.split(b, np.flatnonzero(np.diff(b) > 1) + 1) if b.size else []
+        with_cluster += any(len(x) >= 3 for x in runs)
+    frac = with_cluster / len(out)
+    print(f"corridor: {frac:.1%} of scans have a moving cluster of >= 3 beams "
+          f"({np.mean([m.beams.shape[0] for m in out]):.1f} moving points/frame)")
+    assert frac > 0.6  # people are in 93 % of the scans
+
+
+def test_static_world_simulation_false_moving_rate():
+    simulator = pytest.importorskip("services.sim.simulator")
+    from services.driver.beams import central_slice
+    from services.sim.scenario import load_scenario
+
+    path = "services/sim/scenarios/static.toml"
+    sim = simulator.Simulator(load_scenario(path), telegrams=False)
+    fov = central_slice(sim.n_span, 270.0, sim.scenario.scanner.fov_deg)
+    stage = BackgroundStage()
+    static = false = 0
+    for frame in sim.frames():
+        if frame.index >= 300:
+            break
+        words = frame.words[fov].astype(np.float64)
+        ranges = np.where(words == simulator.NO_RETURN, np.nan, words / 100.0).astype(np.float32)
+        stage.on_odom(schema.Odom(robot="r", seq=frame.index, stamp=frame.stamp, x=float(frame.odom[0]),
+                                  y=float(frame.odom[1]), theta=float(wrap_angle(frame.odom[2]))))
+        m = stage.on_scan(schema.Scan(robot="r", seq=frame.index, stamp=frame.stamp, ranges=ranges,
+                                      angle_min=float(sim.angles[fov][0]), angle_increment=sim.angle_increment,
+                                      range_max=9.6))
+        hits_static = frame.beam_hit == 0
+        static += int(hits_static.sum())
+        false += int((m.moving & hits_static).sum())
+    rate = false / static
+    print(f"static world: {rate:.4%} of static-world beams marked moving")
+    assert rate <= 0.005
+
+
+def test_relative_is_inverse_of_compose():  # the pose algebra the stage relies on
+    a, b = np.array([1.0, 2.0, 0.3]), np.array([-0.5, 0.2, -1.0])
+    np.testing.assert_allclose(relative(a, compose(a, b)), b, atol=1e-12)

@@ -1,0 +1,136 @@
+"""Frame-to-frame registration with kiss-icp on real scans (mit-csail.clf.gz): a known rigid offset is
+recovered within 2 cm and 0.5°, a poor match falls back to the initial guess and says so."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.geometry import compose, relative
+from services.background.attenuation import BackgroundConfig, beam_bearings, returns_mask
+from services.background.registration import FrameRegistration, matrix_to_pose, pose_to_matrix
+from tests.conftest import need_data
+
+
+def _mit_scans():
+    from services.driver.recordings import read_recording
+
+    return read_recording(need_data("mit-csail.clf.gz")).scans
+
+
+def _points(rec) -> np.ndarray:
+    r = np.asarray(rec.ranges, dtype=float)
+    ok = returns_mask(r, 9.6)
+    a = beam_bearings(r.shape[0], rec.angle_min, rec.angle_increment)[ok]
+    return np.stack([r[ok] * np.cos(a), r[ok] * np.sin(a)], axis=-1)
+
+
+def _in_current_frame(points_prev: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Points of the previous frame as seen from a laser whose pose in that frame is ``delta``."""
+    c, s = math.cos(delta[2]), math.sin(delta[2])
+    return (points_prev - delta[:2]) @ np.array([[c, -s], [s, c]])
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return _mit_scans()
+
+
+def test_pose_matrix_round_trip():
+    p = np.array([0.3, -1.2, 2.9])
+    np.testing.assert_allclose(matrix_to_pose(pose_to_matrix(p)), p, atol=1e-12)
+
+
+@pytest.mark.parametrize("index", [200, 900, 1500])
+def test_known_offset_recovered_within_2cm_and_half_degree(scans, index: int):
+    prev = _points(scans[index])
+    true = np.array([0.15, -0.08, math.radians(3.0)])
+    cur = _in_current_frame(prev, true)
+    reg = FrameRegistration()
+    reg.set_reference(prev)
+    guess = compose(true, np.array([0.05, -0.04, math.radians(1.5)]))  # odometry 6 cm and 1.5° off
+    res = reg.register(cur, guess)
+    assert res.icp_used and not res.fallback
+    err = relative(true, res.delta)
+    assert math.hypot(err[0], err[1]) < 0.02
+    assert abs(math.degrees(err[2])) < 0.5
+    assert res.inliers > 0.95 and res.residual < 0.01
+
+
+def test_known_offset_on_a_resampled_scan(scans):
+    """The same scene seen from the offset pose as a real scanner would sample it (eq. 3 re-binning with
+    occlusion), plus 1 cm range noise: different points, same recovered motion."""
+    from services.background.attenuation import propagate_background, rebin_by_bearing
+
+    rec = scans[700]
+    r = np.asarray(rec.ranges, dtype=float)
+    n = r.shape[0]
+    ok = returns_mask(r, 9.6)
+    b = beam_bearings(n, rec.angle_min, rec.angle_increment)
+    true = np.array([0.10, 0.05, math.radians(-2.0)])
+    moved = propagate_background(r[ok], b[ok], true)
+    seen, _ = rebin_by_bearing(moved, n, rec.angle_min, rec.angle_increment, connect_m=0.3)
+    seen = seen + np.random.default_rng(5).normal(0.0, 0.01, n)
+    sel = np.isfinite(seen)
+    cur = np.stack([seen[sel] * np.cos(b[sel]), seen[sel] * np.sin(b[sel])], axis=-1)
+    reg = FrameRegistration()
+    reg.set_reference(_points(rec))
+    res = reg.register(cur, np.zeros(3))
+    assert res.icp_used
+    err = relative(true, res.delta)
+    assert math.hypot(err[0], err[1]) < 0.02 and abs(math.degrees(err[2])) < 0.5
+
+
+def test_two_consecutive_real_scans_of_a_standing_robot(scans):
+    # the log starts with the robot at rest (identical odometry): the true motion is zero
+    assert np.allclose(scans[0].odom, scans[1].odom)
+    reg = FrameRegistration()
+    reg.set_reference(_points(scans[0]))
+    res = reg.register(_points(scans[1]), relative(scans[0].odom, scans[1].odom))
+    assert res.icp_used
+    assert math.hypot(res.delta[0], res.delta[1]) < 0.02 and abs(math.degrees(res.delta[2])) < 0.5
+
+
+def test_consecutive_driving_scans_agree_with_odometry(scans):
+    """Over a stretch of driving, ICP changes the odometry motion by centimetres, not decimetres."""
+    reg = FrameRegistration()
+    reg.set_reference(_points(scans[300]))
+    corrections = []
+    for k in range(301, 341):
+        guess = relative(scans[k - 1].odom, scans[k].odom)
+        res = reg.register(_points(scans[k]), guess)
+        if res.icp_used:
+            c = relative(guess, res.delta)
+            corrections.append(math.hypot(c[0], c[1]))
+    assert len(corrections) >= 35
+    assert float(np.median(corrections)) < 0.05
+
+
+def test_poor_match_falls_back_to_the_guess(scans):
+    reg = FrameRegistration()
+    reg.set_reference(_points(scans[200]))
+    rng = np.random.default_rng(1)
+    junk = rng.uniform(-8.0, 8.0, size=(300, 2))
+    guess = np.array([0.1, 0.0, 0.01])
+    res = reg.register(junk, guess)
+    assert res.fallback and not res.icp_used
+    np.testing.assert_array_equal(res.delta, guess)
+    assert res.inliers < 0.5 and res.reason
+
+
+def test_too_few_points_fall_back(scans):
+    reg = FrameRegistration()
+    reg.set_reference(_points(scans[200])[:10])
+    res = reg.register(_points(scans[201]), np.zeros(3))
+    assert res.fallback and res.reason == "too_few_points"
+
+
+def test_icp_disabled_passes_the_guess_through(scans):
+    reg = FrameRegistration(BackgroundConfig(icp_enabled=False))
+    reg.set_reference(_points(scans[200]))
+    guess = np.array([0.2, 0.1, 0.05])
+    res = reg.register(_points(scans[201]), guess)
+    assert not res.icp_used and not res.fallback
+    np.testing.assert_array_equal(res.delta, guess)
