@@ -113,22 +113,30 @@ class FrameRegistration:
         self._prev_tree = None
         if pts.shape[0] >= c.icp_min_points:
             pts = densify(pts, c.icp_densify_gap_m, c.icp_densify_step_m)
-            self._prev_tree = cKDTree(pts)
+            # unbalanced sliding-midpoint tree: quicker to build, the same exact nearest-neighbour distances
+            self._prev_tree = cKDTree(pts, balanced_tree=False)
             vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.icp_voxel_size_m,
                                                  max_distance=1e9, max_points_per_voxel=20)
             vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(pts)))
             self._prev_map = vmap
 
-    def _inlier_stats(self, pts: F64, delta: F64) -> tuple[float, float]:
-        """Inlier fraction and RMS inlier distance of ``pts`` moved by ``delta`` into the previous frame."""
+    def _inlier_stats(self, pts: F64, *deltas: F64) -> list[tuple[float, float]]:
+        """Inlier fraction and RMS inlier distance of ``pts`` moved by each delta into the previous frame
+        (one tree query for all of them)."""
         assert self._prev_tree is not None
-        c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
-        moved = pts @ np.array([[c, s], [-s, c]]) + delta[:2]
-        d, _ = self._prev_tree.query(moved, k=1, distance_upper_bound=self.config.icp_inlier_distance_m)
-        inl = np.isfinite(d)
-        frac = float(inl.mean()) if pts.shape[0] else 0.0
-        rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else math.inf
-        return frac, rms
+        moved = []
+        for delta in deltas:
+            c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+            moved.append(pts @ np.array([[c, s], [-s, c]]) + delta[:2])
+        d_all, _ = self._prev_tree.query(np.concatenate(moved), k=1,
+                                         distance_upper_bound=self.config.icp_inlier_distance_m)
+        out = []
+        for d in np.split(d_all, len(deltas)):
+            inl = np.isfinite(d)
+            frac = float(inl.mean()) if pts.shape[0] else 0.0
+            rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else math.inf
+            out.append((frac, rms))
+        return out
 
     def register(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
         """Align ``points`` (the current frame) to the previous frame, starting from ``guess``."""
@@ -166,8 +174,7 @@ class FrameRegistration:
         icp = matrix_to_pose(np.asarray(out))
         if not np.all(np.isfinite(icp)):
             return fallback("not_finite")
-        inl, res = self._inlier_stats(pts, icp)
-        inl_g, _ = self._inlier_stats(pts, guess)
+        (inl, res), (inl_g, _) = self._inlier_stats(pts, icp, guess)
         corr = relative(guess, icp)
         if inl < c.icp_min_inlier_fraction:
             return fallback("few_inliers", icp, inl, inl_g, res)

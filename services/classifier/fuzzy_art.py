@@ -11,8 +11,9 @@ w_j (all at once, one numpy expression):
 
 This is exactly the order and arithmetic of artlib's ``FuzzyART.step_fit`` (``np.lexsort((idx, -T))``,
 ``operator.ge`` on the match, match divided by the original dimension M, sums taken left to right like its
-numba ``l1norm``, which is why the sums here are ``cumsum(...)[:, -1]``): on the same complement-coded
-inputs, labels and weights are identical until the cap binds.
+numba ``l1norm``, which is why the sums here are ``cumsum(...)[:, -1]``, or in :meth:`FuzzyART.learn` an
+outer-axis ``np.add.reduce`` over the categories in columns, which numpy also sums in order): on the same
+complement-coded inputs, labels and weights are identical until the cap binds.
 
 The cap (at most ``max_categories``, 10 in the paper): when an input resonates with no category and the
 cap is reached, it is assigned to the category with the highest match M_j (ties: lowest index) and the
@@ -51,6 +52,16 @@ def l1_rows(a: F64) -> F64:
     return np.cumsum(a, axis=-1)[..., -1]
 
 
+def l1_columns(a: F64) -> F64:
+    """Column L1 norms of non-negative (n, c), each summed top to bottom: bit-identical to ``l1_rows(a.T)``.
+    numpy reduces an outer axis element by element in order (its pairwise summation applies only along the
+    contiguous inner axis), several times faster than ``cumsum`` for many categories. One column is a
+    contiguous 1-D sum (pairwise), so it goes through :func:`l1_rows`."""
+    if a.shape[1] < 2:
+        return l1_rows(np.ascontiguousarray(a.T))
+    return np.add.reduce(np.ascontiguousarray(a), axis=0)
+
+
 def choice_and_match(i: F64, w: F64, w_norm: F64, alpha: float, dim: int) -> tuple[F64, F64]:
     """T_j and M_j for every category at once (see the module docstring)."""
     s = l1_rows(np.minimum(i, w))
@@ -66,7 +77,7 @@ def resonant_category(t: F64, m: F64, rho: float) -> int:
     if len(t) == 0:
         return -1
     masked = np.where(m >= rho, t, -np.inf)
-    j = int(np.argmax(masked))
+    j = int(masked.argmax())
     return j if masked[j] > -np.inf else -1
 
 
@@ -80,6 +91,7 @@ class FuzzyART:
         self.rho, self.alpha, self.beta = float(rho), float(alpha), float(beta)
         self.max_categories, self.dim = int(max_categories), int(dim)
         self._w = np.zeros((self.max_categories, 2 * self.dim))
+        self._wT = np.zeros((2 * self.dim, self.max_categories))  # the same, categories in columns (learn)
         self._w_norm = np.zeros(self.max_categories)
         self.n_categories = 0
         self.last_created = False
@@ -104,6 +116,7 @@ class FuzzyART:
             raise ValueError("weights must lie in [0, 1]")
         self._w[:] = 0.0
         self._w[: len(w)] = w
+        self._wT[:] = self._w.T
         self.n_categories = len(w)
         self._w_norm[:] = 0.0
         self._w_norm[: len(w)] = l1_rows(w)
@@ -112,7 +125,9 @@ class FuzzyART:
         x = np.asarray(x, dtype=float).ravel()
         if x.shape[0] != self.dim:
             raise ValueError(f"input of length {x.shape[0]}, expected {self.dim}")
-        i = complement_code(x)
+        i = np.empty(2 * self.dim)  # complement_code(x), without its extra conversions
+        i[: self.dim] = x
+        np.subtract(1.0, x, out=i[self.dim:])
         if not i.min() >= 0.0:  # x ≥ 0 and 1 − x ≥ 0, and no NaN
             raise ValueError("inputs must lie in [0, 1] (normalise first)")
         return i
@@ -140,19 +155,19 @@ class FuzzyART:
         self.last_created = self.last_resonated = False
         if c == 0:
             return self._create(i)
-        w_all = self._w[:c]
-        fuzzy_and = np.minimum(i, w_all)
-        s = l1_rows(fuzzy_and)
+        fuzzy_and = np.minimum(i[:, None], self._wT[:, :c])  # (2M, c): I ∧ w_j in column j
+        s = l1_columns(fuzzy_and)
         t, m = s / (self.alpha + self._w_norm[:c]), s / self.dim
         j = resonant_category(t, m, self.rho)
         if j >= 0:
             if self.beta == 1.0:  # fast learning: β(I∧w) + 0·w is exactly I∧w, whose norm is s_j
-                self._w[j] = fuzzy_and[j]
+                self._w[j] = fuzzy_and[:, j]
                 self._w_norm[j] = s[j]
             else:
                 w = self._w[j]
-                self._w[j] = self.beta * fuzzy_and[j] + (1.0 - self.beta) * w
+                self._w[j] = self.beta * fuzzy_and[:, j] + (1.0 - self.beta) * w
                 self._w_norm[j] = l1_rows(self._w[j][None, :])[0]
+            self._wT[:, j] = self._w[j]
             self.last_resonated = True
             return j
         if c < self.max_categories:
@@ -176,6 +191,7 @@ class FuzzyART:
     def _create(self, i: F64) -> int:
         j = self.n_categories
         self._w[j] = i
+        self._wT[:, j] = i
         self._w_norm[j] = l1_rows(i[None, :])[0]
         self.n_categories += 1
         self.last_created = True
