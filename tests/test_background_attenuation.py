@@ -48,11 +48,33 @@ def _update(r_prior, w_prior, ranges, *, sigma=0.0, frozen=None, no_return=None,
 
 
 def test_eq4_case1_consistent_takes_reading_and_weight_grows():
-    r_back, w, moving, case, refreshed = _update([5.0, 5.0, 5.0], [10, 20, 1], [5.1, 4.7, 5.39])
+    printed = BackgroundConfig(follow_nearer=1.0)  # eq. 4 as printed
+    r_back, w, moving, case, refreshed = _update([5.0, 5.0, 5.0], [10, 20, 1], [5.1, 4.7, 5.39], config=printed)
     np.testing.assert_allclose(r_back, [5.1, 4.7, 5.39])
     assert w.tolist() == [11, 20, 2]  # +1, capped at w_max = 20
     assert case.tolist() == [CASE_CONSISTENT] * 3
     assert not moving.any() and not refreshed.any()
+    # the default: a nearer consistent reading pulls the background only 5 % of the way
+    r_back, w, _, case, _ = _update([5.0, 5.0, 5.0], [10, 20, 1], [5.1, 4.7, 5.39])
+    np.testing.assert_allclose(r_back, [5.1, 5.0 - 0.05 * 0.3, 5.39])
+    assert w.tolist() == [11, 20, 2] and case.tolist() == [CASE_CONSISTENT] * 3
+
+
+def test_a_slow_approach_along_the_beam_becomes_moving():
+    """A surface coming 3 cm per scan towards the scanner (0.4 m/s at 12.5 Hz) stays inside δ from scan to
+    scan; eq. 4 as printed follows it for ever, the slow follow lets it leave the tolerance."""
+    n = 20
+    for cfg, expect in ((BackgroundConfig(free_space_check=False), True),
+                        (BackgroundConfig(free_space_check=False, follow_nearer=1.0), False)):
+        bg = initialise_background(np.full(n, 6.0), AMIN, INC, cfg)
+        seen = False
+        for k in range(1, 40):
+            scan = np.full(n, 6.0)
+            scan[8:12] = 6.0 - 0.032 * k
+            bg, res = attenuate_background(bg, scan, np.zeros(3), cfg)
+            seen |= bool(res.moving[8:12].all())
+            assert not res.moving[:8].any() and not res.moving[12:].any()
+        assert seen == expect
 
 
 def test_eq4_case2_farther_takes_reading_and_weight_jumps_to_20():
@@ -151,7 +173,7 @@ def test_sigma_adapts_to_a_noisy_bin():
     rng = np.random.default_rng(3)
     n = 50
     base = np.full(n, 5.0)
-    cfg = BackgroundConfig(free_space_check=False)
+    cfg = BackgroundConfig(free_space_check=False, follow_nearer=1.0)  # eq. 4 as printed: σ of the readings
     bg = initialise_background(base, AMIN, INC, cfg)
     still = np.zeros(3)
     for _ in range(23):

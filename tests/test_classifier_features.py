@@ -178,14 +178,39 @@ def test_distance_clustering_and_local_minima_filter() -> None:
     assert minima[40:46].any() and not minima[150:160].any()
 
 
+def test_a_partly_moving_object_keeps_its_cluster_by_its_own_minimum() -> None:
+    """eq. 7 looks for the minimum on the rest of the object (the same run of the raw scan) within
+    minimum_search_m of the cluster; a minimum farther along a wall does not count; scan edges are never
+    minima."""
+    n = 181
+    ranges = np.full(n, 6.0)
+    ranges[60:70] = 3.0 + 0.002 * (np.arange(10) - 7.0) ** 2  # a box face: its minimum at beam 67
+    ranges[120:181] = np.linspace(5.0, 2.0, 61)  # a wall seen ever more obliquely up to the last beam
+    a = -np.pi / 2 + INC * np.arange(n)
+    moving = np.r_[60:63, 125:128]  # the face's leading edge; three wall beams
+    pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
+    strict = cluster_moving_points(pts, moving, ranges, 9.6)
+    assert strict.count == 0  # neither holds a minimum itself
+    relaxed = cluster_moving_points(pts, moving, ranges, 9.6, angle_increment=INC)
+    np.testing.assert_array_equal(relaxed.beam_span, [[60, 62]])  # minimum 5 beams (0.13 m) away
+    assert not local_minima(smooth_scan(ranges, 9.6, 5))[[0, -1]].any()
+    off = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringConfig(minimum_search_m=0.0),
+                                angle_increment=INC)
+    assert off.count == 0
+
+
 def test_distance_break_threshold() -> None:
     pts = np.array([[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [1.0, 0.55], [1.0, 0.6]])
     cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
-                               ClusteringConfig(local_minima_filter=False))
+                               ClusteringConfig(break_distance_m=0.3, local_minima_filter=False))
     np.testing.assert_array_equal(cs.offsets, [0, 3, 5])
     cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
                                ClusteringConfig(break_distance_m=0.4, local_minima_filter=False))
     np.testing.assert_array_equal(cs.offsets, [0, 5])
+    # the default (0.5 m) keeps a person's legs in mid-stride (0.45 m apart) together, splits at 0.6 m
+    legs = np.array([[3.0, 0.0], [3.0, 0.06], [3.0, 0.51], [3.0, 0.57], [3.0, 1.17], [3.0, 1.23]])
+    cs = cluster_moving_points(legs, np.arange(6), np.full(6, 3.0), 9.6, ClusteringConfig(local_minima_filter=False))
+    np.testing.assert_array_equal(cs.offsets, [0, 4, 6])
 
 
 def test_alignment_with_the_s300_geometry_and_negative_increment() -> None:

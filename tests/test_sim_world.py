@@ -175,3 +175,25 @@ def test_static_shapes_of_walls_and_boxes() -> None:
     box = s.segments[1:]
     xs, ys = box[:, [0, 2]], box[:, [1, 3]]
     assert (xs.min(), xs.max(), ys.min(), ys.max()) == pytest.approx((1.5, 2.5, 2.0, 4.0))  # w turned to y
+
+
+def test_targets_slow_down_for_u_turns_and_corners() -> None:
+    """No instant reversals: at a U-turn the speed comes to rest with bounded deceleration; a 90° corner
+    is taken at half speed; a non-looping path ends at rest."""
+    from services.sim.world import TURN_ACCEL_MPS2, SpeedProfile
+
+    dt = 0.01
+    t = np.arange(0.0, 30.0, dt)
+    back_forth = SpeedProfile(WaypointPath(((0.0, 0.0), (5.0, 0.0)), loop=True), 1.0)
+    s = np.array([back_forth.arc_at(ti) for ti in t])
+    v = np.diff(s) / dt
+    a = np.diff(v) / dt
+    assert v.max() == pytest.approx(1.0) and v.min() >= 0.0
+    assert np.abs(a).max() <= TURN_ACCEL_MPS2 + 1e-6
+    near_turn = np.abs(s[:-1] - 5.0) < 0.01  # at the far waypoint
+    assert near_turn.any() and v[near_turn].max() < 0.15
+    assert back_forth.arc_at(2.0) == pytest.approx(2.0)  # appears moving at full speed
+    corner = SpeedProfile(WaypointPath(((0.0, 0.0), (4.0, 0.0), (4.0, 4.0)), loop=False), 1.0)
+    at_corner = t[np.argmin(np.abs(np.array([corner.arc_at(ti) for ti in t]) - 4.0))]
+    assert corner.speed_at(float(at_corner)) == pytest.approx(0.5, abs=0.02)  # 90° at half speed
+    assert corner.arc_at(100.0) == 8.0 and corner.speed_at(100.0) == 0.0

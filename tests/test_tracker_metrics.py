@@ -46,11 +46,13 @@ def test_one_certain_measurement_gives_the_plain_nis() -> None:
 def test_nis_band_is_the_chi_square_bound_with_dof_2nk() -> None:
     for n in (1, 7, 20, 60, 400):
         lower, upper = metrics.nis_band(n)
-        assert abs(upper - chi2.ppf(0.95, 2 * n) / n) < 1e-9
-        assert abs(lower - chi2.ppf(0.05, 2 * n) / n) < 1e-9
+        # the two-sided 95 % region: 2.5 % in each tail
+        assert abs(upper - chi2.ppf(0.975, 2 * n) / n) < 1e-9
+        assert abs(lower - chi2.ppf(0.025, 2 * n) / n) < 1e-9
         np.testing.assert_allclose(metrics.nis_band_scipy(n), (lower, upper), rtol=1e-12)
-    # K = 20 frames of one track: the paper's one-sided bound χ²₄₀(0.95)/20 ≈ 2.788
-    assert abs(metrics.nis_band(20)[1] - 2.7879) < 1e-3
+    # K = 20 frames of one track: χ²₄₀(0.975)/20 ≈ 2.967 above the paper's one-sided χ²₄₀(0.95)/20 ≈ 2.788
+    assert abs(metrics.nis_band(20)[1] - 2.9671) < 1e-3
+    assert metrics.nis_band(20)[1] > chi2.ppf(0.95, 40) / 20 > metrics.nis_band(20)[0]
 
 
 def test_time_averaged_nis_uses_the_last_k_frames() -> None:
@@ -71,7 +73,7 @@ def test_time_averaged_nis_uses_the_last_k_frames() -> None:
 
 def test_time_averaged_nis_of_a_consistent_filter_sits_inside_its_band() -> None:
     """A linear CV target simulated with exactly the filter's models: ε̄ is χ²-distributed and stays
-    mostly inside the 90 % band."""
+    mostly inside the 95 % band."""
     from services.tracker import imm
 
     cfg = imm.IMMConfig(transition=((1.0, 0.0), (0.0, 1.0)), mu0=(1.0, 0.0), sigma_z=0.05)

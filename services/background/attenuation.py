@@ -34,6 +34,15 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   4, the bin takes it with weight ``w_init``. The σ gate keeps a moving object that the background has
   absorbed (one present in the first scan, say) from hiding its own motion. ``free_space_check=False``
   gives eq. 4 alone.
+- Slow approach. In case 1 the paper takes the reading as the new background. A target that comes
+  straight towards the scanner slower than δ + σ per scan (the paper's robot at 0.4 m/s moves 3 cm per
+  scan at 12.5 Hz, a person turning round slows to a standstill) is then consistent in every scan: the
+  background follows it and it is never "nearer", never moving. Here a consistent reading nearer than
+  the background moves the background only a fraction ``follow_nearer`` of the way towards it per scan
+  (a farther consistent reading is taken at once: seen-free space is evidence), so a slow approach
+  accumulates until it leaves the tolerance and occupies space the background had seen free. Range noise
+  on a static surface only biases its background slightly towards the far side of the noise (well inside
+  δ). ``follow_nearer = 1`` is eq. 4 as printed.
 - Boundary readings: ``r == r* - δ - σ`` is consistent (case 1, as the paper's ``≥``); ``r == r* + δ + σ``
   counts as farther (case 2).
 - The refresh: a case 3 bin whose weight is ``w_min`` after the decrement takes the current reading (it is
@@ -80,6 +89,9 @@ class BackgroundConfig:
     rebin_max_fill_bins: int = 32  # at most this many bins filled between two points
     # "occupation of previously unoccupied space" (module docstring); False = eq. 4 alone
     free_space_check: bool = True
+    # case 1: the fraction of the way a nearer consistent reading pulls the background (1 = eq. 4 as printed;
+    # see "Slow approach" in the module docstring)
+    follow_nearer: float = 0.05
     reveal_stable_sigma_m: float = 0.5  # ... only behind surfaces this stable (σ); inf = always
     # ICP (kiss-icp registration, frame to frame)
     icp_enabled: bool = True
@@ -320,7 +332,8 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     σ per bin, ``frozen`` bins occluded by verified targets (their weights keep their value). Returns
     ``(r_back, weight, moving, case, refreshed)``:
 
-    - case 1, r* - δ - σ ≤ r < r* + δ + σ (consistent): r_back = r, w = min(w + 1, w_max);
+    - case 1, r* - δ - σ ≤ r < r* + δ + σ (consistent): r_back = r if r ≥ r*, else
+      r* + ``follow_nearer`` (r - r*) (module docstring, "Slow approach"); w = min(w + 1, w_max);
     - case 2, r ≥ r* + δ + σ (space now free): r_back = r, w = w_max;
     - case 3, r < r* - δ - σ (something in front: moving, eq. 5): r_back = r*, w = max(w - 1, w_min); a bin
       whose weight is then w_min takes the current reading (the refresh of section I.C);
@@ -357,6 +370,9 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     held = (nearer | weak) & ~(~frozen & (w == config.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
+    if config.follow_nearer < 1.0:  # case 1, nearer than the background: follow it slowly
+        slow = consistent & ~held & (ranges < r_prior) & ~no_return
+        r_back = np.where(slow, r_prior + config.follow_nearer * (ranges - r_prior), r_back)
     case = (consistent.astype(np.int8) * CASE_CONSISTENT + farther * np.int8(CASE_FARTHER)
             + nearer * np.int8(CASE_NEARER) + revealed * np.int8(CASE_REVEALED)).astype(np.int8)
     return r_back, w, nearer, case, refreshed

@@ -2,14 +2,29 @@
 
 The moving points Z*_mov(k) of one scan are taken in beam order and split into clusters
 C_SEG(k) = {c_1 … c_q} wherever the Euclidean distance between consecutive points exceeds
-``ClusteringConfig.break_distance_m`` (0.3 m by default: wider than the gap between the points of one leg
-at 9.6 m, 0.5° resolution (0.08 m), narrower than a typical gap between a person and a wall).
+``ClusteringConfig.break_distance_m`` (0.5 m by default). Only moving points are clustered (the walls are
+background), so the break decides what one target is: a walking person's two legs are one cluster, the
+paper's "people's legs" cluster (Fig. 3 D), and its centre of gravity measures the person. In mid-stride the
+legs are up to ~0.45 m apart (0.2 m across the walking direction, up to 0.38 m along it), so a 0.3 m break
+splits a person into two leg clusters about half of the time: two tracks per person, and a measurement
+that jumps between the legs. 0.5 m keeps the points of one leg (0.08 m apart at 9.6 m and 0.5°) and both
+legs of a person together, and still separates people walking side by side at a normal distance.
 
 The local-minima filter (eq. 7) smooths the whole raw scan Z_laser(k) by convolution with a normalised
 binomial kernel, finds the local minima L*_min(k) of the smoothed ranges and keeps only the clusters that
 contain at least one local-minimum beam. Beams without a return (NaN) count as ``range_max`` for the
 smoothing (no return is far). A plateau of equal smoothed ranges counts as a minimum at every beam of it
-whose two neighbours are not both lower or equal (``s[i] <= s[i±1]`` with at least one strict).
+whose two neighbours are not both lower or equal (``s[i] <= s[i±1]`` with at least one strict). The first
+and last beams are never minima: a scan that falls towards the edge of the field of view says nothing about
+what lies beyond it (a wall seen at an ever shallower angle would otherwise "have a minimum" there).
+
+A moving cluster is often only part of its object: the edge of a box that slides over the far wall, the
+leading face of a robot coming slowly towards the scanner, the one leg of a person the background has not
+absorbed. The object's local minimum then lies on its non-moving part, next to the cluster. With
+``ClusteringConfig.minimum_search_m > 0`` (and the scan's angular step known) a cluster also passes when a
+local minimum lies on the same object of the raw scan — the run of consecutive beams without a range jump
+over ``break_distance_m`` that holds the cluster — within ``minimum_search_m`` of one of its points. A
+moving point on a wall still needs a minimum of that wall within this distance of it; 0 is eq. 7 strictly.
 
 Each kept cluster gets its centre of gravity (the mean of its points).
 """
@@ -28,14 +43,18 @@ B = NDArray[np.bool_]
 
 @dataclass(frozen=True)
 class ClusteringConfig:
-    #: split consecutive moving points (beam order) farther apart than this (m)
-    break_distance_m: float = 0.3
+    #: split consecutive moving points (beam order) farther apart than this (m): both legs of a person
+    #: are one cluster (module docstring)
+    break_distance_m: float = 0.5
     #: width (beams, odd) of the binomial smoothing kernel of eq. 7
     smoothing_beams: int = 5
     #: keep only clusters that contain a local minimum of the smoothed scan (eq. 7)
     local_minima_filter: bool = True
     #: clusters with fewer points are dropped (1: keep every cluster, as the paper does)
     min_points: int = 1
+    #: m; eq. 7 also accepts a local minimum of the same raw-scan object this close to the cluster (module
+    #: docstring; 0: the cluster itself must hold the minimum)
+    minimum_search_m: float = 0.3
 
 
 @dataclass
@@ -86,7 +105,9 @@ def local_minima(smoothed: F64) -> B:
         return np.zeros(s.size, dtype=bool)
     left = np.concatenate([[np.inf], s[:-1]])
     right = np.concatenate([s[1:], [np.inf]])
-    return (s <= left) & (s <= right) & ((s < left) | (s < right))
+    out = (s <= left) & (s <= right) & ((s < left) | (s < right))
+    out[[0, -1]] = False  # the first and last beam: what lies beyond the field of view is unknown
+    return out
 
 
 def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
@@ -99,12 +120,39 @@ def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
     return np.concatenate([starts, [p]]).astype(np.int64)
 
 
+def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_increment: float,
+                        break_distance_m: float, search_m: float) -> B:
+    """Per cluster (beams ``bm`` in clusters ``offsets``): is there a local minimum of the raw scan on the
+    same object (consecutive beams without a range jump over ``break_distance_m``) within ``search_m`` of
+    one of the cluster's beams? Distances between beams i, j at ranges r_i, r_j are taken as
+    hypot(r_i·Δφ, r_i − r_j), Δφ = |i − j|·|angle_increment| (module docstring)."""
+    n = len(ranges)
+    q = len(offsets) - 1
+    m_idx = np.flatnonzero(minima)
+    if q == 0 or m_idx.size == 0 or n == 0:
+        return np.zeros(q, dtype=bool)
+    r = np.asarray(ranges, dtype=float)
+    finite = np.isfinite(r)
+    jump = np.ones(n, dtype=bool)
+    jump[1:] = ~(finite[1:] & finite[:-1]) | (np.abs(np.diff(np.where(finite, r, 0.0))) > break_distance_m)
+    obj = np.cumsum(jump)  # object label of each beam
+    b = np.clip(bm, 0, n - 1)
+    same = obj[b][:, None] == obj[m_idx][None, :]  # (points, minima)
+    dphi = np.abs(b[:, None] - m_idx[None, :]) * abs(angle_increment)
+    rb = np.where(finite[b], r[b], np.inf)[:, None]
+    dist = np.hypot(rb * dphi, rb - np.where(finite[m_idx], r[m_idx], np.inf)[None, :])
+    ok = (same & (dist <= search_m)).any(axis=1)
+    return np.add.reduceat(ok.astype(np.int64), offsets[:-1]) > 0
+
+
 def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float,
-                          config: ClusteringConfig | None = None) -> ClusterSet:
+                          config: ClusteringConfig | None = None,
+                          angle_increment: float | None = None) -> ClusterSet:
     """Section II: distance clusters of the moving points, filtered by eq. 7, with centres of gravity.
 
     ``points`` (m, 2) and ``beams`` (m,) are the moving points and their beam indices; ``ranges`` is the
-    whole raw scan Z_laser(k) used for the local minima.
+    whole raw scan Z_laser(k) used for the local minima; ``angle_increment`` (rad) lets eq. 7 look for the
+    minimum on the rest of a partly moving object (module docstring; None: eq. 7 strictly).
     """
     cfg = config or ClusteringConfig()
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -117,7 +165,11 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
     if cfg.local_minima_filter and len(counts):
         minima = local_minima(smooth_scan(np.asarray(ranges, dtype=float), range_max, cfg.smoothing_beams))
         at_min = minima[np.clip(bm, 0, len(minima) - 1)] & (bm >= 0) & (bm < len(minima))
-        keep &= np.add.reduceat(at_min.astype(np.int64), offsets[:-1]) > 0  # eq. 7: c_t ∩ L*_min ≠ ∅
+        passes = np.add.reduceat(at_min.astype(np.int64), offsets[:-1]) > 0  # eq. 7: c_t ∩ L*_min ≠ ∅
+        if angle_increment is not None and cfg.minimum_search_m > 0 and not passes.all():
+            passes |= near_object_minimum(bm, offsets, np.asarray(ranges, dtype=float), minima,
+                                          float(angle_increment), cfg.break_distance_m, cfg.minimum_search_m)
+        keep &= passes
     return select_clusters(pts, bm, offsets, keep)
 
 

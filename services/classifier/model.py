@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import tempfile
 import time
@@ -160,6 +161,14 @@ class FleetView:
     @property
     def count(self) -> int:
         return len(self.votes)
+
+    def digest(self) -> str:
+        """A fingerprint of the set of (origin, weights) pairs, independent of their order (each robot lists
+        its own categories first): two robots hold the same fleet categories exactly when digests agree."""
+        rows = sorted(hashlib.blake2b(o.encode() + b"|" + np.ascontiguousarray(w, dtype="<f8").tobytes(),
+                                      digest_size=16).digest()
+                      for o, w in zip(self.origins, self.weights, strict=True))
+        return hashlib.blake2b(b"".join(rows), digest_size=8).hexdigest()
 
     def same_as(self, other: FleetView | None) -> bool:
         return (other is not None and self.origins == other.origins

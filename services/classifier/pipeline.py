@@ -137,7 +137,8 @@ class ClassifierStage:
         ranges = np.asarray(msg.ranges, dtype=float)
         finite = ranges[np.isfinite(ranges)]
         no_return = max(cfg.no_return_range_m, float(finite.max()) if finite.size else 0.0)
-        cs = cluster_moving_points(msg.points, msg.beams, ranges, no_return, cfg.clustering)
+        cs = cluster_moving_points(msg.points, msg.beams, ranges, no_return, cfg.clustering,
+                                   angle_increment=float(msg.angle_increment))
         prev_aligned = None
         dt = cfg.features.default_scan_period_s
         if self._prev is not None:

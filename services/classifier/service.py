@@ -174,6 +174,14 @@ class ClassifierService:
     def answer_query(self, query: zenoh.Query) -> None:
         query.reply(self.service.key(keys.MODEL), self.model_bytes)
 
+    def report_view(self) -> None:
+        """The fleet view in stats: categories, categories per origin robot and an order-free digest."""
+        view = self.stage.view()
+        per_origin: dict[str, int] = {}
+        for o in view.origins:
+            per_origin[o] = per_origin.get(o, 0) + 1
+        self.counters.update(view_categories=view.count, view_origins=per_origin, view_digest=view.digest())
+
     # ---- model out
 
     def model_tick(self, force: bool = False) -> None:
@@ -213,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
             keys.alive_key(service.fleet, service.robot, "tracker"), node.on_tracker_alive, history=True))
         node.query_fleet(args.fleet_query_s)
         service.every(0.1, node.model_tick)
+        service.every(0.25, node.report_view)
         try:
             service.run()
         finally:

@@ -92,7 +92,8 @@ def read_npz(path: Path) -> Recording:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, NotImplementedError,
+            RuntimeError, MemoryError) as exc:  # damaged zips: unknown methods, 'encrypted', huge headers
         raise RecordingError(f"{path}: not a readable npz file: {exc}") from None
     for k in ("ranges", "angle_min", "angle_increment"):
         if k not in arrays:

@@ -4,9 +4,13 @@ and the observer robot with its drifting odometry. Pure: numpy in and out, no I/
 Geometry handed to the ray caster is two arrays, :class:`Shapes`: line segments (walls, box sides, robot
 sides) and circles (legs, discs), each with an owner id (0 the static world, k > 0 target k).
 
-Targets move along their waypoint polyline at constant speed from ``start_s`` (arc length
-``s = speed · (t − start_s)``), looping (closed polygon; two waypoints = back and forth) or stopping at the
-last waypoint. Robots and discs head along the current path segment.
+Targets move along their waypoint polyline from ``start_s``, looping (closed polygon; two waypoints = back
+and forth) or stopping at the last waypoint. Robots and discs head along the current path segment. They
+walk or drive at ``speed`` but, like real people and robots, do not turn sharply at full speed: at a
+waypoint where the path turns by Δ they slow to the corner speed ``speed · (1 + cos Δ) / 2`` (a U-turn,
+Δ = 180°, comes to rest and turns on the spot; a 90° corner is taken at half speed) and at the end of a
+non-looping path they stop, with at most ``TURN_ACCEL_MPS2`` of deceleration and acceleration
+(:class:`SpeedProfile`). A target appears at ``start_s`` already moving at its speed.
 
 People are two legs (discs of ``leg_radius``, centres ``leg_separation`` apart across the walking
 direction). The walking gait swings the legs alternately along the heading, in anti-phase:
@@ -36,6 +40,9 @@ from services.sim.scenario import ObserverSpec, TargetSpec, WorldSpec
 F64 = NDArray[np.float64]
 I32 = NDArray[np.int32]
 
+#: Largest along-path acceleration and deceleration of a target slowing for a corner (m/s²): a walking
+#: person slows from 1 m/s to a standstill in about a metre and a second.
+TURN_ACCEL_MPS2 = 0.8
 #: One full gait cycle (two steps) in metres walked.
 STRIDE_M = 1.2
 #: Fore-aft swing amplitude of each leg about the body centre: the stance leg is at rest in the world.
@@ -144,6 +151,102 @@ class WaypointPath:
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0), self._headings[i]
 
 
+class SpeedProfile:
+    """Arc length walked along a :class:`WaypointPath` after t seconds, for a target that cruises at
+    ``speed`` and slows to ``speed · (1 + cos Δ) / 2`` at each corner turning by Δ (0 at a U-turn, and at the
+    end of a non-looping path), accelerating and decelerating at ``accel`` (see the module docstring).
+
+    The motion is a list of phases of constant acceleration (t0, s0, v0, a, duration): one lap, plus the
+    first lap separately since the target appears moving at full speed at the first waypoint."""
+
+    def __init__(self, path: WaypointPath, speed: float, accel: float = TURN_ACCEL_MPS2) -> None:
+        self.speed, self.accel = float(speed), float(accel)
+        self.length = path.length
+        self.loop = path.loop
+        seg = np.diff(path.cum)
+        n = len(seg)
+        if speed <= 0.0 or n == 0 or self.length == 0.0:
+            self._first: list[tuple[float, float, float, float, float]] = []
+            self._lap: list[tuple[float, float, float, float, float]] = []
+            self._first_t = self._lap_t = math.inf
+            return
+        h = path.headings
+        # corner speed at the end of each segment (at waypoint i + 1)
+        if self.loop:
+            turn = np.abs((np.roll(h, -1) - h + math.pi) % (2.0 * math.pi) - math.pi)
+        else:
+            turn = np.abs((h[1:] - h[:-1] + math.pi) % (2.0 * math.pi) - math.pi)
+            turn = np.append(turn, math.pi)  # the end: stop
+        v_end = speed * 0.5 * (1.0 + np.cos(turn))
+        v_end[v_end < 1e-12] = 0.0
+        # slow down in time: corner i + 1 follows segment i + 1 (cyclic for loops; a path ends at rest)
+        for _ in range(n + 1):
+            nxt = np.roll(v_end, -1) if self.loop else np.append(v_end[1:], 0.0)
+            after = np.roll(seg, -1) if self.loop else np.append(seg[1:], 0.0)
+            reach = np.sqrt(nxt**2 + 2.0 * accel * after)
+            if not self.loop:
+                reach[-1] = 0.0
+            if np.all(v_end <= reach):
+                break
+            v_end = np.minimum(v_end, reach)
+        v_start_lap = float(v_end[-1]) if self.loop else 0.0
+        self._first, self._first_t = self._phases(seg, speed, v_end)
+        self._lap, self._lap_t = self._phases(seg, v_start_lap, v_end) if self.loop else ([], math.inf)
+        self._first_starts = [p[0] for p in self._first]
+        self._lap_starts = [p[0] for p in self._lap]
+
+    def _phases(self, seg: F64, v0: float, v_end: F64) -> tuple[list[tuple[float, float, float, float, float]],
+                                                             float]:
+        out: list[tuple[float, float, float, float, float]] = []
+        t = s = 0.0
+        v_in = v0
+        vmax, a = self.speed, self.accel
+        for L, v_out in zip(seg, v_end, strict=True):
+            L, v_out = float(L), float(v_out)
+            v_out = min(v_out, math.sqrt(v_in**2 + 2.0 * a * L))  # what acceleration reaches
+            if abs(v_in**2 - v_out**2) >= 2.0 * a * L:  # one ramp fills the segment (a ≥ accel if forced)
+                a_seg = (v_out**2 - v_in**2) / (2.0 * L)
+                parts = [(v_in, a_seg, (v_out - v_in) / a_seg if a_seg else L / max(v_in, 1e-12))]
+            else:
+                v_peak = min(vmax, math.sqrt(0.5 * (2.0 * a * L + v_in**2 + v_out**2)))
+                d_up = (v_peak**2 - v_in**2) / (2.0 * a)
+                d_down = (v_peak**2 - v_out**2) / (2.0 * a)
+                cruise = L - d_up - d_down
+                parts = [(v_in, a, (v_peak - v_in) / a), (v_peak, 0.0, max(cruise, 0.0) / v_peak),
+                         (v_peak, -a, (v_peak - v_out) / a)]
+            for pv, pa, pd in parts:
+                if pd > 0.0:
+                    out.append((t, s, pv, pa, pd))
+                    t += pd
+                    s += pv * pd + 0.5 * pa * pd * pd
+            v_in = v_out
+        return out, t
+
+    @staticmethod
+    def _eval(phases: list[tuple[float, float, float, float, float]], starts: list[float], t: float) -> float:
+        i = max(bisect.bisect_right(starts, t) - 1, 0)
+        t0, s0, v0, a, d = phases[i]
+        dt = min(max(t - t0, 0.0), d)
+        return s0 + v0 * dt + 0.5 * a * dt * dt
+
+    def arc_at(self, t: float) -> float:
+        """Arc length walked t seconds after the start (t ≤ 0: 0). For loops it keeps growing lap after
+        lap (``WaypointPath.arc`` wraps it); without a loop it stops at the path's length."""
+        if t <= 0.0 or not self._first:
+            return 0.0
+        if t < self._first_t:
+            return self._eval(self._first, self._first_starts, t)
+        if not self.loop:
+            return self.length
+        laps, rest = divmod(t - self._first_t, self._lap_t)
+        return self.length * (1.0 + laps) + self._eval(self._lap, self._lap_starts, rest)
+
+    def speed_at(self, t: float) -> float:
+        """Speed along the path at t (m/s)."""
+        eps = 1e-4
+        return (self.arc_at(t + eps) - self.arc_at(max(t - eps, 0.0))) / (t + eps - max(t - eps, 0.0))
+
+
 def leg_centres(x: float, y: float, heading: float, walked: float,
                 leg_separation: float) -> tuple[tuple[float, float], tuple[float, float]]:
     """Left and right leg centres of a person at (x, y, heading) who has walked ``walked`` metres: the
@@ -173,6 +276,7 @@ class Targets:
     def __init__(self, specs: tuple[TargetSpec, ...]) -> None:
         self.specs = specs
         self.paths = [WaypointPath(t.waypoints, t.loop) for t in specs]
+        self.profiles = [SpeedProfile(p, t.speed_mps) for p, t in zip(self.paths, specs, strict=True)]
 
     def at(self, t: float) -> tuple[TargetTruth, Shapes]:
         ids: list[int] = []
@@ -183,10 +287,11 @@ class Targets:
         seg_owner: list[int] = []
         circ: list[tuple[float, float, float]] = []
         circ_owner: list[int] = []
-        for k, (spec, path) in enumerate(zip(self.specs, self.paths, strict=True), start=1):
+        for k, (spec, path, profile) in enumerate(zip(self.specs, self.paths, self.profiles, strict=True),
+                                                   start=1):
             if t < spec.start_s:
                 continue
-            s = spec.speed_mps * (t - spec.start_s)
+            s = profile.arc_at(t - spec.start_s)
             x, y, h = path.at(s)
             ids.append(k)
             kinds.append(spec.kind)

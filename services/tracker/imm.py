@@ -39,12 +39,14 @@ class IMMConfig:
     #: initial mode probabilities of a new track (CV, CT)
     mu0: tuple[float, float] = (0.5, 0.5)
     #: CV white-noise acceleration PSD (m²/s³): the quiet, straight-walking model. CV has the smaller total
-    #: noise, so it wins on straight paths and CT (which adds turn-rate noise) wins in turns
-    q_cv: float = 0.1
+    #: noise, so it wins on straight paths and CT (which adds turn-rate noise) wins in turns. People and
+    #: robots hold their speed between turns: ±0.22 m/s of speed drift per second (0.1 doubled the peaks of
+    #: the RMS prediction error, eq. 9, on the paper scenario without keeping more tracks)
+    q_cv: float = 0.05
     #: CT white-noise acceleration PSD (m²/s³)
     q_ct: float = 0.1
-    #: CT turn-rate random walk PSD (rad²/s³): ω can change by ~0.7 rad/s within a second
-    q_omega: float = 0.5
+    #: CT turn-rate random walk PSD (rad²/s³): ω can change by ~0.55 rad/s within a second
+    q_omega: float = 0.3
     #: standard deviation of a centre-of-gravity measurement per axis (m); range noise 30–70 mm plus shape
     sigma_z: float = 0.06
 

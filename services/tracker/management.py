@@ -54,9 +54,12 @@ class ManagementConfig:
     #: m/s; people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
     min_speed: float = 0.1
     max_speed: float = 3.0
-    #: m, net measured motion since birth before a track can be confirmed: 10σ of centre-of-gravity noise,
-    #: and more than the wander of a static object's centre of gravity as the robot's view of it changes
-    min_displacement: float = 0.5
+    #: m, net measured motion since birth before a track can be confirmed: 5σ of the centre-of-gravity
+    #: noise of a walking person's cluster (σ ≈ 0.06 m per axis, measured against the simulator's truth), and
+    #: more than the wander of a static object's centre of gravity as the robot's view of it changes. 0.5 m
+    #: kept slow targets (a cart at 0.5 m/s, the paper's robot at 0.4 m/s) tentative for over a second, long
+    #: enough for a short detection gap to delete them before they were ever confirmed
+    min_displacement: float = 0.3
     hit_beta: float = 0.5
     #: highest belief at which the voting vector counts as mature (the eq. 8 margin)
     vote_mature: float = 15.0

@@ -13,9 +13,12 @@ mode probability, β_m^j the mode-conditioned association probability
   appendix's (1/K)(1/N) ΣΣ when N is constant).
 
 For a consistent filter each ε^n is χ² with 2 degrees of freedom (the measurement dimension), so
-(Σ N_k) ε̄ is χ² with dof = 2 Σ_k N_k (= 2·N·K for constant N). The paper's one-sided 95 % bound is
-``upper = χ²⁻¹_dof(0.95) / Σ N_k``; ``lower = χ²⁻¹_dof(0.05) / Σ N_k`` is its mirror, so [lower, upper] is
-the two-sided band with 5 % in each tail (metrics.json ``nis.lower`` / ``nis.upper``).
+(Σ N_k) ε̄ is χ² with dof = 2 Σ_k N_k (= 2·N·K for constant N). The band is the two-sided 95 % probability
+region of that statistic (Bar-Shalom, Li & Kirubarajan 2001, §5.4.2; DESIGN §6 "95 % chi-square band"):
+``[χ²⁻¹_dof(0.025), χ²⁻¹_dof(0.975)] / Σ N_k``, 2.5 % in each tail (metrics.json ``nis.lower`` /
+``nis.upper``), so a consistent filter is inside 95 % of the time. (The quantiles 0.05 and 0.95 would be
+a 90 % region; the paper draws only the upper bound of its one-sided 95 % region, χ²⁻¹_dof(0.95) / Σ N_k,
+which lies inside this band.)
 """
 
 from __future__ import annotations
@@ -77,22 +80,24 @@ def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float
 
 @lru_cache(maxsize=4096)
 def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
-    """(lower, upper) of the time-averaged NIS over ``n_terms`` = Σ_k N_k track-frames: the one-sided
-    ``confidence`` bounds χ²⁻¹_dof(1 − confidence) / n and χ²⁻¹_dof(confidence) / n, dof = dim · n.
+    """(lower, upper) of the time-averaged NIS over ``n_terms`` = Σ_k N_k track-frames: the two-sided
+    ``confidence`` region χ²⁻¹_dof(α/2) / n, χ²⁻¹_dof(1 − α/2) / n with α = 1 − confidence, dof = dim · n.
 
     χ²⁻¹_dof(p) = 2 P⁻¹(dof/2, p) with P the regularised lower incomplete gamma function: the same number
     as ``scipy.stats.chi2.ppf`` without its per-call overhead (tests compare the two)."""
     if n_terms <= 0:
         return float("nan"), float("nan")
     half_dof = 0.5 * dim * n_terms
-    lower, upper = 2.0 * gammaincinv(half_dof, np.array([1.0 - confidence, confidence])) / n_terms
+    tail = 0.5 * (1.0 - confidence)
+    lower, upper = 2.0 * gammaincinv(half_dof, np.array([tail, 1.0 - tail])) / n_terms
     return float(lower), float(upper)
 
 
 def nis_band_scipy(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
     """:func:`nis_band` through ``scipy.stats.chi2.ppf`` (the reference)."""
     dof = dim * n_terms
-    return float(chi2.ppf(1.0 - confidence, dof) / n_terms), float(chi2.ppf(confidence, dof) / n_terms)
+    tail = 0.5 * (1.0 - confidence)
+    return float(chi2.ppf(tail, dof) / n_terms), float(chi2.ppf(1.0 - tail, dof) / n_terms)
 
 
 @dataclass
