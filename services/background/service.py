@@ -27,6 +27,10 @@ from services.background.attenuation import BackgroundConfig
 from services.background.pipeline import ODOM_SOURCES, BackgroundStage
 
 ODOM_FLOWING_S = 1.0  # odometry counts as flowing if an Odom arrived this recently
+# The first scan also waits (this long at most) for odometry that has not been heard yet: odometry and scans
+# come from different processes, and a first scan processed without its odometry starts the map on ICP alone,
+# which makes the distributed run differ from the in-process one. A robot without odometry pays this once.
+FIRST_SCAN_ODOM_WAIT_S = 0.5
 MAX_PENDING = 100  # scans waiting beyond this are processed without waiting
 
 
@@ -99,8 +103,9 @@ class BackgroundService:
         """(waiting for the Verified of the previous scan, waiting for odometry)."""
         feedback = (self.tracker_alive and self.verified_seen and self.last_processed is not None
                     and self.last_verified < self.last_processed)
-        odom = (scan.odom is None and now - self.last_odom_wall < ODOM_FLOWING_S
-                and self.latest_odom_stamp < scan.stamp)
+        never_heard = self.last_processed is None and self.last_odom_wall == -math.inf
+        odom = scan.odom is None and self.latest_odom_stamp < scan.stamp and (
+            now - self.last_odom_wall < ODOM_FLOWING_S or never_heard)
         return feedback, odom
 
     def drain(self) -> None:
@@ -114,7 +119,8 @@ class BackgroundService:
             if feedback and not overflow:
                 due = min(due, start + self.feedback_wait_s) if now < start + self.feedback_wait_s else due
             if odom and not overflow:
-                due = min(due, start + self.odom_wait_s) if now < start + self.odom_wait_s else due
+                wait = FIRST_SCAN_ODOM_WAIT_S if self.last_processed is None else self.odom_wait_s
+                due = min(due, start + wait) if now < start + wait else due
             if math.isfinite(due):
                 self._wake_at(due)
                 return

@@ -1,0 +1,269 @@
+"""`artrack eval --distributed`: the same input through the real processes on loopback.
+
+A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir
+TMP``, ``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link
+TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan --rate-hz R`` reading it like a serial port,
+for a recording ``artrack driver --recording FILE --speed fast --lockstep``. This process subscribes to
+moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan (every stage
+stamps its output with the stamp of the scan it came from) and logs them for the same scoring as the
+in-process run.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import keys, schema
+from services.eval.scoring import RunLog
+from services.eval.sources import Source, targets_from_truth
+
+ROOT = Path(__file__).resolve().parents[2]
+PIPELINE = ("background", "classifier", "tracker")
+TOPICS: dict[tuple[str, str], type[schema.Message]] = {
+    keys.MOVING: schema.Moving, keys.CLUSTERS: schema.Clusters, keys.TRACKS: schema.Tracks,
+    keys.VERIFIED: schema.Verified, keys.TRUTH: schema.Truth, keys.MODEL: schema.Model,
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_port(port: int, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"router did not listen on {port} within {timeout} s")
+
+
+def artrack(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+class Collector:
+    """Every pipeline message of one robot, by topic and stamp."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.by_topic: dict[tuple[str, str], dict[float, schema.Message]] = {t: {} for t in TOPICS}
+        self.model: schema.Model | None = None
+        self.invalid = 0
+        self.last_tracks = time.monotonic()
+        self.processing_s = 0.0
+
+    def handler(self, topic: tuple[str, str]) -> Callable[[Any], None]:
+        cls = TOPICS[topic]
+
+        def on_sample(sample: Any) -> None:
+            try:
+                msg = schema.decode(sample.payload.to_bytes(), cls)
+            except schema.SchemaError:
+                self.invalid += 1
+                return
+            with self.lock:
+                if isinstance(msg, schema.Model):
+                    if self.model is None or msg.version >= self.model.version:
+                        self.model = msg
+                    return
+                self.by_topic[topic][float(msg.stamp)] = msg
+                if topic == keys.TRACKS:
+                    self.last_tracks = time.monotonic()
+
+        return on_sample
+
+    def count(self, topic: tuple[str, str]) -> int:
+        with self.lock:
+            return len(self.by_topic[topic])
+
+
+class Processes:
+    """Child processes started here, stopped here (SIGTERM, then SIGKILL), in reverse order."""
+
+    def __init__(self, env: dict[str, str], logdir: Path) -> None:
+        self.env, self.logdir = env, logdir
+        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen[bytes]:
+        log = (self.logdir / f"{name}.log").open("wb")
+        p = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL)
+        self.procs.append((name, p))
+        return p
+
+    def check_alive(self) -> None:
+        for name, p in self.procs:
+            if p.poll() is not None and p.returncode != 0:
+                tail = (self.logdir / f"{name}.log").read_text(errors="replace")[-1500:]
+                raise RuntimeError(f"{name} exited with {p.returncode}:\n{tail}")
+
+    def stop_one(self, name: str, timeout: float = 5.0) -> None:
+        for n, p in self.procs:
+            if n == name and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        for _, p in reversed(self.procs):
+            if p.poll() is None:
+                p.terminate()
+        for _, p in reversed(self.procs):
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def wait_alive(session: Any, fleet: str, robot: str, nodes: tuple[str, ...], procs: Processes,
+               timeout: float = 30.0) -> None:
+    """Until each node's liveliness token ``…/<node>/alive`` is seen."""
+    deadline = time.monotonic() + timeout
+    missing = set(nodes)
+    while missing and time.monotonic() < deadline:
+        procs.check_alive()
+        for reply in session.liveliness().get(f"{fleet}/{robot}/*/alive", timeout=1.0):
+            try:
+                missing.discard(keys.split(str(reply.ok.key_expr))[2])
+            except (AttributeError, ValueError):
+                continue
+        if missing:
+            time.sleep(0.1)
+    if missing:
+        raise TimeoutError(f"services not alive after {timeout} s: {sorted(missing)}")
+
+
+def run_distributed(src: Source, source: str, robot: str, log: RunLog,
+                    progress: Callable[[int], None] | None = None, timeout: float | None = None,
+                    fleet: str = keys.DEFAULT_FLEET) -> RunLog:
+    """Run ``src`` through the real processes and log what they publish."""
+    collector = collect(src, source, robot, progress, timeout, fleet)
+    log.processing_s = collector.processing_s
+    _log_collected(src, collector, log)
+    return log
+
+
+def collect(src: Source, source: str, robot: str, progress: Callable[[int], None] | None = None,
+            timeout: float | None = None, fleet: str = keys.DEFAULT_FLEET) -> Collector:
+    """Run ``src`` through the real processes; every message they published, by topic and stamp."""
+    from common.zconfig import ZenohSettings, open_session
+
+    stall_s = timeout or 30.0
+    tmp = Path(tempfile.mkdtemp(prefix="artrack-eval-"))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ)
+    env.update({"ARTRACK_ZENOH_CONNECT": endpoint, "PYTHONPATH": str(ROOT), "ARTRACK_ROBOT": robot,
+                "ARTRACK_FLEET": fleet})
+    env.pop("ARTRACK_ZENOH_CONFIG", None)
+    procs = Processes(env, tmp)
+    collector = Collector()
+    session = None
+    subs: list[Any] = []
+    try:
+        procs.start("router", artrack("router", "--listen", endpoint))
+        wait_port(port)
+        session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
+        subs = [session.declare_subscriber(keys.key(fleet, robot, *t), collector.handler(t)) for t in TOPICS]
+        common = ["--robot", robot, "--fleet", fleet]
+        procs.start("background", artrack("background", *common))
+        procs.start("classifier", artrack("classifier", *common, "--state-dir", str(tmp / "classifier")))
+        procs.start("tracker", artrack("tracker", *common))
+        wait_alive(session, fleet, robot, PIPELINE, procs)
+        if src.kind == "scenario":
+            pty = tmp / "pty"
+            # lockstep: frame k+1 only after the Tracks of frame k; --speed: no real-time pacing on top
+            sim_args = ["--lockstep", "--speed", "1000", "--pty-link", str(pty)]
+            if src.n_frames < round(src.scenario.duration_s * src.rate_hz):
+                sim_args += ["--duration", repr(src.n_frames / src.rate_hz)]
+            procs.start("sim", artrack("sim", source, *common, *sim_args))
+            deadline = time.monotonic() + 30.0
+            while not pty.exists():
+                procs.check_alive()
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the simulator did not create its pseudo-terminal")
+                time.sleep(0.05)
+            procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan",
+                                          "--rate-hz", repr(src.rate_hz)))
+        elif src.kind == "recording":
+            procs.start("driver", artrack("driver", *common, "--recording", source, "--speed", "fast",
+                                          "--lockstep"))
+        else:
+            raise ValueError("--distributed runs scenarios and recordings (.toml, .npz, CARMEN), "
+                             "not own recordings; replay those with `artrack replay`")
+        expected = src.n_frames
+        done = 0
+        collector.last_tracks = time.monotonic()
+        t_start = time.monotonic()
+        while done < expected:
+            time.sleep(0.05)
+            procs.check_alive()
+            n = collector.count(keys.TRACKS)
+            if progress is not None and n > done:
+                progress(n - done)
+            done = n
+            if time.monotonic() - collector.last_tracks > stall_s:
+                raise TimeoutError(f"--distributed: {done}/{expected} frames of tracks after "
+                                   f"{stall_s:.0f} s without progress; logs in {tmp}")
+        collector.processing_s = time.monotonic() - t_start
+        time.sleep(0.2)  # the last verified messages
+        # The classifier publishes its model at most at 2 Hz, and saves it at shutdown: its file holds the
+        # final model (after the last learning and forgetting), as the in-process run takes it.
+        procs.stop_one("classifier")
+        model_file = tmp / "classifier" / robot / "model.msgpack"
+        if model_file.is_file():
+            try:
+                collector.model = schema.decode(model_file.read_bytes(), schema.Model)
+            except schema.SchemaError:
+                pass
+    finally:
+        for s in subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        procs.stop()
+        if session is not None:
+            session.close()
+    shutil.rmtree(tmp, ignore_errors=True)  # kept (logs of every child) only when the run failed
+    return collector
+
+
+def _log_collected(src: Source, c: Collector, log: RunLog) -> None:
+    by = c.by_topic
+    for f in src.frames:
+        tracks = by[keys.TRACKS].get(f.stamp)
+        if tracks is None:
+            continue
+        truth = by[keys.TRUTH].get(f.stamp)
+        targets, true_pose, beam_hit = f.targets, f.true_pose, f.beam_hit
+        if isinstance(truth, schema.Truth):  # scored against what the simulator published
+            targets = targets_from_truth(f.frame, truth)
+            true_pose = np.asarray(truth.observer, float)
+            beam_hit = np.asarray(truth.beam_hit, np.int32)
+        log.add(f.frame, f.stamp, tracks=tracks, moving=by[keys.MOVING].get(f.stamp),
+                clusters=by[keys.CLUSTERS].get(f.stamp), verified=by[keys.VERIFIED].get(f.stamp),
+                targets=targets, true_pose=true_pose, beam_hit=beam_hit)
+    if c.model is not None:  # the classifier's final model, as the in-process run takes it
+        log.votes = np.asarray(c.model.votes, dtype=float)
+        log.categories = int(np.asarray(c.model.weights).shape[0])

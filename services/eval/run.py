@@ -1,0 +1,149 @@
+"""`artrack eval SOURCE --out DIR`: run the whole pipeline on a scenario, a recording or an own recording,
+score it and write DIR/metrics.json, DIR/tracks.jsonl, DIR/truth.jsonl, the figures and report.html
+(DESIGN §4, §6). With --distributed the same input goes through the real Zenoh processes instead."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from services.eval.scoring import RunLog, ScoringConfig, recall_within
+from services.eval.sources import Source, open_source
+
+#: Runs with at least this many frames show a progress bar on stderr.
+PROGRESS_MIN_FRAMES = 200
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", help="scenario .toml (or a bundled name: paper, static, crowded_lab, "
+                                  "new_shape), "
+                                  "recording .npz, CARMEN .clf/.log (.gz), or an own recording .mcap")
+    p.add_argument("--out", required=True, type=Path, help="folder for metrics.json, jsonl files and figures")
+    p.add_argument("--distributed", action="store_true",
+                   help="run through the Zenoh processes (router, driver/sim, background, classifier, "
+                        "tracker)")
+    p.add_argument("--gate", type=float, default=0.5, metavar="M", help="matching gate in metres (0.5)")
+    p.add_argument("--robot", default="eval", help="robot name in messages and key expressions (eval)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures and report.html")
+    p.add_argument("--score-recorded", action="store_true",
+                   help="(.mcap) score the recorded tracks against the recorded truth instead of re-running")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N", help="only the first N frames")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="--distributed: give up after S seconds without progress (default 30)")
+
+
+@contextmanager
+def progress_bar(total: int, label: str) -> Iterator[Callable[[int], None]]:
+    """A rich progress bar with frames/s on stderr for long runs; a no-op for short ones."""
+    if total < PROGRESS_MIN_FRAMES:
+        yield lambda _n: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    class Fps(TextColumn):
+        def __init__(self) -> None:
+            super().__init__("")
+
+        def render(self, task: Any) -> Any:
+            from rich.text import Text
+
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed:6.1f} frames/s" if speed else "   ... frames/s")
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), Fps(),
+                  TimeRemainingColumn(), console=Console(stderr=True), transient=False) as prog:
+        task = prog.add_task(label, total=total)
+        yield lambda n: prog.advance(task, n)
+
+
+def _clean(v: Any) -> Any:
+    """NaN and inf become null so that metrics.json is strict JSON."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
+def write_outputs(log: RunLog, metrics: dict[str, Any], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(_clean(metrics), indent=2) + "\n", encoding="utf-8")
+    with (out / "tracks.jsonl").open("w", encoding="utf-8") as fh:
+        for s in log.stats:
+            t = log.tracks.get(s.frame)
+            rows = t.rows() if t is not None else []
+            fh.write(json.dumps({"frame": s.frame, "stamp": s.stamp, "tracks": rows}) + "\n")
+    if log.truth:
+        with (out / "truth.jsonl").open("w", encoding="utf-8") as fh:
+            for ft in log.truth:
+                fh.write(json.dumps({"frame": ft.frame, "stamp": ft.stamp, "targets": ft.rows()}) + "\n")
+
+
+def score(log: RunLog, src: Source, cfg: ScoringConfig) -> dict[str, Any]:
+    """metrics.json: every field of DESIGN §6, and what the source adds."""
+    m = log.metrics(cfg, scenario=src.has_static_truth, rate_hz=src.rate_hz)
+    m["source"] = str(src.path)
+    m["source_kind"] = src.kind
+    m["gate_m"] = cfg.gate_m
+    if src.labels == "legs":
+        confirmed = {f: t.xy[t.confirmed] for f, t in log.tracks.items()}
+        m["leg_recall"] = recall_within(log.truth, confirmed, cfg.gate_m)
+        m["leg_recall_clusters"] = recall_within(log.truth, log.cogs, cfg.gate_m)
+    if "gt_unique_people" in src.extra:
+        m["gt_unique_people"] = src.extra["gt_unique_people"]
+        m["distinct_confirmed_tracks"] = m["tracks_confirmed"]
+    return m
+
+
+def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float = 0.5, robot: str = "eval",
+             figures: bool = True, score_recorded: bool = False, max_frames: int | None = None,
+             timeout: float | None = None) -> dict[str, Any]:
+    from services.eval.chain import log_recorded, run_chain
+
+    cfg = ScoringConfig(gate_m=gate)
+    src = open_source(source, robot=robot, max_frames=max_frames, recorded=score_recorded)
+    log = RunLog(funnel_gate_m=gate)
+    t0 = time.perf_counter()
+    with progress_bar(src.n_frames, f"eval {src.name}" + (" (distributed)" if distributed else "")) as tick:
+        if score_recorded:
+            log_recorded(src.frames, log)
+            log.processing_s = time.perf_counter() - t0
+        elif distributed:
+            from services.eval.distributed import run_distributed
+
+            run_distributed(src, source, robot, log, progress=tick, timeout=timeout)
+        else:
+            run_chain(src.frames, robot, log, progress=tick)
+    metrics = score(log, src, cfg)
+    metrics["distributed"] = distributed
+    write_outputs(log, metrics, out)
+    if figures:
+        from services.eval.report import write_report
+
+        write_report(log, metrics, out, cfg, src.name)
+    return metrics
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        metrics = evaluate(args.source, args.out, distributed=args.distributed, gate=args.gate,
+                           robot=args.robot, figures=not args.no_figures, score_recorded=args.score_recorded,
+                           max_frames=args.max_frames, timeout=args.timeout)
+    except (ValueError, FileNotFoundError, RuntimeError, TimeoutError) as exc:
+        print(f"artrack eval: {exc}", file=sys.stderr)
+        return 1
+    shown = ("frames", "tracks_confirmed", "mota", "false_tracks", "missed_targets")
+    summary = {k: metrics.get(k) for k in shown if k in metrics}
+    print(json.dumps(_clean({"out": str(args.out), **summary, "rms_mean": metrics["rms_pred_error_m"]["mean"],
+                             "nis_inside": metrics["nis"]["inside_fraction"]})))
+    return 0

@@ -1,0 +1,258 @@
+"""What `artrack eval` can run on, each read into the same per-frame form (:class:`SourceFrame`).
+
+- a scenario (``.toml`` or a bundled name such as ``paper``): the simulator's S300 telegram bytes are
+  decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
+  :class:`BeamConfig` from the scenario), each preceded by the odometry message of the same frame;
+  ground truth in the world frame;
+- a recording in the format of ``data/README.md`` (``.npz``) or a CARMEN log (``.clf``, ``.log``, gzipped
+  or not), through the driver's reader; labels (``gt_*`` person tracks, ``legs_*`` leg centroids) in the
+  laser frame of their scan; ``gt_unique_people`` as an extra;
+- an own recording (``.mcap``, written by ``artrack record``): channel topic = key expression, payload =
+  the message bytes. The recorded scans and odometry are run again; recorded truth scores them. With
+  ``recorded=True`` the recorded pipeline output is scored as it is.
+
+Reading files is I/O, so this is glue, not a pure module; it holds no algorithm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common import keys, schema
+from services.eval.scoring import FrameTargets, chain_ids
+
+F64 = NDArray[np.float64]
+
+RECORDING_SUFFIXES = (".npz", ".clf", ".clf.gz", ".log", ".log.gz")
+
+
+@dataclass
+class SourceFrame:
+    """One frame of a source: the scan (and separate odometry) to feed the pipeline, and what is known
+    to be true about it."""
+
+    frame: int
+    stamp: float
+    scan: schema.Scan
+    odom: schema.Odom | None = None
+    truth: schema.Truth | None = None
+    targets: FrameTargets | None = None  # labels in the frame of the ground truth
+    true_pose: F64 | None = None  # true laser pose in the world (scenarios)
+    beam_hit: NDArray[np.int32] | None = None
+    #: Pipeline output recorded with the frame (own recordings scored as recorded).
+    recorded: dict[str, schema.Message] = field(default_factory=dict)
+
+
+@dataclass
+class Source:
+    kind: str  # "scenario" | "recording" | "mcap"
+    name: str
+    path: Path
+    rate_hz: float
+    n_frames: int
+    frames: list[SourceFrame]
+    has_static_truth: bool = False  # beam_hit known: static false-moving rate
+    labels: str = ""  # "world", "gt", "legs", "" (none)
+    extra: dict[str, Any] = field(default_factory=dict)
+    scenario: Any = None
+
+    def frame_of_stamp(self) -> dict[float, int]:
+        return {f.stamp: f.frame for f in self.frames}
+
+
+def source_kind(source: str) -> str:
+    s = source.lower()
+    if s.endswith(".toml") or ("/" not in s and "." not in s):
+        return "scenario"
+    if s.endswith(RECORDING_SUFFIXES):
+        return "recording"
+    if s.endswith(".mcap"):
+        return "mcap"
+    raise ValueError(f"{source}: unknown source type (want .toml, a bundled scenario name, "
+                     f"{', '.join(RECORDING_SUFFIXES)} or .mcap)")
+
+
+def open_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False) -> Source:
+    kind = source_kind(source)
+    if kind == "scenario":
+        return scenario_source(source, robot=robot, max_frames=max_frames)
+    if kind == "recording":
+        return recording_source(source, robot=robot, max_frames=max_frames)
+    return mcap_source(source, robot=robot, max_frames=max_frames, recorded=recorded)
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def targets_from_truth(frame: int, truth: schema.Truth) -> FrameTargets:
+    return FrameTargets(frame, float(truth.stamp), np.asarray(truth.ids, np.int64), list(truth.kinds),
+                        np.asarray(truth.poses, float).reshape(-1, 3)[:, :2].copy())
+
+
+def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
+    from services.driver.beams import BeamConfig, telegram_to_scan
+    from services.driver.s300 import TelegramDecoder
+    from services.sim.scenario import load_scenario
+    from services.sim.simulator import Simulator, odom_message, truth_message
+
+    sc = load_scenario(source)
+    rate = float(sc.scanner.rate_hz)
+    cfg = BeamConfig(fov_deg=sc.scanner.fov_deg, max_range_m=sc.scanner.max_range_m)
+    decoder = TelegramDecoder()
+    frames: list[SourceFrame] = []
+    seq = 0
+    for f in Simulator(sc).frames():
+        if max_frames is not None and len(frames) >= max_frames:
+            break
+        for tel in decoder.feed(f.telegram):
+            # the driver's scan clock: stamped by the scanner's own scan number
+            scan = telegram_to_scan(tel, cfg, robot=robot, seq=seq, stamp=tel.scan / rate)
+            odom = odom_message(f, robot, seq)
+            truth = truth_message(f, robot, seq)
+            frames.append(SourceFrame(
+                frame=int(f.index), stamp=float(scan.stamp), scan=scan, odom=odom, truth=truth,
+                targets=targets_from_truth(int(f.index), truth),
+                true_pose=np.asarray(truth.observer, float), beam_hit=np.asarray(truth.beam_hit, np.int32),
+            ))
+            seq += 1
+    p = Path(source)
+    return Source("scenario", sc.name, p, rate, len(frames), frames, has_static_truth=True, labels="world",
+                  scenario=sc)
+
+
+# --------------------------------------------------------------------------- recordings (npz, CARMEN)
+
+
+def _npz_labels(path: Path, frames: list[SourceFrame]) -> tuple[str, dict[str, Any]]:
+    """Attach labels of an npz recording to its frames (frame = row of ``ranges``)."""
+    if not path.name.endswith(".npz"):
+        return "", {}
+    by_frame = {f.frame: f for f in frames}
+    extra: dict[str, Any] = {}
+    with np.load(path, allow_pickle=False) as z:
+        if "gt_unique_people" in z.files:
+            extra["gt_unique_people"] = int(z["gt_unique_people"])
+        if {"gt_scan_index", "gt_id", "gt_xy"} <= set(z.files):
+            idx, ids, xy = z["gt_scan_index"], z["gt_id"], np.asarray(z["gt_xy"], float)
+            for row in np.unique(idx):
+                f = by_frame.get(int(row))
+                if f is not None:
+                    sel = idx == row
+                    f.targets = FrameTargets(f.frame, f.stamp, np.asarray(ids[sel], np.int64),
+                                             ["person"] * int(sel.sum()), xy[sel])
+            return "gt", extra
+        if {"legs_scan_index", "legs_xy", "annotated_scan"} <= set(z.files):
+            idx, xy, annotated = z["legs_scan_index"], np.asarray(z["legs_xy"], float), z["annotated_scan"]
+            rows = [(f.frame, f.stamp, xy[idx == f.frame]) for f in frames
+                    if f.frame < len(annotated) and bool(annotated[f.frame])]
+            for t in chain_ids(rows):
+                by_frame[t.frame].targets = t
+            return "legs", extra
+    return "", extra
+
+
+def recording_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
+    from services.driver.recordings import read_recording, record_to_odom, record_to_scan
+
+    path = Path(source)
+    rec = read_recording(path)
+    frames: list[SourceFrame] = []
+    n_odom = 0
+    for k, r in enumerate(rec.scans):
+        if max_frames is not None and k >= max_frames:
+            break
+        # as the driver publishes it: the odometry (when the file has it) first, then the scan
+        scan = record_to_scan(r, robot=robot, seq=k)
+        odom = record_to_odom(r, robot=robot, seq=n_odom)
+        n_odom += odom is not None
+        frames.append(SourceFrame(frame=int(r.index), stamp=float(scan.stamp), scan=scan, odom=odom))
+    labels, extra = _npz_labels(path, frames)
+    stamps = np.array([f.stamp for f in frames])
+    rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
+    name = path.name.split(".")[0]
+    return Source("recording", name, path, rate, len(frames), frames, labels=labels, extra=extra)
+
+
+# --------------------------------------------------------------------------- own recordings (MCAP)
+
+
+def read_mcap(path: Path, robot: str | None = None) -> Iterator[tuple[str, schema.Message]]:
+    """(``node/topic``, message) of every artrack message of one robot in an MCAP file, in log order;
+    the robot is ``robot`` or, when None, that of the first scan recorded. Other payloads are skipped."""
+    from mcap.reader import make_reader
+
+    if robot is None:
+        robot = _first_scan_robot(path)
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        for sch, channel, message in reader.iter_messages(log_time_order=True):
+            name = sch.name if sch is not None else ""
+            mtype = name.removeprefix("artrack.")
+            cls = schema.MESSAGE_TYPES.get(mtype)
+            if cls is None:
+                continue
+            try:
+                _, who, node, topic = keys.split(channel.topic)
+                if robot is not None and who != robot:
+                    continue
+                msg = schema.decode(message.data, cls)
+            except (schema.SchemaError, ValueError):
+                continue
+            yield f"{node}/{topic}", msg
+
+
+def _first_scan_robot(path: Path) -> str | None:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        for _, channel, _ in make_reader(fh).iter_messages(log_time_order=True):
+            parts = channel.topic.split("/")
+            if len(parts) == 4 and parts[2:] == list(keys.SCAN):
+                return parts[1]
+    return None
+
+
+def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False) -> Source:
+    """Frames of an own recording, keyed by the stamp of each scan (every stage stamps its output with
+    the stamp of the scan it came from)."""
+    path = Path(source)
+    scans: list[schema.Scan] = []
+    odoms: dict[float, schema.Odom] = {}
+    by_stamp: dict[str, dict[float, schema.Message]] = {}
+    for topic, msg in read_mcap(path, robot=None):
+        if topic == "driver/scan" and isinstance(msg, schema.Scan):
+            scans.append(msg)
+        elif topic == "base/odom" and isinstance(msg, schema.Odom):
+            odoms[float(msg.stamp)] = msg
+        else:
+            by_stamp.setdefault(topic, {})[float(msg.stamp)] = msg
+    truths = by_stamp.get("sim/truth", {})
+    frames: list[SourceFrame] = []
+    for k, scan in enumerate(scans):
+        if max_frames is not None and k >= max_frames:
+            break
+        st = float(scan.stamp)
+        t = truths.get(st)
+        tr = t if isinstance(t, schema.Truth) else None
+        frame = int(tr.scan_seq) if tr is not None else k  # a simulated run: the simulator's frame
+        sf = SourceFrame(frame=frame, stamp=st, scan=scan, odom=odoms.get(st), truth=tr,
+                         targets=targets_from_truth(frame, tr) if tr is not None else None,
+                         true_pose=np.asarray(tr.observer, float) if tr is not None else None,
+                         beam_hit=np.asarray(tr.beam_hit, np.int32) if tr is not None else None)
+        if recorded:
+            for topic in ("background/moving", "classifier/clusters", "tracker/tracks", "tracker/verified"):
+                m = by_stamp.get(topic, {}).get(st)
+                if m is not None:
+                    sf.recorded[topic] = m
+        frames.append(sf)
+    stamps = np.array([f.stamp for f in frames])
+    rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 12.5
+    has_truth = any(f.truth is not None for f in frames)
+    return Source("mcap", path.stem, path, rate, len(frames), frames, has_static_truth=has_truth,
+                  labels="world" if has_truth else "")
