@@ -180,3 +180,13 @@ def test_lbp_is_close_to_exact_on_a_sparse_group() -> None:
     assert np.abs(exact - approx).max() < 0.05
     with pytest.raises(jpda.GroupTooLarge):
         jpda.marginals_ehm(np.ones((12, 12)), np.full(12, 0.1), max_nodes=100)
+
+
+def test_gate_threshold_equals_the_chi_square_quantile() -> None:
+    from scipy.stats import chi2
+
+    from services.tracker.jpda import gate_threshold
+
+    for p in (0.9, 0.99, 0.999):
+        for dim in (1, 2, 3):
+            assert abs(gate_threshold(p, dim) - chi2.ppf(p, dim)) < 1e-9 * chi2.ppf(p, dim)

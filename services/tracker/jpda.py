@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -70,7 +70,9 @@ class Association:
 
 def gate_threshold(p_gate: float, dim: int = 2) -> float:
     """γ with P(χ²_dim ≤ γ) = P_G."""
-    return float(chi2.ppf(p_gate, dim))
+    # χ²⁻¹_dim(p) = 2 P⁻¹(dim/2, p): scipy.stats.chi2.ppf without importing scipy.stats (2–3 s at start-up,
+    # which a restarted tracker cannot afford); tests compare the two.
+    return float(2.0 * gammaincinv(0.5 * dim, p_gate))
 
 
 def independent_groups(gated: B1) -> tuple[int, I64, I64]:

@@ -30,7 +30,6 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import gammaincinv
-from scipy.stats import chi2
 
 F64 = NDArray[np.float64]
 B1 = NDArray[np.bool_]
@@ -94,7 +93,9 @@ def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tup
 
 
 def nis_band_scipy(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
-    """:func:`nis_band` through ``scipy.stats.chi2.ppf`` (the reference)."""
+    """:func:`nis_band` through ``scipy.stats.chi2.ppf`` (the reference; imported here, not at start-up)."""
+    from scipy.stats import chi2
+
     dof = dim * n_terms
     tail = 0.5 * (1.0 - confidence)
     return float(chi2.ppf(tail, dof) / n_terms), float(chi2.ppf(1.0 - tail, dof) / n_terms)
