@@ -50,7 +50,7 @@ class SerialReader:
 
     def __init__(self, port: str, callback: Callback, *, baud: int = 500_000, bytesize: int = 8,
                  parity: str = "N", stopbits: float = 1, min_backoff_s: float = 0.05,
-                 max_backoff_s: float = 2.0,
+                 max_backoff_s: float = 0.5,
                  read_timeout_s: float = 0.05, decoder: TelegramDecoder | None = None,
                  on_state: Callable[[bool], None] | None = None, keep_input_on_open: bool = True) -> None:
         self.port, self.callback, self.baud = port, callback, int(baud)
