@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/artrack demo $(ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check common services tests
+	$(BIN)/ruff check common services tests deploy
 
 # The pure cores (no Zenoh, no I/O) are type-checked; the thin service modules are linted only.
 PURE := common $(wildcard services/driver/s300.py services/driver/beams.py services/driver/recordings.py \
