@@ -323,3 +323,21 @@ def test_attenuate_freeze_over_frames_versus_absorption():
     assert counts[:13] == [4] * 13 and counts[-1] == 0  # 15 -> 1 after 14 frames, then background
     counts, w = out[True]
     assert counts == [4] * 30 and (w == 15).all()
+
+
+def test_verified_target_is_not_learned_into_the_background():
+    """Bins frozen by a verified target: σ capped at frozen_sigma_max_m (a target 1 m in front of the surface
+    is nearer even where the bin's history gives σ = 1.5 m), a consistent nearer reading does not pull the
+    background, and the reveal rule does not apply there."""
+    frozen = [True, False, True, False, True, False]
+    r_back, w, moving, case, _ = _update(
+        [5.0, 5.0, 5.0, 5.0, 5.0, 5.0], [10] * 6, [4.0, 4.0, 4.9, 4.9, 3.0, 3.0], sigma=1.5, frozen=frozen,
+        unobserved=[False, False, False, False, True, True])
+    assert moving.tolist() == [True, False, False, False, True, False]
+    assert case.tolist() == [CASE_NEARER, CASE_CONSISTENT, CASE_CONSISTENT, CASE_CONSISTENT, CASE_NEARER,
+                             CASE_REVEALED]
+    # frozen: the surface behind is kept; free: 4.0 is followed by follow_nearer, 3.0 revealed is taken
+    assert r_back[[0, 2, 4]].tolist() == [5.0, 5.0, 5.0]
+    assert r_back[1] == pytest.approx(5.0 - CFG.follow_nearer * 1.0)
+    assert r_back[5] == 3.0
+    assert w.tolist() == [10, 11, 10, 11, 10, CFG.w_init]

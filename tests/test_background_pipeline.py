@@ -212,7 +212,8 @@ def test_odometry_sources_scan_buffer_interpolation_and_icp_only():
 
 
 def test_verified_occlusion_freezes_weights_on_the_next_scan():
-    stage = BackgroundStage(BackgroundConfig(icp_enabled=False))  # a standing robot: bins map one to one
+    # freeze_hold_frames=1: the freeze of eq. 6 as printed, on the next scan only
+    stage = BackgroundStage(BackgroundConfig(icp_enabled=False, freeze_hold_frames=1))  # bins map one to one
     base = cast(np.zeros(3), PILLARS)
     for k in range(4):
         stage.on_scan(scan_msg(k, base))
@@ -233,6 +234,36 @@ def test_verified_occlusion_freezes_weights_on_the_next_scan():
     m6 = stage.on_scan(scan_msg(6, person))  # no Verified for scan 5: weights fall again
     assert m6.diagnostics["frozen"] == 0
     assert np.all(stage.map.weight[inner] == w_before - 1)
+
+
+def test_verified_occlusion_holds_for_freeze_hold_frames_and_follows_the_heading():
+    """One Verified for scan 4 freezes scans 5, 6, 7 with freeze_hold_frames=3, then weights fall; the span is
+    a bearing, so when the observer turns by 2 beams the frozen bins move by 2 beams the other way."""
+    cfg = BackgroundConfig(icp_enabled=False, freeze_hold_frames=3)
+    stage = BackgroundStage(cfg)
+    base = cast(np.zeros(3), PILLARS)
+    for k in range(5):
+        stage.on_scan(scan_msg(k, base, odom=np.zeros(3)))
+    span = np.array([[100, 110]], np.int32)
+    stage.on_verified(schema.Verified(robot="r", seq=0, stamp=0.0, scan_seq=4, clusters=np.zeros(1, np.int32),
+                                      track_ids=np.zeros(1, np.int32), occluded=span))
+    frozen = []
+    for k in range(5, 9):
+        turned = np.array([0.0, 0.0, 2 * INC if k >= 7 else 0.0])
+        m = stage.on_scan(scan_msg(k, cast(turned, PILLARS), odom=turned))
+        frozen.append(m.diagnostics["frozen"])
+        if k == 7:
+            first = int(np.flatnonzero(stage.map is not None and _last_frozen(stage, cfg, N))[0])
+            assert first == span[0, 0] - 2  # the target's bearing is 2 beams lower in the turned scan
+    assert frozen == [11, 11, 11, 0]
+
+
+def _last_frozen(stage: BackgroundStage, cfg: BackgroundConfig, n: int) -> np.ndarray:
+    """The frozen mask the stage would use for its next scan at its present heading (for the test above)."""
+    stage._last_seq = stage._last_seq - 1 if stage._last_seq is not None else None  # the scan just taken
+    mask = stage._frozen_mask(n, float(stage.pose[2]))
+    stage._last_seq = stage._last_seq + 1 if stage._last_seq is not None else None
+    return np.zeros(n, bool) if mask is None else mask
 
 
 # --------------------------------------------------------------------------- measured on real data

@@ -47,6 +47,13 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   counts as farther (case 2).
 - The refresh: a case 3 bin whose weight is ``w_min`` after the decrement takes the current reading (it is
   still reported moving in that frame, as eq. 5 reads). Frozen bins never decrement, so never refresh.
+- Verified targets. eq. 6 keeps the weights of bins occluded by verified targets, so a target that stops
+  is not refreshed into the background. Its intent, a verified target is not learned into the background,
+  is applied to the ranges too: in those bins a consistent reading nearer than the background does not pull
+  the background (``follow_nearer``), the reveal rule does not apply (the reading is the target), and σ is
+  capped at ``frozen_sigma_max_m``: σ comes from the bin's own history, which holds the target's ranges of
+  the times it was absorbed (present in the first scan, say) and the no-return/wall edges the moving observer
+  sweeps over, and with σ ≈ 1–2 m a target 1 m in front of the wall behind it read "consistent".
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
   moves, as the paper intends ("additional uncertainty when the robotic observer is moving").
@@ -93,6 +100,13 @@ class BackgroundConfig:
     # see "Slow approach" in the module docstring)
     follow_nearer: float = 0.05
     reveal_stable_sigma_m: float = 0.5  # ... only behind surfaces this stable (σ); inf = always
+    # eq. 6 occlusion freeze: in bins occluded by a verified target the target is not learned into the
+    # background (module docstring, "Verified targets"); σ there is capped at this (inf = σ as elsewhere)
+    frozen_sigma_max_m: float = 0.2
+    # ... and the freeze lasts this many scans after a Verified (1 = the next scan only, as eq. 6 reads): a
+    # target whose track misses a frame (a split cluster, β below the verify threshold) keeps its bins; one
+    # unfrozen scan let bins held near w_min refresh at once and absorb a verified target for good
+    freeze_hold_frames: int = 4
     # ICP (kiss-icp registration, frame to frame)
     icp_enabled: bool = True
     icp_voxel_size_m: float = 0.2
@@ -347,12 +361,16 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     space; a case 3 reading there is case 4 (revealed): the bin takes r with weight ``w_init``, not moving.
     ``prior_free`` (optional) marks bins whose background is a no return (for the range-limit rule).
     """
+    # verified targets (eq. 6 freeze): σ capped, so a target the background history had once absorbed (σ
+    # grown by its own past ranges) is still nearer than the surface behind it
+    sigma = np.where(frozen, np.minimum(sigma, config.frozen_sigma_max_m), sigma)
     tol = config.delta_m + sigma
     known = np.isfinite(r_prior)  # comparisons with NaN are False: unknown bins fall in no case
     nearer = ranges < r_prior - tol
     farther = ranges >= r_prior + tol
     consistent = known & ~nearer & ~farther
     if unobserved is not None:
+        unobserved = unobserved & ~frozen  # behind a verified target the reading is the target, not structure
         revealed = nearer & unobserved
         nearer &= ~unobserved
     else:
@@ -370,8 +388,10 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     held = (nearer | weak) & ~(~frozen & (w == config.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
+    # a verified target nearer than the background is not followed either (case 1 nearer, frozen: r* held)
+    r_back = np.where(frozen & consistent & (ranges < r_prior), r_prior, r_back)
     if config.follow_nearer < 1.0:  # case 1, nearer than the background: follow it slowly
-        slow = consistent & ~held & (ranges < r_prior) & ~no_return
+        slow = consistent & ~held & (ranges < r_prior) & ~no_return & ~frozen
         r_back = np.where(slow, r_prior + config.follow_nearer * (ranges - r_prior), r_back)
     case = (consistent.astype(np.int8) * CASE_CONSISTENT + farther * np.int8(CASE_FARTHER)
             + nearer * np.int8(CASE_NEARER) + revealed * np.int8(CASE_REVEALED)).astype(np.int8)

@@ -9,7 +9,9 @@ Per scan k (paper section I.B–C):
 2. the frame-to-frame motion Δ_k (pose of laser k in laser k-1): the odometry motion
    ``odom_{k-1}⁻¹ ⊕ odom_k`` (eq. 1) as initial guess, refined by kiss-icp (``registration.py``); a poor
    ICP match falls back to the guess (``icp_fallback``);
-3. attenuation (eq. 2–6) with that Δ_k and the occlusion freeze from the ``Verified`` of scan k-1;
+3. attenuation (eq. 2–6) with that Δ_k and the occlusion freeze from the ``Verified`` of scan k-1 (and of
+   the scans before it, up to ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
+   frame and put back into beams by the current heading, so the freeze follows a turning observer;
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
    odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is
@@ -115,6 +117,9 @@ class BackgroundStage:
         self._last_odom: F64 | None = None
         self._last_delta = np.zeros(3)
         self._verified: tuple[int, NDArray[np.int32]] | None = None
+        #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame) of recent Verifieds
+        self._occluded: list[tuple[int, F64]] = []
+        self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
 
     # ---- inputs
 
@@ -126,6 +131,26 @@ class BackgroundStage:
         """Keep the occluded beam spans of scan ``scan_seq``; they freeze weights on the next scan."""
         spans = np.asarray(msg.occluded, dtype=np.int32).reshape(-1, 2)
         self._verified = (int(msg.scan_seq), spans)
+        theta = self._headings.get(int(msg.scan_seq))
+        if theta is not None and self.map is not None and spans.shape[0]:
+            bearings = self.map.angle_min + self.map.angle_increment * spans.astype(np.float64) + theta
+            self._occluded = [o for o in self._occluded if o[0] != int(msg.scan_seq)]
+            self._occluded.append((int(msg.scan_seq), bearings))
+
+    def _frozen_mask(self, n: int, theta: float) -> NDArray[np.bool_] | None:
+        """Bins of this scan (heading ``theta``) occluded by the verified targets of the last
+        ``freeze_hold_frames`` scans (eq. 6)."""
+        assert self.map is not None and self._last_seq is not None
+        first = self._last_seq - max(self.config.freeze_hold_frames, 1) + 1
+        self._occluded = [o for o in self._occluded if o[0] >= first]
+        if not self._occluded:
+            return None
+        bearings = np.concatenate([o[1] for o in self._occluded])
+        inc = self.map.angle_increment
+        mid = self.map.angle_min + 0.5 * inc * (n - 1)
+        rel = np.asarray(wrap_angle(bearings - theta - mid)) + mid
+        idx = np.rint((rel - self.map.angle_min) / inc).astype(np.int64)
+        return occlusion_mask(np.sort(idx, axis=1), n)
 
     # ---- the frame
 
@@ -150,6 +175,8 @@ class BackgroundStage:
         self._last_odom = None
         self._last_delta = np.zeros(3)
         self._verified = None
+        self._occluded = []
+        self._headings = {}
 
     def on_scan(self, msg: schema.Scan) -> schema.Moving:
         """Attenuate the background of one scan and return its moving points (eq. 5)."""
@@ -192,18 +219,20 @@ class BackgroundStage:
             self.icp_fallbacks += int(icp_fallback)
             diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                         guess="odom" if from_odom else "constant_velocity")
-            frozen = None
-            if self._verified is not None and self._verified[0] == self._last_seq:
-                frozen = occlusion_mask(self._verified[1], n)
+            new_pose = compose(self.pose, delta)
+            frozen = self._frozen_mask(n, float(new_pose[2]))
             self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
             moving = result.moving
             diag.update(result.counts)
-            self.pose = compose(self.pose, delta)
+            self.pose = new_pose
             self._last_delta = delta
         self._last_odom = odom
         self._last_stamp = msg.stamp
         self._last_seq = msg.seq
         self._verified = None
+        self._headings[int(msg.seq)] = float(self.pose[2])
+        if len(self._headings) > max(c.freeze_hold_frames, 1) + 4:
+            del self._headings[min(self._headings)]
         pts, beams = moving_points(ranges, bearings, moving, self.pose)
         diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)
         return schema.Moving(

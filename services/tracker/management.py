@@ -24,7 +24,8 @@ The rules, per frame, with the window of the last N = ``confirm_n`` frames of ea
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``; any track whose position standard deviation (largest eigenvalue of the 2×2
   position covariance) exceeds ``max_position_std``, whose state is not finite, or (tentative only) that
-  lies within ``merge_distance`` of a confirmed track.
+  lies within ``merge_distance`` of a confirmed track; of two confirmed tracks within ``merge_distance`` of
+  each other (one target, coalesced tracks), the one with more consecutive misses, on a tie the younger.
 
 At most ``max_tracks`` tracks exist; initiation beyond it is refused (counted). Track ids increase from 1
 and are never reused. Everything is batched over tracks.
@@ -65,8 +66,10 @@ class ManagementConfig:
     vote_mature: float = 15.0
     category_min_fraction: float = 0.5
     tentative_max_misses: int = 3
-    #: ≈ 1 s at 12.5 Hz: a person passing behind another
-    confirmed_max_misses: int = 12
+    #: ≈ 0.8 s at 12.5 Hz: a person passing behind another. 12 (1 s) on the paper scenario: a coasting track's
+    #: gate grows until it takes a far cluster in its last frames (RMS prediction error, eq. 9, max 0.70 m
+    #: against 0.43 m with 10), for about the same MOTA
+    confirmed_max_misses: int = 10
     max_position_std: float = 1.5
     merge_distance: float = 0.3
     init_beta_max: float = 0.1
@@ -196,6 +199,15 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementConfig) ->
         conf_pos = pos[table.confirmed]
         dist = np.sqrt(((pos[:, None, :] - conf_pos[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
         delete |= ~table.confirmed & (dist < cfg.merge_distance)
+        # two confirmed tracks on one target (JPDA lets tracks that share measurements coalesce): the one with
+        # more consecutive misses goes, on a tie the younger (higher id), so the target keeps its older id
+        ci = np.flatnonzero(table.confirmed)
+        if ci.size > 1:
+            cp = pos[ci]
+            close = np.sqrt(((cp[:, None, :] - cp[None, :, :]) ** 2).sum(axis=-1)) < cfg.merge_distance
+            m, ids = table.misses[ci], table.ids[ci]
+            better = (m[None, :] < m[:, None]) | ((m[None, :] == m[:, None]) & (ids[None, :] < ids[:, None]))
+            delete[ci] |= (close & better).any(axis=1)  # row j: some other track i is close and better
     return delete
 
 
