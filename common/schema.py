@@ -289,20 +289,73 @@ def _specs(cls: type[Message]) -> list[tuple[str, _Spec]]:
     return [(f.name, f.metadata["spec"]) for f in dataclasses.fields(cls)]
 
 
+@dataclass(frozen=True)
+class _Field:
+    """One field of a message type, with what encode/decode need precomputed (numpy dtype, itemsize)."""
+
+    name: str
+    spec: _Spec
+    is_array: bool
+    np_dtype: Any
+    itemsize: int
+    ndim: int
+    #: (axis, fixed length or None, shared dimension name or None) for every constrained axis
+    checks: tuple[tuple[int, int | None, str | None], ...]
+    #: a scalar of exactly this type is valid as it is (what _check_scalar returns for it unchanged)
+    exact: type | None = None
+
+
+_PLANS: dict[type, tuple[_Field, ...]] = {}
+_EXACT: dict[str, type] = {"float": float, "int": int, "str": str, "bool": bool}
+
+
+def _plan(cls: type[Message]) -> tuple[_Field, ...]:
+    """The fields of ``cls`` in declaration order (the wire order), computed once per type."""
+    plan = _PLANS.get(cls)
+    if plan is None:
+        fields = []
+        for name, spec in _specs(cls):
+            is_array = spec.kind == "array"
+            dt = np.dtype(spec.dtype) if is_array else None
+            checks = tuple((i, w if isinstance(w, int) else None, w if isinstance(w, str) else None)
+                           for i, w in enumerate(spec.shape) if w is not None)
+            fields.append(_Field(name, spec, is_array, dt, dt.itemsize if dt is not None else 0,
+                                 len(spec.shape), checks, _EXACT.get(spec.kind)))
+        plan = _PLANS[cls] = tuple(fields)
+    return plan
+
+
+def _check_shape_fast(f: _Field, shape: tuple[int, ...] | list[int], dims: dict[str, int]) -> None:
+    """:func:`_check_shape` with the constrained axes precomputed (the same errors)."""
+    if len(shape) != f.ndim:
+        _check_shape(f.name, list(shape), f.spec, dims)  # raises
+    for i, fixed, shared in f.checks:
+        got = shape[i]
+        if fixed is not None:
+            if got != fixed:
+                _check_shape(f.name, list(shape), f.spec, dims)  # raises
+        elif shared is not None and dims.setdefault(shared, got) != got:
+            _check_shape(f.name, list(shape), f.spec, dims)  # raises
+
+
 def encode(msg: Message) -> bytes:
     """Encode a message to msgpack bytes (checking it on the way, so a bad message fails at the sender)."""
     out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
     dims: dict[str, int] = {}
-    for name, spec in _specs(type(msg)):
+    for f in _plan(type(msg)):
+        name, spec = f.name, f.spec
         value = getattr(msg, name)
         if value is None:
             if not spec.optional:
                 raise SchemaError(f"{name}: missing")
             continue
-        if spec.kind == "array":
+        if f.is_array:
             arr = np.asarray(value)
-            _check_shape(name, list(arr.shape), spec, dims)
-            out[name] = _encode_array(arr, spec.dtype)
+            _check_shape_fast(f, arr.shape, dims)
+            a = np.ascontiguousarray(arr, dtype=f.np_dtype)
+            out[name] = {"dtype": spec.dtype, "shape": list(a.shape), "data": a.tobytes()}
+        elif type(value) is f.exact:
+            out[name] = value
         else:
             out[name] = _check_scalar(name, value, spec.kind)
     try:
@@ -348,16 +401,50 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
         raise SchemaError(f"type: {obj.get('type')!r}, expected {cls.TYPE!r}")
     kwargs: dict[str, Any] = {}
     dims: dict[str, int] = {}
-    for name, spec in _specs(cls):
-        if name not in obj or obj[name] is None:
+    for f in _plan(cls):
+        name, spec = f.name, f.spec
+        value = obj.get(name)
+        if value is None:
             if not spec.optional:
                 raise SchemaError(f"{name}: missing")
             continue
-        if spec.kind == "array":
-            kwargs[name] = _decode_array(name, obj[name], spec, dims)
+        if f.is_array:
+            kwargs[name] = _decode_array_fast(f, value, dims)
+        elif type(value) is f.exact:
+            kwargs[name] = value
         else:
-            kwargs[name] = _check_scalar(name, obj[name], spec.kind)
+            kwargs[name] = _check_scalar(name, value, spec.kind)
     return cls(**kwargs)
+
+
+def _decode_array_fast(f: _Field, obj: Any, dims: dict[str, int]) -> np.ndarray:
+    """:func:`_decode_array` with the field's numpy dtype and itemsize precomputed; the same checks and
+    errors, in the same order."""
+    name, spec = f.name, f.spec
+    if type(obj) is not dict:
+        if not isinstance(obj, dict):
+            raise SchemaError(f"{name}: expected an array map, got {type(obj).__name__}")
+    dtype, data = obj.get("dtype"), obj.get("data")
+    shape: Any = obj.get("shape")
+    if dtype != spec.dtype:
+        raise SchemaError(f"{name}: dtype {dtype!r}, expected {spec.dtype!r}")
+    ok = type(shape) is list
+    if ok:
+        for s in shape:
+            if type(s) is not int or s < 0:
+                ok = False
+                break
+    if not ok and (not isinstance(shape, list) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+        raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
+    _check_shape_fast(f, shape, dims)
+    if type(data) is not bytes:
+        if not isinstance(data, bytes):
+            raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
+    count = math.prod(shape)
+    if len(data) != count * f.itemsize:
+        raise SchemaError(f"{name}: {len(data)} bytes for shape {shape} of {dtype}")
+    return np.frombuffer(data, dtype=f.np_dtype).reshape(shape).copy()
 
 
 def messages_equal(a: Message, b: Message) -> bool:

@@ -48,7 +48,7 @@ def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if pts.shape[0] < 2 or step_m <= 0.0:
         return pts
-    seg = np.diff(pts, axis=0)
+    seg = pts[1:] - pts[:-1]  # np.diff's own subtraction, without its argument handling
     gap = np.hypot(seg[:, 0], seg[:, 1])
     extra = np.where(gap < max_gap_m, np.ceil(gap / step_m).astype(np.int64) - 1, 0)
     extra = np.maximum(extra, 0)
@@ -62,7 +62,9 @@ def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
 
 def _as_3d(points: F64) -> F64:
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    return np.ascontiguousarray(np.column_stack([pts, np.zeros(pts.shape[0])]))
+    out = np.zeros((pts.shape[0], 3))
+    out[:, :2] = pts
+    return out
 
 
 @dataclass
@@ -113,8 +115,9 @@ class FrameRegistration:
         self._prev_tree = None
         if pts.shape[0] >= c.icp_min_points:
             pts = densify(pts, c.icp_densify_gap_m, c.icp_densify_step_m)
-            # unbalanced sliding-midpoint tree: quicker to build, the same exact nearest-neighbour distances
-            self._prev_tree = cKDTree(pts, balanced_tree=False)
+            # unbalanced sliding-midpoint tree with 32-point leaves: quicker to build, the same exact
+            # nearest-neighbour distances (a k-d tree's shape changes only the search, not the distances)
+            self._prev_tree = cKDTree(pts, leafsize=32, balanced_tree=False)
             vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.icp_voxel_size_m,
                                                  max_distance=1e9, max_points_per_voxel=20)
             vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(pts)))
@@ -131,10 +134,13 @@ class FrameRegistration:
         d_all, _ = self._prev_tree.query(np.concatenate(moved), k=1,
                                          distance_upper_bound=self.config.icp_inlier_distance_m)
         out = []
-        for d in np.split(d_all, len(deltas)):
+        n = pts.shape[0]
+        for k in range(len(deltas)):
+            d = d_all[k * n:(k + 1) * n]
             inl = np.isfinite(d)
-            frac = float(inl.mean()) if pts.shape[0] else 0.0
-            rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else math.inf
+            count = int(np.count_nonzero(inl))
+            frac = count / n if n else 0.0  # = inl.mean(): an exact integer count over n
+            rms = float(np.sqrt(np.mean(d[inl] ** 2))) if count else math.inf
             out.append((frac, rms))
         return out
 

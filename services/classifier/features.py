@@ -38,6 +38,8 @@ side are +inf.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,8 +75,31 @@ def _segments(offsets: I64) -> tuple[I64, I64, I64]:
     return counts, seg, offsets[:-1].astype(np.int64)
 
 
+def _row_norm(v: F64) -> F64:
+    """``np.linalg.norm(v, axis=1)`` for real (n, k) arrays: the very operations it runs (sqrt of the
+    add-reduced squares), without its argument handling."""
+    return np.sqrt(np.add.reduce(v * v, axis=1))
+
+
 def _segment_sum(values: F64, seg: I64, q: int) -> F64:
-    return np.bincount(seg, weights=values, minlength=q).astype(float)
+    return cast(F64, np.bincount(seg, weights=values, minlength=q))  # float64 already (weights)
+
+
+def _segment_sums(values: F64, seg_k: I64, q: int, k: int) -> F64:
+    """k segment sums at once, (k, q): ``values`` are k stacked columns (k·N,) and ``seg_k`` the segment
+    labels offset by j·q for column j. bincount adds each bin's values in input order from 0.0, so every
+    sum is bit for bit the one of its own :func:`_segment_sum` call."""
+    return cast(F64, np.bincount(seg_k, weights=values, minlength=k * q).reshape(k, q))
+
+
+@lru_cache(maxsize=16)
+def _beam_trig(n: int, angle_min: float, angle_increment: float) -> tuple[F64, F64]:
+    """cos and sin of the beam angles of a scan geometry (read-only, cached: the geometry repeats)."""
+    ang = geometry.beam_angles(n, angle_min, angle_increment)
+    c, s = np.cos(ang), np.sin(ang)
+    c.flags.writeable = False
+    s.flags.writeable = False
+    return c, s
 
 
 def _segment_median(values: F64, seg: I64, counts: I64, starts: I64) -> F64:
@@ -105,8 +130,10 @@ def align_previous_scan(prev_ranges: F64, prev_angle_min: float, prev_angle_incr
     return wins). NaN for beams no previous return falls on."""
     r = np.asarray(prev_ranges, dtype=float)
     ok = np.isfinite(r) & (r > 0)
-    ang = geometry.beam_angles(len(r), prev_angle_min, prev_angle_increment)[ok]
-    world = geometry.transform_points(np.asarray(prev_pose, dtype=float), geometry.polar_to_xy(r[ok], ang))
+    cos_b, sin_b = _beam_trig(len(r), float(prev_angle_min), float(prev_angle_increment))
+    r_ok = r[ok]
+    world = geometry.transform_points(np.asarray(prev_pose, dtype=float),
+                                      np.stack([r_ok * cos_b[ok], r_ok * sin_b[ok]], axis=-1))
     local = geometry.transform_points(geometry.inverse(np.asarray(pose, dtype=float)), world)
     rng = np.hypot(local[:, 0], local[:, 1])
     centre = angle_min + 0.5 * angle_increment * (n_beams - 1)  # wrap about the middle of the fan
@@ -138,31 +165,35 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     out[:, 0] = n
 
     # 1 standard deviation (1/(n−1)) and the scatter matrix about the centroid
-    mean = np.stack([_segment_sum(pts[:, 0], seg, q), _segment_sum(pts[:, 1], seg, q)], axis=1) / n[:, None]
+    N = seg.shape[0]
+    seg3 = np.concatenate([seg, seg + q, seg + 2 * q])
+    mean = _segment_sums(pts.T.ravel(), seg3[:2 * N], q, 2).T / n[:, None]
     d = pts - mean[seg]
-    sxx = _segment_sum(d[:, 0] ** 2, seg, q)
-    syy = _segment_sum(d[:, 1] ** 2, seg, q)
-    sxy = _segment_sum(d[:, 0] * d[:, 1], seg, q)
+    dx, dy = d[:, 0], d[:, 1]
+    sxx, syy, sxy = _segment_sums(np.concatenate([dx ** 2, dy ** 2, dx * dy]), seg3, q, 3)
     multi = counts > 1
     out[multi, 1] = np.sqrt((sxx + syy)[multi] / (n[multi] - 1.0))
 
     # 2 mean absolute deviation from the coordinate-wise median
-    med = np.stack([_segment_median(pts[:, 0], seg, counts, starts),
-                    _segment_median(pts[:, 1], seg, counts, starts)], axis=1)
-    out[:, 2] = _segment_sum(np.linalg.norm(pts - med[seg], axis=1), seg, q) / n
+    # both coordinates in one lexsort: column j's segments are labelled seg + j·q (sorted values per segment)
+    s_xy = pts.T.ravel()[np.lexsort((pts.T.ravel(), seg3[:2 * N]))]
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    med = np.stack([0.5 * (s_xy[lo] + s_xy[hi]), 0.5 * (s_xy[N + lo] + s_xy[N + hi])], axis=1)
+    out[:, 2] = _segment_sum(_row_norm(pts - med[seg]), seg, q) / n
 
     # 3, 4 jump distances to the neighbouring returns of the raw scan (laser frame)
     r = np.asarray(ranges, dtype=float)
-    raw = geometry.polar_to_xy(r, geometry.beam_angles(len(r), angle_min, angle_increment))
+    cos_b, sin_b = _beam_trig(len(r), float(angle_min), float(angle_increment))
+    raw = np.stack([r * cos_b, r * sin_b], axis=-1)
     prev, nxt = _neighbour_returns(r)
     b_first, b_last = beams[starts], beams[last]
     for col, b, nb in ((3, b_first, prev[b_first]), (4, b_last, nxt[b_last])):
         has = nb >= 0
         out[:, col] = np.inf
-        out[has, col] = np.linalg.norm(raw[b[has]] - raw[nb[has]], axis=1)
+        out[has, col] = _row_norm(raw[b[has]] - raw[nb[has]])
 
     # 5 width
-    out[:, 5] = np.linalg.norm(pts[last] - pts[starts], axis=1)
+    out[:, 5] = _row_norm(pts[last] - pts[starts])
 
     # 6 linearity: Σ squared orthogonal distances to the best line = smallest scatter eigenvalue
     half_tr = 0.5 * (sxx + syy)
@@ -177,10 +208,8 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     out[three & degenerate, 7] = lam_min[three & degenerate]
     out[three & degenerate, 8] = np.inf
     if np.any(fit):
-        z = d[:, 0] ** 2 + d[:, 1] ** 2
-        suz = _segment_sum(d[:, 0] * z, seg, q)
-        svz = _segment_sum(d[:, 1] * z, seg, q)
-        sz = _segment_sum(z, seg, q)
+        z = dx ** 2 + dy ** 2
+        suz, svz, sz = _segment_sums(np.concatenate([dx * z, dy * z, z]), seg3, q, 3)
         zeros = np.zeros(q)
         a = np.stack([np.stack([sxx, sxy, zeros], -1), np.stack([sxy, syy, zeros], -1),
                       np.stack([zeros, zeros, n], -1)], axis=1)[fit]
@@ -191,7 +220,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         centre_all = np.zeros((q, 2))
         rad_all = np.zeros(q)
         centre_all[fit], rad_all[fit] = centre, rad
-        resid = (rad_all[seg] - np.linalg.norm(d - centre_all[seg], axis=1)) ** 2
+        resid = (rad_all[seg] - _row_norm(d - centre_all[seg])) ** 2
         out[fit, 7] = _segment_sum(resid, seg, q)[fit]
         out[fit, 8] = rad
 
@@ -200,7 +229,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         same = seg[1:] == seg[:-1]
         e = (pts[1:] - pts[:-1])[same]
         e_seg = seg[1:][same]
-        length = np.linalg.norm(e, axis=1)
+        length = _row_norm(e)
         out[:, 9] = _segment_sum(length, e_seg, q)
         m = (counts - 1).astype(float)
         mean_len = np.divide(out[:, 9], m, out=np.zeros(q), where=m > 0)
@@ -215,8 +244,8 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         t_seg = seg[1:-1][inner]
         e1, e2 = p1 - p0, p2 - p1
         cross = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])  # twice the triangle area
-        da, db = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
-        dc = np.linalg.norm(p2 - p0, axis=1)
+        da, db = _row_norm(e1), _row_norm(e2)
+        dc = _row_norm(p2 - p0)
         denom = da * db * dc
         kappa = np.divide(2.0 * cross, denom, out=np.zeros(len(denom)), where=denom > 0)  # 4A/(abc)
         beta = np.where((da > 0) & (db > 0), np.arctan2(cross, np.einsum("ij,ij->i", e1, e2)), 0.0)

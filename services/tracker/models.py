@@ -12,6 +12,7 @@ Everything is batched over T tracks: states ``(T, 5)``, covariances ``(T, 5, 5)`
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -179,6 +180,36 @@ def cv_predict(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
 
 def ct_predict(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
     """EKF prediction with the CT model, batched: x ← f(x), P ← J P Jᵀ + Q with J = ∂f/∂x at the prior x."""
+    if x.shape[0] == 1:
+        return _ct_predict_one(x, P, dt, Q)
     coef = ct_coefficients(x[:, IW], dt)
     J = _ct_jacobian(x, dt, coef)
     return _ct_transition(x, coef), J @ P @ np.swapaxes(J, -1, -2) + Q
+
+
+def _ct_predict_one(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
+    """:func:`ct_predict` for one track (x (1, 5)) in scalar arithmetic: the same IEEE operations in the
+    same order as the batched code (elementwise numpy ops on one element are plain double operations, and
+    ``math.sin``/``math.cos`` are the libm functions numpy calls), so the results are identical; the series
+    polynomial and J P Jᵀ keep the batched numpy calls. Some 30 small numpy calls fewer per cycle."""
+    x0, vx, y0, vy, w = (float(v) for v in x[0])
+    u = w * dt
+    s, c = math.sin(u), math.cos(u)
+    if abs(u) < CT_SERIES_LIMIT:  # ct_coefficients' series branch (eq. in its docstring)
+        poly = _SERIES @ (np.array([[u * u]]) ** _POWERS)
+        a, b = dt * float(poly[0, 0]), (dt * u) * float(poly[1, 0])
+        da, db = (dt * dt * u) * float(poly[2, 0]), (dt * dt) * float(poly[3, 0])
+    else:
+        h = math.sin(0.5 * u)
+        one_minus_c = 2.0 * (h * h)
+        inv_w = 1.0 / w
+        inv_w2 = inv_w * inv_w
+        a, b = s * inv_w, one_minus_c * inv_w
+        da, db = (u * c - s) * inv_w2, (u * s - one_minus_c) * inv_w2
+    J = np.array([[[1.0, a, 0.0, -b, da * vx - db * vy],
+                   [0.0, c, 0.0, -s, -dt * (s * vx + c * vy)],
+                   [0.0, b, 1.0, a, db * vx + da * vy],
+                   [0.0, s, 0.0, c, dt * (c * vx - s * vy)],
+                   [0.0, 0.0, 0.0, 0.0, 1.0]]])
+    xp = np.array([[x0 + a * vx - b * vy, c * vx - s * vy, y0 + b * vx + a * vy, s * vx + c * vy, w]])
+    return xp, J @ P @ np.swapaxes(J, -1, -2) + Q
