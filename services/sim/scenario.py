@@ -234,7 +234,7 @@ def _show(v: Any) -> str:
 
 def _multiple(c: _Checker, value: float, step: float, where: str, what: str) -> None:
     q = value / step
-    if abs(q - round(q)) > 1e-6:
+    if not math.isfinite(q) or abs(q - round(q)) > 1e-6:  # a subnormal step overflows q to inf
         raise c.fail(where, f"{what} {value:g}° is not a whole multiple of resolution_deg {step:g}°")
 
 
