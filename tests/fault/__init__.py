@@ -1,0 +1,212 @@
+"""Fault tests (issue 11): serial, bus, process, time and disk faults, fuzzing and a soak run.
+
+Shared helpers of the fault test modules live here: a raw pseudo-terminal behind a symlink that can
+vanish and come back, a bus collector that decodes what it hears, and polling with a deadline.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import threading
+import time
+import tty
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import zenoh
+
+from common import schema
+from tests.conftest import ROOT, Router, artrack_cmd
+
+
+def wait_for(pred: Callable[[], bool], timeout: float, what: str, step: float = 0.01) -> None:
+    """Poll ``pred`` until it is true; TimeoutError naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(step)
+
+
+class Pty:
+    """A pseudo-terminal pair in raw mode, reachable through a symlink that survives reopening: closing
+    it makes the port vanish (reads on the slave fail with EIO); a new Pty on the same link brings it back."""
+
+    def __init__(self, link: Path) -> None:
+        self.link = link
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.name = os.ttyname(self.slave)
+        tmp = link.with_name(link.name + ".new")
+        os.symlink(self.name, tmp)
+        os.replace(tmp, link)
+        self.closed = False
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.master, view)
+            view = view[n:]
+
+    def close(self) -> None:
+        """The port vanishes. The link goes with it: the kernel reuses the /dev/pts number at once, and a
+        link left behind would lead the reader to another program's terminal."""
+        if not self.closed:
+            self.closed = True
+            if os.path.islink(self.link) and os.readlink(self.link) == self.name:
+                os.unlink(self.link)
+            os.close(self.master)
+            os.close(self.slave)
+
+
+class Collector:
+    """Every message heard on a key expression, decoded by the last chunk of its key (the topic)."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, classes: dict[str, type[schema.Message]],
+                 *, node_of_stats: bool = True) -> None:
+        self.items: list[tuple[str, schema.Message]] = []
+        self.cond = threading.Condition()
+        self.classes = classes
+        self.undecodable = 0
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            cls = self.classes.get(key.rsplit("/", 1)[-1])
+            if cls is None:
+                return
+            try:
+                msg = schema.decode(sample.payload.to_bytes(), cls)
+            except schema.SchemaError:  # our own garbage, heard back
+                with self.cond:
+                    self.undecodable += 1
+                return
+            with self.cond:
+                self.items.append((key, msg))
+                self.cond.notify_all()
+
+        self.sub = session.declare_subscriber(key_expr, on_sample)
+
+    def of(self, suffix: str) -> list[schema.Message]:
+        """Messages whose key ends with ``suffix`` (e.g. ``"tracker/tracks"``), in arrival order."""
+        with self.cond:
+            return [m for k, m in self.items if k.endswith("/" + suffix)]
+
+    def last_stats(self, node: str) -> schema.Stats | None:
+        got = self.of(f"{node}/stats")
+        return got[-1] if got else None  # type: ignore[return-value]
+
+    def clear(self) -> None:
+        with self.cond:
+            self.items.clear()
+
+    def wait(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not pred():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+                self.cond.wait(min(left, 0.05))
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def spawn(router: Router, command: str, *args: str, log: Path | None = None,
+          env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """Start ``artrack <command> args`` as a child process connected to ``router``."""
+    out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115
+    try:
+        return subprocess.Popen(artrack_cmd(command, *args), cwd=ROOT, env=env or router.env(),
+                                stdout=subprocess.DEVNULL, stderr=out)
+    finally:
+        if log:
+            out.close()  # type: ignore[union-attr]
+
+
+def alive_nodes(session: zenoh.Session, fleet: str, robot: str) -> set[str]:
+    """Nodes whose liveliness token is present now."""
+    out = set()
+    for reply in session.liveliness().get(f"{fleet}/{robot}/*/alive", timeout=2.0):
+        if reply.ok is not None:
+            out.add(str(reply.ok.key_expr).split("/")[2])
+    return out
+
+
+def stop_all(procs: Sequence[subprocess.Popen[bytes]], timeout: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+PIPELINE = ("background", "classifier", "tracker")
+
+
+class Pipeline:
+    """background, classifier and tracker as processes on ``router`` for ``robot``, each logging to
+    ``folder/<node>.log``; the classifier keeps its model under ``folder/state``."""
+
+    def __init__(self, router: Router, robot: str, folder: Path, *, extra: dict[str, Sequence[str]] | None = None,
+                 ) -> None:
+        self.router, self.robot, self.folder = router, robot, folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.state_dir = folder / "state"
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        extra = extra or {}
+        for node in PIPELINE:
+            args = ["--robot", robot, *extra.get(node, ())]
+            if node == "classifier":
+                args += ["--state-dir", str(self.state_dir), "--fleet-query-s", "0.2"]
+            self.procs[node] = spawn(router, node, *args, log=folder / f"{node}.log")
+
+    @property
+    def model_path(self) -> Path:
+        return self.state_dir / self.robot / "model.msgpack"
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self) -> dict[str, int]:
+        stop_all(list(self.procs.values()))
+        return {n: int(p.returncode) for n, p in self.procs.items()}
+
+
+class LockstepFeeder:
+    """Plays the driver (and the robot base): Odom k, Scan k, then waits for the Tracks of scan k."""
+
+    def __init__(self, session: zenoh.Session, bus: Collector, fleet: str, robot: str) -> None:
+        from common import keys
+
+        self.scan = session.declare_publisher(keys.key(fleet, robot, *keys.SCAN))
+        self.odom = session.declare_publisher(keys.key(fleet, robot, *keys.ODOM))
+        self.bus = bus
+
+    def wait_matching(self, timeout: float = 10.0) -> None:
+        """Until the publishers know of their subscribers: a put before that is silently not sent (the
+        first Odom would be lost and the first scan run on ICP alone)."""
+        wait_for(lambda: self.scan.matching_status.matching and self.odom.matching_status.matching, timeout,
+                 "subscribers of scan and odom")
+
+    def tracks_of(self, seq: int) -> schema.Message | None:
+        for m in reversed(self.bus.of("tracker/tracks")):
+            if m.scan_seq == seq:  # type: ignore[attr-defined]
+                return m
+        return None
+
+    def step(self, scan: schema.Scan, odom: schema.Odom | None, timeout: float = 10.0) -> schema.Message:
+        if odom is not None:
+            self.odom.put(schema.encode(odom))
+        self.scan.put(schema.encode(scan))
+        self.bus.wait(lambda: self.tracks_of(scan.seq) is not None, timeout, f"the tracks of scan {scan.seq}")
+        return self.tracks_of(scan.seq)  # type: ignore[return-value]
+
+    def close(self) -> None:
+        self.scan.undeclare()
+        self.odom.undeclare()

@@ -1,0 +1,259 @@
+"""Time faults (issue 11): out-of-order, duplicated and late frames, a clock jump backwards and odometry
+that stops, at the stage level (BackgroundStage, ClassifierStage, TrackerStage fed ``common.schema``
+messages) and through the tracker process. What each stage does is written in docs/reliability.md;
+these tests hold the stages to it, and nothing may raise.
+
+The input is the first 200 frames of the bundled ``paper`` scenario (simulated telegrams decoded as the
+driver does, with the odometry of each frame), run once clean through the in-process chain as the
+reference.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys, schema
+from services.background.pipeline import BackgroundStage
+from services.classifier.pipeline import ClassifierStage
+from services.eval.chain import Chain, StepOutput
+from services.eval.sources import SourceFrame, scenario_source
+from services.tracker.pipeline import TrackerStage
+from tests.conftest import Router, stop_process
+from tests.fault import Collector, spawn
+
+N_FRAMES = 200
+JUMP_AT = 100  # the frame at which faults are injected
+ROBOT = "timefault"
+
+
+def wire(msg: schema.Message) -> schema.Message:
+    return schema.decode(schema.encode(msg), type(msg))
+
+
+def shifted(msg: schema.Message, dt: float) -> schema.Message:
+    m = wire(msg)
+    m.stamp += dt
+    return m
+
+
+@dataclass
+class Run:
+    chain: Chain
+    out: list[StepOutput]
+
+
+def run_chain(inputs: Sequence[tuple[schema.Scan, schema.Odom | None]]) -> Run:
+    ch = Chain(ROBOT)
+    return Run(ch, [ch.step(wire(s), None if o is None else wire(o)) for s, o in inputs])  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[SourceFrame]:
+    return scenario_source("paper", robot=ROBOT, max_frames=N_FRAMES).frames
+
+
+@pytest.fixture(scope="module")
+def clean(frames: list[SourceFrame]) -> Run:
+    return run_chain([(f.scan, f.odom) for f in frames])
+
+
+def _agreement(a: Sequence[StepOutput], b: Sequence[StepOutput]) -> np.ndarray:
+    """Per frame, the fraction of beams on whose moving / not-moving two runs agree."""
+    return np.array([np.mean(x.moving.moving == y.moving.moving) for x, y in zip(a, b, strict=True)])
+
+
+def _confirmed_ids(o: StepOutput) -> set[int]:
+    return {int(i) for i, c in zip(o.tracks.ids, o.tracks.confirmed, strict=True) if c}
+
+
+def test_the_clean_run_tracks_something(clean: Run) -> None:
+    """The reference is worth comparing against: confirmed tracks, moving beams, no resets."""
+    assert clean.chain.background.resets == 0 and clean.chain.tracker.stats["resets"] == 0
+    assert sum(bool(_confirmed_ids(o)) for o in clean.out[JUMP_AT:]) >= 80
+    assert sum(int(o.moving.moving.sum()) for o in clean.out) > 1000
+
+
+# --------------------------------------------------------------------------- the whole chain
+
+
+def test_late_frame(frames: list[SourceFrame], clean: Run) -> None:
+    """Frame 50 arrives again after frame 100 (a late or out-of-order frame)."""
+    late = frames[50]
+    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(late.scan, late.odom)] + \
+          [(f.scan, f.odom) for f in frames[JUMP_AT + 1:]]
+    r = run_chain(seq)
+    bg, tr = r.chain.background, r.chain.tracker
+    lo = r.out[JUMP_AT + 1]
+    # background: a stamp earlier than the last is a reset; the late scan starts a new map, nothing moves
+    assert lo.moving.diagnostics["reset"] == "time_backwards" and bg.resets == 1
+    assert not lo.moving.moving.any()
+    # tracker: dt < 0 resets prediction, and the frame after it (dt = 4.08 s > max_dt) resets it again
+    assert tr.stats["resets"] == 2
+    assert lo.tracks.scan_seq == late.scan.seq
+    # the chain recovers: the last 50 frames mark the same beams moving as the clean run, tracks confirmed
+    agree = _agreement(r.out[-50:], clean.out[-50:])
+    assert agree.mean() >= 0.97
+    assert sum(bool(_confirmed_ids(o)) for o in r.out[-50:]) >= 40
+
+
+def test_duplicated_frame(frames: list[SourceFrame], clean: Run) -> None:
+    dup = frames[JUMP_AT]
+    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(dup.scan, dup.odom)] + \
+          [(f.scan, f.odom) for f in frames[JUMP_AT + 1:]]
+    r = run_chain(seq)
+    bg, tr = r.chain.background, r.chain.tracker
+    first, again = r.out[JUMP_AT], r.out[JUMP_AT + 1]
+    # background: the same stamp is no reset; it is processed as a frame without motion
+    assert bg.resets == 0 and again.moving.diagnostics["reset"] == ""
+    assert np.allclose(again.moving.pose, first.moving.pose, atol=0.05)
+    # tracker: dt = 0 resets prediction once; the tracks keep their ids
+    assert tr.stats["resets"] == 1
+    assert _confirmed_ids(first) <= set(map(int, again.tracks.ids))
+    assert _agreement(r.out[-50:], clean.out[-50:]).mean() >= 0.97
+
+
+def test_clock_jump_backwards(frames: list[SourceFrame], clean: Run) -> None:
+    """From frame 100 on, scans and odometry are stamped 1000 s earlier (a host clock set back)."""
+    seq = [(f.scan, f.odom) if f.frame < JUMP_AT else (shifted(f.scan, -1000.0), shifted(f.odom, -1000.0))
+           for f in frames]
+    r = run_chain(seq)  # type: ignore[arg-type]
+    bg, tr = r.chain.background, r.chain.tracker
+    assert [o.moving.diagnostics["reset"] for o in r.out[JUMP_AT - 1: JUMP_AT + 2]] == ["", "time_backwards", ""]
+    assert bg.resets == 1
+    # the odometry buffer went back in time with the scans: it was cleared and pairs again, exactly
+    assert bg.odom_sources == {"odom": N_FRAMES}
+    assert tr.stats["resets"] == 1  # one prediction reset (dt = -1000 s)
+    # the tracks go on: a track confirmed before the jump is still there after it
+    assert _confirmed_ids(r.out[JUMP_AT - 1]) & set(map(int, r.out[JUMP_AT + 1].tracks.ids))
+    assert sum(bool(_confirmed_ids(o)) for o in r.out[-50:]) >= 40
+    assert _agreement(r.out[-50:], clean.out[-50:]).mean() >= 0.97
+
+
+def test_odometry_stops_and_comes_back(frames: list[SourceFrame], clean: Run) -> None:
+    """No odometry for frames 100–159 (the base stopped publishing); then it comes back."""
+    seq = [(f.scan, None if JUMP_AT <= f.frame < 160 else f.odom) for f in frames]
+    r = run_chain(seq)
+    bg = r.chain.background
+    # each scan without odometry at its stamp runs on ICP alone from a constant-velocity guess
+    assert bg.odom_sources == {"odom": N_FRAMES - 60, "icp_only": 60}
+    assert [o.moving.diagnostics["odom_source"] for o in r.out[JUMP_AT - 1: JUMP_AT + 1]] == ["odom", "icp_only"]
+    assert r.out[160].moving.diagnostics["odom_source"] == "odom"
+    assert bg.resets == 0
+    agree = _agreement(r.out[JUMP_AT:], clean.out[JUMP_AT:])
+    assert agree.min() >= 0.95  # moving / background as good as with odometry, beam for beam
+    assert sum(bool(_confirmed_ids(o)) for o in r.out[JUMP_AT:160]) >= 45
+
+
+# --------------------------------------------------------------------------- single stages
+
+
+def test_non_finite_stamps_crash_nothing(frames: list[SourceFrame], clean: Run) -> None:
+    bg, cl, tr = BackgroundStage(), ClassifierStage(robot=ROBOT), TrackerStage()
+    for k, f in enumerate(frames[:60]):
+        scan = wire(f.scan)
+        if k in (20, 21, 40):
+            scan.stamp = (math.nan, math.inf, -math.inf)[(k - 20) % 3 if k != 40 else 2]
+        bg.on_odom(f.odom)  # type: ignore[arg-type]
+        mv = bg.on_scan(scan)  # type: ignore[arg-type]
+        cs = cl.on_moving(wire(mv))  # type: ignore[arg-type]
+        tracks, ver = tr.on_clusters(wire(cs))  # type: ignore[arg-type]
+        cl.on_verified(wire(ver))  # type: ignore[arg-type]
+        bg.on_verified(wire(ver))  # type: ignore[arg-type]
+        schema.encode(tracks)  # every output still goes on the wire
+        assert np.isfinite(tracks.state).all()
+    assert tr.stats["resets"] >= 1
+
+
+def test_classifier_out_of_order_and_late_feedback(clean: Run) -> None:
+    cl = ClassifierStage(robot=ROBOT)
+    order = list(range(60))
+    order[30], order[31] = order[31], order[30]  # two frames swapped
+    outs = {}
+    for k in order:
+        outs[k] = cl.on_moving(clean.out[k].moving)
+        cl.on_verified(clean.out[k].verified)
+    assert all(outs[k].scan_seq == clean.out[k].moving.scan_seq for k in order)
+    # a Verified older than the feature history is ignored (counted), the model does not change
+    version, missing = cl.model_version, cl.missing_verified
+    old = next(o.verified for o in clean.out if len(o.verified.clusters))
+    cl.on_verified(old)
+    assert cl.model_version == version and cl.missing_verified == missing + 1
+
+
+@pytest.mark.xfail(strict=True, reason="a duplicated Verified is learned twice (votes +2): "
+                   "ClassifierStage.on_verified does not remember which scans it has learned")
+def test_classifier_learns_a_duplicated_verified_once(clean: Run) -> None:
+    k = next(i for i, o in enumerate(clean.out) if len(o.verified.clusters))
+    a, b = ClassifierStage(robot=ROBOT), ClassifierStage(robot=ROBOT)
+    for st, dup in ((a, False), (b, True)):
+        st.on_moving(clean.out[k].moving)
+        st.on_verified(clean.out[k].verified)
+        if dup:
+            st.on_verified(clean.out[k].verified)
+    assert np.array_equal(a.model().votes, b.model().votes)
+
+
+def test_tracker_out_of_order_stamps(clean: Run) -> None:
+    """A frame stamped earlier than the last one resets prediction (velocities to zero) and keeps ids."""
+    tr = TrackerStage()
+    for o in clean.out[:JUMP_AT]:
+        last = tr.on_clusters(o.clusters)[0]
+    before = {int(i): s for i, s in zip(last.ids, last.state, strict=True)}
+    early = wire(clean.out[JUMP_AT].clusters)
+    early.stamp = clean.out[JUMP_AT - 5].clusters.stamp  # type: ignore[attr-defined]
+    tracks, _ = tr.on_clusters(early)  # type: ignore[arg-type]
+    assert tr.stats["resets"] == 1
+    assert set(before) & set(map(int, tracks.ids))
+    after = tr.on_clusters(clean.out[JUMP_AT + 1].clusters)[0]
+    assert tr.stats["resets"] == 1  # dt from the early frame to the next is 0.48 s: no second reset
+    assert np.isfinite(after.state).all()
+
+
+# --------------------------------------------------------------------------- through the tracker process
+
+
+@pytest.fixture
+def bus(router: Router, zenoh_client: zenoh.Session) -> Iterator[Collector]:
+    c = Collector(zenoh_client, f"artrack/{ROBOT}/**", {"tracks": schema.Tracks, "stats": schema.Stats})
+    yield c
+    c.close()
+
+
+def test_tracker_process_handles_time_faults_like_the_stage(router: Router, bus: Collector, clean: Run,
+                                                           zenoh_client: zenoh.Session) -> None:
+    """Duplicated, late and clock-jumped Clusters into the running tracker: it stays up, answers every
+    message, and its tracks are those of the stage fed the same sequence."""
+    cs = [o.clusters for o in clean.out[:120]]
+    seq: list[schema.Message] = list(cs[:40]) + [cs[39]] + list(cs[40:70]) + [cs[20]] + \
+        [shifted(c, -500.0) for c in cs[70:120]]
+    seq = [wire(m) for m in seq]
+    for i, m in enumerate(seq):
+        m.seq = i  # the messages as a classifier would number them
+    stage = TrackerStage()
+    want = [stage.on_clusters(m)[0] for m in seq]  # type: ignore[arg-type]
+    proc = spawn(router, "tracker", "--robot", ROBOT)
+    pub = zenoh_client.declare_publisher(keys.key("artrack", ROBOT, *keys.CLUSTERS))
+    try:
+        bus.wait(lambda: bus.last_stats("tracker") is not None, 20, "the tracker")
+        for i, m in enumerate(seq):
+            pub.put(schema.encode(m))
+            bus.wait(lambda i=i: len(bus.of("tracker/tracks")) > i, 10, f"tracks of message {i}")
+        bus.wait(lambda: (bus.last_stats("tracker") or schema.Stats(robot="", seq=0, stamp=0.0, node="")).frames_in
+                 == len(seq), 5, "the tracker's stats")
+        assert proc.poll() is None
+    finally:
+        stop_process(proc)
+    got = bus.of("tracker/tracks")
+    assert len(got) == len(seq)
+    for g, w in zip(got, want, strict=True):
+        assert g.scan_seq == w.scan_seq  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(g.ids, w.ids)  # type: ignore[attr-defined]
+        np.testing.assert_allclose(g.state, w.state, rtol=0, atol=1e-9)  # type: ignore[attr-defined]
+    extra = bus.last_stats("tracker").extra  # type: ignore[union-attr]
+    assert extra["resets"] == stage.stats["resets"] >= 3
