@@ -152,7 +152,7 @@ class Service:
         self._proc = psutil.Process()
         self._proc.cpu_percent(None)
         self.session: zenoh.Session = open_session(self.settings)
-        self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot, node))
+        self._token: zenoh.LivelinessToken | None = None  # declared by run(): alive means subscribed and dispatching
         self._stats_pub = self.session.declare_publisher(keys.stats_key(self.fleet, self.robot, node))
         self.log.info("started", extra={"fields": {"robot": robot, "fleet": fleet, "mode": self.settings.mode,
                                                    "connect": self.settings.connect}})
@@ -267,6 +267,7 @@ class Service:
         """Dispatch samples and timers until SIGTERM/SIGINT, :meth:`stop` or ``until()`` is true."""
         if threading.current_thread() is threading.main_thread():
             self.install_signal_handlers()
+        self.declare_alive()
         next_stats = time.monotonic()
         while not self.stop_event.is_set() and not (until and until()):
             now = time.monotonic()
@@ -282,6 +283,11 @@ class Service:
             except queue.Empty:
                 continue
             fn(item)
+
+    def declare_alive(self) -> None:
+        """Declare ``…/<node>/alive``; :meth:`run` does it once the service's subscriptions exist."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot, self.node))
 
     def _safe(self, fn: Callable[[], None]) -> None:
         try:
@@ -302,7 +308,8 @@ class Service:
                     e.undeclare()
                 except Exception:
                     pass
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         finally:
             self.session.close()
             self.log.info("stopped", extra={"fields": {"frames_in": self.counters.frames_in,

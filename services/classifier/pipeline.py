@@ -83,6 +83,8 @@ class ClassifierStage:
         self._view: FleetView | None = None
         self._view_norm = np.zeros(0)
         self.missing_verified = 0
+        self.duplicate_verified = 0
+        self._learned: set[int] = set()  # scans of the feature history already learned (a Verified counts once)
 
     # ---- model
 
@@ -156,7 +158,8 @@ class ClassifierStage:
         self._prev = msg
         self._history[int(msg.scan_seq)] = x
         while len(self._history) > cfg.feature_history:
-            self._history.popitem(last=False)
+            old, _ = self._history.popitem(last=False)
+            self._learned.discard(old)
         self._seq += 1
         return schema.Clusters(
             robot=self.robot, seq=self._seq, stamp=float(msg.stamp), scan_seq=int(msg.scan_seq),
@@ -167,11 +170,16 @@ class ClassifierStage:
 
     def on_verified(self, msg: schema.Verified) -> None:
         """Learn the verified clusters of scan ``msg.scan_seq`` and vote for their categories."""
-        x = self._history.get(int(msg.scan_seq))
+        seq = int(msg.scan_seq)
+        if seq in self._learned:  # a duplicated Verified (a retransmission, a replay) is learned once
+            self.duplicate_verified += 1
+            return
+        x = self._history.get(seq)
         if x is None:
             if len(msg.clusters):
                 self.missing_verified += 1
             return
+        self._learned.add(seq)
         changed = False
         for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
             if not 0 <= int(idx) < len(x):

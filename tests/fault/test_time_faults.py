@@ -186,8 +186,6 @@ def test_classifier_out_of_order_and_late_feedback(clean: Run) -> None:
     assert cl.model_version == version and cl.missing_verified == missing + 1
 
 
-@pytest.mark.xfail(strict=True, reason="a duplicated Verified is learned twice (votes +2): "
-                   "ClassifierStage.on_verified does not remember which scans it has learned")
 def test_classifier_learns_a_duplicated_verified_once(clean: Run) -> None:
     k = next(i for i, o in enumerate(clean.out) if len(o.verified.clusters))
     a, b = ClassifierStage(robot=ROBOT), ClassifierStage(robot=ROBOT)
