@@ -106,7 +106,8 @@ def test_kill_9_of_the_tracker_is_restarted_and_tracks_flow_again_within_3_s(dem
                 break
             time.sleep(0.05)
         new = server.getProcessInfo("tracker")
-        assert new["pid"] != old["pid"] and new["statename"] == "RUNNING"
+        # supervisord calls a program RUNNING only after startsecs (1 s); tracks may flow before that
+        assert new["pid"] != old["pid"] and new["statename"] in ("STARTING", "RUNNING")
         assert token_back and token_back[-1] > killed_at, "the tracker's liveliness token did not come back"
         back = [t for t in arrivals if t > token_back[-1]]
         assert len(back) >= 5, "tracks did not flow again after the restart"
