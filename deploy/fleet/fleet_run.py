@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -42,33 +41,15 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from common import keys, schema  # noqa: E402
+from common.net import free_port, wait_port  # noqa: E402
 from common.zconfig import ZenohSettings, open_session  # noqa: E402
+from services.eval.distributed import artrack  # noqa: E402
 from services.eval.scoring import to_truth_frame  # noqa: E402
 
 MAKE_FLEET = ROOT / "deploy" / "fleet" / "make_fleet.py"
 SCENARIOS = ROOT / "services" / "sim" / "scenarios"
 FLEET_SCENARIOS = {"r1": SCENARIOS / "fleet_robot_a.toml", "r2": SCENARIOS / "fleet_robot_b.toml"}
 GATE_M = 0.5  # a confirmed track counts as tracking a target within this distance (DESIGN §6)
-
-
-def artrack(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listening on {port} after {timeout} s")
 
 
 class Processes:

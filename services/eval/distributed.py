@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from common import keys, schema
+from common.net import free_port, wait_port  # noqa: F401  (re-exported for callers of this module)
 from services.eval.scoring import RunLog
 from services.eval.sources import Source, targets_from_truth
 
@@ -35,22 +35,6 @@ TOPICS: dict[tuple[str, str], type[schema.Message]] = {
     keys.MOVING: schema.Moving, keys.CLUSTERS: schema.Clusters, keys.TRACKS: schema.Tracks,
     keys.VERIFIED: schema.Verified, keys.TRUTH: schema.Truth, keys.MODEL: schema.Model,
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"router did not listen on {port} within {timeout} s")
 
 
 def artrack(*args: str) -> list[str]:
