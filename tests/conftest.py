@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from common.net import free_port, wait_port  # noqa: F401  (used by tests through this module)
+from common.processes import stop_process  # noqa: F401  (used by tests through this module)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = (ROOT.parent / "shared" / "data").resolve()
@@ -39,16 +40,6 @@ def start_router(port: int | None = None, *extra: str) -> Router:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     wait_port(port)
     return Router(port, proc)
-
-
-def stop_process(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.fixture

@@ -42,6 +42,7 @@ import zenoh  # noqa: E402
 
 from common import keys, schema  # noqa: E402
 from common.net import free_port, wait_port  # noqa: E402
+from common.processes import stop_process, stop_processes  # noqa: E402
 from common.zconfig import ZenohSettings, open_session  # noqa: E402
 from services.eval.distributed import artrack  # noqa: E402
 from services.eval.scoring import to_truth_frame  # noqa: E402
@@ -94,26 +95,14 @@ class Processes:
     def stop(self, name: str, timeout: float = 5.0) -> None:
         p = self.procs[name]
         if p.poll() is None:
-            p.send_signal(signal.SIGCONT)
-            p.terminate()
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            p.send_signal(signal.SIGCONT)  # a stopped (SIGSTOP) process cannot act on SIGTERM
+        stop_process(p, timeout)
 
     def stop_all(self, timeout: float = 5.0) -> None:
-        for name in reversed(list(self.procs)):
-            p = self.procs[name]
+        for p in self.procs.values():
             if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.terminate()
-        for p in reversed(list(self.procs.values())):
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+                p.send_signal(signal.SIGCONT)  # a stopped (SIGSTOP) process cannot act on SIGTERM
+        stop_processes(reversed(list(self.procs.values())), timeout)
 
 
 @dataclass

@@ -26,6 +26,7 @@ import numpy as np
 
 from common import keys, schema
 from common.net import free_port, wait_port  # noqa: F401  (re-exported for callers of this module)
+from common.processes import stop_process, stop_processes
 from services.eval.scoring import RunLog
 from services.eval.sources import Source, targets_from_truth
 
@@ -99,24 +100,11 @@ class Processes:
 
     def stop_one(self, name: str, timeout: float = 5.0) -> None:
         for n, p in self.procs:
-            if n == name and p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            if n == name:
+                stop_process(p, timeout)
 
     def stop(self, timeout: float = 5.0) -> None:
-        for _, p in reversed(self.procs):
-            if p.poll() is None:
-                p.terminate()
-        for _, p in reversed(self.procs):
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes((p for _, p in reversed(self.procs)), timeout)
 
 
 def wait_alive(session: Any, fleet: str, robot: str, nodes: tuple[str, ...], procs: Processes,

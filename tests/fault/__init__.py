@@ -17,6 +17,7 @@ from pathlib import Path
 import zenoh
 
 from common import schema
+from common.processes import stop_processes
 from tests.conftest import ROOT, Router, artrack_cmd
 
 
@@ -135,15 +136,7 @@ def alive_nodes(session: zenoh.Session, fleet: str, robot: str) -> set[str]:
 
 
 def stop_all(procs: Sequence[subprocess.Popen[bytes]], timeout: float = 5.0) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    stop_processes(procs, timeout)
 
 
 PIPELINE = ("background", "classifier", "tracker")
