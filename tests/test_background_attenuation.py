@@ -19,6 +19,7 @@ from services.background.attenuation import (
     background_sigma,
     beam_bearings,
     clean_ranges,
+    complete_verified,
     initialise_background,
     moving_points,
     observed_free,
@@ -143,6 +144,46 @@ def test_unknown_bins_take_the_reading_with_initial_weight():
     r_back, w, moving, _, _ = _update([np.nan, np.nan], [5, 5], [3.0, 9.6], no_return=[False, True])
     np.testing.assert_allclose(r_back, [3.0, 9.6])
     assert w.tolist() == [CFG.w_init, CFG.w_no_return] and not moving.any()
+
+
+def test_a_verified_target_in_an_unknown_bin_is_not_learned():
+    """A hole of eq. 3 behind a verified target: the reading is the target, so the bin is left free to the
+    range limit (a no return's weight), and the target is nearer than it on the next scan, i.e. moving."""
+    r_back, w, moving, _, _ = _update([np.nan, np.nan, np.nan], [5, 5, 5], [3.0, 3.0, 9.6],
+                                      frozen=[True, False, True], no_return=[False, False, True])
+    np.testing.assert_allclose(r_back, [CFG.max_range_m, 3.0, 9.6])
+    assert w.tolist() == [CFG.w_no_return, CFG.w_init, CFG.w_no_return] and not moving.any()
+    _, _, moving, case, _ = _update(r_back, w, [3.02, 3.02, 9.6], frozen=[True, False, True],
+                                    no_return=[False, False, True])
+    assert moving.tolist() == [True, False, False] and case[0] == CASE_NEARER
+
+
+def test_complete_verified_extends_moving_beams_along_the_target_surface_only():
+    """A verified robot seen as 12 beams at 4 m, of which eq. 4 found 3 (the rest were absorbed): inside the
+    frozen span its whole surface becomes moving, but not a wall beyond a range jump, not beams outside the
+    span, and not a surface farther than completion_radius_m from every eq. 4 moving beam."""
+    b = beam_bearings(N, AMIN, INC)
+    r = np.full(N, 8.0)
+    robot = np.arange(170, 182)
+    r[robot] = 4.0 / np.cos(b[robot])  # a flat face at x = 4 m
+    moving = np.zeros(N, bool)
+    moving[[179, 180, 181]] = True
+    frozen = occlusion_mask(np.array([[165, 186]]), N)
+    out = complete_verified(moving, r, b, frozen, CFG.completion_gap_m, CFG.completion_radius_m)
+    assert set(np.flatnonzero(out)) == set(robot)  # the wall at 8 m is frozen too but not joined to the face
+    # a longer face: beams more than completion_radius_m from every moving beam stay as they were
+    r2 = np.full(N, 8.0)
+    face = np.arange(150, 182)
+    r2[face] = 4.0 / np.cos(b[face])
+    wide = occlusion_mask(np.array([[140, 190]]), N)
+    out2 = complete_verified(moving, r2, b, wide, CFG.completion_gap_m, CFG.completion_radius_m)
+    y = 4.0 * np.tan(b)
+    joined = np.flatnonzero(out2)
+    assert joined.min() > 150 and np.all(np.abs(y[joined] - y[179]) < CFG.completion_radius_m + 0.05)
+    # no eq. 4 moving beam in the span: nothing is made up; outside the frozen bins nothing changes
+    assert not complete_verified(np.zeros(N, bool), r, b, frozen, 0.15, 0.6).any()
+    np.testing.assert_array_equal(complete_verified(moving, r, b, None, 0.15, 0.6), moving)
+    np.testing.assert_array_equal(complete_verified(moving, r, b, frozen, 0.15, 0.0), moving)
 
 
 def test_revealed_reading_is_not_moving_and_becomes_background():

@@ -132,6 +132,25 @@ def test_nis_summary_counts_frames_inside_band() -> None:
     assert s["inside_fraction"] == 0.5 and s["below_upper_fraction"] == 1.0
 
 
+def test_nis_summary_applies_the_papers_one_sided_bound() -> None:
+    """Fig. 6: the NIS is compared with the upper end of the one-sided 95 % region, χ²⁻¹_2n(0.95)/n, which
+    lies below the two-sided band's upper end; a frame between the two passes only the two-sided test."""
+    from scipy.stats import chi2
+
+    from services.tracker.metrics import nis_band
+
+    n = 20
+    lo, up = nis_band(n)
+    one_sided = chi2.ppf(0.95, 2 * n) / n
+    assert lo < one_sided < up
+    between = 0.5 * (one_sided + up)
+    s = nis_summary(np.array([1.0, 2.0, between, up + 0.1]), np.full(4, lo), np.full(4, up))
+    assert s["paper_upper"] == pytest.approx(one_sided, rel=1e-12)
+    assert s["paper_inside_fraction"] == pytest.approx(2 / 4)
+    assert s["below_upper_fraction"] == pytest.approx(3 / 4)
+    assert s["inside_fraction"] == pytest.approx(2 / 4)  # 1.0 is below the two-sided band's lower end
+
+
 def _msgs(k: int, track_xy: tuple[float, float], moving: list[bool]) -> dict[str, object]:
     tracks = SimpleNamespace(state=np.array([[track_xy[0], 0, track_xy[1], 0, 0]]), pose=np.zeros(3),
                              ids=np.array([4]), category=np.array([1]), confirmed=np.array([True]),

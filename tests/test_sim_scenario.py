@@ -74,7 +74,7 @@ def test_defaults_of_a_minimal_scenario() -> None:
 
 
 def test_bundled_scenarios_load(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    assert {"paper", "static", "crowded_lab", "new_shape"} <= set(bundled_scenarios())
+    assert {"paper", "static", "crowded_lab", "new_shape", "zigzag"} <= set(bundled_scenarios())
     paper = load_scenario(scenario_path("paper"))
     assert paper.name == "paper" and paper.duration_s == 180.0
     assert [t.kind for t in paper.targets] == ["person", "person", "robot"]

@@ -55,6 +55,16 @@ def test_nis_band_is_the_chi_square_bound_with_dof_2nk() -> None:
     assert metrics.nis_band(20)[1] > chi2.ppf(0.95, 40) / 20 > metrics.nis_band(20)[0]
 
 
+def test_the_band_gives_back_its_number_of_terms_and_the_papers_one_sided_bound() -> None:
+    """Scoring recovers Σ N_k of a frame from the band the tracker reports, to draw the paper's bound."""
+    for n in (1, 2, 19, 20, 41, 400, 4000):
+        assert metrics.terms_of_band(metrics.nis_band(n)[1]) == n
+        assert abs(metrics.nis_upper_one_sided(n) - chi2.ppf(0.95, 2 * n) / n) < 1e-9
+    assert metrics.terms_of_band(float("nan")) == 0
+    assert metrics.terms_of_band(2.5) == 0  # no band has exactly this upper end
+    assert np.isnan(metrics.nis_upper_one_sided(0))
+
+
 def test_time_averaged_nis_uses_the_last_k_frames() -> None:
     w = metrics.NisWindow()
     assert np.isnan(w.value()[0])

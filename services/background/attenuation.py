@@ -54,6 +54,15 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   capped at ``frozen_sigma_max_m``: σ comes from the bin's own history, which holds the target's ranges of
   the times it was absorbed (present in the first scan, say) and the no-return/wall edges the moving observer
   sweeps over, and with σ ≈ 1–2 m a target 1 m in front of the wall behind it read "consistent".
+  Holding a bin does not undo what the background learned before the target was verified: a robot present
+  in the first scan, or one that recedes along the beams while untracked, leaves its own ranges in the
+  bins, and eq. 4 then finds only the few beams where it is in front of the wall, at one edge, and loses
+  the rest as it moves. :func:`complete_verified` therefore marks, inside the frozen bins only, the whole
+  scan segment of a verified target as moving (the beams joined to an eq. 4 moving beam by a continuous
+  surface, within ``completion_radius_m`` of one): the target's cluster is its whole visible surface, its
+  centre of gravity is not pulled to one edge, and its span, and so the freeze, follows the whole target.
+  It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing stays empty, so a track
+  cannot keep itself alive on static structure.
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
   moves, as the paper intends ("additional uncertainty when the robotic observer is moving").
@@ -107,6 +116,11 @@ class BackgroundConfig:
     # target whose track misses a frame (a split cluster, β below the verify threshold) keeps its bins; one
     # unfrozen scan let bins held near w_min refresh at once and absorb a verified target for good
     freeze_hold_frames: int = 4
+    # ... and inside those bins a verified target's surface is moving as a whole (module docstring, "Verified
+    # targets"): a beam joins the eq. 4 moving beams of its scan segment (neighbours closer than
+    # ``completion_gap_m``) when its point lies within ``completion_radius_m`` of one of them (0 = off)
+    completion_gap_m: float = 0.15
+    completion_radius_m: float = 0.6
     # ICP (kiss-icp registration, frame to frame)
     icp_enabled: bool = True
     icp_voxel_size_m: float = 0.2
@@ -388,6 +402,11 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     held = (nearer | weak) & ~(~frozen & (w == config.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
+    # a verified target in a bin the background knows nothing of (a hole of eq. 3, often a far wall seen at a
+    # grazing angle behind it) is not learned either: the bin is free to the range limit, as behind a no return
+    fresh_target = frozen & ~known & ~no_return
+    r_back = np.where(fresh_target, config.max_range_m, r_back)
+    w = np.where(fresh_target, config.w_no_return, w).astype(np.int32)
     # a verified target nearer than the background is not followed either (case 1 nearer, frozen: r* held)
     r_back = np.where(frozen & consistent & (ranges < r_prior), r_prior, r_back)
     if config.follow_nearer < 1.0:  # case 1, nearer than the background: follow it slowly
@@ -462,6 +481,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                                                                 frozen_mask, config, unobserved, prior_free)
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
+    is_free |= frozen_mask & ~np.isfinite(r_prior) & ~no_return  # a verified target's hole: free (eq. 4 above)
     history = bg.history.copy()
     old = history[bg.head] if bg.frames >= config.sigma_window else 0.0  # the value leaving the window
     sums = (s1 + (r_back - old), s2 + (r_back * r_back - old * old))
@@ -479,6 +499,29 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                 "frozen": int(held.sum())},
     )
     return nxt, result
+
+
+def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, gap_m: float,
+                      radius_m: float) -> B:
+    """eq. 5's moving beams with the verified targets' surfaces completed (module docstring, "Verified
+    targets"): a frozen beam becomes moving when its scan segment (consecutive returns closer than
+    ``gap_m``) holds an eq. 4 moving frozen beam within ``radius_m`` of it. ``ranges`` NaN for no return."""
+    if frozen is None or radius_m <= 0.0:
+        return moving
+    seeds = moving & frozen
+    if not seeds.any() or not (frozen & ~moving).any():
+        return moving
+    r = np.asarray(ranges, dtype=np.float64)
+    x, y = r * np.cos(bearings), r * np.sin(bearings)
+    step = np.hypot(np.diff(x), np.diff(y))
+    segment = np.concatenate([[0], np.cumsum(~(step < gap_m))])  # NaN steps break segments
+    cand = np.flatnonzero(frozen & ~moving & np.isfinite(r))
+    src = np.flatnonzero(seeds)
+    same = segment[cand][:, None] == segment[src][None, :]
+    close = np.hypot(x[cand][:, None] - x[src][None, :], y[cand][:, None] - y[src][None, :]) < radius_m
+    out = moving.copy()
+    out[cand[(same & close).any(axis=1)]] = True
+    return out
 
 
 # --------------------------------------------------------------------------- eq. 5

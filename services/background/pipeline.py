@@ -37,6 +37,7 @@ from services.background.attenuation import (
     BackgroundMap,
     attenuate_background,
     beam_bearings,
+    complete_verified,
     initialise_background,
     moving_points,
     occlusion_mask,
@@ -222,7 +223,9 @@ class BackgroundStage:
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(n, float(new_pose[2]))
             self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
-            moving = result.moving
+            moving = complete_verified(result.moving, clean, bearings, frozen, c.completion_gap_m,
+                                       c.completion_radius_m)
+            diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
             self.pose = new_pose
             self._last_delta = delta

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from common.geometry import compose, inverse, transform_points, transform_vectors
+from services.tracker.metrics import nis_upper_one_sided, terms_of_band
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -245,17 +246,22 @@ def finite_summary(values: F64) -> dict[str, float]:
 
 def nis_summary(nis: F64, lower: F64, upper: F64) -> dict[str, float]:
     """Time-averaged NIS (eq. 10–11): its mean over the frames where it is defined, the mean of the
-    per-frame 95 % chi-square band, and the fraction of those frames inside their band."""
+    per-frame two-sided 95 % chi-square band, the fraction of those frames inside their band, and the
+    paper's own test (Fig. 6): the fraction at or below the upper end of the one-sided 95 % region
+    (``paper_upper``, its mean; ``paper_inside_fraction``)."""
     nis, lower, upper = (np.asarray(a, dtype=float) for a in (nis, lower, upper))
     ok = np.isfinite(nis) & np.isfinite(lower) & np.isfinite(upper)
     if not ok.any():
         nan = float("nan")
-        return {"mean": nan, "lower": nan, "upper": nan, "inside_fraction": nan, "below_upper_fraction": nan}
+        return {"mean": nan, "lower": nan, "upper": nan, "inside_fraction": nan, "below_upper_fraction": nan,
+                "paper_upper": nan, "paper_inside_fraction": nan}
     inside = (nis[ok] >= lower[ok]) & (nis[ok] <= upper[ok])
+    one_sided = np.array([nis_upper_one_sided(terms_of_band(u)) for u in upper[ok]])
     return {"mean": float(nis[ok].mean()), "lower": float(lower[ok].mean()), "upper": float(upper[ok].mean()),
             "inside_fraction": float(inside.mean()),
-            # the paper's Fig. 6 test is one-sided: the NIS at or below the upper bound
-            "below_upper_fraction": float((nis[ok] <= upper[ok]).mean())}
+            "below_upper_fraction": float((nis[ok] <= upper[ok]).mean()),
+            "paper_upper": float(np.nanmean(one_sided)),
+            "paper_inside_fraction": float((nis[ok] <= one_sided).mean())}
 
 
 # --------------------------------------------------------------------------- category profiles (Fig. 3)

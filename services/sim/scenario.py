@@ -319,7 +319,7 @@ def _target(c: _Checker, t: Any, i: int) -> TargetSpec:
 
 
 def scenario_path(name: str) -> Path:
-    """The file of a bundled scenario (``"paper"``, ``"static"``, ``"crowded_lab"``, ``"new_shape"``)."""
+    """The file of a bundled scenario (``"paper"``, ``"static"``, ``"crowded_lab"``, ``"new_shape"``, ``"zigzag"``)."""
     p = SCENARIO_DIR / (name if name.endswith(".toml") else f"{name}.toml")
     try:
         is_file = p.is_file()

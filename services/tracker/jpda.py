@@ -46,7 +46,7 @@ class JPDAConfig:
     #: P_D, probability that a target gives a cluster in a scan
     p_detect: float = 0.9
     #: P_G, probability that the gate holds the target's measurement when detected
-    p_gate: float = 0.99
+    p_gate: float = 0.9999
     #: λ, spatial density of clutter clusters (false moving clusters per m² and scan)
     clutter_density: float = 0.02
     #: groups with at most this many joint events (upper bound Π_t (1 + gated_t)) are enumerated

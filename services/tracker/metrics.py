@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -90,6 +91,32 @@ def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tup
     tail = 0.5 * (1.0 - confidence)
     lower, upper = 2.0 * gammaincinv(half_dof, np.array([tail, 1.0 - tail])) / n_terms
     return float(lower), float(upper)
+
+
+def nis_upper_one_sided(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> float:
+    """The paper's Fig. 6 bound: the upper end of the one-sided ``confidence`` region of the time-averaged
+    NIS over ``n_terms`` track-frames, χ²⁻¹_dof(confidence) / n with dof = dim · n (below the two-sided
+    band's upper end, χ²⁻¹_dof(1 − α/2) / n)."""
+    if n_terms <= 0:
+        return float("nan")
+    return float(2.0 * gammaincinv(0.5 * dim * n_terms, confidence) / n_terms)
+
+
+@lru_cache(maxsize=4)
+def _band_uppers(max_terms: int, confidence: float) -> F64:
+    n = np.arange(1, max_terms + 1, dtype=np.float64)
+    return 2.0 * gammaincinv(0.5 * MEAS_DIM * n, 1.0 - 0.5 * (1.0 - confidence)) / n
+
+
+def terms_of_band(upper: float, confidence: float = 0.95, max_terms: int = 20 * 400) -> int:
+    """Σ N_k of a frame from the upper end of its two-sided band (:func:`nis_band`, which the tracker
+    reports per frame): the band's upper end falls strictly with n, so n is the one whose band it is
+    (0 when none matches, or for NaN)."""
+    if not math.isfinite(upper):
+        return 0
+    table = _band_uppers(max_terms, confidence)
+    i = int(np.argmin(np.abs(table - upper)))
+    return i + 1 if abs(table[i] - upper) <= 1e-9 * max(upper, 1.0) else 0
 
 
 def nis_band_scipy(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
