@@ -260,7 +260,7 @@ def nis_summary(nis: F64, lower: F64, upper: F64) -> dict[str, float]:
     return {"mean": float(nis[ok].mean()), "lower": float(lower[ok].mean()), "upper": float(upper[ok].mean()),
             "inside_fraction": float(inside.mean()),
             "below_upper_fraction": float((nis[ok] <= upper[ok]).mean()),
-            "paper_upper": float(np.nanmean(one_sided)),
+            "paper_upper": float(np.nanmean(one_sided)) if np.isfinite(one_sided).any() else float("nan"),
             "paper_inside_fraction": float((nis[ok] <= one_sided).mean())}
 
 

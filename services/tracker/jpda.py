@@ -45,8 +45,12 @@ class JPDAConfig:
 
     #: P_D, probability that a target gives a cluster in a scan
     p_detect: float = 0.9
-    #: P_G, probability that the gate holds the target's measurement when detected
-    p_gate: float = 0.9999
+    #: P_G, probability that the gate holds the target's measurement when detected (χ² gate 13.8 in 2D). The
+    #: centre of gravity jumps by 0.2–0.3 m when a passing person's cluster merges with a robot's and splits
+    #: again; at 0.99 (gate 9.2) that jump fell outside the gate, the robot's track coasted and its bins
+    #: were learned into the background. Paper scenario: MOTA 0.789 → 0.804, RMS max (eq. 9) 0.38 → 0.52 m
+    #: (0.9999: MOTA 0.805 but RMS max 0.57 m, above the paper's 0.54)
+    p_gate: float = 0.999
     #: λ, spatial density of clutter clusters (false moving clusters per m² and scan)
     clutter_density: float = 0.02
     #: groups with at most this many joint events (upper bound Π_t (1 + gated_t)) are enumerated

@@ -23,9 +23,9 @@ which lies inside this band.)
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
-import math
 from functools import lru_cache
 
 import numpy as np
