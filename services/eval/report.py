@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.eval.scoring import RunLog, ScoringConfig, category_profiles, track_kinds
+from services.tracker.metrics import nis_upper_one_sided, terms_of_band
 
 
 def _plt():  # type: ignore[no-untyped-def]
@@ -104,8 +105,10 @@ def figure_nis(log: RunLog, path: Path) -> None:
     hi = np.array([s.nis_upper for s in log.stats])
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.plot(t, nis, "-", lw=0.8, color="k", label="time-averaged NIS (K = 20)")
-    ax.plot(t, hi, "-", lw=0.8, color="b", label="95 % upper bound")
-    ax.plot(t, lo, ":", lw=0.8, color="b", label="95 % lower bound")
+    paper = np.array([nis_upper_one_sided(terms_of_band(u)) for u in hi])
+    ax.plot(t, hi, "-", lw=0.8, color="b", label="two-sided 95 % band")
+    ax.plot(t, lo, ":", lw=0.8, color="b")
+    ax.plot(t, paper, "-", lw=0.8, color="r", label="one-sided 95 % upper bound (the paper's Fig. 6)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("NIS")
     ax.set_title("Time-averaged NIS test (eq. 10–11, Fig. 6)")
