@@ -20,6 +20,7 @@ from services.background.attenuation import (
     beam_bearings,
     clean_ranges,
     complete_verified,
+    free_standing,
     initialise_background,
     moving_points,
     observed_free,
@@ -382,3 +383,67 @@ def test_verified_target_is_not_learned_into_the_background():
     assert r_back[1] == pytest.approx(5.0 - CFG.follow_nearer * 1.0)
     assert r_back[5] == 3.0
     assert w.tolist() == [10, 11, 10, 11, 10, CFG.w_init]
+
+
+# --------------------------------------------------------------------------- receding targets
+
+
+def _box_scan(b: np.ndarray, box_range: float, rng: np.random.Generator | None = None) -> np.ndarray:
+    """A flat 0.6 m face at x = box_range in front of a wall at x = 8 m (beam-wise ranges)."""
+    y = 8.0 * np.tan(b)
+    r = 8.0 / np.cos(b)
+    face = np.abs(box_range * np.tan(b)) < 0.3
+    r[face] = box_range / np.cos(b[face])
+    if rng is not None:
+        r = r + rng.normal(0.0, 0.02, r.shape)
+    del y
+    return r
+
+
+def test_a_target_receding_along_the_beams_is_moving_only_with_the_recession_cue():
+    """A box in the first scan (so in the first background) drives straight away from a still scanner at
+    0.4 m/s (3.2 cm a scan, range noise 2 cm): eq. 4 finds it consistent in every scan. With the recession
+    cue beams of its face are moving once its background has been pushed back by more than
+    recession_threshold_m (the completion of a verified target then takes the rest of its face), and no beam
+    of the wall is."""
+    b = beam_bearings(N, AMIN, INC)
+    for threshold in (math.inf, CFG.recession_threshold_m):
+        rng = np.random.default_rng(3)
+        cfg = BackgroundConfig(recession_threshold_m=threshold)
+        bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, cfg)
+        on_face, elsewhere = [], 0
+        for k in range(1, 31):
+            rk = 4.0 + 0.032 * k
+            bg, res = attenuate_background(bg, _box_scan(b, rk, rng), np.zeros(3), cfg)
+            face = np.abs(rk * np.tan(b)) < 0.3
+            on_face.append(int((res.moving & face).sum()))
+            elsewhere += int((res.moving & ~face).sum())
+        assert elsewhere == 0
+        if math.isinf(threshold):
+            assert sum(on_face) == 0
+        else:
+            assert sum(on_face[:3]) == 0  # not before the face has receded by about the threshold
+            assert all(f > 0 for f in on_face[10:]), on_face
+
+
+def test_a_still_scene_with_range_noise_has_no_receding_surface():
+    b = beam_bearings(N, AMIN, INC)
+    rng = np.random.default_rng(4)
+    bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, CFG)
+    for _ in range(200):
+        bg, res = attenuate_background(bg, _box_scan(b, 4.0, rng), np.zeros(3), CFG)
+        assert res.counts["receding"] == 0 and not res.moving.any()
+
+
+def test_free_standing_is_a_compact_surface_in_front_of_what_is_behind_it():
+    b = beam_bearings(N, AMIN, INC)
+    r = _box_scan(b, 4.0)
+    face = np.abs(4.0 * np.tan(b)) < 0.3
+    ok = free_standing(r, b, 0.15, 1.2, 0.1)
+    assert ok[face].all() and not ok[~face].any()  # the wall is one long segment on each side
+    # the same face touching a nearer surface on one side (a box corner): not free-standing
+    r2 = r.copy()
+    r2[face.argmax() - 5: face.argmax()] = 3.0  # a nearer object right beside it, a separate segment
+    assert not free_standing(r2, b, 0.15, 1.2, 0.1)[face].any()
+    # a face longer than max_extent_m: not free-standing
+    assert not free_standing(r, b, 0.15, 0.5, 0.1)[face].any()

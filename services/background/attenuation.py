@@ -63,6 +63,18 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   centre of gravity is not pulled to one edge, and its span, and so the freeze, follows the whole target.
   It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing stays empty, so a track
   cannot keep itself alive on static structure.
+- Receding targets. A surface that moves away along the beams reads a little farther each scan (the
+  paper's robot at 0.4 m/s: 3.2 cm), which eq. 4 takes as consistent background: a target that is in the
+  background (in the first scan, or learned while it stood or while its track was lost) is never "nearer"
+  while it drives away. Each bin therefore carries how far consistent farther readings have pushed its
+  background, decayed by ``recession_decay`` a scan (it travels with the bin's point like the weight, and
+  a case 2, 3, 4 or unknown reading clears it). A static surface only jitters (range noise, rebinning), a
+  receding one accumulates: above ``recession_threshold_m`` the reading is moving, where the surface is
+  not at a grazing angle (neighbouring beams within ``recession_max_slope_m``) and lies on a compact
+  free-standing segment (:func:`free_standing`: at most ``recession_max_extent_m`` long, the beams beside it
+  at least ``recession_jump_m`` farther), so that a stretch of wall or a surface beside a box corner, whose
+  background drifts with pose errors while the observer turns, is not. ``recession_threshold_m = inf``
+  switches it off (eq. 4 alone).
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
   moves, as the paper intends ("additional uncertainty when the robotic observer is moving").
@@ -121,6 +133,14 @@ class BackgroundConfig:
     # ``completion_gap_m``) when its point lies within ``completion_radius_m`` of one of them (0 = off)
     completion_gap_m: float = 0.15
     completion_radius_m: float = 0.6
+    # receding surfaces (module docstring, "Receding targets"): per bin, the distance its background was
+    # pushed away by consistent farther readings, decayed by ``recession_decay`` per scan; above
+    # ``recession_threshold_m`` the reading is moving (threshold inf = off)
+    recession_decay: float = 0.9
+    recession_threshold_m: float = 0.15
+    recession_max_slope_m: float = 0.05  # ... only where neighbouring beams differ by less (not at grazing angles)
+    recession_max_extent_m: float = 1.2  # ... and on a free-standing surface no longer than this (see free_standing)
+    recession_jump_m: float = 0.1  # ... whose neighbours on both sides lie this much farther (or have no return)
     # ICP (kiss-icp registration, frame to frame)
     icp_enabled: bool = True
     icp_voxel_size_m: float = 0.2
@@ -171,6 +191,7 @@ class BackgroundMap:
     is_free: B | None = None  # bins whose background value is a no return (free to the range limit)
     trig: tuple[F64, F64, F64] | None = None  # bearings, their cos and sin (computed once per geometry)
     sums: tuple[F64, F64] | None = None  # running Σr and Σr² of the ring buffer's columns (for σ)
+    recession: F64 | None = None  # per bin: how far consistent farther readings pushed the background (m)
     head: int = 0
     frames: int = 0
 
@@ -479,6 +500,21 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                                     config.delta_m, sigma, config.reveal_stable_sigma_m, trig)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, unobserved, prior_free)
+    receding = np.zeros(n, dtype=bool)
+    recession = None
+    if math.isfinite(config.recession_threshold_m):
+        prior_rec = np.zeros(n) if bg.recession is None else np.where(source >= 0, bg.recession[source], 0.0)
+        slope = np.full(n, np.inf)
+        slope[1:-1] = 0.5 * np.abs(r[2:] - r[:-2])
+        pushed = (case == CASE_CONSISTENT) & ~no_return & (r > r_prior) & (slope < config.recession_max_slope_m)
+        recession = np.where(case == CASE_CONSISTENT, config.recession_decay * prior_rec, 0.0)
+        recession = recession + np.where(pushed, r - r_prior, 0.0)
+        receding = pushed & (recession > config.recession_threshold_m)
+        if receding.any():
+            clean = np.where(no_return, np.nan, r)
+            receding &= free_standing(clean, bearings, config.completion_gap_m, config.recession_max_extent_m,
+                                      config.recession_jump_m)
+        moving = moving | receding
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
     is_free |= frozen_mask & ~np.isfinite(r_prior) & ~no_return  # a verified target's hole: free (eq. 4 above)
@@ -488,7 +524,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     history[bg.head] = r_back
     nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, r_back=r_back,
                         weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
-                        head=(bg.head + 1) % config.sigma_window, frames=bg.frames + 1)
+                        recession=recession, head=(bg.head + 1) % config.sigma_window, frames=bg.frames + 1)
     counts = np.bincount(case, minlength=5)
     held = frozen_mask & np.isfinite(r_prior)
     result = FrameResult(
@@ -496,9 +532,31 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         frozen=held,
         counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
                 "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
-                "frozen": int(held.sum())},
+                "frozen": int(held.sum()), "receding": int(receding.sum())},
     )
     return nxt, result
+
+
+def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float, jump_m: float) -> B:
+    """Beams on a compact free-standing surface: their scan segment (consecutive returns closer than
+    ``gap_m``) spans at most ``max_extent_m`` end to end, and the beam beyond each end reads at least
+    ``jump_m`` farther or has no return (an object in front of what is behind it, not a stretch of wall or a
+    surface meeting a nearer one). ``ranges`` NaN for no return."""
+    r = np.asarray(ranges, dtype=np.float64)
+    n = r.shape[0]
+    x, y = r * np.cos(bearings), r * np.sin(bearings)
+    step = np.hypot(np.diff(x), np.diff(y))
+    segment = np.concatenate([[0], np.cumsum(~(step < gap_m))])
+    _, first = np.unique(segment, return_index=True)
+    last = np.concatenate([first[1:] - 1, [n - 1]])
+    extent = np.hypot(x[last] - x[first], y[last] - y[first])
+    before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
+    after = np.where(last < n - 1, r[np.minimum(last + 1, n - 1)], np.nan)
+    # a segment at the edge of the scan cannot show its other side: not free-standing
+    left_ok = (first > 0) & (np.isnan(before) | (before >= r[first] + jump_m))
+    right_ok = (last < n - 1) & (np.isnan(after) | (after >= r[last] + jump_m))
+    ok = np.isfinite(r[first]) & (extent <= max_extent_m) & left_ok & right_ok
+    return np.asarray(ok[segment] & np.isfinite(r))
 
 
 def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, gap_m: float,
