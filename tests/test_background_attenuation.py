@@ -170,14 +170,14 @@ def test_complete_verified_extends_moving_beams_along_the_target_surface_only():
     moving = np.zeros(N, bool)
     moving[[179, 180, 181]] = True
     frozen = occlusion_mask(np.array([[165, 186]]), N)
-    out = complete_verified(moving, r, b, frozen, CFG.completion_gap_m, CFG.completion_radius_m)
+    out = complete_verified(moving, r, b, frozen, CFG.target_gap_m, CFG.completion_radius_m)
     assert set(np.flatnonzero(out)) == set(robot)  # the wall at 8 m is frozen too but not joined to the face
     # a longer face: beams more than completion_radius_m from every moving beam stay as they were
     r2 = np.full(N, 8.0)
     face = np.arange(150, 182)
     r2[face] = 4.0 / np.cos(b[face])
     wide = occlusion_mask(np.array([[140, 190]]), N)
-    out2 = complete_verified(moving, r2, b, wide, CFG.completion_gap_m, CFG.completion_radius_m)
+    out2 = complete_verified(moving, r2, b, wide, CFG.target_gap_m, CFG.completion_radius_m)
     y = 4.0 * np.tan(b)
     joined = np.flatnonzero(out2)
     assert joined.min() > 150 and np.all(np.abs(y[joined] - y[179]) < CFG.completion_radius_m + 0.05)

@@ -269,21 +269,29 @@ def _last_frozen(stage: BackgroundStage, cfg: BackgroundConfig, n: int) -> np.nd
 # --------------------------------------------------------------------------- measured on real data
 
 
-def _run_recording(path: str, limit: int | None = None) -> list[schema.Moving]:
+def _run_recording(path: str, limit: int | None = None,
+                   config: BackgroundConfig | None = None) -> list[schema.Moving]:
     from services.driver.recordings import read_recording, record_to_scan
 
     rec = read_recording(path)
-    stage = BackgroundStage()
+    stage = BackgroundStage(config)
     return [stage.on_scan(record_to_scan(s, robot="r", seq=i)) for i, s in enumerate(rec.scans[:limit])]
 
 
 def test_mit_csail_moving_points_per_frame():
-    out = _run_recording(str(need_data("mit-csail.clf.gz")), limit=500)
+    """A real robot with odometry and few people: eq. 4 with ICP marks few beams moving, and the recession
+    cue adds at most about one beam a scan of static structure (measured 9.66 → 10.55; docstring of
+    attenuation.py, "Receding targets")."""
+    path = str(need_data("mit-csail.clf.gz"))
+    eq4 = _run_recording(path, limit=500, config=BackgroundConfig(recession_threshold_m=math.inf))
+    out = _run_recording(path, limit=500)
+    eq4_frame = np.array([m.beams.shape[0] for m in eq4])
     per_frame = np.array([m.beams.shape[0] for m in out])
-    print(f"mit-csail: {per_frame.mean():.2f} moving points/frame (median {np.median(per_frame):.0f}), "
-          f"ICP fallbacks {sum(m.icp_fallback for m in out)}")
+    print(f"mit-csail: {eq4_frame.mean():.2f} moving points/frame (median {np.median(eq4_frame):.0f}) by eq. 4, "
+          f"{per_frame.mean():.2f} with the recession cue; ICP fallbacks {sum(m.icp_fallback for m in out)}")
     assert {m.diagnostics["odom_source"] for m in out} == {"odom"}
-    assert per_frame.mean() < 10.0 and np.median(per_frame) <= 5
+    assert eq4_frame.mean() < 10.0 and np.median(eq4_frame) <= 5
+    assert 0.0 < per_frame.mean() - eq4_frame.mean() < 1.5
     assert sum(m.icp_used for m in out) > 0.9 * len(out)
 
 

@@ -61,7 +61,8 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   scan segment of a verified target as moving (the beams joined to an eq. 4 moving beam by a continuous
   surface, within ``completion_radius_m`` of one): the target's cluster is its whole visible surface, its
   centre of gravity is not pulled to one edge, and its span, and so the freeze, follows the whole target.
-  It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing stays empty, so a track
+  Only free-standing segments are completed (:func:`free_standing`), so a target against a wall does not
+  take the wall with it. It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing stays empty, so a track
   cannot keep itself alive on static structure.
 - Receding targets. A surface that moves away along the beams reads a little farther each scan (the
   paper's robot at 0.4 m/s: 3.2 cm), which eq. 4 takes as consistent background: a target that is in the
@@ -70,10 +71,14 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   background, decayed by ``recession_decay`` a scan (it travels with the bin's point like the weight, and
   a case 2, 3, 4 or unknown reading clears it). A static surface only jitters (range noise, rebinning), a
   receding one accumulates: above ``recession_threshold_m`` the reading is moving, where the surface is
-  not at a grazing angle (neighbouring beams within ``recession_max_slope_m``) and lies on a compact
-  free-standing segment (:func:`free_standing`: at most ``recession_max_extent_m`` long, the beams beside it
-  at least ``recession_jump_m`` farther), so that a stretch of wall or a surface beside a box corner, whose
-  background drifts with pose errors while the observer turns, is not. ``recession_threshold_m = inf``
+  not seen at a grazing angle (its incidence, from the neighbouring beams, within
+  ``recession_max_incidence_deg``) and lies on a compact
+  free-standing segment (:func:`free_standing`: at most ``target_max_extent_m`` long, the beams beside it
+  at least ``target_jump_m`` farther) of which at least ``recession_min_fraction`` of the beams have been
+  pushed back by half the threshold (the surface moved away as a whole), so that a stretch of wall, a
+  surface beside a box corner or a few beams of a chair leg, whose background drifts with pose errors while
+  the observer turns, are not. On mit-csail (a real robot with odometry and ICP, 4.7 Hz) the cue still
+  marks about 0.9 beams a scan of static structure (10.6 moving beams a scan instead of 9.7). ``recession_threshold_m = inf``
   switches it off (eq. 4 alone).
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
@@ -129,18 +134,22 @@ class BackgroundConfig:
     # unfrozen scan let bins held near w_min refresh at once and absorb a verified target for good
     freeze_hold_frames: int = 4
     # ... and inside those bins a verified target's surface is moving as a whole (module docstring, "Verified
-    # targets"): a beam joins the eq. 4 moving beams of its scan segment (neighbours closer than
-    # ``completion_gap_m``) when its point lies within ``completion_radius_m`` of one of them (0 = off)
-    completion_gap_m: float = 0.15
+    # targets"): a beam joins the eq. 4 moving beams of its scan segment when its point lies within
+    # ``completion_radius_m`` of one of them (0 = off)
     completion_radius_m: float = 0.6
+    # a target's surface, for the completion and the recession cue: a free-standing scan segment
+    # (free_standing: neighbouring returns closer than ``target_gap_m``) no longer than ``target_max_extent_m``,
+    # the beams beside it at least ``target_jump_m`` farther (or without a return)
+    target_gap_m: float = 0.15
+    target_max_extent_m: float = 1.2
+    target_jump_m: float = 0.1
     # receding surfaces (module docstring, "Receding targets"): per bin, the distance its background was
     # pushed away by consistent farther readings, decayed by ``recession_decay`` per scan; above
     # ``recession_threshold_m`` the reading is moving (threshold inf = off)
     recession_decay: float = 0.9
     recession_threshold_m: float = 0.15
-    recession_max_slope_m: float = 0.05  # ... only where neighbouring beams differ by less (not at grazing angles)
-    recession_max_extent_m: float = 1.2  # ... and on a free-standing surface no longer than this (see free_standing)
-    recession_jump_m: float = 0.1  # ... whose neighbours on both sides lie this much farther (or have no return)
+    recession_max_incidence_deg: float = 55.0  # ... only on surfaces seen within this of their normal
+    recession_min_fraction: float = 0.5  # ... of whose beams at least this fraction were pushed back by half of it
     # ICP (kiss-icp registration, frame to frame)
     icp_enabled: bool = True
     icp_voxel_size_m: float = 0.2
@@ -504,16 +513,23 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     recession = None
     if math.isfinite(config.recession_threshold_m):
         prior_rec = np.zeros(n) if bg.recession is None else np.where(source >= 0, bg.recession[source], 0.0)
-        slope = np.full(n, np.inf)
-        slope[1:-1] = 0.5 * np.abs(r[2:] - r[:-2])
-        pushed = (case == CASE_CONSISTENT) & ~no_return & (r > r_prior) & (slope < config.recession_max_slope_m)
+        # the surface's incidence from the neighbouring beams: |dr/dφ| / r = tan(angle to the surface normal)
+        tan_incidence = np.full(n, np.inf)
+        tan_incidence[1:-1] = np.abs(r[2:] - r[:-2]) / (2.0 * abs(bg.angle_increment) * r[1:-1])
+        facing = tan_incidence < math.tan(math.radians(config.recession_max_incidence_deg))
+        pushed = (case == CASE_CONSISTENT) & ~no_return & (r > r_prior) & facing
         recession = np.where(case == CASE_CONSISTENT, config.recession_decay * prior_rec, 0.0)
         recession = recession + np.where(pushed, r - r_prior, 0.0)
         receding = pushed & (recession > config.recession_threshold_m)
         if receding.any():
             clean = np.where(no_return, np.nan, r)
-            receding &= free_standing(clean, bearings, config.completion_gap_m, config.recession_max_extent_m,
-                                      config.recession_jump_m)
+            segment = scan_segments(clean, bearings, config.target_gap_m)
+            receding &= free_standing(clean, bearings, config.target_gap_m, config.target_max_extent_m,
+                                      config.target_jump_m, segment)
+            # the surface moved away as a whole, not a few noisy beams of it: enough of its beams were pushed
+            # back by at least half the threshold
+            half = np.bincount(segment, recession > 0.5 * config.recession_threshold_m) / np.bincount(segment)
+            receding &= half[segment] >= config.recession_min_fraction
         moving = moving | receding
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
@@ -537,7 +553,17 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     return nxt, result
 
 
-def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float, jump_m: float) -> B:
+def scan_segments(ranges: F64, bearings: F64, gap_m: float) -> I64:
+    """Segment index of every beam (n,): consecutive returns closer than ``gap_m`` share one; a no return
+    (NaN) starts a new one."""
+    r = np.asarray(ranges, dtype=np.float64)
+    x, y = r * np.cos(bearings), r * np.sin(bearings)
+    step = np.hypot(np.diff(x), np.diff(y))
+    return np.concatenate([[0], np.cumsum(~(step < gap_m))]).astype(np.int64)
+
+
+def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float, jump_m: float,
+                  segment: I64 | None = None) -> B:
     """Beams on a compact free-standing surface: their scan segment (consecutive returns closer than
     ``gap_m``) spans at most ``max_extent_m`` end to end, and the beam beyond each end reads at least
     ``jump_m`` farther or has no return (an object in front of what is behind it, not a stretch of wall or a
@@ -545,8 +571,8 @@ def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float,
     r = np.asarray(ranges, dtype=np.float64)
     n = r.shape[0]
     x, y = r * np.cos(bearings), r * np.sin(bearings)
-    step = np.hypot(np.diff(x), np.diff(y))
-    segment = np.concatenate([[0], np.cumsum(~(step < gap_m))])
+    if segment is None:
+        segment = scan_segments(r, bearings, gap_m)
     _, first = np.unique(segment, return_index=True)
     last = np.concatenate([first[1:] - 1, [n - 1]])
     extent = np.hypot(x[last] - x[first], y[last] - y[first])
@@ -560,10 +586,12 @@ def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float,
 
 
 def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, gap_m: float,
-                      radius_m: float) -> B:
+                      radius_m: float, max_extent_m: float = math.inf, jump_m: float = -math.inf) -> B:
     """eq. 5's moving beams with the verified targets' surfaces completed (module docstring, "Verified
     targets"): a frozen beam becomes moving when its scan segment (consecutive returns closer than
-    ``gap_m``) holds an eq. 4 moving frozen beam within ``radius_m`` of it. ``ranges`` NaN for no return."""
+    ``gap_m``) holds an eq. 4 moving frozen beam within ``radius_m`` of it and is free-standing
+    (:func:`free_standing` with ``max_extent_m`` and ``jump_m``; the defaults accept any segment): a target
+    against a wall or beside a nearer object is left as eq. 4 found it. ``ranges`` NaN for no return."""
     if frozen is None or radius_m <= 0.0:
         return moving
     seeds = moving & frozen
@@ -571,9 +599,9 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
         return moving
     r = np.asarray(ranges, dtype=np.float64)
     x, y = r * np.cos(bearings), r * np.sin(bearings)
-    step = np.hypot(np.diff(x), np.diff(y))
-    segment = np.concatenate([[0], np.cumsum(~(step < gap_m))])  # NaN steps break segments
-    cand = np.flatnonzero(frozen & ~moving & np.isfinite(r))
+    segment = scan_segments(r, bearings, gap_m)
+    free = free_standing(r, bearings, gap_m, max_extent_m, jump_m, segment)
+    cand = np.flatnonzero(frozen & ~moving & free)
     src = np.flatnonzero(seeds)
     same = segment[cand][:, None] == segment[src][None, :]
     close = np.hypot(x[cand][:, None] - x[src][None, :], y[cand][:, None] - y[src][None, :]) < radius_m

@@ -223,8 +223,8 @@ class BackgroundStage:
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(n, float(new_pose[2]))
             self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
-            moving = complete_verified(result.moving, clean, bearings, frozen, c.completion_gap_m,
-                                       c.completion_radius_m)
+            moving = complete_verified(result.moving, clean, bearings, frozen, c.target_gap_m,
+                                       c.completion_radius_m, c.target_max_extent_m, c.target_jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
             self.pose = new_pose
