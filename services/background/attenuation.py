@@ -62,8 +62,8 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   surface, within ``completion_radius_m`` of one): the target's cluster is its whole visible surface, its
   centre of gravity is not pulled to one edge, and its span, and so the freeze, follows the whole target.
   Only free-standing segments are completed (:func:`free_standing`), so a target against a wall does not
-  take the wall with it. It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing stays empty, so a track
-  cannot keep itself alive on static structure.
+  take the wall with it. It only extends eq. 4 moving beams; a verified span in which eq. 4 finds nothing
+  stays empty, so a track cannot keep itself alive on static structure.
 - Receding targets. A surface that moves away along the beams reads a little farther each scan (the
   paper's robot at 0.4 m/s: 3.2 cm), which eq. 4 takes as consistent background: a target that is in the
   background (in the first scan, or learned while it stood or while its track was lost) is never "nearer"
@@ -78,8 +78,8 @@ Conventions the paper leaves open, chosen here (each has a switch in :class:`Bac
   pushed back by half the threshold (the surface moved away as a whole), so that a stretch of wall, a
   surface beside a box corner or a few beams of a chair leg, whose background drifts with pose errors while
   the observer turns, are not. On mit-csail (a real robot with odometry and ICP, 4.7 Hz) the cue still
-  marks about 0.9 beams a scan of static structure (10.6 moving beams a scan instead of 9.7). ``recession_threshold_m = inf``
-  switches it off (eq. 4 alone).
+  marks about 0.9 beams a scan of static structure (10.6 moving beams a scan instead of 9.7).
+  ``recession_threshold_m = inf`` switches it off (eq. 4 alone).
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
   moves, as the paper intends ("additional uncertainty when the robotic observer is moving").
