@@ -48,8 +48,9 @@ class JPDAConfig:
     #: P_G, probability that the gate holds the target's measurement when detected (χ² gate 13.8 in 2D). The
     #: centre of gravity jumps by 0.2–0.3 m when a passing person's cluster merges with a robot's and splits
     #: again; at 0.99 (gate 9.2) that jump fell outside the gate, the robot's track coasted and its bins
-    #: were learned into the background. Paper scenario: MOTA 0.789 → 0.804, RMS max (eq. 9) 0.38 → 0.52 m
-    #: (0.9999: MOTA 0.805 but RMS max 0.57 m, above the paper's 0.54)
+    #: were learned into the background. Paper scenario, measured before the background's recession cue: MOTA
+    #: 0.789 → 0.804, RMS max (eq. 9) 0.38 → 0.52 m (0.9999: MOTA 0.805 but RMS max 0.57 m, above the paper's
+    #: 0.54); docs/evaluation.md has the figures with everything in
     p_gate: float = 0.999
     #: λ, spatial density of clutter clusters (false moving clusters per m² and scan)
     clutter_density: float = 0.02
