@@ -326,3 +326,45 @@ class Service:
 def service_from_args(node: str, args: argparse.Namespace) -> Service:
     setup_logging(args.log_level)
     return Service(node, robot=args.robot, fleet=args.fleet, settings=settings_from_args(args))
+
+
+# --------------------------------------------------------------------------- feedback from the tracker
+
+
+class FeedbackGate:
+    """Whether a stage before the tracker (background, classifier) should hold its next frame until the
+    tracker's ``Verified`` of an earlier scan has come (docs/architecture.md, "Determinism between the
+    two"). It only says to wait while the tracker is alive (its liveliness token) and has sent a Verified
+    since it came up, so a pipeline without a tracker, or with one that restarts, never stalls. Runs in the
+    service's dispatch thread; ``on_change`` is called when the tracker comes or goes."""
+
+    def __init__(self, service: Service, on_change: Callable[[], None]) -> None:
+        self.service, self.on_change = service, on_change
+        self.tracker_alive = False
+        self.verified_seen = False
+        self.last_verified = -1
+
+    def subscribe(self) -> None:
+        """Follow the tracker's liveliness token (with its present state)."""
+        self.service.declare(self.service.session.liveliness().declare_subscriber(
+            keys.alive_key(self.service.fleet, self.service.robot, "tracker"), self._on_alive, history=True))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: hand over to the dispatch thread
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.service.call_soon(lambda: self.set_tracker_alive(alive))
+
+    def set_tracker_alive(self, alive: bool) -> None:
+        self.tracker_alive = alive
+        if not alive:
+            self.verified_seen = False
+        self.on_change()
+
+    def verified(self, scan_seq: int) -> None:
+        """The tracker's Verified of scan ``scan_seq`` has arrived (a late one of an older scan changes nothing)."""
+        self.last_verified = max(self.last_verified, int(scan_seq))
+        self.verified_seen = True
+
+    def waiting_for(self, scan_seq: int | None) -> bool:
+        """Whether the Verified of scan ``scan_seq`` is still to come and worth waiting for."""
+        return (scan_seq is not None and self.tracker_alive and self.verified_seen
+                and self.last_verified < scan_seq)

@@ -5,9 +5,9 @@ Subscribes ``…/driver/scan``, ``…/base/odom`` and ``…/tracker/verified``; 
 
 Determinism with ``artrack eval`` (docs/architecture.md): scan k is processed only after the Verified of
 scan k−1 has arrived, waiting at most ``--feedback-wait-ms``, and only while the tracker is alive and has
-sent a Verified before. Likewise, while odometry is flowing (an Odom arrived in the last second) and the
-scan carries none, it waits at most ``--odom-wait-ms`` for an Odom stamped at or after the scan. Scans are
-processed in arrival order; a wait never reorders them.
+sent a Verified before (``common.runtime.FeedbackGate``). Likewise, while odometry is flowing (an Odom
+arrived in the last second) and the scan carries none, it waits at most ``--odom-wait-ms`` for an Odom
+stamped at or after the scan. Scans are processed in arrival order; a wait never reorders them.
 """
 
 from __future__ import annotations
@@ -19,10 +19,8 @@ import time
 from collections import deque
 from dataclasses import replace
 
-import zenoh
-
 from common import keys, schema
-from common.runtime import Service, add_common_arguments, service_from_args
+from common.runtime import FeedbackGate, Service, add_common_arguments, service_from_args
 from services.background.attenuation import BackgroundConfig
 from services.background.pipeline import ODOM_SOURCES, BackgroundStage
 
@@ -56,9 +54,7 @@ class BackgroundService:
         self.pending: deque[tuple[schema.Scan, float]] = deque()
         self.last_processed: int | None = None
         self.last_done = -math.inf  # monotonic time the last scan was published
-        self.last_verified = -1
-        self.verified_seen = False
-        self.tracker_alive = False
+        self.feedback = FeedbackGate(service, self.drain)
         self.last_odom_wall = -math.inf
         self.latest_odom_stamp = -math.inf
         self._timer_due = math.inf
@@ -83,26 +79,14 @@ class BackgroundService:
 
     def on_verified(self, msg: schema.Verified) -> None:
         self.stage.on_verified(msg)
-        self.last_verified = msg.scan_seq
-        self.verified_seen = True
-        self.drain()
-
-    def on_tracker_alive(self, sample: zenoh.Sample) -> None:
-        alive = sample.kind == zenoh.SampleKind.PUT
-        self.service.call_soon(lambda: self._set_tracker_alive(alive))
-
-    def _set_tracker_alive(self, alive: bool) -> None:
-        self.tracker_alive = alive
-        if not alive:
-            self.verified_seen = False
+        self.feedback.verified(msg.scan_seq)
         self.drain()
 
     # ---- waiting and processing
 
     def _waits(self, scan: schema.Scan, now: float) -> tuple[bool, bool]:
         """(waiting for the Verified of the previous scan, waiting for odometry)."""
-        feedback = (self.tracker_alive and self.verified_seen and self.last_processed is not None
-                    and self.last_verified < self.last_processed)
+        feedback = self.feedback.waiting_for(self.last_processed)
         never_heard = self.last_processed is None and self.last_odom_wall == -math.inf
         odom = scan.odom is None and self.latest_odom_stamp < scan.stamp and (
             now - self.last_odom_wall < ODOM_FLOWING_S or never_heard)
@@ -175,7 +159,6 @@ def run(args: argparse.Namespace) -> int:
         service.subscribe(service.key(keys.SCAN), schema.Scan, node.on_scan)
         service.subscribe(service.key(keys.ODOM), schema.Odom, node.on_odom, counts_as_frame=False)
         service.subscribe(service.key(keys.VERIFIED), schema.Verified, node.on_verified, counts_as_frame=False)
-        service.declare(service.session.liveliness().declare_subscriber(
-            keys.alive_key(service.fleet, service.robot, "tracker"), node.on_tracker_alive, history=True))
+        node.feedback.subscribe()
         service.run()
     return 0

@@ -10,7 +10,8 @@ The file is saved atomically whenever the published model changes and at shutdow
 and kept aside, and a failing save is logged while the service keeps running.
 
 Determinism with ``artrack eval``: scan k is processed only after the Verified of scan k−1 arrived, waiting
-at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a Verified before.
+at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a Verified before
+(``common.runtime.FeedbackGate``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys, schema
-from common.runtime import Service, add_common_arguments, service_from_args
+from common.runtime import FeedbackGate, Service, add_common_arguments, service_from_args
 from services.classifier.model import ModelFileError, ModelStore
 from services.classifier.pipeline import ClassifierStage
 
@@ -60,9 +61,7 @@ class ClassifierService:
         self.publish_clusters = service.publisher(keys.CLUSTERS)
         self.publish_model = service.publisher(keys.MODEL)
         self.pending: deque[tuple[schema.Moving, float]] = deque()
-        self.last_verified = -1
-        self.verified_seen = False
-        self.tracker_alive = False
+        self.feedback = FeedbackGate(service, self.drain)
         self.published_version = -1
         self.saved_version = -1
         self.last_model_pub = 0.0
@@ -109,10 +108,7 @@ class ClassifierService:
         self.drain()
 
     def _must_wait(self) -> bool:
-        if not self.pending or not (self.tracker_alive and self.verified_seen):
-            return False
-        msg, _ = self.pending[0]
-        return self.last_verified < msg.scan_seq - 1
+        return bool(self.pending) and self.feedback.waiting_for(self.pending[0][0].scan_seq - 1)
 
     def drain(self) -> None:
         while self.pending:
@@ -127,8 +123,7 @@ class ClassifierService:
 
     def on_verified(self, msg: schema.Verified) -> None:
         self.stage.on_verified(msg)
-        self.last_verified = max(self.last_verified, msg.scan_seq)
-        self.verified_seen = True
+        self.feedback.verified(msg.scan_seq)
         self.drain()
 
     def on_fleet_sample(self, key_expr: str, msg: schema.Model) -> None:
@@ -160,16 +155,6 @@ class ClassifierService:
         if changed:
             self.service.log.info("fleet view changed", extra={"fields": {
                 "from": msg.origin, "version": msg.version, "categories": self.stage.view().count}})
-
-    def on_tracker_alive(self, sample: zenoh.Sample) -> None:
-        alive = sample.kind == zenoh.SampleKind.PUT
-        self.service.call_soon(lambda: self._set_tracker_alive(alive))
-
-    def _set_tracker_alive(self, alive: bool) -> None:
-        self.tracker_alive = alive
-        if not alive:
-            self.verified_seen = False
-            self.drain()
 
     def answer_query(self, query: zenoh.Query) -> None:
         query.reply(self.service.key(keys.MODEL), self.model_bytes)
@@ -217,8 +202,7 @@ def run(args: argparse.Namespace) -> int:
                           node.on_fleet_sample,  # type: ignore[arg-type]  # with_key: (key, msg)
                           counts_as_frame=False, with_key=True)
         service.declare(service.session.declare_queryable(service.key(keys.MODEL), node.answer_query))
-        service.declare(service.session.liveliness().declare_subscriber(
-            keys.alive_key(service.fleet, service.robot, "tracker"), node.on_tracker_alive, history=True))
+        node.feedback.subscribe()
         node.query_fleet(args.fleet_query_s)
         service.every(0.1, node.model_tick)
         service.every(0.25, node.report_view)
