@@ -31,6 +31,18 @@ def _plt():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _save(plt, fig, path: Path) -> None:  # type: ignore[no-untyped-def]
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _elapsed(log: RunLog) -> np.ndarray:
+    """Seconds since the first logged frame, per frame (the time axis of Fig. 5 and 6)."""
+    t = np.array([s.stamp for s in log.stats])
+    return t - t[0] if len(t) else t
+
+
 def figure_topview(log: RunLog, path: Path, title: str) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 7))
@@ -67,15 +79,12 @@ def figure_topview(log: RunLog, path: Path, title: str) -> None:
     ax.grid(alpha=0.3)
     if true_tracks or est:
         ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def figure_rms_tracks(log: RunLog, path: Path) -> None:
     plt = _plt()
-    t = np.array([s.stamp for s in log.stats])
-    t = t - t[0] if len(t) else t
+    t = _elapsed(log)
     rms = np.array([s.rms for s in log.stats])
     active = np.array([s.active_tracks for s in log.stats])
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -91,15 +100,12 @@ def figure_rms_tracks(log: RunLog, path: Path) -> None:
     a2.set_title("(B) number of active (confirmed) tracks")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def figure_nis(log: RunLog, path: Path) -> None:
     plt = _plt()
-    t = np.array([s.stamp for s in log.stats])
-    t = t - t[0] if len(t) else t
+    t = _elapsed(log)
     nis = np.array([s.nis for s in log.stats])
     lo = np.array([s.nis_lower for s in log.stats])
     hi = np.array([s.nis_upper for s in log.stats])
@@ -114,9 +120,7 @@ def figure_nis(log: RunLog, path: Path) -> None:
     ax.set_title("Time-averaged NIS test (eq. 10–11, Fig. 6)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def figure_votes(log: RunLog, path: Path) -> None:
@@ -132,9 +136,7 @@ def figure_votes(log: RunLog, path: Path) -> None:
     ax.set_xticks(np.arange(1, len(v) + 1))
     ax.set_title("Final voting vector (Fig. 4)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def figure_categories(profiles: dict[str, list[float]], path: Path) -> None:
@@ -151,9 +153,7 @@ def figure_categories(profiles: dict[str, list[float]], path: Path) -> None:
         ax.legend(fontsize=8)
     else:
         ax.text(0.5, 0.5, "no matched tracks with categories", ha="center", transform=ax.transAxes)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 FIGURES = ("topview.png", "rms_tracks.png", "nis.png", "votes.png", "categories.png")
