@@ -10,7 +10,6 @@ the service. All handlers run in one dispatch thread, in arrival order, so pure 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import queue
@@ -27,7 +26,8 @@ from typing import Any, TypeVar
 import psutil
 import zenoh
 
-from common import keys, schema
+from common import jsonio, keys, schema
+from common.config import Params, add_params_arguments, params_from_args
 from common.zconfig import ZenohSettings, open_session
 
 M = TypeVar("M", bound=schema.Message)
@@ -50,7 +50,7 @@ class JsonFormatter(logging.Formatter):
         out.update(getattr(record, "fields", {}) or {})
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
+        return jsonio.dumps(out)
 
 
 def setup_logging(level: str = "info") -> None:
@@ -90,7 +90,8 @@ class RateLimitedLog:
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    """The options every service takes: identity on the bus and how to reach the router."""
+    """The options every service takes: identity on the bus, how to reach the router, and the parameter
+    tree (``--preset``, ``--params``, ``--set``; common/config.py)."""
     g = p.add_argument_group("bus")
     g.add_argument("--robot", default=os.environ.get("ARTRACK_ROBOT") or keys.default_robot(),
                    help="robot name in key expressions (default: $ARTRACK_ROBOT or the host name)")
@@ -102,6 +103,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint to listen on; repeatable")
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
     g.add_argument("--log-level", default=os.environ.get("ARTRACK_LOG_LEVEL", "info"))
+    add_params_arguments(p)
 
 
 def settings_from_args(args: argparse.Namespace, mode: str = "client") -> ZenohSettings:
@@ -134,14 +136,16 @@ class Service:
     QUEUE_LIMIT = 10_000
 
     def __init__(self, node: str, *, robot: str, fleet: str = keys.DEFAULT_FLEET,
-                 settings: ZenohSettings | None = None) -> None:
+                 settings: ZenohSettings | None = None, params: Params | None = None) -> None:
         self.node = keys.check_chunk(node, "node")
+        self.params = params or Params()
         self.robot = keys.check_chunk(robot, "robot")
         self.fleet = keys.check_chunk(fleet, "fleet")
         self.settings = settings or ZenohSettings.from_env("client")
         self.log = logging.getLogger(f"artrack.{node}")
         self.rlog = RateLimitedLog(self.log)
         self.counters = Counters()
+        self._params_hash, self._params_tree = self.params.hash, self.params.as_dict()
         self.stop_event = threading.Event()
         self._queue: queue.Queue[tuple[Callable[..., Any], Any]] = queue.Queue(self.QUEUE_LIMIT)
         self._latencies: deque[float] = deque(maxlen=1000)
@@ -155,7 +159,9 @@ class Service:
         self._token: zenoh.LivelinessToken | None = None  # declared by run(): alive means subscribed and dispatching
         self._stats_pub = self.session.declare_publisher(keys.stats_key(self.fleet, self.robot, node))
         self.log.info("started", extra={"fields": {"robot": robot, "fleet": fleet, "mode": self.settings.mode,
-                                                   "connect": self.settings.connect}})
+                                                   "connect": self.settings.connect,
+                                                   "params_hash": self.params.hash,
+                                                   "params": self.params.as_dict()}})
 
     # ---- keys and publishing
 
@@ -239,6 +245,8 @@ class Service:
         lat = sorted(self._latencies)
         extra = dict(self.counters.extra)
         extra["errors"] = self.counters.errors
+        extra["params_hash"] = self._params_hash
+        extra["params"] = self._params_tree
         if lat:
             extra["latency_p99_ms"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
         return schema.Stats(
@@ -325,7 +333,8 @@ class Service:
 
 def service_from_args(node: str, args: argparse.Namespace) -> Service:
     setup_logging(args.log_level)
-    return Service(node, robot=args.robot, fleet=args.fleet, settings=settings_from_args(args))
+    return Service(node, robot=args.robot, fleet=args.fleet, settings=settings_from_args(args),
+                   params=params_from_args(args))
 
 
 # --------------------------------------------------------------------------- feedback from the tracker

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "s300": ("services.driver.capture", "S300 telegram tools (decode a raw capture)"),
     "eval": ("services.eval.run", "run the pipeline on a scenario or recording and score it"),
     "bench": ("services.eval.bench", "the performance suite"),
+    "params": ("services.params", "print the effective parameter tree as TOML"),
     "watch": ("services.observe.watch", "live terminal view of a robot's tracks and health"),
     "foxglove": ("services.observe.foxglove", "live Foxglove WebSocket view"),
     "record": ("services.observe.record", "record every artrack topic to MCAP"),
@@ -53,7 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"artrack {command}", description=(module.__doc__ or help_text))
     module.add_arguments(parser)
     args = parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except Exception as exc:
+        # a bad parameter file, preset or --set: one line, no traceback (common.config is imported only by
+        # the commands that take parameters, so that `artrack s300 decode` does not pay for pydantic)
+        config = sys.modules.get("common.config")
+        if config is None or not isinstance(exc, config.ParamsError):
+            raise
+        print(f"artrack {command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
+from common.config import BackgroundParams, Params
 from services.background.attenuation import (
     CASE_CONSISTENT,
     CASE_FARTHER,
     CASE_NEARER,
     CASE_REVEALED,
-    BackgroundConfig,
     attenuate_background,
     background_sigma,
     beam_bearings,
@@ -30,7 +30,13 @@ from services.background.attenuation import (
     update_background,
 )
 
-CFG = BackgroundConfig()
+CFG = Params().background
+MAX_RANGE = Params().scanner.max_range_m  # 9.6 m, the paper's range limit
+
+
+def bg_params(overrides: dict[str, object]) -> BackgroundParams:
+    """The background table with ``{"table.key": value}`` overrides (keys under ``background.``)."""
+    return Params().with_overrides({f"background.{k}": v for k, v in overrides.items()}).background
 N, AMIN, INC = 361, -math.pi / 2, math.pi / 360
 
 
@@ -43,14 +49,14 @@ def _update(r_prior, w_prior, ranges, *, sigma=0.0, frozen=None, no_return=None,
         r_prior, np.asarray(w_prior, np.int32), ranges,
         np.zeros(n, bool) if no_return is None else np.asarray(no_return, bool),
         np.full(n, float(sigma)), np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool),
-        config, None if unobserved is None else np.asarray(unobserved, bool))
+        config, MAX_RANGE, None if unobserved is None else np.asarray(unobserved, bool))
 
 
 # --------------------------------------------------------------------------- eq. 4 and eq. 6
 
 
 def test_eq4_case1_consistent_takes_reading_and_weight_grows():
-    printed = BackgroundConfig(follow_nearer=1.0)  # eq. 4 as printed
+    printed = bg_params({"slow_approach.follow_nearer": 1.0})  # eq. 4 as printed
     r_back, w, moving, case, refreshed = _update([5.0, 5.0, 5.0], [10, 20, 1], [5.1, 4.7, 5.39], config=printed)
     np.testing.assert_allclose(r_back, [5.1, 4.7, 5.39])
     assert w.tolist() == [11, 20, 2]  # +1, capped at w_max = 20
@@ -66,9 +72,9 @@ def test_a_slow_approach_along_the_beam_becomes_moving():
     """A surface coming 3 cm per scan towards the scanner (0.4 m/s at 12.5 Hz) stays inside δ from scan to
     scan; eq. 4 as printed follows it for ever, the slow follow lets it leave the tolerance."""
     n = 20
-    for cfg, expect in ((BackgroundConfig(free_space_check=False), True),
-                        (BackgroundConfig(free_space_check=False, follow_nearer=1.0), False)):
-        bg = initialise_background(np.full(n, 6.0), AMIN, INC, cfg)
+    for cfg, expect in ((bg_params({"free_space.enabled": False}), True),
+                        (bg_params({"free_space.enabled": False, "slow_approach.follow_nearer": 1.0}), False)):
+        bg = initialise_background(np.full(n, 6.0), AMIN, INC, MAX_RANGE, cfg)
         seen = False
         for k in range(1, 40):
             scan = np.full(n, 6.0)
@@ -144,7 +150,7 @@ def test_no_return_behind_surface_is_weak_evidence():
 def test_unknown_bins_take_the_reading_with_initial_weight():
     r_back, w, moving, _, _ = _update([np.nan, np.nan], [5, 5], [3.0, 9.6], no_return=[False, True])
     np.testing.assert_allclose(r_back, [3.0, 9.6])
-    assert w.tolist() == [CFG.w_init, CFG.w_no_return] and not moving.any()
+    assert w.tolist() == [CFG.attenuation.w_init, CFG.attenuation.w_no_return] and not moving.any()
 
 
 def test_a_verified_target_in_an_unknown_bin_is_not_learned():
@@ -152,8 +158,9 @@ def test_a_verified_target_in_an_unknown_bin_is_not_learned():
     range limit (a no return's weight), and the target is nearer than it on the next scan, i.e. moving."""
     r_back, w, moving, _, _ = _update([np.nan, np.nan, np.nan], [5, 5, 5], [3.0, 3.0, 9.6],
                                       frozen=[True, False, True], no_return=[False, False, True])
-    np.testing.assert_allclose(r_back, [CFG.max_range_m, 3.0, 9.6])
-    assert w.tolist() == [CFG.w_no_return, CFG.w_init, CFG.w_no_return] and not moving.any()
+    np.testing.assert_allclose(r_back, [MAX_RANGE, 3.0, 9.6])
+    a = CFG.attenuation
+    assert w.tolist() == [a.w_no_return, a.w_init, a.w_no_return] and not moving.any()
     _, _, moving, case, _ = _update(r_back, w, [3.02, 3.02, 9.6], frozen=[True, False, True],
                                     no_return=[False, False, True])
     assert moving.tolist() == [True, False, False] and case[0] == CASE_NEARER
@@ -170,17 +177,17 @@ def test_complete_verified_extends_moving_beams_along_the_target_surface_only():
     moving = np.zeros(N, bool)
     moving[[179, 180, 181]] = True
     frozen = occlusion_mask(np.array([[165, 186]]), N)
-    out = complete_verified(moving, r, b, frozen, CFG.target_gap_m, CFG.completion_radius_m)
+    out = complete_verified(moving, r, b, frozen, CFG.surface.gap_m, CFG.verified.completion_radius_m)
     assert set(np.flatnonzero(out)) == set(robot)  # the wall at 8 m is frozen too but not joined to the face
     # a longer face: beams more than completion_radius_m from every moving beam stay as they were
     r2 = np.full(N, 8.0)
     face = np.arange(150, 182)
     r2[face] = 4.0 / np.cos(b[face])
     wide = occlusion_mask(np.array([[140, 190]]), N)
-    out2 = complete_verified(moving, r2, b, wide, CFG.target_gap_m, CFG.completion_radius_m)
+    out2 = complete_verified(moving, r2, b, wide, CFG.surface.gap_m, CFG.verified.completion_radius_m)
     y = 4.0 * np.tan(b)
     joined = np.flatnonzero(out2)
-    assert joined.min() > 150 and np.all(np.abs(y[joined] - y[179]) < CFG.completion_radius_m + 0.05)
+    assert joined.min() > 150 and np.all(np.abs(y[joined] - y[179]) < CFG.verified.completion_radius_m + 0.05)
     # no eq. 4 moving beam in the span: nothing is made up; outside the frozen bins nothing changes
     assert not complete_verified(np.zeros(N, bool), r, b, frozen, 0.15, 0.6).any()
     np.testing.assert_array_equal(complete_verified(moving, r, b, None, 0.15, 0.6), moving)
@@ -192,7 +199,7 @@ def test_revealed_reading_is_not_moving_and_becomes_background():
     assert case.tolist() == [CASE_REVEALED, CASE_NEARER]
     assert moving.tolist() == [False, True]
     np.testing.assert_allclose(r_back, [2.0, 5.0])
-    assert w.tolist() == [CFG.w_init, 19]
+    assert w.tolist() == [CFG.attenuation.w_init, 19]
 
 
 def test_clean_ranges_no_return_kinds():
@@ -215,8 +222,9 @@ def test_sigma_adapts_to_a_noisy_bin():
     rng = np.random.default_rng(3)
     n = 50
     base = np.full(n, 5.0)
-    cfg = BackgroundConfig(free_space_check=False, follow_nearer=1.0)  # eq. 4 as printed: σ of the readings
-    bg = initialise_background(base, AMIN, INC, cfg)
+    # eq. 4 as printed: σ of the readings
+    cfg = bg_params({"free_space.enabled": False, "slow_approach.follow_nearer": 1.0})
+    bg = initialise_background(base, AMIN, INC, MAX_RANGE, cfg)
     still = np.zeros(3)
     for _ in range(23):
         scan = base + rng.normal(0.0, 0.005, n)
@@ -350,10 +358,10 @@ def test_attenuate_freeze_over_frames_versus_absorption():
     scan = base.copy()
     scan[18:22] = 2.0
     frozen = occlusion_mask(np.array([[17, 22]]), n)
-    cfg = BackgroundConfig()
+    cfg = CFG
     out = {}
     for freeze in (False, True):
-        bg = initialise_background(base, AMIN, INC, cfg)
+        bg = initialise_background(base, AMIN, INC, MAX_RANGE, cfg)
         for _ in range(5):
             bg, _ = attenuate_background(bg, base, np.zeros(3), cfg)  # weights reach 15
         counts = []
@@ -380,9 +388,9 @@ def test_verified_target_is_not_learned_into_the_background():
                              CASE_REVEALED]
     # frozen: the surface behind is kept; free: 4.0 is followed by follow_nearer, 3.0 revealed is taken
     assert r_back[[0, 2, 4]].tolist() == [5.0, 5.0, 5.0]
-    assert r_back[1] == pytest.approx(5.0 - CFG.follow_nearer * 1.0)
+    assert r_back[1] == pytest.approx(5.0 - CFG.slow_approach.follow_nearer * 1.0)
     assert r_back[5] == 3.0
-    assert w.tolist() == [10, 11, 10, 11, 10, CFG.w_init]
+    assert w.tolist() == [10, 11, 10, 11, 10, CFG.attenuation.w_init]
 
 
 # --------------------------------------------------------------------------- receding targets
@@ -407,10 +415,10 @@ def test_a_target_receding_along_the_beams_is_moving_only_with_the_recession_cue
     recession_threshold_m (the completion of a verified target then takes the rest of its face), and no beam
     of the wall is."""
     b = beam_bearings(N, AMIN, INC)
-    for threshold in (math.inf, CFG.recession_threshold_m):
+    for threshold in (math.inf, CFG.recession.threshold_m):
         rng = np.random.default_rng(3)
-        cfg = BackgroundConfig(recession_threshold_m=threshold)
-        bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, cfg)
+        cfg = bg_params({"recession.threshold_m": threshold})
+        bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, MAX_RANGE, cfg)
         on_face, elsewhere = [], 0
         for k in range(1, 31):
             rk = 4.0 + 0.032 * k
@@ -429,7 +437,7 @@ def test_a_target_receding_along_the_beams_is_moving_only_with_the_recession_cue
 def test_a_still_scene_with_range_noise_has_no_receding_surface():
     b = beam_bearings(N, AMIN, INC)
     rng = np.random.default_rng(4)
-    bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, CFG)
+    bg = initialise_background(_box_scan(b, 4.0), AMIN, INC, MAX_RANGE, CFG)
     for _ in range(200):
         bg, res = attenuate_background(bg, _box_scan(b, 4.0, rng), np.zeros(3), CFG)
         assert res.counts["receding"] == 0 and not res.moving.any()

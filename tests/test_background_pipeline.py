@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 
 from common import schema
+from common.config import Params
 from common.geometry import compose, relative, wrap_angle
-from services.background.attenuation import BackgroundConfig, beam_bearings
+from services.background.attenuation import beam_bearings
 from services.background.pipeline import BackgroundStage
 from tests.conftest import need_data
 
 N, AMIN, INC = 361, -math.pi / 2, math.pi / 360
 ROOM = (-2.0, 10.0, -3.0, 4.0)  # xmin, xmax, ymin, ymax
 PILLARS = [(3.0, 2.0, 0.3), (6.0, -1.5, 0.4), (8.0, 2.5, 0.25)]
+NO_ICP = Params().with_overrides({"background.registration.enabled": False})  # odometry alone
 
 
 def cast(pose: np.ndarray, discs: list[tuple[float, float, float]], n: int = N, amin: float = AMIN,
@@ -92,7 +94,7 @@ def test_first_scan_initialises_the_map_and_nothing_moves():
 
 def test_static_room_while_driving_has_few_moving_beams():
     for icp in (True, False):
-        moving, _ = drive(BackgroundStage(BackgroundConfig(icp_enabled=icp)), 80)
+        moving, _ = drive(BackgroundStage(Params().with_overrides({"background.registration.enabled": icp})), 80)
         total = sum(int(m.moving.sum()) for m in moving)
         # measured 0.6 % (ICP) and 0.3 % (odometry alone, which is exact here), all at the pillars' edges
         assert total <= 0.01 * 80 * N, (icp, total)
@@ -130,7 +132,7 @@ def test_pose_is_odometry_corrected_by_icp():
     assert err < 0.4 * odom_err
     assert sum(m.icp_used for m in moving[1:]) >= 55
     # without ICP, Moving.pose is the odometry chain itself
-    plain, _ = drive(BackgroundStage(BackgroundConfig(icp_enabled=False)), 60, scale=1.1)
+    plain, _ = drive(BackgroundStage(NO_ICP), 60, scale=1.1)
     assert np.linalg.norm(plain[-1].pose[:2] - truths[-1][:2]) == pytest.approx(odom_err, rel=0.1)
 
 
@@ -213,7 +215,7 @@ def test_odometry_sources_scan_buffer_interpolation_and_icp_only():
 
 def test_verified_occlusion_freezes_weights_on_the_next_scan():
     # freeze_hold_frames=1: the freeze of eq. 6 as printed, on the next scan only
-    stage = BackgroundStage(BackgroundConfig(icp_enabled=False, freeze_hold_frames=1))  # bins map one to one
+    stage = BackgroundStage(NO_ICP.with_overrides({"background.verified.freeze_hold_frames": 1}))  # bins map one to one
     base = cast(np.zeros(3), PILLARS)
     for k in range(4):
         stage.on_scan(scan_msg(k, base))
@@ -239,8 +241,7 @@ def test_verified_occlusion_freezes_weights_on_the_next_scan():
 def test_verified_occlusion_holds_for_freeze_hold_frames_and_follows_the_heading():
     """One Verified for scan 4 freezes scans 5, 6, 7 with freeze_hold_frames=3, then weights fall; the span is
     a bearing, so when the observer turns by 2 beams the frozen bins move by 2 beams the other way."""
-    cfg = BackgroundConfig(icp_enabled=False, freeze_hold_frames=3)
-    stage = BackgroundStage(cfg)
+    stage = BackgroundStage(NO_ICP.with_overrides({"background.verified.freeze_hold_frames": 3}))
     base = cast(np.zeros(3), PILLARS)
     for k in range(5):
         stage.on_scan(scan_msg(k, base, odom=np.zeros(3)))
@@ -253,12 +254,12 @@ def test_verified_occlusion_holds_for_freeze_hold_frames_and_follows_the_heading
         m = stage.on_scan(scan_msg(k, cast(turned, PILLARS), odom=turned))
         frozen.append(m.diagnostics["frozen"])
         if k == 7:
-            first = int(np.flatnonzero(stage.map is not None and _last_frozen(stage, cfg, N))[0])
+            first = int(np.flatnonzero(stage.map is not None and _last_frozen(stage, N))[0])
             assert first == span[0, 0] - 2  # the target's bearing is 2 beams lower in the turned scan
     assert frozen == [11, 11, 11, 0]
 
 
-def _last_frozen(stage: BackgroundStage, cfg: BackgroundConfig, n: int) -> np.ndarray:
+def _last_frozen(stage: BackgroundStage, n: int) -> np.ndarray:
     """The frozen mask the stage would use for its next scan at its present heading (for the test above)."""
     stage._last_seq = stage._last_seq - 1 if stage._last_seq is not None else None  # the scan just taken
     mask = stage._frozen_mask(n, float(stage.pose[2]))
@@ -270,11 +271,11 @@ def _last_frozen(stage: BackgroundStage, cfg: BackgroundConfig, n: int) -> np.nd
 
 
 def _run_recording(path: str, limit: int | None = None,
-                   config: BackgroundConfig | None = None) -> list[schema.Moving]:
+                   params: Params | None = None) -> list[schema.Moving]:
     from services.driver.recordings import read_recording, record_to_scan
 
     rec = read_recording(path)
-    stage = BackgroundStage(config)
+    stage = BackgroundStage(params)
     return [stage.on_scan(record_to_scan(s, robot="r", seq=i)) for i, s in enumerate(rec.scans[:limit])]
 
 
@@ -283,7 +284,8 @@ def test_mit_csail_moving_points_per_frame():
     cue adds at most about one beam a scan of static structure (measured 9.66 → 10.55; docstring of
     attenuation.py, "Receding targets")."""
     path = str(need_data("mit-csail.clf.gz"))
-    eq4 = _run_recording(path, limit=500, config=BackgroundConfig(recession_threshold_m=math.inf))
+    eq4_only = Params().with_overrides({"background.recession.threshold_m": math.inf})
+    eq4 = _run_recording(path, limit=500, params=eq4_only)
     out = _run_recording(path, limit=500)
     eq4_frame = np.array([m.beams.shape[0] for m in eq4])
     per_frame = np.array([m.beams.shape[0] for m in out])

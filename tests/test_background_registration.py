@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from common.config import RegistrationParams
 from common.geometry import compose, relative
-from services.background.attenuation import BackgroundConfig, beam_bearings, returns_mask
+from services.background.attenuation import beam_bearings, returns_mask
 from services.background.registration import FrameRegistration, matrix_to_pose, pose_to_matrix
 from tests.conftest import need_data
 
@@ -128,7 +129,7 @@ def test_too_few_points_fall_back(scans):
 
 
 def test_icp_disabled_passes_the_guess_through(scans):
-    reg = FrameRegistration(BackgroundConfig(icp_enabled=False))
+    reg = FrameRegistration(RegistrationParams(enabled=False))
     reg.set_reference(_points(scans[200]))
     guess = np.array([0.2, 0.1, 0.05])
     res = reg.register(_points(scans[201]), guess)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.config import ClusteringParams
 from services.classifier.clustering import (
-    ClusteringConfig,
     cluster_moving_points,
     local_minima,
     smooth_scan,
@@ -168,7 +168,7 @@ def test_distance_clustering_and_local_minima_filter() -> None:
     a = -np.pi / 2 + INC * np.arange(n)
     moving = np.r_[40:46, 100:110, 150:160]
     pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
-    unfiltered = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringConfig(local_minima_filter=False))
+    unfiltered = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringParams(local_minima_filter=False))
     assert unfiltered.count == 3
     np.testing.assert_array_equal(unfiltered.beam_span, [[40, 45], [100, 109], [150, 159]])
     kept = cluster_moving_points(pts, moving, ranges, 9.6)
@@ -194,7 +194,7 @@ def test_a_partly_moving_object_keeps_its_cluster_by_its_own_minimum() -> None:
     relaxed = cluster_moving_points(pts, moving, ranges, 9.6, angle_increment=INC)
     np.testing.assert_array_equal(relaxed.beam_span, [[60, 62]])  # minimum 5 beams (0.13 m) away
     assert not local_minima(smooth_scan(ranges, 9.6, 5))[[0, -1]].any()
-    off = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringConfig(minimum_search_m=0.0),
+    off = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringParams(minimum_search_m=0.0),
                                 angle_increment=INC)
     assert off.count == 0
 
@@ -202,14 +202,14 @@ def test_a_partly_moving_object_keeps_its_cluster_by_its_own_minimum() -> None:
 def test_distance_break_threshold() -> None:
     pts = np.array([[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [1.0, 0.55], [1.0, 0.6]])
     cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
-                               ClusteringConfig(break_distance_m=0.3, local_minima_filter=False))
+                               ClusteringParams(break_distance_m=0.3, local_minima_filter=False))
     np.testing.assert_array_equal(cs.offsets, [0, 3, 5])
     cs = cluster_moving_points(pts, np.arange(5), np.full(5, 1.0), 9.6,
-                               ClusteringConfig(break_distance_m=0.4, local_minima_filter=False))
+                               ClusteringParams(break_distance_m=0.4, local_minima_filter=False))
     np.testing.assert_array_equal(cs.offsets, [0, 5])
     # the default (0.5 m) keeps a person's legs in mid-stride (0.45 m apart) together, splits at 0.6 m
     legs = np.array([[3.0, 0.0], [3.0, 0.06], [3.0, 0.51], [3.0, 0.57], [3.0, 1.17], [3.0, 1.23]])
-    cs = cluster_moving_points(legs, np.arange(6), np.full(6, 3.0), 9.6, ClusteringConfig(local_minima_filter=False))
+    cs = cluster_moving_points(legs, np.arange(6), np.full(6, 3.0), 9.6, ClusteringParams(local_minima_filter=False))
     np.testing.assert_array_equal(cs.offsets, [0, 4, 6])
 
 

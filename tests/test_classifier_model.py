@@ -215,7 +215,7 @@ def test_batched_classification_equals_fuzzy_art_classify() -> None:
         art.learn(v)
     probes = np.clip(centres[rng.integers(0, 6, 300)] + rng.normal(0, 0.06, (300, 14)), 0, 1)
     probes[:5] = centres[0]
-    got = classify_with(art.weights, l1_rows(art.weights), probes, ClassifierStage().config.art)
+    got = classify_with(art.weights, l1_rows(art.weights), probes, ClassifierStage().config.fuzzy_art)
     want = np.array([art.classify(p) for p in probes])
     assert (want == -1).any() and (want >= 0).any()
     np.testing.assert_array_equal(got, want)

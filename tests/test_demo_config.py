@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from services.observe.demo import STOP_ORDER, make_plan, pick_port, programs
+from common.config import load_params
+from services.observe.demo import STOP_ORDER, child_env, make_plan, pick_port, programs
 from services.observe.supervisor import Program, Supervisord, render_config
 
 
@@ -58,7 +59,10 @@ def test_demo_config_is_what_supervisord_reads(tmp_path: Path) -> None:
             assert "--duration 12" in pc.command and f"--pty-link {plan.run_dir / 's300'}" in pc.command
         else:
             assert pc.autostart is True and pc.autorestart is RestartUnconditionally
-    assert f"--serial {plan.run_dir / 's300'} --clock scan --rate-hz 12.5" in pcs["driver"].command
+    assert f"--serial {plan.run_dir / 's300'} --clock scan" in pcs["driver"].command
+    # every program reads the one parameter tree of the run: the scenario's scanner (12.5 Hz for the clock)
+    assert child_env(plan)["ARTRACK_PARAMS"] == str(plan.params_file)
+    assert load_params(files=[plan.params_file], environ={}).scanner.rate_hz == 12.5
     assert f"record -o {plan.recording}" in pcs["recorder"].command
 
 

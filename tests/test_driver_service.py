@@ -213,7 +213,7 @@ def test_driver_process_reconnects_and_loses_no_intact_telegram(router: Router, 
                                                                  tmp_path: Path) -> None:
     link = tmp_path / "ttyS300"
     port = Pty(link)
-    proc = driver(router, "--serial", str(link), "--clock", "scan", "--rate-hz", str(RATE_HZ))
+    proc = driver(router, "--serial", str(link), "--clock", "scan", "--set", f"scanner.rate_hz={RATE_HZ}")
     rng = np.random.default_rng(3)
     try:
         def stats_say(**want: object) -> Callable[[], bool]:
@@ -285,8 +285,8 @@ def test_capture_replay_with_scan_clock(router: Router, bus: Collector, tmp_path
         stream += s300.encode_telegram(_words(rng), protocol=("1.02", "1.03")[k % 2], scan=40 + 2 * k)
     cap = tmp_path / "cap.bin"
     cap.write_bytes(bytes(stream))
-    proc = driver(router, "--capture", str(cap), "--speed", "fast", "--clock", "scan", "--rate-hz", "25",
-                  "--fov-deg", "270", "--max-range", "81.91")
+    proc = driver(router, "--capture", str(cap), "--speed", "fast", "--clock", "scan",
+                  "--set", "scanner.rate_hz=25", "--set", "scanner.fov_deg=270", "--set", "scanner.max_range_m=81.91")
     try:
         assert proc.wait(timeout=60) == 0
         bus.wait(lambda: len(bus.of("scan")) == 20, 10, "20 scans")

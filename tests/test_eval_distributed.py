@@ -80,7 +80,7 @@ def first_difference(src: Any, collector: Any) -> str | None:
 @pytest.mark.timeout(180)
 def test_distributed_scenario_equals_in_process(tmp_path: Path) -> None:
     from services.eval.distributed import _log_collected, collect
-    from services.eval.run import evaluate, write_outputs
+    from services.eval.run import evaluate, source_params, write_outputs
     from services.eval.scoring import RunLog, ScoringConfig
     from services.eval.sources import open_source
 
@@ -88,7 +88,7 @@ def test_distributed_scenario_equals_in_process(tmp_path: Path) -> None:
     toml.write_text(SHORT)
     m_in = evaluate(str(toml), tmp_path / "inproc", figures=False)
     src = open_source(str(toml), robot="eval")
-    collector = collect(src, str(toml), "eval", timeout=20)
+    collector = collect(src, str(toml), "eval", source_params(src), timeout=20)
     log = RunLog()
     _log_collected(src, collector, log)  # exactly what run_distributed does after collecting
     m_di = log.metrics(ScoringConfig(), scenario=True)
@@ -105,17 +105,35 @@ def test_distributed_scenario_equals_in_process(tmp_path: Path) -> None:
         assert json.dumps(m_in[k]) == json.dumps(m_di[k]), k
 
 
-@pytest.mark.timeout(120)
-def test_distributed_recording_cli_equals_in_process(tmp_path: Path) -> None:
+NON_DEFAULT = """
+[background.attenuation]
+delta_m = 0.35
+[classifier.fuzzy_art]
+rho = 0.9
+[tracker.management]
+confirm_m = 3
+"""
+
+
+@pytest.mark.timeout(150)
+def test_distributed_recording_cli_equals_in_process_with_a_parameter_file(tmp_path: Path) -> None:
+    """Every process reads the same non-default tree: the distributed run still equals the in-process one,
+    and the tree did change the result (against the defaults)."""
     rec = need_data("tamu_example3.npz")
-    for name, extra in (("inproc", []), ("dist", ["--distributed", "--timeout", "20"])):
+    params = tmp_path / "params.toml"
+    params.write_text(NON_DEFAULT)
+    runs = (("default", []), ("inproc", ["--params", str(params)]),
+            ("dist", ["--params", str(params), "--distributed", "--timeout", "20"]))
+    for name, extra in runs:
         r = subprocess.run(artrack_cmd("eval", str(rec), "--out", str(tmp_path / name), "--no-figures", *extra),
                            cwd=ROOT, capture_output=True, text=True, timeout=100)
         assert r.returncode == 0, r.stderr[-3000:]
     a = (tmp_path / "inproc" / "tracks.jsonl").read_text()
     assert a.count("\n") == 71 and '"confirmed": true' in a
     assert (tmp_path / "dist" / "tracks.jsonl").read_text() == a
+    assert (tmp_path / "default" / "tracks.jsonl").read_text() != a  # the parameters took effect
     ma = json.loads((tmp_path / "inproc" / "metrics.json").read_text())
     mb = json.loads((tmp_path / "dist" / "metrics.json").read_text())
     assert mb["distributed"] is True and ma["distributed"] is False
     assert mb["votes"] == ma["votes"] and mb["tracks_confirmed"] == ma["tracks_confirmed"]
+    assert ma["params"]["classifier"]["fuzzy_art"]["rho"] == 0.9 and ma["params_hash"] == mb["params_hash"]

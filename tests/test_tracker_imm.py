@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, IMMEstimator, KalmanFilter
 
+from common.config import IMMParams
 from services.tracker import imm, models
 
 DT = 0.08
@@ -41,7 +42,7 @@ def turning_truth(steps: int, dt: float, seed: int) -> np.ndarray:
 
 
 def test_imm_equals_filterpy_over_200_steps() -> None:
-    cfg = imm.IMMConfig()
+    cfg = IMMParams()
     z_all = turning_truth(200, DT, seed=3)
     x0 = np.array([z_all[0, 0], 0.5, z_all[0, 1], 0.2, 0.1])
     P0 = np.diag([0.1, 1.0, 0.1, 1.0, 0.3])
@@ -50,14 +51,14 @@ def test_imm_equals_filterpy_over_200_steps() -> None:
     kf.F = models.cv_transition(DT)
     kf.Q = models.cv_process_noise(DT, cfg.q_cv)
     kf.H = models.H.copy()
-    kf.R = cfg.measurement_noise()
+    kf.R = imm.measurement_noise(cfg)
     ekf = CTEKF(DT)
     ekf.Q = models.ct_process_noise(DT, cfg.q_ct, cfg.q_omega)
-    ekf.R = cfg.measurement_noise()
+    ekf.R = imm.measurement_noise(cfg)
     for f in (kf, ekf):
         f.x = x0.reshape(5, 1).copy()
         f.P = P0.copy()
-    ref = IMMEstimator([kf, ekf], np.array(cfg.mu0), cfg.transition_matrix())
+    ref = IMMEstimator([kf, ekf], np.array(cfg.mu0), imm.transition_matrix(cfg))
 
     x = np.stack([x0, x0])[None]
     P = np.stack([P0, P0])[None]

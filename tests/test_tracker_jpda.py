@@ -16,6 +16,7 @@ from stonesoup.types.state import GaussianState
 from stonesoup.types.track import Track
 from stonesoup.updater.kalman import KalmanUpdater
 
+from common.config import IMMParams, JPDAParams
 from services.tracker import imm, jpda, models
 
 DT = 0.08
@@ -35,7 +36,7 @@ def random_case(rng: np.random.Generator, n_tracks: int, n_meas: int, spread: fl
     return x, P, z
 
 
-def ours(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: jpda.JPDAConfig, q: float, sigma: float,
+def ours(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: JPDAParams, q: float, sigma: float,
          split: bool = True, max_events: int | None = None) -> jpda.Association:
     """Our CV prediction and JPDA on the same priors (ω = 0, no ω uncertainty)."""
     n = x4.shape[0]
@@ -44,17 +45,17 @@ def ours(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: jpda.JPDAConfig, q:
     P = np.zeros((n, 5, 5))
     P[:, :4, :4] = P4
     xp, Pp = models.cv_predict(x, P, DT, models.cv_process_noise(DT, q))
-    icfg = imm.IMMConfig(sigma_z=sigma)
+    icfg = IMMParams(sigma_z=sigma)
     pred = imm.with_measurement_prediction(xp[:, None], Pp[:, None], np.ones((n, 1)), icfg)
     _, d2, lik = imm.innovations(pred, z)
     gated = d2[:, 0] <= jpda.gate_threshold(cfg.p_gate)
     ell = cfg.p_detect * lik[:, 0] / cfg.clutter_density
     if max_events is not None:
-        cfg = jpda.JPDAConfig(cfg.p_detect, cfg.p_gate, cfg.clutter_density, max_events)
+        cfg = cfg.model_copy(update={"enumeration_max_events": max_events})
     return jpda.associate(ell, gated, 1.0 - cfg.p_detect * cfg.p_gate, cfg, split=split)
 
 
-def stonesoup_beta(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: jpda.JPDAConfig, q: float, sigma: float,
+def stonesoup_beta(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: JPDAParams, q: float, sigma: float,
                    associator: type = JPDA) -> np.ndarray:
     transition = CombinedLinearGaussianTransitionModel([ConstantVelocity(q), ConstantVelocity(q)])
     measurement = LinearGaussian(ndim_state=4, mapping=(0, 2), noise_covar=sigma**2 * np.eye(2))
@@ -76,7 +77,7 @@ def stonesoup_beta(x4: np.ndarray, P4: np.ndarray, z: np.ndarray, cfg: jpda.JPDA
 @pytest.mark.parametrize("seed", range(8))
 def test_marginals_equal_stonesoup_brute_force_jpda(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    cfg = jpda.JPDAConfig(p_detect=0.85, p_gate=0.99, clutter_density=0.3)
+    cfg = JPDAParams(p_detect=0.85, p_gate=0.99, clutter_density=0.3)
     x, P, z = random_case(rng, 3, 5, spread=0.4)
     mine = ours(x, P, z, cfg, q=0.3, sigma=0.1)
     ref = stonesoup_beta(x, P, z, cfg, q=0.3, sigma=0.1)
@@ -91,7 +92,7 @@ def test_marginals_equal_stonesoup_brute_force_jpda(seed: int) -> None:
 @pytest.mark.parametrize("seed", range(3))
 def test_ehm_equals_enumeration_and_stonesoup_ehm_on_larger_cases(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
-    cfg = jpda.JPDAConfig(p_detect=0.9, p_gate=0.99, clutter_density=0.2)
+    cfg = JPDAParams(p_detect=0.9, p_gate=0.99, clutter_density=0.2)
     x, P, z = random_case(rng, 7, 12, spread=0.8)
     ehm = ours(x, P, z, cfg, q=0.3, sigma=0.1, split=False, max_events=0)
     enum = ours(x, P, z, cfg, q=0.3, sigma=0.1, split=False, max_events=10**9)
@@ -122,7 +123,7 @@ def test_ehm_handles_a_large_group_exactly() -> None:
 @pytest.mark.parametrize("seed", range(5))
 def test_splitting_into_groups_changes_nothing(seed: int) -> None:
     rng = np.random.default_rng(200 + seed)
-    cfg = jpda.JPDAConfig(p_detect=0.9, p_gate=0.99, clutter_density=0.1)
+    cfg = JPDAParams(p_detect=0.9, p_gate=0.99, clutter_density=0.1)
     # three separate crowds of 3 tracks: several independent groups
     parts = [random_case(rng, 3, 4, spread=0.4) for _ in range(3)]
     x = np.concatenate([p[0] + np.array([6.0 * k, 0.0, 0.0, 0.0]) for k, p in enumerate(parts)])
@@ -163,7 +164,7 @@ def test_a_pathological_crowd_falls_back_to_loopy_belief_propagation() -> None:
     rng = np.random.default_rng(9)
     ell = rng.uniform(0.5, 20.0, (30, 30))
     gated = np.ones((30, 30), bool)
-    cfg = jpda.JPDAConfig(ehm_max_nodes=2000)
+    cfg = JPDAParams(ehm_max_nodes=2000)
     result = jpda.associate(ell, gated, 0.1, cfg)
     assert result.approximate_groups == 1 and result.largest_group == 30
     np.testing.assert_allclose(result.beta.sum(axis=1), 1.0, atol=1e-9)

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.config import ManagementParams
 from services.tracker import imm, management
 
 
 def _table(xy: list[tuple[float, float]], confirmed: list[bool], misses: list[int]) -> management.TrackTable:
-    cfg = management.ManagementConfig()
+    cfg = ManagementParams()
     z = np.asarray(xy, float)
     t = management.new_tracks(z, 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(len(xy), np.int64),
                               np.ones(len(xy), bool), cfg)
@@ -19,7 +20,7 @@ def _table(xy: list[tuple[float, float]], confirmed: list[bool], misses: list[in
 
 def _delete(t: management.TrackTable) -> list[bool]:
     xbar, Pbar = imm.combine(t.x, t.P, t.mu)
-    return management.to_delete(t, xbar, Pbar, management.ManagementConfig()).tolist()
+    return management.to_delete(t, xbar, Pbar, ManagementParams()).tolist()
 
 
 def test_coalesced_confirmed_tracks_keep_the_older_or_the_one_that_sees_the_target() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
+from common.config import IMMParams, ManagementParams
 from services.tracker import management, metrics, models
 
 
@@ -86,7 +87,7 @@ def test_time_averaged_nis_of_a_consistent_filter_sits_inside_its_band() -> None
     mostly inside the 95 % band."""
     from services.tracker import imm
 
-    cfg = imm.IMMConfig(transition=((1.0, 0.0), (0.0, 1.0)), mu0=(1.0, 0.0), sigma_z=0.05)
+    cfg = IMMParams(transition=((1.0, 0.0), (0.0, 1.0)), mu0=(1.0, 0.0), sigma_z=0.05)
     rng = np.random.default_rng(3)
     dt = 0.08
     F, Q = models.cv_transition(dt), models.cv_process_noise(dt, cfg.q_cv)
@@ -128,7 +129,7 @@ def test_frequent_category_and_acceptable_categories() -> None:
 
 
 def test_initiation_keeps_new_tracks_apart() -> None:
-    cfg = management.ManagementConfig()
+    cfg = ManagementParams()
     z = np.array([[0.0, 0.0], [0.2, 0.0], [1.0, 0.0], [5.0, 5.0], [5.1, 5.0]])
     assigned = np.array([0.0, 0.0, 0.0, 0.9, 0.0])
     idx = management.initiation_candidates(z, assigned, np.array([[5.0, 5.3]]), cfg)
@@ -136,7 +137,7 @@ def test_initiation_keeps_new_tracks_apart() -> None:
 
 
 def test_deletion_on_covariance_growth() -> None:
-    cfg = management.ManagementConfig()
+    cfg = ManagementParams()
     table = management.new_tracks(np.zeros((2, 2)), 1, 0.0, np.array([0.5, 0.5]), 0.05, np.array([-1, -1]),
                                   np.array([True, True]), cfg)
     xbar, Pbar = table.x[:, 0], table.P[:, 0].copy()

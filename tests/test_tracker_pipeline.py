@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common import schema
+from common.config import Params
 from services.tracker import bench_support
-from services.tracker.pipeline import TrackerConfig, TrackerStage
+from services.tracker.pipeline import TrackerStage
 
 RATE = 12.5
 DT = 1.0 / RATE
@@ -234,11 +235,10 @@ def test_random_bad_input_never_crashes(frames: list[tuple[list[tuple[float, flo
 
 def test_splitting_groups_changes_nothing_in_the_stage() -> None:
     msgs = bench_support.clusters_messages(bench_support.make_scene(12, 60, seed=4))
-    a = TrackerStage(bench_support.tracker_config())
-    cfg = bench_support.tracker_config()
-    cfg.split_groups = False
-    cfg.jpda.enumeration_max_events = 0  # one group: exact EHM over all tracks
-    b = TrackerStage(cfg)
+    a = TrackerStage(bench_support.tracker_params())
+    # one group: exact EHM over all tracks
+    b = TrackerStage(bench_support.tracker_params().with_overrides({"tracker.split_groups": False,
+                                                                   "tracker.jpda.enumeration_max_events": 0}))
     largest = 0
     for m in msgs:
         ta, va = a.on_clusters(m)
@@ -253,15 +253,13 @@ def test_splitting_groups_changes_nothing_in_the_stage() -> None:
 
 
 def test_default_config_is_the_documented_one() -> None:
-    cfg = TrackerConfig()
+    cfg = Params().tracker
     assert cfg.nis_window == 20 and cfg.max_dt == 1.0
     assert cfg.imm.transition == ((0.95, 0.05), (0.05, 0.95))
 
 
 def test_a_flood_of_clusters_is_capped() -> None:
-    cfg = TrackerConfig()
-    cfg.management.max_tracks = 50
-    stage = TrackerStage(cfg)
+    stage = TrackerStage(Params().with_overrides({"tracker.management.max_tracks": 50}))
     rng = np.random.default_rng(0)
     for k in range(3):
         tracks, verified = stage.on_clusters(clusters(k, rng.uniform(-40.0, 40.0, (400, 2))))

@@ -3,6 +3,7 @@ message, a walking target confirmed and verified, bad payloads and NaN clusters 
 
 from __future__ import annotations
 
+import json
 import subprocess
 import threading
 import time
@@ -11,6 +12,7 @@ import numpy as np
 import zenoh
 
 from common import schema
+from common.config import Params
 from tests.conftest import ROOT, Router, artrack_cmd, stop_process
 from tests.test_tracker_pipeline import clusters, walker
 
@@ -18,8 +20,9 @@ ROBOT = "trk-test"
 
 
 def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_client: zenoh.Session) -> None:
-    proc = subprocess.Popen(artrack_cmd("tracker", "--robot", ROBOT), cwd=ROOT,
-                            env=router.env(ARTRACK_LOG_FORMAT="text"), stdout=subprocess.DEVNULL,
+    # a non-default tree: the occluded spans are widened by 3 beams instead of 2
+    proc = subprocess.Popen(artrack_cmd("tracker", "--robot", ROBOT, "--set", "tracker.occlusion_margin_beams=3"),
+                            cwd=ROOT, env=router.env(ARTRACK_LOG_FORMAT="json"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     received: list[tuple[str, schema.Message]] = []
     stats: list[schema.Stats] = []
@@ -68,6 +71,7 @@ def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_cl
             s.undeclare()
         pub.undeclare()
         stop_process(proc)
+    first_log_line = json.loads(proc.stderr.readline()) if proc.stderr else {}
     with lock:
         order = [(t, m.scan_seq) for t, m in received]  # type: ignore[attr-defined]
         last_stats = stats[-1]
@@ -78,6 +82,12 @@ def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_cl
     assert isinstance(tracks[-1], schema.Tracks) and tracks[-1].confirmed.tolist() == [True]
     assert tracks[-1].ids.tolist() == [1]
     assert isinstance(verified[-1], schema.Verified) and verified[-1].clusters.tolist() == [1]
-    assert verified[-1].occluded.tolist() == [[38, 47]]
+    assert verified[-1].occluded.tolist() == [[37, 48]]
+    # the effective tree and its hash: in the first log line and in every stats message
+    params = Params().with_overrides({"tracker.occlusion_margin_beams": 3})
+    assert first_log_line["msg"] == "started" and first_log_line["params_hash"] == params.hash
+    assert first_log_line["params"]["tracker"]["occlusion_margin_beams"] == 3
+    assert last_stats.extra["params_hash"] == params.hash
+    assert last_stats.extra["params"]["tracker"]["occlusion_margin_beams"] == 3
     assert last_stats.invalid == 1 and last_stats.extra["errors"] == 0
     assert last_stats.extra["dropped_nan"] == n and last_stats.extra["resets"] == 1

@@ -199,7 +199,7 @@ class RobotPipeline:
                 raise TimeoutError(f"{self.robot}: the simulator made no pseudo-terminal")
             time.sleep(0.05)
         self.procs.start(self.name("driver"), artrack("driver", *self.bus_args(), "--serial", str(pty),
-                                                      "--clock", "scan", "--rate-hz", repr(self.rate_hz)))
+                                                      "--clock", "scan", "--set", f"scanner.rate_hz={self.rate_hz!r}"))
 
     def start(self) -> None:
         self.start_services()

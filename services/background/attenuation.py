@@ -14,7 +14,8 @@ adaptive σ of eq. 4 is taken. One frame is:
 :func:`attenuate_background` chains 1–3 on a :class:`BackgroundMap` and returns the next map. Everything is
 batched numpy over bins; there is no loop over beams.
 
-Conventions the paper leaves open, chosen here (each has a switch in :class:`BackgroundConfig`):
+Conventions the paper leaves open, chosen here (each has a switch in the ``background`` table of
+:mod:`common.config`):
 
 - No return (NaN, inf, ≤ 0, beyond ``max_range_m``) reads as "free up to ``max_range_m``" (the paper
   ignores readings beyond 9.6 m; the background holds the maximum distance seen free). It is weak evidence:
@@ -93,6 +94,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import BackgroundParams
+
 F64 = NDArray[np.float64]
 I32 = NDArray[np.int32]
 I64 = NDArray[np.int64]
@@ -100,87 +103,6 @@ B = NDArray[np.bool_]
 
 #: case codes per bin (returned by :func:`update_background`): eq. 4's three, unknown, and revealed
 CASE_UNKNOWN, CASE_CONSISTENT, CASE_FARTHER, CASE_NEARER, CASE_REVEALED = 0, 1, 2, 3, 4
-
-
-@dataclass(frozen=True)
-class BackgroundConfig:
-    """Every parameter of the background stage. Defaults are the paper's values where it gives one."""
-
-    # eq. 4
-    delta_m: float = 0.4  # δ, range tolerance
-    sigma_window: int = 10  # background values per bin for σ
-    sigma_max_m: float = math.inf  # optional cap on σ (not in the paper; inf = the paper)
-    # eq. 6
-    w_min: int = 1
-    w_max: int = 20
-    w_init: int = 10  # weight of a bin seen for the first time (the paper gives none)
-    w_no_return: int = 2  # ... when what it saw was a no return (weak evidence of free space)
-    # section I.A: readings beyond this are ignored (no return = free up to here)
-    max_range_m: float = 9.6
-    # eq. 3: consecutive background points closer than this are one surface (0 = points only)
-    rebin_connect_m: float = 0.5
-    rebin_max_fill_bins: int = 32  # at most this many bins filled between two points
-    # "occupation of previously unoccupied space" (module docstring); False = eq. 4 alone
-    free_space_check: bool = True
-    # case 1: the fraction of the way a nearer consistent reading pulls the background (1 = eq. 4 as printed;
-    # see "Slow approach" in the module docstring)
-    follow_nearer: float = 0.05
-    reveal_stable_sigma_m: float = 0.5  # ... only behind surfaces this stable (σ); inf = always
-    # eq. 6 occlusion freeze: in bins occluded by a verified target the target is not learned into the
-    # background (module docstring, "Verified targets"); σ there is capped at this (inf = σ as elsewhere)
-    frozen_sigma_max_m: float = 0.2
-    # ... and the freeze lasts this many scans after a Verified (1 = the next scan only, as eq. 6 reads): a
-    # target whose track misses a frame (a split cluster, β below the verify threshold) keeps its bins; one
-    # unfrozen scan let bins held near w_min refresh at once and absorb a verified target for good
-    freeze_hold_frames: int = 4
-    # ... and inside those bins a verified target's surface is moving as a whole (module docstring, "Verified
-    # targets"): a beam joins the eq. 4 moving beams of its scan segment when its point lies within
-    # ``completion_radius_m`` of one of them (0 = off)
-    completion_radius_m: float = 0.6
-    # a target's surface, for the completion and the recession cue: a free-standing scan segment
-    # (free_standing: neighbouring returns closer than ``target_gap_m``) no longer than ``target_max_extent_m``,
-    # the beams beside it at least ``target_jump_m`` farther (or without a return)
-    target_gap_m: float = 0.15
-    target_max_extent_m: float = 1.2
-    target_jump_m: float = 0.1
-    # receding surfaces (module docstring, "Receding targets"): per bin, the distance its background was
-    # pushed away by consistent farther readings, decayed by ``recession_decay`` per scan; above
-    # ``recession_threshold_m`` the reading is moving (threshold inf = off)
-    recession_decay: float = 0.9
-    recession_threshold_m: float = 0.15
-    recession_max_incidence_deg: float = 55.0  # ... only on surfaces seen within this of their normal
-    recession_min_fraction: float = 0.5  # ... of whose beams at least this fraction were pushed back by half of it
-    # ICP (kiss-icp registration, frame to frame)
-    icp_enabled: bool = True
-    icp_voxel_size_m: float = 0.2
-    icp_max_correspondence_m: float = 0.6
-    icp_kernel_m: float = 0.066
-    icp_max_iterations: int = 20
-    icp_convergence: float = 1e-3
-    icp_threads: int = 1
-    icp_densify_step_m: float = 0.03  # the reference scan gets points this close along its surfaces ...
-    icp_source_voxel_m: float = 0.0  # the current scan is voxel-downsampled to this for ICP (0 = all points)
-    icp_densify_gap_m: float = 0.5  # ... between neighbours closer than this (see registration.densify)
-    # ICP checks: kiss-icp reports no failure, so these decide when to fall back to odometry
-    icp_min_points: int = 30  # valid returns needed in both frames
-    icp_inlier_distance_m: float = 0.1  # a point is an inlier if its nearest neighbour is nearer
-    icp_min_inlier_fraction: float = 0.5
-    icp_max_residual_m: float = 0.05  # RMS nearest-neighbour distance of the inliers
-    icp_inlier_loss: float = 0.05  # fall back if ICP has this much smaller an inlier fraction than the guess
-    icp_max_correction_m: float = 0.5  # largest ICP change of the odometry motion, translation
-    icp_max_correction_rad: float = math.radians(10.0)  # ... and rotation
-    # odometry pairing (pipeline)
-    odom_match_s: float = 0.002  # an Odom this close to a scan stamp is "its" odometry
-    odom_max_gap_s: float = 0.5  # interpolate only between Odoms at most this far apart
-    odom_buffer_s: float = 5.0  # how much odometry history to keep
-    geometry_tol: float = 1e-6  # angle_min / angle_increment change beyond this resets the map
-
-    def __post_init__(self) -> None:
-        lo, hi = min(self.w_init, self.w_no_return), max(self.w_init, self.w_no_return)
-        if not (1 <= self.w_min <= lo and hi <= self.w_max):
-            raise ValueError("weights must satisfy 1 <= w_min <= w_init, w_no_return <= w_max")
-        if self.sigma_window < 1 or self.delta_m < 0 or self.max_range_m <= 0:
-            raise ValueError("sigma_window >= 1, delta_m >= 0 and max_range_m > 0 are required")
 
 
 @dataclass
@@ -194,6 +116,7 @@ class BackgroundMap:
 
     angle_min: float
     angle_increment: float
+    max_range_m: float  # readings at or beyond are no return (the scanner's limit and the scan's own range_max)
     r_back: F64
     weight: I32
     history: F64
@@ -208,9 +131,10 @@ class BackgroundMap:
     def n(self) -> int:
         return int(self.r_back.shape[0])
 
-    def same_geometry(self, n: int, angle_min: float, angle_increment: float, tol: float = 1e-6) -> bool:
+    def same_geometry(self, n: int, angle_min: float, angle_increment: float, max_range_m: float,
+                      tol: float = 1e-6) -> bool:
         return (n == self.n and abs(angle_min - self.angle_min) <= tol
-                and abs(angle_increment - self.angle_increment) <= tol)
+                and abs(angle_increment - self.angle_increment) <= tol and max_range_m == self.max_range_m)
 
 
 @dataclass
@@ -381,8 +305,8 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
 
 
 def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sigma: F64, frozen: B,
-                      config: BackgroundConfig, unobserved: B | None = None, prior_free: B | None = None
-                      ) -> tuple[F64, I32, B, NDArray[np.int8], B]:
+                      config: BackgroundParams, max_range_m: float, unobserved: B | None = None,
+                      prior_free: B | None = None) -> tuple[F64, I32, B, NDArray[np.int8], B]:
     """eq. 4 (background ranges) and eq. 6 (weights) for one frame.
 
     ``r_prior`` r*(k|k-1) (NaN = unknown bin), ``w_prior`` the propagated weights, ``ranges`` r(k) cleaned by
@@ -407,8 +331,8 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     """
     # verified targets (eq. 6 freeze): σ capped, so a target the background history had once absorbed (σ
     # grown by its own past ranges) is still nearer than the surface behind it
-    sigma = np.where(frozen, np.minimum(sigma, config.frozen_sigma_max_m), sigma)
-    tol = config.delta_m + sigma
+    sigma = np.where(frozen, np.minimum(sigma, config.verified.frozen_sigma_max_m), sigma)
+    tol = config.attenuation.delta_m + sigma
     known = np.isfinite(r_prior)  # comparisons with NaN are False: unknown bins fall in no case
     nearer = ranges < r_prior - tol
     farther = ranges >= r_prior + tol
@@ -424,24 +348,24 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     if prior_free is not None:
         weak |= consistent & ~no_return & prior_free
     w_prev = w_prior.astype(np.int32)
-    w = np.where(farther, config.w_max, np.minimum(w_prev + 1, config.w_max))  # case 2, case 1
-    w = np.where(nearer | weak, np.maximum(w_prev - 1, config.w_min), w)  # case 3
+    w = np.where(farther, config.attenuation.w_max, np.minimum(w_prev + 1, config.attenuation.w_max))  # case 2, case 1
+    w = np.where(nearer | weak, np.maximum(w_prev - 1, config.attenuation.w_min), w)  # case 3
     fresh = ~known | revealed
-    w = np.where(fresh, np.where(no_return, config.w_no_return, config.w_init), w)
+    w = np.where(fresh, np.where(no_return, config.attenuation.w_no_return, config.attenuation.w_init), w)
     w = np.where(frozen & ~fresh, w_prev, w).astype(np.int32)
-    held = (nearer | weak) & ~(~frozen & (w == config.w_min))
+    held = (nearer | weak) & ~(~frozen & (w == config.attenuation.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
     # a verified target in a bin the background knows nothing of (a hole of eq. 3, often a far wall seen at a
     # grazing angle behind it) is not learned either: the bin is free to the range limit, as behind a no return
     fresh_target = frozen & ~known & ~no_return
-    r_back = np.where(fresh_target, config.max_range_m, r_back)
-    w = np.where(fresh_target, config.w_no_return, w).astype(np.int32)
+    r_back = np.where(fresh_target, max_range_m, r_back)
+    w = np.where(fresh_target, config.attenuation.w_no_return, w).astype(np.int32)
     # a verified target nearer than the background is not followed either (case 1 nearer, frozen: r* held)
     r_back = np.where(frozen & consistent & (ranges < r_prior), r_prior, r_back)
-    if config.follow_nearer < 1.0:  # case 1, nearer than the background: follow it slowly
+    if config.slow_approach.follow_nearer < 1.0:  # case 1, nearer than the background: follow it slowly
         slow = consistent & ~held & (ranges < r_prior) & ~no_return & ~frozen
-        r_back = np.where(slow, r_prior + config.follow_nearer * (ranges - r_prior), r_back)
+        r_back = np.where(slow, r_prior + config.slow_approach.follow_nearer * (ranges - r_prior), r_back)
     case = (consistent.astype(np.int8) * CASE_CONSISTENT + farther * np.int8(CASE_FARTHER)
             + nearer * np.int8(CASE_NEARER) + revealed * np.int8(CASE_REVEALED)).astype(np.int8)
     return r_back, w, nearer, case, refreshed
@@ -451,23 +375,24 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
 
 
 def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_increment: float,
-                          config: BackgroundConfig) -> BackgroundMap:
+                          max_range_m: float, config: BackgroundParams) -> BackgroundMap:
     """A new map from the first scan: every bin takes its reading with weight w_init (w_no_return where
-    the beam has no return)."""
+    the beam has no return); readings at or beyond ``max_range_m`` are no return."""
     raw = np.asarray(ranges, dtype=np.float64)
-    r = clean_ranges(raw, config.max_range_m)
+    r = clean_ranges(raw, max_range_m)
     n = r.shape[0]
-    history = np.zeros((config.sigma_window, n))
+    history = np.zeros((config.attenuation.sigma_window, n))
     history[0] = r
-    has_return = returns_mask(raw, config.max_range_m)
-    weight = np.where(has_return, config.w_init, config.w_no_return)
-    return BackgroundMap(angle_min=float(angle_min), angle_increment=float(angle_increment), r_back=r,
-                         weight=weight.astype(np.int32), history=history,
-                         is_free=~has_return, sums=(r.copy(), r * r), head=1 % config.sigma_window, frames=1)
+    has_return = returns_mask(raw, max_range_m)
+    weight = np.where(has_return, config.attenuation.w_init, config.attenuation.w_no_return)
+    return BackgroundMap(angle_min=float(angle_min), angle_increment=float(angle_increment),
+                         max_range_m=float(max_range_m), r_back=r, weight=weight.astype(np.int32),
+                         history=history, is_free=~has_return, sums=(r.copy(), r * r),
+                         head=1 % config.attenuation.sigma_window, frames=1)
 
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
-                         config: BackgroundConfig, frozen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         config: BackgroundParams, frozen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
     laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. Returns the map of frame
@@ -476,8 +401,9 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
         raise ValueError(f"scan has shape {raw.shape}, the map {n} bins")
-    has_return = returns_mask(raw, config.max_range_m)
-    r = np.where(has_return, raw, config.max_range_m)
+    max_range_m = bg.max_range_m
+    has_return = returns_mask(raw, max_range_m)
+    r = np.where(has_return, raw, max_range_m)
     no_return = ~has_return
     if bg.trig is None:
         b = beam_bearings(n, bg.angle_min, bg.angle_increment)
@@ -486,11 +412,11 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     trig = (cos_b, sin_b)
     # eq. 2 then eq. 3; weights travel with the background point they belong to
     moved = propagate_background(bg.r_back, bearings, delta, trig)
-    r_prior, source = rebin_by_bearing(moved, n, bg.angle_min, bg.angle_increment, config.max_range_m,
-                                       config.rebin_connect_m, config.rebin_max_fill_bins)
-    w_prior = np.where(source >= 0, bg.weight[source], config.w_init).astype(np.int32)
+    r_prior, source = rebin_by_bearing(moved, n, bg.angle_min, bg.angle_increment, max_range_m,
+                                       config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
+    w_prior = np.where(source >= 0, bg.weight[source], config.attenuation.w_init).astype(np.int32)
     prior_free = None if bg.is_free is None else (source >= 0) & bg.is_free[source]
-    count = min(bg.frames, config.sigma_window)
+    count = min(bg.frames, config.attenuation.sigma_window)
     if bg.sums is None:
         filled = bg.history[:count]
         bg.sums = (filled.sum(axis=0), (filled * filled).sum(axis=0))
@@ -498,49 +424,51 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     if count >= 2:  # the same as background_sigma(bg.history, bg.frames), from running sums
         mean = s1 / count
         sigma = np.sqrt(np.maximum(s2 / count - mean * mean, 0.0))
-        if math.isfinite(config.sigma_max_m):
-            sigma = np.minimum(sigma, config.sigma_max_m)
+        if math.isfinite(config.attenuation.sigma_max_m):
+            sigma = np.minimum(sigma, config.attenuation.sigma_max_m)
     else:
         sigma = np.zeros(n)
     frozen_mask = np.zeros(n, dtype=bool) if frozen is None else np.asarray(frozen, dtype=bool)
     unobserved = None
-    if config.free_space_check:
+    if config.free_space.enabled:
         unobserved = ~observed_free(r, bearings, delta, bg.r_back, bg.angle_min, bg.angle_increment,
-                                    config.delta_m, sigma, config.reveal_stable_sigma_m, trig)
+                                    config.attenuation.delta_m, sigma, config.free_space.reveal_stable_sigma_m, trig)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
-                                                                frozen_mask, config, unobserved, prior_free)
+                                                                frozen_mask, config, max_range_m, unobserved,
+                                                                prior_free)
     receding = np.zeros(n, dtype=bool)
     recession = None
-    if math.isfinite(config.recession_threshold_m):
+    if math.isfinite(config.recession.threshold_m):
         prior_rec = np.zeros(n) if bg.recession is None else np.where(source >= 0, bg.recession[source], 0.0)
         # the surface's incidence from the neighbouring beams: |dr/dφ| / r = tan(angle to the surface normal)
         tan_incidence = np.full(n, np.inf)
         tan_incidence[1:-1] = np.abs(r[2:] - r[:-2]) / (2.0 * abs(bg.angle_increment) * r[1:-1])
-        facing = tan_incidence < math.tan(math.radians(config.recession_max_incidence_deg))
+        facing = tan_incidence < math.tan(math.radians(config.recession.max_incidence_deg))
         pushed = (case == CASE_CONSISTENT) & ~no_return & (r > r_prior) & facing
-        recession = np.where(case == CASE_CONSISTENT, config.recession_decay * prior_rec, 0.0)
+        recession = np.where(case == CASE_CONSISTENT, config.recession.decay * prior_rec, 0.0)
         recession = recession + np.where(pushed, r - r_prior, 0.0)
-        receding = pushed & (recession > config.recession_threshold_m)
+        receding = pushed & (recession > config.recession.threshold_m)
         if receding.any():
             clean = np.where(no_return, np.nan, r)
-            segment = scan_segments(clean, bearings, config.target_gap_m)
-            receding &= free_standing(clean, bearings, config.target_gap_m, config.target_max_extent_m,
-                                      config.target_jump_m, segment)
+            segment = scan_segments(clean, bearings, config.surface.gap_m)
+            receding &= free_standing(clean, bearings, config.surface.gap_m, config.surface.max_extent_m,
+                                      config.surface.jump_m, segment)
             # the surface moved away as a whole, not a few noisy beams of it: enough of its beams were pushed
             # back by at least half the threshold
-            half = np.bincount(segment, recession > 0.5 * config.recession_threshold_m) / np.bincount(segment)
-            receding &= half[segment] >= config.recession_min_fraction
+            half = np.bincount(segment, recession > 0.5 * config.recession.threshold_m) / np.bincount(segment)
+            receding &= half[segment] >= config.recession.min_fraction
         moving = moving | receding
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
     is_free |= frozen_mask & ~np.isfinite(r_prior) & ~no_return  # a verified target's hole: free (eq. 4 above)
     history = bg.history.copy()
-    old = history[bg.head] if bg.frames >= config.sigma_window else 0.0  # the value leaving the window
+    old = history[bg.head] if bg.frames >= config.attenuation.sigma_window else 0.0  # the value leaving the window
     sums = (s1 + (r_back - old), s2 + (r_back * r_back - old * old))
     history[bg.head] = r_back
-    nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, r_back=r_back,
-                        weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
-                        recession=recession, head=(bg.head + 1) % config.sigma_window, frames=bg.frames + 1)
+    nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, max_range_m=max_range_m,
+                        r_back=r_back, weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
+                        recession=recession, head=(bg.head + 1) % config.attenuation.sigma_window,
+                        frames=bg.frames + 1)
     counts = np.bincount(case, minlength=5)
     held = frozen_mask & np.isfinite(r_prior)
     result = FrameResult(

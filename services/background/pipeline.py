@@ -31,9 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.config import OdometryParams, Params
 from common.geometry import compose, relative, wrap_angle
 from services.background.attenuation import (
-    BackgroundConfig,
     BackgroundMap,
     attenuate_background,
     beam_bearings,
@@ -53,7 +53,7 @@ ODOM_SOURCES = ("odom", "interpolated", "icp_only")
 class OdometryBuffer:
     """Recent odometry poses by stamp; gives the pose at a scan stamp (exact or interpolated)."""
 
-    def __init__(self, config: BackgroundConfig) -> None:
+    def __init__(self, config: OdometryParams) -> None:
         self.config = config
         self._stamps: list[float] = []
         self._poses: list[F64] = []
@@ -76,7 +76,7 @@ class OdometryBuffer:
             return
         self._stamps.append(float(stamp))
         self._poses.append(np.asarray(pose, dtype=float))
-        cut = stamp - self.config.odom_buffer_s
+        cut = stamp - self.config.buffer_s
         drop = 0
         while drop < len(self._stamps) - 2 and self._stamps[drop] < cut:
             drop += 1
@@ -90,9 +90,9 @@ class OdometryBuffer:
         t = np.asarray(self._stamps)
         i = int(np.searchsorted(t, stamp))
         for j in (i - 1, i):
-            if 0 <= j < len(t) and abs(t[j] - stamp) <= self.config.odom_match_s:
+            if 0 <= j < len(t) and abs(t[j] - stamp) <= self.config.match_s:
                 return self._poses[j].copy(), "odom"
-        if 0 < i < len(t) and t[i] - t[i - 1] <= self.config.odom_max_gap_s:
+        if 0 < i < len(t) and t[i] - t[i - 1] <= self.config.max_gap_s:
             a, b = self._poses[i - 1], self._poses[i]
             f = (stamp - t[i - 1]) / (t[i] - t[i - 1])
             dth = float(wrap_angle(b[2] - a[2]))
@@ -104,10 +104,12 @@ class OdometryBuffer:
 class BackgroundStage:
     """Stationary background attenuation as a pipeline stage (docs/architecture.md, the stage interface)."""
 
-    def __init__(self, config: BackgroundConfig | None = None) -> None:
-        self.config = config or BackgroundConfig()
-        self.odometry = OdometryBuffer(self.config)
-        self.registration = FrameRegistration(self.config)
+    def __init__(self, params: Params | None = None) -> None:
+        self.params = params or Params()
+        self.config = self.params.background
+        self.max_range_m = self.params.scanner.max_range_m  # section I.A: readings beyond are ignored
+        self.odometry = OdometryBuffer(self.config.odometry)
+        self.registration = FrameRegistration(self.config.registration)
         self.map: BackgroundMap | None = None
         self.pose = np.zeros(3)
         self.resets = 0
@@ -142,7 +144,7 @@ class BackgroundStage:
         """Bins of this scan (heading ``theta``) occluded by the verified targets of the last
         ``freeze_hold_frames`` scans (eq. 6)."""
         assert self.map is not None and self._last_seq is not None
-        first = self._last_seq - max(self.config.freeze_hold_frames, 1) + 1
+        first = self._last_seq - max(self.config.verified.freeze_hold_frames, 1) + 1
         self._occluded = [o for o in self._occluded if o[0] >= first]
         if not self._occluded:
             return None
@@ -163,7 +165,8 @@ class BackgroundStage:
     def _reset_reason(self, msg: schema.Scan, n: int) -> str:
         if self.map is None:
             return "first_scan"
-        if not self.map.same_geometry(n, msg.angle_min, msg.angle_increment, self.config.geometry_tol):
+        if not self.map.same_geometry(n, msg.angle_min, msg.angle_increment, self.max_range_m,
+                                      self.config.geometry_tol):
             return "geometry"
         if msg.stamp < self._last_stamp:
             return "time_backwards"
@@ -187,7 +190,7 @@ class BackgroundStage:
         if n < 2 or not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_increment)
                          and msg.angle_increment != 0.0 and abs(msg.angle_increment) * (n - 1) <= 2 * math.pi):
             return self._unusable(msg)
-        max_range = min(c.max_range_m, msg.range_max) if msg.range_max > 0 else c.max_range_m
+        max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
         valid = returns_mask(ranges, max_range)
         bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
         points = np.stack([ranges[valid] * np.cos(bearings[valid]), ranges[valid] * np.sin(bearings[valid])],
@@ -204,7 +207,7 @@ class BackgroundStage:
             if reason != "first_scan":
                 self.resets += 1
             self.reset()
-            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, c)
+            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, self.max_range_m, c)
             if odom is not None:
                 self.pose = odom.copy()
             self.registration.set_reference(points)
@@ -223,8 +226,8 @@ class BackgroundStage:
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(n, float(new_pose[2]))
             self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
-            moving = complete_verified(result.moving, clean, bearings, frozen, c.target_gap_m,
-                                       c.completion_radius_m, c.target_max_extent_m, c.target_jump_m)
+            moving = complete_verified(result.moving, clean, bearings, frozen, c.surface.gap_m,
+                                       c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
             self.pose = new_pose
@@ -234,7 +237,7 @@ class BackgroundStage:
         self._last_seq = msg.seq
         self._verified = None
         self._headings[int(msg.seq)] = float(self.pose[2])
-        if len(self._headings) > max(c.freeze_hold_frames, 1) + 4:
+        if len(self._headings) > max(c.verified.freeze_hold_frames, 1) + 4:
             del self._headings[min(self._headings)]
         pts, beams = moving_points(ranges, bearings, moving, self.pose)
         diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)

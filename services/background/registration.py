@@ -20,8 +20,8 @@ from kiss_icp.pybind import kiss_icp_pybind
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from common.config import RegistrationParams
 from common.geometry import relative
-from services.background.attenuation import BackgroundConfig
 
 F64 = NDArray[np.float64]
 
@@ -89,12 +89,12 @@ class FrameRegistration:
     Call :meth:`register` once per frame with the current points (laser frame, (m, 2)) and the initial
     guess of the motion; it keeps the current frame as the reference for the next call."""
 
-    def __init__(self, config: BackgroundConfig | None = None) -> None:
-        self.config = config or BackgroundConfig()
+    def __init__(self, config: RegistrationParams | None = None) -> None:
+        self.config = config or RegistrationParams()
         c = self.config
-        self._icp = kiss_icp_pybind._Registration(max_num_iterations=c.icp_max_iterations,
-                                                  convergence_criterion=c.icp_convergence,
-                                                  max_num_threads=c.icp_threads)
+        self._icp = kiss_icp_pybind._Registration(max_num_iterations=c.max_iterations,
+                                                  convergence_criterion=c.convergence,
+                                                  max_num_threads=c.threads)
         self._prev: F64 | None = None
         self._prev_tree: cKDTree | None = None
         self._prev_map: object | None = None
@@ -113,12 +113,12 @@ class FrameRegistration:
         self._prev = pts
         self._prev_map = None
         self._prev_tree = None
-        if pts.shape[0] >= c.icp_min_points:
-            pts = densify(pts, c.icp_densify_gap_m, c.icp_densify_step_m)
+        if pts.shape[0] >= c.min_points:
+            pts = densify(pts, c.densify_gap_m, c.densify_step_m)
             # unbalanced sliding-midpoint tree with 32-point leaves: quicker to build, the same exact
             # nearest-neighbour distances (a k-d tree's shape changes only the search, not the distances)
             self._prev_tree = cKDTree(pts, leafsize=32, balanced_tree=False)
-            vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.icp_voxel_size_m,
+            vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.voxel_size_m,
                                                  max_distance=1e9, max_points_per_voxel=20)
             vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(pts)))
             self._prev_map = vmap
@@ -132,7 +132,7 @@ class FrameRegistration:
             c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
             moved.append(pts @ np.array([[c, s], [-s, c]]) + delta[:2])
         d_all, _ = self._prev_tree.query(np.concatenate(moved), k=1,
-                                         distance_upper_bound=self.config.icp_inlier_distance_m)
+                                         distance_upper_bound=self.config.inlier_distance_m)
         out = []
         n = pts.shape[0]
         for k in range(len(deltas)):
@@ -150,7 +150,7 @@ class FrameRegistration:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         guess = np.asarray(guess, dtype=np.float64)
         result = self._register(pts, guess, guess_from_odometry)
-        if c.icp_enabled:
+        if c.enabled:
             self.set_reference(pts)
         return result
 
@@ -164,32 +164,32 @@ class FrameRegistration:
                                       icp_used=False, fallback=True, inliers=inl, inliers_guess=inl_g,
                                       residual=res, n_points=n, reason=reason)
 
-        if not c.icp_enabled:
+        if not c.enabled:
             return RegistrationResult(delta=guess.copy(), icp_delta=guess.copy(), icp_used=False,
                                       fallback=False, inliers=math.nan, inliers_guess=math.nan,
                                       residual=math.nan, n_points=n, reason="disabled")
-        if self._prev_map is None or self._prev_tree is None or n < c.icp_min_points:
+        if self._prev_map is None or self._prev_tree is None or n < c.min_points:
             return fallback("too_few_points")
         source = kiss_icp_pybind._Vector3dVector(_as_3d(pts))
-        if c.icp_source_voxel_m > 0.0:  # as kiss-icp does: register a voxel-downsampled source
-            source = kiss_icp_pybind._voxel_down_sample(source, c.icp_source_voxel_m)
+        if c.source_voxel_m > 0.0:  # as kiss-icp does: register a voxel-downsampled source
+            source = kiss_icp_pybind._voxel_down_sample(source, c.source_voxel_m)
         out = self._icp._align_points_to_map(points=source,
                                              voxel_map=self._prev_map, initial_guess=pose_to_matrix(guess),
-                                             max_correspondance_distance=c.icp_max_correspondence_m,
-                                             kernel=c.icp_kernel_m)
+                                             max_correspondance_distance=c.max_correspondence_m,
+                                             kernel=c.kernel_m)
         icp = matrix_to_pose(np.asarray(out))
         if not np.all(np.isfinite(icp)):
             return fallback("not_finite")
         (inl, res), (inl_g, _) = self._inlier_stats(pts, icp, guess)
         corr = relative(guess, icp)
-        if inl < c.icp_min_inlier_fraction:
+        if inl < c.min_inlier_fraction:
             return fallback("few_inliers", icp, inl, inl_g, res)
-        if res > c.icp_max_residual_m:
+        if res > c.max_residual_m:
             return fallback("residual", icp, inl, inl_g, res)
-        if inl < inl_g - c.icp_inlier_loss:
+        if inl < inl_g - c.inlier_loss:
             return fallback("worse_than_guess", icp, inl, inl_g, res)
-        if from_odom and (math.hypot(corr[0], corr[1]) > c.icp_max_correction_m
-                          or abs(corr[2]) > c.icp_max_correction_rad):
+        if from_odom and (math.hypot(corr[0], corr[1]) > c.max_correction_m
+                          or abs(corr[2]) > math.radians(c.max_correction_deg)):
             return fallback("large_correction", icp, inl, inl_g, res)
         return RegistrationResult(delta=icp, icp_delta=icp, icp_used=True, fallback=False, inliers=inl,
                                   inliers_guess=inl_g, residual=res, n_points=n)

@@ -17,11 +17,9 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import replace
 
 from common import keys, schema
 from common.runtime import FeedbackGate, Service, add_common_arguments, service_from_args
-from services.background.attenuation import BackgroundConfig
 from services.background.pipeline import ODOM_SOURCES, BackgroundStage
 
 ODOM_FLOWING_S = 1.0  # odometry counts as flowing if an Odom arrived this recently
@@ -38,9 +36,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="longest wait for the tracker's Verified of the previous scan (default 50)")
     p.add_argument("--odom-wait-ms", type=float, default=50.0,
                    help="longest wait for odometry at or after the scan stamp while it flows (default 50)")
-    p.add_argument("--no-icp", action="store_true", help="odometry alone, no ICP refinement")
-    p.add_argument("--max-range", type=float, default=BackgroundConfig.max_range_m, metavar="M",
-                   help=f"readings beyond this are no return (default {BackgroundConfig.max_range_m})")
 
 
 class BackgroundService:
@@ -148,13 +143,9 @@ class BackgroundService:
         self.counters["moving_points_per_frame"] = round(self.moving_points / self.frames, 3)
 
 
-def stage_config(args: argparse.Namespace) -> BackgroundConfig:
-    return replace(BackgroundConfig(), icp_enabled=not args.no_icp, max_range_m=float(args.max_range))
-
-
 def run(args: argparse.Namespace) -> int:
     with service_from_args("background", args) as service:
-        node = BackgroundService(service, BackgroundStage(stage_config(args)), args.feedback_wait_ms / 1e3,
+        node = BackgroundService(service, BackgroundStage(service.params), args.feedback_wait_ms / 1e3,
                                  args.odom_wait_ms / 1e3)
         service.subscribe(service.key(keys.SCAN), schema.Scan, node.on_scan)
         service.subscribe(service.key(keys.ODOM), schema.Odom, node.on_odom, counts_as_frame=False)

@@ -2,7 +2,7 @@
 
 The moving points Z*_mov(k) of one scan are taken in beam order and split into clusters
 C_SEG(k) = {c_1 … c_q} wherever the Euclidean distance between consecutive points exceeds
-``ClusteringConfig.break_distance_m`` (0.5 m by default). Only moving points are clustered (the walls are
+``classifier.clustering.break_distance_m`` (0.5 m by default). Only moving points are clustered (the walls are
 background), so the break decides what one target is: a walking person's two legs are one cluster, the
 paper's "people's legs" cluster (Fig. 3 D), and its centre of gravity measures the person. In mid-stride the
 legs are up to ~0.45 m apart (0.2 m across the walking direction, up to 0.38 m along it), so a 0.3 m break
@@ -21,7 +21,7 @@ what lies beyond it (a wall seen at an ever shallower angle would otherwise "hav
 A moving cluster is often only part of its object: the edge of a box that slides over the far wall, the
 leading face of a robot coming slowly towards the scanner, the one leg of a person the background has not
 absorbed. The object's local minimum then lies on its non-moving part, next to the cluster. With
-``ClusteringConfig.minimum_search_m > 0`` (and the scan's angular step known) a cluster also passes when a
+``classifier.clustering.minimum_search_m > 0`` (and the scan's angular step known) a cluster also passes when a
 local minimum lies on the same object of the raw scan — the run of consecutive beams without a range jump
 over ``break_distance_m`` that holds the cluster — within ``minimum_search_m`` of one of its points. A
 moving point on a wall still needs a minimum of that wall within this distance of it; 0 is eq. 7 strictly.
@@ -36,25 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import ClusteringParams
+
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 B = NDArray[np.bool_]
-
-
-@dataclass(frozen=True)
-class ClusteringConfig:
-    #: split consecutive moving points (beam order) farther apart than this (m): both legs of a person
-    #: are one cluster (module docstring)
-    break_distance_m: float = 0.5
-    #: width (beams, odd) of the binomial smoothing kernel of eq. 7
-    smoothing_beams: int = 5
-    #: keep only clusters that contain a local minimum of the smoothed scan (eq. 7)
-    local_minima_filter: bool = True
-    #: clusters with fewer points are dropped (1: keep every cluster, as the paper does)
-    min_points: int = 1
-    #: m; eq. 7 also accepts a local minimum of the same raw-scan object this close to the cluster (module
-    #: docstring; 0: the cluster itself must hold the minimum)
-    minimum_search_m: float = 0.3
 
 
 @dataclass
@@ -146,7 +132,7 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
 
 
 def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float,
-                          config: ClusteringConfig | None = None,
+                          config: ClusteringParams | None = None,
                           angle_increment: float | None = None) -> ClusterSet:
     """Section II: distance clusters of the moving points, filtered by eq. 7, with centres of gravity.
 
@@ -154,7 +140,7 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
     whole raw scan Z_laser(k) used for the local minima; ``angle_increment`` (rad) lets eq. 7 look for the
     minimum on the rest of a partly moving object (module docstring; None: eq. 7 strictly).
     """
-    cfg = config or ClusteringConfig()
+    cfg = config or ClusteringParams()
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     bm = np.asarray(beams, dtype=np.int64).reshape(-1)
     order = np.argsort(bm, kind="stable")

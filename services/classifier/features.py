@@ -37,7 +37,6 @@ side are +inf.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import cast
 
@@ -45,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import geometry
+from common.config import FEATURE_BOUNDS
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -55,18 +55,8 @@ FEATURE_NAMES = (
     "radius", "boundary_length", "boundary_regularity", "mean_curvature", "mean_angular_difference",
     "mean_speed",
 )
-#: The fixed normalisation bounds of the table above, (14, 2): [lo, hi] per feature.
-DEFAULT_BOUNDS = np.array([
-    [1.0, 80.0], [0.0, 0.5], [0.0, 0.5], [0.0, 2.0], [0.0, 2.0], [0.0, 1.5], [0.0, 0.05], [0.0, 0.05],
-    [0.0, 1.0], [0.0, 3.0], [0.0, 0.3], [0.0, 50.0], [0.0, np.pi], [0.0, 2.5],
-])
-
-
-@dataclass(frozen=True)
-class FeatureConfig:
-    bounds: F64 = field(default_factory=lambda: DEFAULT_BOUNDS.copy())
-    #: Δt used for mean speed when the stamps do not give a positive one (s; the S300 at 12.5 Hz)
-    default_scan_period_s: float = 0.08
+#: The fixed normalisation bounds of the table above, (14, 2): [lo, hi] per feature (``classifier.features.bounds``).
+DEFAULT_BOUNDS = np.array(FEATURE_BOUNDS)
 
 
 def _segments(offsets: I64) -> tuple[I64, I64, I64]:

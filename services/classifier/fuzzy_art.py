@@ -23,20 +23,12 @@ weights are NOT changed, so a stable category is never stretched by an input it 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import FuzzyARTParams
+
 F64 = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class FuzzyARTConfig:
-    rho: float = 0.85  # vigilance ρ
-    alpha: float = 1e-6  # choice parameter α
-    beta: float = 1.0  # learning rate β (1: fast learning)
-    max_categories: int = 10
 
 
 def complement_code(x: F64) -> F64:
@@ -98,7 +90,7 @@ class FuzzyART:
         self.last_resonated = False
 
     @classmethod
-    def from_config(cls, cfg: FuzzyARTConfig, dim: int = 14) -> FuzzyART:
+    def from_config(cls, cfg: FuzzyARTParams, dim: int = 14) -> FuzzyART:
         return cls(cfg.rho, cfg.alpha, cfg.beta, cfg.max_categories, dim)
 
     # ---- state

@@ -15,46 +15,32 @@ the own categories first (so their numbers are the own model's), then the other 
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
-from services.classifier.clustering import ClusteringConfig, cluster_moving_points
+from common.config import FuzzyARTParams, Params
+from services.classifier.clustering import cluster_moving_points
 from services.classifier.features import (
     N_FEATURES,
-    FeatureConfig,
     align_previous_scan,
     compute_features,
     normalise_features,
 )
 from services.classifier.fuzzy_art import (
     FuzzyART,
-    FuzzyARTConfig,
     choice_and_match,
     complement_code,
     l1_rows,
 )
 from services.classifier.model import FleetModels, FleetView, check_model
-from services.classifier.voting import VotingConfig, VotingVector, dominant_mask
+from services.classifier.voting import VotingVector, dominant_mask
 
 F64 = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class ClassifierConfig:
-    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    art: FuzzyARTConfig = field(default_factory=FuzzyARTConfig)
-    voting: VotingConfig = field(default_factory=VotingConfig)
-    #: range read for beams without a return when smoothing for eq. 7 (paper: 9.6 m maximum range)
-    no_return_range_m: float = 9.6
-    #: features of this many recent scans are kept for the Verified messages that refer to them
-    feature_history: int = 8
-
-
-def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTConfig) -> NDArray[np.int32]:
+def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTParams) -> NDArray[np.int32]:
     """Fuzzy ART classification (no learning) of each row of normalised features against the view."""
     if len(view_w) == 0 or len(x) == 0:
         return np.full(len(x), -1, dtype=np.int32)
@@ -67,10 +53,12 @@ def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTConfig) -> N
 
 
 class ClassifierStage:
-    def __init__(self, config: ClassifierConfig | None = None, robot: str = "robot") -> None:
-        self.config = config or ClassifierConfig()
+    def __init__(self, params: Params | None = None, robot: str = "robot") -> None:
+        self.params = params or Params()
+        self.config = self.params.classifier
+        self._bounds = np.asarray(self.config.features.bounds, dtype=float)
         self.robot = robot
-        self.art = FuzzyART.from_config(self.config.art, N_FEATURES)
+        self.art = FuzzyART.from_config(self.config.fuzzy_art, N_FEATURES)
         self.voting = VotingVector(self.config.voting)
         self.category_origins: list[str] = []
         self.fleet = FleetModels(robot, N_FEATURES)
@@ -138,11 +126,11 @@ class ClassifierStage:
             self._changed()
         ranges = np.asarray(msg.ranges, dtype=float)
         finite = ranges[np.isfinite(ranges)]
-        no_return = max(cfg.no_return_range_m, float(finite.max()) if finite.size else 0.0)
+        no_return = max(self.params.scanner.max_range_m, float(finite.max()) if finite.size else 0.0)
         cs = cluster_moving_points(msg.points, msg.beams, ranges, no_return, cfg.clustering,
                                    angle_increment=float(msg.angle_increment))
         prev_aligned = None
-        dt = cfg.features.default_scan_period_s
+        dt = self.params.scanner.scan_period_s
         if self._prev is not None:
             p = self._prev
             prev_aligned = align_previous_scan(p.ranges, p.angle_min, p.angle_increment, p.pose, len(ranges),
@@ -151,9 +139,9 @@ class ClassifierStage:
                 dt = float(msg.stamp - p.stamp)
         raw = compute_features(cs.points, cs.offsets, cs.beams, ranges, msg.angle_min, msg.angle_increment,
                                prev_aligned, dt)
-        x = normalise_features(raw, cfg.features.bounds)
+        x = normalise_features(raw, self._bounds)
         view = self.view()
-        category = classify_with(view.weights, self._view_norm, x, cfg.art)
+        category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
         self._prev = msg
         self._history[int(msg.scan_seq)] = x
@@ -190,7 +178,7 @@ class ClassifierStage:
             self.voting.resize(self.art.n_categories)
             self.voting.vote(c)
             changed = True
-            h = self._histograms.setdefault(int(track), np.zeros(self.config.art.max_categories))
+            h = self._histograms.setdefault(int(track), np.zeros(self.config.fuzzy_art.max_categories))
             h[c] += 1.0
         if changed:
             self._changed()

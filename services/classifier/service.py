@@ -57,7 +57,7 @@ class ClassifierService:
 
     def __init__(self, service: Service, store: ModelStore, feedback_wait_s: float) -> None:
         self.service, self.store, self.wait_s = service, store, feedback_wait_s
-        self.stage = ClassifierStage(robot=service.robot)
+        self.stage = ClassifierStage(service.params, robot=service.robot)
         self.publish_clusters = service.publisher(keys.CLUSTERS)
         self.publish_model = service.publisher(keys.MODEL)
         self.pending: deque[tuple[schema.Moving, float]] = deque()

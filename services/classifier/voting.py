@@ -10,21 +10,12 @@ written makes every existing category dominant; that is kept (nothing has been r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import VotingParams
+
 F64 = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class VotingConfig:
-    b_min: float = 0.0
-    b_max: float = 50.0
-    dominance_margin: float = 15.0  # eq. 8
-    forget_every: int = 10  # iterations per forgotten count
-    forget_amount: float = 1.0
 
 
 def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 15.0) -> NDArray[np.bool_]:
@@ -42,9 +33,9 @@ def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 1
 class VotingVector:
     """Beliefs per category with saturation and the forgetting factor."""
 
-    def __init__(self, config: VotingConfig | None = None, votes: F64 | None = None,
+    def __init__(self, config: VotingParams | None = None, votes: F64 | None = None,
                  iteration: int = 0) -> None:
-        self.config = config or VotingConfig()
+        self.config = config or VotingParams()
         self.b = np.zeros(0) if votes is None else np.asarray(votes, dtype=float).copy()
         self.iteration = int(iteration)
 

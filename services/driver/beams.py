@@ -1,18 +1,18 @@
 """Beam selection and mounting: which readings of a telegram become the published scan (pure).
 
-S300 convention: the n readings of a telegram are spread evenly over ``scanner_fov_deg`` (270° for the
-S300), beam 0 at −scanner_fov/2 (the scanner's right), counter-clockwise, increment scanner_fov/(n−1)
+S300 convention: the n readings of a telegram are spread evenly over ``span_deg`` (270° for the
+S300), beam 0 at −span/2 (the scanner's right), counter-clockwise, increment span/(n−1)
 (0.5° for 541 readings). The paper uses the central 180°: 361 beams at 0.5° (§8 of DESIGN), and ranges
 beyond 9.6 m are treated as no return.
 
-Mounting (``BeamConfig``):
+Mounting (the ``scanner`` table of the parameter tree, common/config.py):
 
 - ``mount_yaw_deg`` is added to every beam angle, so the published scan is expressed in a frame whose x
   axis is the robot's forward direction.
 - ``upside_down``: a scanner mounted upside down sees the world mirrored (a beam at +θ in its own frame
   points at −θ in the robot's). The driver reverses the beam order, so the published increment stays
   positive: published beam j is reading k−1−j of the selection, at angle −angle_max + j·increment.
-- ``mount_x`` / ``mount_y`` are the laser's position on the base. A scan cannot carry them (all beams
+- ``mount_x_m`` / ``mount_y_m`` are the laser's position on the base. A scan cannot carry them (all beams
   start at the laser), so they are not applied here; :func:`laser_pose_on_base` gives the pose for the
   stage that composes odometry with the mounting.
 """
@@ -20,31 +20,18 @@ Mounting (``BeamConfig``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.config import ScannerParams
 from services.driver.s300 import S300Telegram
 
 
-@dataclass
-class BeamConfig:
-    """Which beams to publish and how the scanner is mounted; defaults are the paper's set-up."""
-
-    fov_deg: float = 180.0  # central span used (paper: 180°)
-    max_range_m: float = 9.6  # beyond: no return (paper)
-    scanner_fov_deg: float = 270.0  # span of all readings of a telegram (S300: 270°)
-    mount_x: float = 0.0  # laser position on the base (m), see laser_pose_on_base
-    mount_y: float = 0.0
-    mount_yaw_deg: float = 0.0  # laser heading on the base (added to every beam angle)
-    upside_down: bool = False  # mirrored mounting: beam order reversed, angles negated
-
-
-def laser_pose_on_base(cfg: BeamConfig) -> NDArray[np.float64]:
+def laser_pose_on_base(cfg: ScannerParams) -> NDArray[np.float64]:
     """The fixed pose (x, y, θ) of the laser on the base."""
-    return np.array([cfg.mount_x, cfg.mount_y, math.radians(cfg.mount_yaw_deg)])
+    return np.array([cfg.mount_x_m, cfg.mount_y_m, math.radians(cfg.mount_yaw_deg)])
 
 
 def central_slice(n: int, scanner_fov_deg: float, fov_deg: float) -> slice:
@@ -59,13 +46,13 @@ def central_slice(n: int, scanner_fov_deg: float, fov_deg: float) -> slice:
     return slice(start, start + k)
 
 
-def beam_indices(n: int, cfg: BeamConfig) -> tuple[NDArray[np.intp], float, float]:
+def beam_indices(n: int, cfg: ScannerParams) -> tuple[NDArray[np.intp], float, float]:
     """Reading indices of the published beams in published order, with angle_min and angle_increment
     (radians) of the published scan."""
-    sl = central_slice(n, cfg.scanner_fov_deg, cfg.fov_deg)
+    sl = central_slice(n, cfg.span_deg, cfg.fov_deg)
     idx = np.arange(n, dtype=np.intp)[sl]
-    increment = math.radians(cfg.scanner_fov_deg) / (n - 1) if n > 1 else 0.0
-    angle_min = -math.radians(cfg.scanner_fov_deg) / 2.0 + sl.start * increment
+    increment = math.radians(cfg.span_deg) / (n - 1) if n > 1 else 0.0
+    angle_min = -math.radians(cfg.span_deg) / 2.0 + sl.start * increment
     if cfg.upside_down:
         angle_max = angle_min + (idx.size - 1) * increment
         idx = idx[::-1]
@@ -73,7 +60,7 @@ def beam_indices(n: int, cfg: BeamConfig) -> tuple[NDArray[np.intp], float, floa
     return idx, angle_min + math.radians(cfg.mount_yaw_deg), increment
 
 
-def select_beams(ranges_m: NDArray[np.floating], cfg: BeamConfig) -> tuple[NDArray[np.float32], float, float]:
+def select_beams(ranges_m: NDArray[np.floating], cfg: ScannerParams) -> tuple[NDArray[np.float32], float, float]:
     """The published ranges (float32; NaN = no return, including 0, NaN/inf and anything beyond
     ``max_range_m``), angle_min and angle_increment (radians)."""
     r = np.asarray(ranges_m, dtype=np.float64)
@@ -86,7 +73,7 @@ def _no_return_to_nan(r: NDArray[np.float64], max_range_m: float) -> NDArray[np.
     return np.where(valid, r, np.nan).astype(np.float32)
 
 
-def telegram_to_scan(tel: S300Telegram, cfg: BeamConfig, *, robot: str, seq: int,
+def telegram_to_scan(tel: S300Telegram, cfg: ScannerParams, *, robot: str, seq: int,
                      stamp: float) -> schema.Scan:
     """One telegram as a ``Scan`` message. A standby telegram (all readings 0x4004) has no returns."""
     idx, angle_min, increment = beam_indices(tel.n, cfg)

@@ -1,10 +1,11 @@
 """`artrack driver`: publish `…/driver/scan` from one source — an S300 on a serial port (or the
 simulator's pseudo-terminal), a raw byte capture, or a recording (`.npz`, CARMEN `.clf`/`.log`[.gz]).
 
-Telegram sources (serial, capture) keep the central ``--fov-deg`` of the readings, treat ranges beyond
-``--max-range`` as no return and apply the mounting (beams.py). Stamps: ``--clock host`` is the host time
+Telegram sources (serial, capture) keep the central ``scanner.fov_deg`` of the readings, treat ranges
+beyond ``scanner.max_range_m`` as no return and apply the mounting (beams.py; the parameter tree's
+``scanner`` table). Stamps: ``--clock host`` is the host time
 of arrival corrected for transmission time (serial) or of publication (capture); ``--clock scan`` is
-``scan_number / rate_hz``, deterministic, for the simulator and captures. Recordings are published as
+``scan_number / scanner.rate_hz``, deterministic, for the simulator and captures. Recordings are published as
 stored (their own stamps, beams and ranges; recordings.py), exactly as `artrack eval` sees them; when they
 carry odometry, an `Odom` on `…/base/odom` precedes each scan of the same stamp (and Scan.odom is set).
 
@@ -26,7 +27,7 @@ import zenoh
 
 from common import keys, schema
 from common.runtime import Service, add_common_arguments, service_from_args, setup_logging
-from services.driver.beams import BeamConfig, telegram_to_scan
+from services.driver.beams import telegram_to_scan
 from services.driver.capture import iter_capture
 from services.driver.recordings import Recording, RecordingError, read_recording, record_to_odom, record_to_scan
 from services.driver.s300 import S300Telegram, TelegramDecoder
@@ -43,21 +44,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--capture", metavar="FILE", help="a raw byte capture of S300 telegrams")
     src.add_argument("--recording", metavar="FILE", help="a recording: .npz, .clf, .clf.gz, .log, .log.gz")
     p.add_argument("--baud", type=int, default=500_000, help="serial baud rate (8N1; default 500000)")
-    b = p.add_argument_group("beams (telegram sources)")
-    d = BeamConfig()
-    b.add_argument("--fov-deg", type=float, default=d.fov_deg, help="central span published (default 180)")
-    b.add_argument("--max-range", type=float, default=d.max_range_m, help="beyond: no return (default 9.6 m)")
-    b.add_argument("--scanner-fov-deg", type=float, default=d.scanner_fov_deg,
-                   help="span of all readings of a telegram (default 270, the S300)")
-    b.add_argument("--mount-x", type=float, default=d.mount_x, help="laser x on the base (m)")
-    b.add_argument("--mount-y", type=float, default=d.mount_y, help="laser y on the base (m)")
-    b.add_argument("--mount-yaw-deg", type=float, default=d.mount_yaw_deg, help="laser heading on the base")
-    b.add_argument("--upside-down", action="store_true", help="scanner mounted upside down (mirrored)")
+    # the beams published (span, field of view, range limit, mounting) and the scan rate of --clock scan and
+    # capture replay are the tree's `scanner` table (--preset, --params, --set scanner.fov_deg=270, ...)
     t = p.add_argument_group("timing")
     t.add_argument("--clock", choices=("host", "scan"), default="host",
-                   help="stamps of telegram sources: host arrival time, or scan_number / rate_hz")
-    t.add_argument("--rate-hz", type=float, default=12.5,
-                   help="scan rate for --clock scan and capture replay")
+                   help="stamps of telegram sources: host arrival time, or scan_number / scanner.rate_hz")
     t.add_argument("--speed", choices=("realtime", "fast"), default="realtime",
                    help="file source replay speed")
     t.add_argument("--lockstep", action="store_true",
@@ -65,17 +56,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--lockstep-timeout", type=float, default=2.0, help="seconds to wait for Tracks")
 
 
-def beam_config(args: argparse.Namespace) -> BeamConfig:
-    return BeamConfig(fov_deg=args.fov_deg, max_range_m=args.max_range, scanner_fov_deg=args.scanner_fov_deg,
-                      mount_x=args.mount_x, mount_y=args.mount_y, mount_yaw_deg=args.mount_yaw_deg,
-                      upside_down=args.upside_down)
-
-
 class Driver:
     """Turns telegrams or recorded scans into published messages; one instance per process."""
 
     def __init__(self, service: Service, args: argparse.Namespace) -> None:
-        self.service, self.args, self.cfg = service, args, beam_config(args)
+        self.service, self.args, self.cfg = service, args, service.params.scanner
         self.publish_scan = service.publisher(keys.SCAN)
         self.publish_odom = service.publisher(keys.ODOM)
         self.seq = 0
@@ -90,7 +75,7 @@ class Driver:
     # ---- telegrams
 
     def on_telegram(self, tel: S300Telegram, host_stamp: float) -> None:
-        stamp = tel.scan / self.args.rate_hz if self.args.clock == "scan" else host_stamp
+        stamp = tel.scan / self.cfg.rate_hz if self.args.clock == "scan" else host_stamp
         scan = telegram_to_scan(tel, self.cfg, robot=self.service.robot, seq=self.seq, stamp=stamp)
         self.publish_scan(scan)
         self.seq += 1
@@ -142,7 +127,7 @@ class Driver:
         self.decoder = decoder = TelegramDecoder()
         with open(self.args.capture, "rb") as f:
             for k, tel in enumerate(iter_capture(f, decoder)):
-                self._pace(k / self.args.rate_hz)
+                self._pace(k / self.cfg.rate_hz)
                 if not self._before_publish():
                     return
                 self.on_telegram(tel, time.time())

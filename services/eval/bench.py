@@ -29,7 +29,6 @@ Benchmarks measure; nothing here asserts on time.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -48,7 +47,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common import keys, schema
+from common import jsonio, keys, schema
+from common.config import Params, ScannerParams, add_params_arguments, params_from_args
 
 F64 = NDArray[np.float64]
 
@@ -87,6 +87,7 @@ class BenchConfig:
     distributed: bool = True
     seed: int = 0
     quick: bool = False
+    params: Params = field(default_factory=Params)  # the parameter tree of every stage and service
 
     @classmethod
     def quick_config(cls) -> BenchConfig:
@@ -161,8 +162,9 @@ class Frames:
 def simulate_and_decode(scenario: str, n_frames: int | None) -> tuple[Frames, dict[str, Any]]:
     """The scenario's telegrams (sim timed), then decoded into scans exactly as the driver and
     ``services.eval.sources.scenario_source`` do (decode timed)."""
-    from services.driver.beams import BeamConfig, telegram_to_scan
+    from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
+    from services.eval.sources import scenario_scanner
     from services.sim.scenario import load_scenario
     from services.sim.simulator import Simulator, odom_message
 
@@ -171,7 +173,7 @@ def simulate_and_decode(scenario: str, n_frames: int | None) -> tuple[Frames, di
     sim_t = Timer()
     with sim_t():
         sim_frames = list(islice(Simulator(sc).frames(), n_frames))
-    cfg = BeamConfig(fov_deg=sc.scanner.fov_deg, max_range_m=sc.scanner.max_range_m)
+    cfg = ScannerParams(**scenario_scanner(sc)["scanner"])
     decoder = TelegramDecoder()
     out = Frames()
     dec_t = Timer()
@@ -193,19 +195,17 @@ def simulate_and_decode(scenario: str, n_frames: int | None) -> tuple[Frames, di
 # --------------------------------------------------------------------------- 2.-3. pipeline and stages
 
 
-def bench_pipeline(frames: Frames) -> dict[str, Any]:
+def bench_pipeline(frames: Frames, params: Params) -> dict[str, Any]:
     """The whole chain, as ``artrack eval`` runs it (every message encoded and decoded between stages, as
     the next process would receive it), frame by frame; then the same without the encoding, and with the
     background on odometry alone (no ICP)."""
-    from services.background.attenuation import BackgroundConfig
-    from services.background.pipeline import BackgroundStage
     from services.eval.chain import Chain
 
     out: dict[str, Any] = {}
     for wire, icp in ((True, True), (False, True), (True, False)):
-        chain = Chain(ROBOT, through_wire=wire)
-        if not icp:  # as `artrack background --no-icp`: odometry alone
-            chain.background = BackgroundStage(replace(BackgroundConfig(), icp_enabled=False))
+        # without ICP: as `--set background.registration.enabled=false`, odometry alone
+        p = params if icp else params.with_overrides({"background.registration.enabled": False})
+        chain = Chain(ROBOT, p, through_wire=wire)
         t = Timer()
         with t():
             for scan, odom in zip(frames.scans, frames.odoms, strict=True):
@@ -242,13 +242,14 @@ def timed_registration(stage: Any, out: list[float]) -> None:
     reg.register = register
 
 
-def bench_stages(frames: Frames) -> StageRun:
+def bench_stages(frames: Frames, params: Params) -> StageRun:
     """Each stage alone (no encoding between them), in the order of the stage interface."""
     from services.background.pipeline import BackgroundStage
     from services.classifier.pipeline import ClassifierStage
     from services.tracker.pipeline import TrackerStage
 
-    background, classifier, tracker = BackgroundStage(), ClassifierStage(robot=ROBOT), TrackerStage()
+    background, classifier, tracker = (BackgroundStage(params), ClassifierStage(params, robot=ROBOT),
+                                       TrackerStage(params))
     icp_ms: list[float] = []
     timed_registration(background, icp_ms)
     tb, tc, tt = Timer(), Timer(), Timer()
@@ -278,12 +279,12 @@ def bench_stages(frames: Frames) -> StageRun:
                     clusters_out, verified_out)
 
 
-def bench_background_no_icp(frames: Frames, verified: list[schema.Verified]) -> tuple[float, float]:
+def bench_background_no_icp(frames: Frames, verified: list[schema.Verified], params: Params
+                            ) -> tuple[float, float]:
     """The background stage with odometry alone (no ICP) on the same scans and the same feedback."""
-    from services.background.attenuation import BackgroundConfig
     from services.background.pipeline import BackgroundStage
 
-    stage = BackgroundStage(replace(BackgroundConfig(), icp_enabled=False))
+    stage = BackgroundStage(params.with_overrides({"background.registration.enabled": False}))
     t = Timer()
     with t():
         for scan, odom, ver in zip(frames.scans, frames.odoms, verified, strict=True):
@@ -307,7 +308,7 @@ def turning_sequence(steps: int, dt: float, seed: int) -> F64:
     return np.array(out)
 
 
-def imm_peer(steps: int, seed: int, n_targets: int = 1) -> dict[str, float]:
+def imm_peer(steps: int, seed: int, params: Params, n_targets: int = 1) -> dict[str, float]:
     """filterpy's IMMEstimator (a CV KalmanFilter and an EKF with the same CT model and Jacobian) against
     artrack's IMM on the same sequences, same models and parameters: ``n_targets`` independent targets, one
     IMMEstimator each for filterpy, one batched cycle for artrack (1: the single-target sequence of DESIGN
@@ -317,7 +318,7 @@ def imm_peer(steps: int, seed: int, n_targets: int = 1) -> dict[str, float]:
     from services.tracker import imm, models
 
     dt = 1.0 / RATE_HZ
-    cfg = imm.IMMConfig()
+    cfg = params.tracker.imm
     z_all = np.stack([turning_sequence(steps + 1, dt, seed + k) for k in range(n_targets)], axis=1)  # (K, T, 2)
     x0 = np.stack([np.array([z[0], 0.5, z[1], 0.2, 0.1]) for z in z_all[0]])  # (T, 5)
     P0 = np.diag([0.1, 1.0, 0.1, 1.0, 0.3])
@@ -338,12 +339,12 @@ def imm_peer(steps: int, seed: int, n_targets: int = 1) -> dict[str, float]:
     for t in range(n_targets):
         kf = KalmanFilter(dim_x=5, dim_z=2)
         kf.F, kf.Q, kf.H = models.cv_transition(dt), models.cv_process_noise(dt, cfg.q_cv), models.H.copy()
-        kf.R = cfg.measurement_noise()
+        kf.R = imm.measurement_noise(cfg)
         ekf = CTEKF(dim_x=5, dim_z=2)
-        ekf.Q, ekf.R = models.ct_process_noise(dt, cfg.q_ct, cfg.q_omega), cfg.measurement_noise()
+        ekf.Q, ekf.R = models.ct_process_noise(dt, cfg.q_ct, cfg.q_omega), imm.measurement_noise(cfg)
         for f in (kf, ekf):
             f.x, f.P = x0[t].reshape(5, 1).copy(), P0.copy()
-        refs.append(IMMEstimator([kf, ekf], np.array(cfg.mu0), cfg.transition_matrix()))
+        refs.append(IMMEstimator([kf, ekf], np.array(cfg.mu0), imm.transition_matrix(cfg)))
     zs = [[z.reshape(2, 1).copy() for z in frame] for frame in z_all[1:]]
     theirs_x = np.empty((steps, n_targets, 5))
     t_peer = Timer()
@@ -427,7 +428,7 @@ class LatencyRun:
     handler_ms: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-def bench_distributed(frames: Frames, seconds: float, warmup_s: float,
+def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: Params,
                       log: Callable[[str], None]) -> LatencyRun:
     """Scans (+ odometry) at 12.5 Hz into the real services; latency scan published → tracks received."""
     import psutil
@@ -485,7 +486,9 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float,
                                                         reliability=zenoh.Reliability.RELIABLE)
                               for topic in (keys.SCAN, keys.ODOM))
         entities += [scan_pub, odom_pub]
-        common = ["--robot", ROBOT, "--fleet", FLEET]
+        params_file = tmp / "params.toml"
+        params_file.write_text(params.to_toml(), encoding="utf-8")
+        common = ["--robot", ROBOT, "--fleet", FLEET, "--params", str(params_file)]
         services = {"background": procs.start("background", artrack("background", *common)),
                     "classifier": procs.start("classifier", artrack("classifier", *common, "--state-dir",
                                                                     str(tmp / "classifier"),
@@ -566,18 +569,18 @@ def run_suite(cfg: BenchConfig, log: Callable[[str], None]) -> dict[str, Any]:
     log(f"sim and decode: {cfg.scenario} (load {machine['load_avg_start']})")
     frames, sim = simulate_and_decode(cfg.scenario, cfg.pipeline_frames)
     log(f"pipeline: {len(frames.scans)} frames")
-    pipe = bench_pipeline(frames)
+    pipe = bench_pipeline(frames, cfg.params)
     load_pipeline = load_average()
     log("stages")
-    stages = bench_stages(frames)
-    no_icp, no_icp_wall = bench_background_no_icp(frames, stages.verified)
+    stages = bench_stages(frames, cfg.params)
+    no_icp, no_icp_wall = bench_background_no_icp(frames, stages.verified, cfg.params)
     telegrams_per_s = decode_rate(telegrams=200 if cfg.quick else 5000, readings=sim["readings"] or 541)
     log("tracker: 1, 10, 50 targets in clutter")
     tracker_hz = {str(n): float(tracker_updates_per_s(n, cfg.tracker_frames, cfg.seed, cfg.tracker_repeats))
                   for n in (1, 10, 50)}
     log("peers: filterpy IMM, artlib Fuzzy ART, Stone Soup JPDA")
-    imm = imm_peer(cfg.imm_steps, cfg.seed)
-    imm10 = imm_peer(max(cfg.imm_steps // 10, 10), cfg.seed, n_targets=10)
+    imm = imm_peer(cfg.imm_steps, cfg.seed, cfg.params)
+    imm10 = imm_peer(max(cfg.imm_steps // 10, 10), cfg.seed, cfg.params, n_targets=10)
     art = art_peer(stages.features, cfg.art_samples)
     stonesoup = stonesoup_peer(cfg.stonesoup_targets, cfg.stonesoup_frames, cfg.seed)
     load_inprocess = load_average()
@@ -588,7 +591,7 @@ def run_suite(cfg: BenchConfig, log: Callable[[str], None]) -> dict[str, Any]:
     if cfg.distributed:
         log("distributed: router, background, classifier, tracker")
         try:
-            lat = bench_distributed(frames, cfg.latency_s, cfg.latency_warmup_s, log)
+            lat = bench_distributed(frames, cfg.latency_s, cfg.latency_warmup_s, cfg.params, log)
         except (OSError, RuntimeError, TimeoutError) as exc:  # the other figures still count
             log(f"distributed run failed: {exc}")
             out["distributed_error"] = str(exc)[-2000:]
@@ -625,6 +628,8 @@ def run_suite(cfg: BenchConfig, log: Callable[[str], None]) -> dict[str, Any]:
                    load_avg_distributed_end=lat.load_avg if lat else [])
     out["machine"] = machine
     out["scenario"] = cfg.scenario
+    out["params"] = cfg.params.as_dict()
+    out["params_hash"] = cfg.params.hash
     out["quick"] = cfg.quick
     out["clock"] = "in-process: per CPU-second of this process (process_time); *_wall: per wall second"
     out["goals"] = goal_report(out)
@@ -652,15 +657,15 @@ def goal_report(out: dict[str, Any]) -> dict[str, Any]:
     return rep
 
 
-def _json_clean(v: Any) -> Any:
+def _rounded(v: Any) -> Any:
+    """Bench figures to 4 decimals (the JSON writer makes the rest strict)."""
+    v = jsonio.plain(v)
     if isinstance(v, float):
-        return round(v, 4) if math.isfinite(v) else None
+        return round(v, 4)
     if isinstance(v, dict):
-        return {str(k): _json_clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, np.generic):
-        return _json_clean(v.item())
+        return {k: _rounded(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_rounded(x) for x in v]
     return v
 
 
@@ -736,11 +741,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds of scans at 12.5 Hz for the distributed latency (default 30; --quick: 2)")
     p.add_argument("--no-distributed", action="store_true", help="skip the distributed latency and CPU share")
     p.add_argument("--seed", type=int, default=0)
+    add_params_arguments(p)
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     cfg = BenchConfig.quick_config() if args.quick else BenchConfig()
-    cfg = replace(cfg, scenario=args.scenario, seed=args.seed, distributed=not args.no_distributed)
+    cfg = replace(cfg, scenario=args.scenario, seed=args.seed, distributed=not args.no_distributed,
+                  params=params_from_args(args))
     if args.frames is not None:
         cfg = replace(cfg, pipeline_frames=args.frames)
     if args.latency_s is not None:
@@ -759,5 +766,6 @@ def run(args: argparse.Namespace) -> int:
     out = run_suite(cfg, log)
     print_table(out)
     if args.json:
-        print(json.dumps(_json_clean(out)), flush=True)
+        figures = _rounded({k: v for k, v in out.items() if k != "params"})  # the tree as it is
+        print(jsonio.dumps({**figures, "params": out["params"]}), flush=True)
     return 1 if "distributed_error" in out else 0

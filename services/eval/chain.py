@@ -11,6 +11,7 @@ from typing import TypeVar
 import numpy as np
 
 from common import schema
+from common.config import Params
 from services.eval.scoring import RunLog
 from services.eval.sources import SourceFrame
 
@@ -29,15 +30,16 @@ class Chain:
     """Background attenuation → clustering, features, Fuzzy ART → JPDA-IMM tracker, with the tracker's
     verified clusters fed back to the classifier (learning) and the background (occluded bins)."""
 
-    def __init__(self, robot: str, *, through_wire: bool = True) -> None:
+    def __init__(self, robot: str, params: Params | None = None, *, through_wire: bool = True) -> None:
         self.through_wire = through_wire
         from services.background.pipeline import BackgroundStage
         from services.classifier.pipeline import ClassifierStage
         from services.tracker.pipeline import TrackerStage
 
-        self.background = BackgroundStage()
-        self.classifier = ClassifierStage(robot=robot)
-        self.tracker = TrackerStage()
+        self.params = params or Params()
+        self.background = BackgroundStage(self.params)
+        self.classifier = ClassifierStage(self.params, robot=robot)
+        self.tracker = TrackerStage(self.params)
 
     def step(self, scan: schema.Scan, odom: schema.Odom | None = None) -> StepOutput:
         w = self.wire
@@ -57,10 +59,10 @@ class Chain:
         return schema.decode(schema.encode(msg), type(msg)) if self.through_wire else msg
 
 
-def run_chain(frames: Iterable[SourceFrame], robot: str, log: RunLog,
+def run_chain(frames: Iterable[SourceFrame], robot: str, log: RunLog, params: Params | None = None,
               progress: Callable[[int], None] | None = None) -> RunLog:
-    """Run every frame through a fresh :class:`Chain` and log it for scoring."""
-    chain = Chain(robot)
+    """Run every frame through a fresh :class:`Chain` (with the parameter tree ``params``) and log it."""
+    chain = Chain(robot, params)
     busy = 0.0
     for f in frames:
         t0 = time.perf_counter()

@@ -2,11 +2,12 @@
 
 A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir
 TMP``, ``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link
-TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan --rate-hz R`` reading it like a serial port,
+TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan`` reading it like a serial port,
 for a recording ``artrack driver --recording FILE --speed fast --lockstep``. This process subscribes to
 moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan (every stage
 stamps its output with the stamp of the scan it came from) and logs them for the same scoring as the
-in-process run.
+in-process run. Every process gets the same parameter tree (``--params TMP/params.toml``, the effective tree
+of the in-process run), so both runs give the same tracks under any parameters.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from common import keys, schema
+from common.config import Params
 from common.net import free_port, wait_port  # noqa: F401  (re-exported for callers of this module)
 from common.processes import stop_process, stop_processes
 from services.eval.scoring import RunLog
@@ -125,19 +127,20 @@ def wait_alive(session: Any, fleet: str, robot: str, nodes: tuple[str, ...], pro
         raise TimeoutError(f"services not alive after {timeout} s: {sorted(missing)}")
 
 
-def run_distributed(src: Source, source: str, robot: str, log: RunLog,
+def run_distributed(src: Source, source: str, robot: str, log: RunLog, params: Params,
                     progress: Callable[[int], None] | None = None, timeout: float | None = None,
                     fleet: str = keys.DEFAULT_FLEET) -> RunLog:
     """Run ``src`` through the real processes and log what they publish."""
-    collector = collect(src, source, robot, progress, timeout, fleet)
+    collector = collect(src, source, robot, params, progress, timeout, fleet)
     log.processing_s = collector.processing_s
     _log_collected(src, collector, log)
     return log
 
 
-def collect(src: Source, source: str, robot: str, progress: Callable[[int], None] | None = None,
+def collect(src: Source, source: str, robot: str, params: Params, progress: Callable[[int], None] | None = None,
             timeout: float | None = None, fleet: str = keys.DEFAULT_FLEET) -> Collector:
-    """Run ``src`` through the real processes; every message they published, by topic and stamp."""
+    """Run ``src`` through the real processes, each with the parameter tree ``params``; every message they
+    published, by topic and stamp."""
     from common.zconfig import ZenohSettings, open_session
 
     stall_s = timeout or 30.0
@@ -157,7 +160,9 @@ def collect(src: Source, source: str, robot: str, progress: Callable[[int], None
         wait_port(port)
         session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
         subs = [session.declare_subscriber(keys.key(fleet, robot, *t), collector.handler(t)) for t in TOPICS]
-        common = ["--robot", robot, "--fleet", fleet]
+        params_file = tmp / "params.toml"
+        params_file.write_text(params.to_toml(), encoding="utf-8")
+        common = ["--robot", robot, "--fleet", fleet, "--params", str(params_file)]
         procs.start("background", artrack("background", *common))
         procs.start("classifier", artrack("classifier", *common, "--state-dir", str(tmp / "classifier")))
         procs.start("tracker", artrack("tracker", *common))
@@ -175,8 +180,7 @@ def collect(src: Source, source: str, robot: str, progress: Callable[[int], None
                 if time.monotonic() > deadline:
                     raise TimeoutError("the simulator did not create its pseudo-terminal")
                 time.sleep(0.05)
-            procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan",
-                                          "--rate-hz", repr(src.rate_hz)))
+            procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan"))
         elif src.kind == "recording":
             procs.start("driver", artrack("driver", *common, "--recording", source, "--speed", "fast",
                                           "--lockstep"))

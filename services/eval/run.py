@@ -5,8 +5,6 @@ score it and write DIR/metrics.json, DIR/tracks.jsonl, DIR/truth.jsonl, the figu
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -14,6 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from common import jsonio
+from common.config import Params, ParamsError, add_params_arguments, load_params
 from services.eval.scoring import RunLog, ScoringConfig, recall_within
 from services.eval.sources import Source, open_source
 
@@ -37,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="only the first N frames")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="--distributed: give up after S seconds without progress (default 30)")
+    add_params_arguments(p)
 
 
 @contextmanager
@@ -64,29 +65,25 @@ def progress_bar(total: int, label: str) -> Iterator[Callable[[int], None]]:
         yield lambda n: prog.advance(task, n)
 
 
-def _clean(v: Any) -> Any:
-    """NaN and inf become null so that metrics.json is strict JSON."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    return v
-
-
 def write_outputs(log: RunLog, metrics: dict[str, Any], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(_clean(metrics), indent=2) + "\n", encoding="utf-8")
+    (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2) + "\n", encoding="utf-8")
     with (out / "tracks.jsonl").open("w", encoding="utf-8") as fh:
         for s in log.stats:
             t = log.tracks.get(s.frame)
             rows = t.rows() if t is not None else []
-            fh.write(json.dumps({"frame": s.frame, "stamp": s.stamp, "tracks": rows}) + "\n")
+            fh.write(jsonio.dumps({"frame": s.frame, "stamp": s.stamp, "tracks": rows}) + "\n")
     if log.truth:
         with (out / "truth.jsonl").open("w", encoding="utf-8") as fh:
             for ft in log.truth:
-                fh.write(json.dumps({"frame": ft.frame, "stamp": ft.stamp, "targets": ft.rows()}) + "\n")
+                fh.write(jsonio.dumps({"frame": ft.frame, "stamp": ft.stamp, "targets": ft.rows()}) + "\n")
+
+
+def source_params(src: Source, *, preset: str | None = None, files: tuple[str, ...] = (),
+                  sets: tuple[str, ...] = ()) -> Params:
+    """The tree a run of ``src`` uses: defaults < preset < what the source says of its scanner (a scenario's
+    [scanner]) < parameter files < environment < ``--set`` (common/config.py)."""
+    return load_params(preset=preset, files=files, sets=sets, base=src.params_base)
 
 
 def score(log: RunLog, src: Source, cfg: ScoringConfig) -> dict[str, Any]:
@@ -107,11 +104,13 @@ def score(log: RunLog, src: Source, cfg: ScoringConfig) -> dict[str, Any]:
 
 def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float = 0.5, robot: str = "eval",
              figures: bool = True, score_recorded: bool = False, max_frames: int | None = None,
-             timeout: float | None = None) -> dict[str, Any]:
+             timeout: float | None = None, preset: str | None = None, params_files: tuple[str, ...] = (),
+             sets: tuple[str, ...] = ()) -> dict[str, Any]:
     from services.eval.chain import log_recorded, run_chain
 
     cfg = ScoringConfig(gate_m=gate)
     src = open_source(source, robot=robot, max_frames=max_frames, recorded=score_recorded)
+    params = source_params(src, preset=preset, files=params_files, sets=sets)
     log = RunLog(funnel_gate_m=gate)
     t0 = time.perf_counter()
     with progress_bar(src.n_frames, f"eval {src.name}" + (" (distributed)" if distributed else "")) as tick:
@@ -121,11 +120,13 @@ def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float =
         elif distributed:
             from services.eval.distributed import run_distributed
 
-            run_distributed(src, source, robot, log, progress=tick, timeout=timeout)
+            run_distributed(src, source, robot, log, params, progress=tick, timeout=timeout)
         else:
-            run_chain(src.frames, robot, log, progress=tick)
+            run_chain(src.frames, robot, log, params, progress=tick)
     metrics = score(log, src, cfg)
     metrics["distributed"] = distributed
+    metrics["params"] = params.as_dict()
+    metrics["params_hash"] = params.hash
     write_outputs(log, metrics, out)
     if figures:
         from services.eval.report import write_report
@@ -138,12 +139,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         metrics = evaluate(args.source, args.out, distributed=args.distributed, gate=args.gate,
                            robot=args.robot, figures=not args.no_figures, score_recorded=args.score_recorded,
-                           max_frames=args.max_frames, timeout=args.timeout)
+                           max_frames=args.max_frames, timeout=args.timeout, preset=args.preset,
+                           params_files=tuple(args.params or ()), sets=tuple(args.set_params or ()))
+    except ParamsError as exc:
+        print(f"artrack eval: {exc}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, RuntimeError, TimeoutError) as exc:
         print(f"artrack eval: {exc}", file=sys.stderr)
         return 1
     shown = ("frames", "tracks_confirmed", "mota", "false_tracks", "missed_targets")
     summary = {k: metrics.get(k) for k in shown if k in metrics}
-    print(json.dumps(_clean({"out": str(args.out), **summary, "rms_mean": metrics["rms_pred_error_m"]["mean"],
-                             "nis_inside": metrics["nis"]["inside_fraction"]})))
+    print(jsonio.dumps({"out": str(args.out), **summary, "rms_mean": metrics["rms_pred_error_m"]["mean"],
+                        "nis_inside": metrics["nis"]["inside_fraction"]}))
     return 0

@@ -2,7 +2,7 @@
 
 - a scenario (``.toml`` or a bundled name such as ``paper``): the simulator's S300 telegram bytes are
   decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
-  :class:`BeamConfig` from the scenario), each preceded by the odometry message of the same frame;
+  the beams of the scenario's scanner), each preceded by the odometry message of the same frame;
   ground truth in the world frame;
 - a recording in the format of ``data/README.md`` (``.npz``) or a CARMEN log (``.clf``, ``.log``, gzipped
   or not), through the driver's reader; labels (``gt_*`` person tracks, ``legs_*`` leg centroids) in the
@@ -61,6 +61,9 @@ class Source:
     labels: str = ""  # "world", "gt", "legs", "" (none)
     extra: dict[str, Any] = field(default_factory=dict)
     scenario: Any = None
+    #: what the source says of its scanner, over the preset and under the user's parameters (a scenario's
+    #: own [scanner]); see :func:`services.eval.run.evaluate`
+    params_base: dict[str, Any] = field(default_factory=dict)
 
     def frame_of_stamp(self) -> dict[float, int]:
         return {f.stamp: f.frame for f in self.frames}
@@ -95,15 +98,27 @@ def targets_from_truth(frame: int, truth: schema.Truth) -> FrameTargets:
                         np.asarray(truth.poses, float).reshape(-1, 3)[:, :2].copy())
 
 
+def scenario_scanner(sc: Any) -> dict[str, Any]:
+    """The ``scanner`` table of the parameter tree for a scenario's simulated S300 (its telegrams span 270°)."""
+    from services.sim.scenario import S300_SPAN_DEG
+
+    s = sc.scanner
+    return {"scanner": {"model": "s300", "rate_hz": s.rate_hz, "span_deg": S300_SPAN_DEG, "fov_deg": s.fov_deg,
+                        "resolution_deg": s.resolution_deg, "max_range_m": s.max_range_m,
+                        "range_sigma_m": s.range_sigma_m}}
+
+
 def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
-    from services.driver.beams import BeamConfig, telegram_to_scan
+    from common.config import ScannerParams
+    from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
     from services.sim.simulator import Simulator, odom_message, truth_message
 
     sc = load_scenario(source)
     rate = float(sc.scanner.rate_hz)
-    cfg = BeamConfig(fov_deg=sc.scanner.fov_deg, max_range_m=sc.scanner.max_range_m)
+    base = scenario_scanner(sc)
+    cfg = ScannerParams(**base["scanner"])
     decoder = TelegramDecoder()
     frames: list[SourceFrame] = []
     seq = 0
@@ -123,7 +138,7 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
             seq += 1
     p = Path(source)
     return Source("scenario", sc.name, p, rate, len(frames), frames, has_static_truth=True, labels="world",
-                  scenario=sc)
+                  scenario=sc, params_base=base)
 
 
 # --------------------------------------------------------------------------- recordings (npz, CARMEN)

@@ -33,9 +33,12 @@ from pathlib import Path
 from typing import Any
 
 from common import keys
+from common.config import ENV_PREFIX, add_params_arguments, params_from_args
 from common.zconfig import ZenohSettings, open_session
+from services.eval.sources import scenario_scanner
 from services.observe.supervisor import EXITED, FATAL, RUNNING, STOPPED, Program, Supervisord, render_config
 from services.observe.watch import BusMonitor, Snapshot, plain_lines, rich_view
+from services.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_PORT = 7447
@@ -55,6 +58,7 @@ class DemoPlan:
     fleet: str
     scenario: str
     duration: float
+    params_file: Path  # the effective parameter tree of every program ($ARTRACK_PARAMS)
 
     @property
     def endpoint(self) -> str:
@@ -104,8 +108,7 @@ def programs(plan: DemoPlan) -> list[Program]:
         program("tracker", 30, "tracker"),
         program("classifier", 31, "classifier", "--state-dir", str(plan.run_dir / "state")),
         program("background", 32, "background"),
-        program("driver", 40, "driver", "--serial", str(plan.run_dir / "s300"), "--clock", "scan",
-                "--rate-hz", "12.5"),
+        program("driver", 40, "driver", "--serial", str(plan.run_dir / "s300"), "--clock", "scan"),
         # The source: started by the demo once the pipeline is up; its normal end is not restarted.
         program("sim", 50, "sim", plan.scenario, "--pty-link", str(plan.run_dir / "s300"),
                 "--duration", f"{plan.duration:g}", autostart=False, autorestart="unexpected"),
@@ -121,15 +124,22 @@ def make_plan(args: argparse.Namespace) -> DemoPlan:
     sock = run_dir / "supervisor.sock"
     if len(str(sock)) > 100:  # AF_UNIX paths are limited to 108 bytes
         sock = Path(tempfile.mkdtemp(prefix="artrack-demo-")) / "supervisor.sock"
+    # the tree of every program, as `artrack eval` builds it for the scenario (its scanner over the preset)
+    params = params_from_args(args, base=scenario_scanner(load_scenario(args.scenario)))
+    params_file = run_dir / "params.toml"
+    params_file.write_text(params.to_toml(), encoding="utf-8")
     return DemoPlan(report_dir=report, run_dir=run_dir, socket_path=sock, port=pick_port(args.port),
                     robot=keys.check_chunk(args.robot, "robot"), fleet=keys.check_chunk(args.fleet, "fleet"),
-                    scenario=args.scenario, duration=float(args.duration))
+                    scenario=args.scenario, duration=float(args.duration), params_file=params_file)
 
 
-def child_env() -> dict[str, str]:
-    """Our environment without Zenoh overrides (the demo sets its own per program)."""
+def child_env(plan: DemoPlan) -> dict[str, str]:
+    """Our environment without Zenoh and parameter overrides (the demo sets its own: the endpoint per
+    program, the parameter tree in ``$ARTRACK_PARAMS``)."""
     env = {k: v for k, v in os.environ.items()
-           if k not in ("ARTRACK_ZENOH_CONNECT", "ARTRACK_ZENOH_LISTEN", "ARTRACK_ZENOH_CONFIG")}
+           if k not in ("ARTRACK_ZENOH_CONNECT", "ARTRACK_ZENOH_LISTEN", "ARTRACK_ZENOH_CONFIG", "ARTRACK_PRESET")
+           and not k.upper().startswith(ENV_PREFIX)}
+    env["ARTRACK_PARAMS"] = str(plan.params_file)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
     env["PYTHONUNBUFFERED"] = "1"
     env.setdefault("ARTRACK_LOG_LEVEL", "info")
@@ -195,11 +205,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-report", action="store_true", help="skip `artrack eval` at the end")
     p.add_argument("--ready-timeout", type=float, default=60.0,
                    help="longest wait for the pipeline to be on the bus before the sim starts")
+    add_params_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     plan = make_plan(args)
-    env = child_env()
+    env = child_env(plan)
     conf = plan.run_dir / "supervisord.conf"
     conf.write_text(render_config(programs(plan), socket_path=plan.socket_path, log_dir=plan.run_dir / "logs",
                                   pidfile=plan.run_dir / "supervisord.pid"))
@@ -314,7 +325,7 @@ def write_report(plan: DemoPlan) -> int:
     cmd = artrack("eval", str(plan.recording), "--out", str(plan.report_dir), "--score-recorded")
     print("writing the report: " + " ".join(cmd[2:]), flush=True)
     try:
-        res = subprocess.run(cmd, cwd=str(ROOT), env=child_env(), timeout=600)
+        res = subprocess.run(cmd, cwd=str(ROOT), env=child_env(plan), timeout=600)
     except subprocess.TimeoutExpired:
         print("artrack eval took longer than 10 minutes; stopped", file=sys.stderr)
         return 1

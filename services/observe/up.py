@@ -3,6 +3,8 @@ classifier, tracker) under supervisord, in the foreground.
 
 It fills in the ``ARTRACK_*`` variables that ``deploy/supervisord.conf`` uses (serial port, listen and
 connect endpoints, run, log and state folders, the artrack command) with defaults unless they are set,
+checks the parameter tree (``--preset``, ``--params FILE``, ``--set KEY=VALUE``, as every service takes them)
+and writes it to ``$ARTRACK_RUN_DIR/params.toml``, which every program reads through ``$ARTRACK_PARAMS``,
 then becomes ``supervisord -n -c FILE`` (exec, so signals go straight to supervisord: Ctrl-C or SIGTERM
 stops every program, SIGKILL after each one's stopwaitsecs). ``--print-env`` shows the values and exits;
 ``--ctl status`` (or any supervisorctl command) talks to the running supervisord with the same settings.
@@ -17,6 +19,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from common.config import add_params_arguments, params_from_args
 from services.observe.supervisor import supervisord_command
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -78,6 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--print-env", action="store_true", help="print the ARTRACK_* values and exit")
     p.add_argument("--ctl", nargs=argparse.REMAINDER, metavar="COMMAND",
                    help="run supervisorctl on the running robot instead, e.g. `artrack up --ctl status`")
+    add_params_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
         os.execve(cmd[0], cmd, env)
     for d in ("ARTRACK_RUN_DIR", "ARTRACK_LOG_DIR", "ARTRACK_STATE_DIR"):
         Path(env[d]).mkdir(parents=True, exist_ok=True)
+    # the parameter tree, checked now (a bad file or --set stops here, exit 2) and handed to every program
+    params_file = Path(env["ARTRACK_RUN_DIR"]) / "params.toml"
+    params_file.write_text(params_from_args(args).to_toml(), encoding="utf-8")
+    env["ARTRACK_PARAMS"] = str(params_file)
     cmd = supervisord_command(args.config.resolve())
     sys.stdout.flush()
     sys.stderr.flush()

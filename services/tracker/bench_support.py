@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.config import Params
 
 F64 = NDArray[np.float64]
 
@@ -84,21 +85,17 @@ def clusters_messages(scene: Scene) -> list[schema.Clusters]:
     return out
 
 
-def tracker_config():  # type: ignore[no-untyped-def]
-    """Tracker configuration matched to the bench scene (its clutter density, P_D and noise)."""
-    from services.tracker.imm import IMMConfig
-    from services.tracker.jpda import JPDAConfig
-    from services.tracker.pipeline import TrackerConfig
-
-    return TrackerConfig(imm=IMMConfig(sigma_z=SIGMA_Z),
-                         jpda=JPDAConfig(p_detect=P_DETECT, clutter_density=CLUTTER_DENSITY))
+def tracker_params() -> Params:
+    """The parameter tree with the tracker matched to the bench scene (its clutter density, P_D and noise)."""
+    return Params().with_overrides({"tracker.imm.sigma_z": SIGMA_Z, "tracker.jpda.p_detect": P_DETECT,
+                                    "tracker.jpda.clutter_density": CLUTTER_DENSITY})
 
 
 def run_artrack(msgs: list[schema.Clusters]) -> tuple[float, int]:
     """Seconds spent in ``on_clusters`` over all messages, and confirmed tracks at the end."""
     from services.tracker.pipeline import TrackerStage
 
-    stage = TrackerStage(tracker_config())
+    stage = TrackerStage(tracker_params())
     t0 = _clock()
     for m in msgs:
         tracks, _ = stage.on_clusters(m)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import IMMParams
 from services.tracker import models
 
 F64 = NDArray[np.float64]
@@ -29,32 +30,14 @@ CV, CT = 0, 1
 MU_FLOOR = 1e-300
 
 
-@dataclass
-class IMMConfig:
-    """Mode transition matrix and noise levels of the IMM. Defaults are tuned for people and small robots
-    seen at 12.5 Hz (paper section V: targets with small initial velocities)."""
+def transition_matrix(cfg: IMMParams) -> F64:
+    """M[i][j] = P(mode j at k | mode i at k−1) as an array (rows CV, CT)."""
+    return np.asarray(cfg.transition, dtype=float)
 
-    #: M[i][j] = P(mode j at k | mode i at k−1), rows CV, CT; per scan (≈ one switch every 20 scans)
-    transition: tuple[tuple[float, float], tuple[float, float]] = ((0.95, 0.05), (0.05, 0.95))
-    #: initial mode probabilities of a new track (CV, CT)
-    mu0: tuple[float, float] = (0.5, 0.5)
-    #: CV white-noise acceleration PSD (m²/s³): the quiet, straight-walking model. CV has the smaller total
-    #: noise, so it wins on straight paths and CT (which adds turn-rate noise) wins in turns. People and
-    #: robots hold their speed between turns: ±0.22 m/s of speed drift per second (0.1 doubled the peaks of
-    #: the RMS prediction error, eq. 9, on the paper scenario without keeping more tracks)
-    q_cv: float = 0.05
-    #: CT white-noise acceleration PSD (m²/s³)
-    q_ct: float = 0.1
-    #: CT turn-rate random walk PSD (rad²/s³): ω can change by ~0.55 rad/s within a second
-    q_omega: float = 0.3
-    #: standard deviation of a centre-of-gravity measurement per axis (m); range noise 30–70 mm plus shape
-    sigma_z: float = 0.06
 
-    def transition_matrix(self) -> F64:
-        return np.asarray(self.transition, dtype=float)
-
-    def measurement_noise(self) -> F64:
-        return self.sigma_z**2 * np.eye(models.MEAS_DIM)
+def measurement_noise(cfg: IMMParams) -> F64:
+    """R = σ_z² I of a centre-of-gravity measurement."""
+    return cfg.sigma_z**2 * np.eye(models.MEAS_DIM)
 
 
 @dataclass
@@ -108,9 +91,9 @@ def predict_measurement(x: F64, P: F64, R: F64) -> tuple[F64, F64]:
     return zhat, S
 
 
-def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMConfig) -> Prediction:
+def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams) -> Prediction:
     """Steps 1–3 of the IMM cycle for all tracks at once."""
-    cbar, omega = mixing_probabilities(mu, cfg.transition_matrix())
+    cbar, omega = mixing_probabilities(mu, transition_matrix(cfg))
     x0, P0 = mixed_initial_conditions(x, P, omega)
     xp = np.empty_like(x0)
     Pp = np.empty_like(P0)
@@ -120,8 +103,8 @@ def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMConfig) -> Prediction:
     return with_measurement_prediction(xp, Pp, cbar, cfg)
 
 
-def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMConfig) -> Prediction:
-    zhat, S = predict_measurement(x, P, cfg.measurement_noise())
+def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams) -> Prediction:
+    zhat, S = predict_measurement(x, P, measurement_noise(cfg))
     Sinv, det = inv2(S)
     return Prediction(x=x, P=P, cbar=cbar, zhat=zhat, S=S, Sinv=Sinv, S_det=det)
 

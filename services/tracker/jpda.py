@@ -34,31 +34,11 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.special import gammaincinv
 
+from common.config import JPDAParams
+
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 B1 = NDArray[np.bool_]
-
-
-@dataclass
-class JPDAConfig:
-    """Association parameters; λ and P_D are the clutter and detection models."""
-
-    #: P_D, probability that a target gives a cluster in a scan
-    p_detect: float = 0.9
-    #: P_G, probability that the gate holds the target's measurement when detected (χ² gate 13.8 in 2D). The
-    #: centre of gravity jumps by 0.2–0.3 m when a passing person's cluster merges with a robot's and splits
-    #: again; at 0.99 (gate 9.2) that jump fell outside the gate, the robot's track coasted and its bins
-    #: were learned into the background. Paper scenario, measured before the background's recession cue: MOTA
-    #: 0.789 → 0.804, RMS max (eq. 9) 0.38 → 0.52 m (0.9999: MOTA 0.805 but RMS max 0.57 m, above the paper's
-    #: 0.54); docs/evaluation.md has the figures with everything in
-    p_gate: float = 0.999
-    #: λ, spatial density of clutter clusters (false moving clusters per m² and scan)
-    clutter_density: float = 0.02
-    #: groups with at most this many joint events (upper bound Π_t (1 + gated_t)) are enumerated
-    enumeration_max_events: int = 64
-    #: EHM stays exact while no layer of its net holds more nodes than this; a pathological group (dozens
-    #: of tracks in one crowd) beyond it falls back to loopy belief propagation (approximate, counted)
-    ehm_max_nodes: int = 20000
 
 
 @dataclass
@@ -227,7 +207,7 @@ def marginals_lbp(ell: F64, miss: F64, iterations: int = 500, tol: float = 1e-12
     return np.concatenate([1.0 / s, val / s], axis=1)
 
 
-def group_marginals(ell: F64, miss: F64, cfg: JPDAConfig) -> tuple[F64, bool]:
+def group_marginals(ell: F64, miss: F64, cfg: JPDAParams) -> tuple[F64, bool]:
     """Marginals of one group and whether they are exact: enumeration when the number of joint events is
     small, else EHM, and loopy belief propagation only beyond the EHM bound."""
     bound = float(np.prod((ell > 0).sum(axis=1) + 1.0))
@@ -239,7 +219,7 @@ def group_marginals(ell: F64, miss: F64, cfg: JPDAConfig) -> tuple[F64, bool]:
         return marginals_lbp(ell, miss), False
 
 
-def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAConfig, *, split: bool = True) -> Association:
+def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split: bool = True) -> Association:
     """JPDA marginals β (T, M+1) from single-target weights ell (T, M) (zero outside the gate).
 
     ``split=False`` treats all tracks as one group (same result, slower: for tests and benchmarks)."""

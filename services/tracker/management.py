@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import ManagementParams
 from services.tracker import models
 
 F64 = NDArray[np.float64]
@@ -46,38 +47,6 @@ B1 = NDArray[np.bool_]
 
 #: Category recorded for a frame in which the track had no hit.
 NO_CLUSTER = -2
-
-
-@dataclass
-class ManagementConfig:
-    confirm_m: int = 4
-    confirm_n: int = 6
-    #: m/s; people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
-    min_speed: float = 0.1
-    max_speed: float = 3.0
-    #: m, net measured motion since birth before a track can be confirmed: 5σ of the centre-of-gravity
-    #: noise of a walking person's cluster (σ ≈ 0.06 m per axis, measured against the simulator's truth), and
-    #: more than the wander of a static object's centre of gravity as the robot's view of it changes. 0.5 m
-    #: kept slow targets (a cart at 0.5 m/s, the paper's robot at 0.4 m/s) tentative for over a second, long
-    #: enough for a short detection gap to delete them before they were ever confirmed
-    min_displacement: float = 0.3
-    hit_beta: float = 0.5
-    #: highest belief at which the voting vector counts as mature (the eq. 8 margin)
-    vote_mature: float = 15.0
-    category_min_fraction: float = 0.5
-    tentative_max_misses: int = 3
-    #: ≈ 0.8 s at 12.5 Hz: a person passing behind another. 12 (1 s) on the paper scenario: a coasting track's
-    #: gate grows until it takes a far cluster in its last frames (RMS prediction error, eq. 9, max 0.70 m
-    #: against 0.43 m with 10), for about the same MOTA
-    confirmed_max_misses: int = 10
-    max_position_std: float = 1.5
-    merge_distance: float = 0.3
-    init_beta_max: float = 0.1
-    init_min_separation: float = 0.4
-    init_velocity_std: float = 1.0
-    init_omega_std: float = 0.5
-    #: no new tracks beyond this many (a flood of clutter must not stall the tracker)
-    max_tracks: int = 200
 
 
 @dataclass
@@ -123,7 +92,7 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
                       np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
 
 
-def initial_covariance(n: int, position_std: float, cfg: ManagementConfig) -> F64:
+def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
     """P of a new (or reset) track, (n, 5, 5)."""
     diag = np.array([position_std**2, cfg.init_velocity_std**2, position_std**2, cfg.init_velocity_std**2,
                      cfg.init_omega_std**2])
@@ -131,7 +100,7 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementConfig) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               category_ok: B1, cfg: ManagementConfig) -> TrackTable:
+               category_ok: B1, cfg: ManagementParams) -> TrackTable:
     """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit."""
     n, r, N = z.shape[0], mu0.size, cfg.confirm_n
     x = np.zeros((n, models.STATE_DIM))
@@ -158,7 +127,7 @@ def category_is_acceptable(category: I64, dominant: B1, votes: F64) -> B1:
     return dominant | (category < 0) | ~voted
 
 
-def votes_mature(votes: F64, cfg: ManagementConfig) -> bool:
+def votes_mature(votes: F64, cfg: ManagementParams) -> bool:
     return bool(votes.size > 0 and np.max(votes) >= cfg.vote_mature)
 
 
@@ -172,7 +141,7 @@ def record_frame(table: TrackTable, hit: B1, category: I64, category_ok: B1, z: 
     table.misses = np.where(hit, 0, table.misses + 1)
 
 
-def confirmable(table: TrackTable, xbar: F64, stamp: float, mature: bool, cfg: ManagementConfig) -> B1:
+def confirmable(table: TrackTable, xbar: F64, stamp: float, mature: bool, cfg: ManagementParams) -> B1:
     """Tentative tracks that pass rules 1–3 of the module docstring."""
     hits = table.hits.sum(axis=1)
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
@@ -186,7 +155,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, mature: bool, cfg: M
     return ok & ~table.confirmed
 
 
-def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementConfig) -> B1:
+def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) -> B1:
     """Tracks to delete this frame (module docstring)."""
     a, b, d = Pbar[:, models.IX, models.IX], Pbar[:, models.IX, models.IY], Pbar[:, models.IY, models.IY]
     largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # largest eigenvalue of the 2×2 block
@@ -211,7 +180,7 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementConfig) ->
     return delete
 
 
-def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: ManagementConfig) -> I64:
+def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: ManagementParams) -> I64:
     """Indices of measurements that start tentative tracks: Σ_t β_tm < init_beta_max (``assigned`` (M,)),
     at least init_min_separation from every track position (T, 2) and from each other (greedy)."""
     cand = np.flatnonzero(assigned < cfg.init_beta_max)

@@ -21,40 +21,54 @@ One frame, in the order of the paper:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from common import schema
+from common.config import Params
 from services.tracker import imm, jpda, management, metrics, models
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+B1 = NDArray[np.bool_]
 
 
 @dataclass
-class TrackerConfig:
-    imm: imm.IMMConfig = field(default_factory=imm.IMMConfig)
-    jpda: jpda.JPDAConfig = field(default_factory=jpda.JPDAConfig)
-    management: management.ManagementConfig = field(default_factory=management.ManagementConfig)
-    #: K of eq. 10 (frames)
-    nis_window: int = metrics.NIS_WINDOW
-    nis_confidence: float = 0.95
-    #: s; a larger (or non-positive) time step resets prediction
-    max_dt: float = 1.0
-    #: beams added on each side of a verified cluster's span in ``Verified.occluded``
-    occlusion_margin_beams: int = 2
-    #: a confirmed track verifies its most probable cluster only if that β is at least this
-    verify_beta_min: float = 0.5
-    #: split tracks into independent groups before enumerating joint events (False only for comparisons)
-    split_groups: bool = True
-    #: m; clusters with a coordinate beyond this are dropped as corrupt (counted in ``dropped_far``)
-    max_coordinate: float = 1e5
+class Measurements:
+    """The usable clusters of one scan: centres of gravity z (M, 2), their index in the message, category
+    and whether the category is acceptable for confirmation (management.category_is_acceptable)."""
+
+    z: F64
+    index: I64
+    category: I64
+    category_ok: B1
+    n_message: int  # clusters in the message, usable or not
+
+
+@dataclass
+class FrameAssociation:
+    """JPDA-IMM of one frame: β (T, M+1), the best cluster of each track, hits, and what eq. 9–11 need."""
+
+    beta: F64
+    best: I64  # (T,) most probable cluster of each track
+    best_beta: F64  # (T,) its β
+    hit: B1  # (T,) 1 − β_0 ≥ hit_beta
+    gated: B1  # (T,) some cluster inside the gate
+    mu: F64  # (T, r) mode probabilities after the update
+    beta_mode: F64  # (T, r, M+1) mode-conditioned β
+    v: F64  # (T, r, M, 2) innovations
+    S: F64  # (T, r, 2, 2) innovation covariances
 
 
 class TrackerStage:
     """JPDA-IMM tracker; ``on_clusters`` once per scan, in stamp order."""
 
-    def __init__(self, config: TrackerConfig | None = None) -> None:
-        self.config = config or TrackerConfig()
+    def __init__(self, params: Params | None = None) -> None:
+        self.params = params or Params()
+        self.config = self.params.tracker
         self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirm_n)
         self._next_id = 1
         self._last_stamp: float | None = None
@@ -70,7 +84,62 @@ class TrackerStage:
     def stats(self) -> dict[str, Any]:
         return dict(self._stats)
 
-    # ------------------------------------------------------------------ steps
+    # ------------------------------------------------------------------ one frame
+
+    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified]:
+        """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate."""
+        meas = self.measurements(msg)
+        stamp, dt = self.time_step(float(msg.stamp))
+        pred = self.predict(dt)
+        assoc, xbar, Pbar = self.associate_and_update(pred, meas)
+        rms, nis, nis_lower, nis_upper = self.live_metrics(assoc)
+        delete = self.confirm(assoc, meas, xbar, Pbar, stamp, msg.votes)
+        verified = self.verify(assoc, meas, delete, np.asarray(msg.beam_span, dtype=np.int64).reshape(-1, 2))
+        xbar, Pbar = self.delete(delete, xbar, Pbar)
+        xbar, Pbar = self.initiate(assoc, meas, xbar, Pbar, stamp)
+        return self._messages(msg, xbar, Pbar, rms, nis, nis_lower, nis_upper, verified)
+
+    # ------------------------------------------------------------------ the steps
+
+    def measurements(self, msg: schema.Clusters) -> Measurements:
+        """Centres of gravity that are finite and not absurdly far (the others are dropped, counted), with
+        their categories; a message whose category arrays do not fit has none."""
+        cog = np.asarray(msg.cog, dtype=float).reshape(-1, 2)
+        finite = np.isfinite(cog).all(axis=1)
+        valid = finite & (np.abs(cog) <= self.config.max_coordinate).all(axis=1)
+        self._stats["dropped_nan"] += int((~finite).sum())
+        self._stats["dropped_far"] += int((finite & ~valid).sum())
+        keep = np.flatnonzero(valid)
+        z = cog if keep.size == cog.shape[0] else cog[keep]
+        cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
+        dom_all = np.asarray(msg.dominant, dtype=bool).reshape(-1)
+        n = cog.shape[0]
+        cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
+        dom = dom_all[keep] if dom_all.size == n else np.zeros(z.shape[0], bool)
+        votes = np.asarray(msg.votes, dtype=float).reshape(-1)
+        return Measurements(z, keep, cat, management.category_is_acceptable(cat, dom, votes), n)
+
+    def time_step(self, stamp: float) -> tuple[float, float | None]:
+        """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
+        first; NaN, which resets prediction, for a non-finite stamp)."""
+        stamp_ok = bool(np.isfinite(stamp))
+        dt: float | None = None
+        if self._last_stamp is not None:
+            dt = stamp - self._last_stamp if stamp_ok else float("nan")
+        if stamp_ok:
+            self._last_stamp = stamp
+        else:
+            stamp = self._last_stamp if self._last_stamp is not None else 0.0
+        return stamp, dt
+
+    def predict(self, dt: float | None) -> imm.Prediction:
+        """IMM mixing and mode-matched prediction by dt; a dt ≤ 0 or > ``max_dt`` resets prediction."""
+        t = self.tracks
+        if dt is not None and 0.0 < dt <= self.config.max_dt:
+            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm)
+        if dt is not None:  # a time fault, counted whether or not there are tracks to reset
+            self._stats["resets"] += 1
+        return self._reset_prediction()
 
     def _reset_prediction(self) -> imm.Prediction:
         t = self.tracks
@@ -84,130 +153,122 @@ class TrackerStage:
         cbar = np.broadcast_to(self._mu0, t.mu.shape).copy()
         return imm.with_measurement_prediction(x, P, cbar, self.config.imm)
 
-    def _predict(self, dt: float | None) -> imm.Prediction:
-        t = self.tracks
-        if dt is not None and 0.0 < dt <= self.config.max_dt:
-            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm)
-        if dt is not None:  # a time fault, counted whether or not there are tracks to reset
-            self._stats["resets"] += 1
-        return self._reset_prediction()
-
-    # ------------------------------------------------------------------ one frame
-
-    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified]:
-        cfg = self.config
-        cog = np.asarray(msg.cog, dtype=float).reshape(-1, 2)
-        finite = np.isfinite(cog).all(axis=1)
-        valid = finite & (np.abs(cog) <= cfg.max_coordinate).all(axis=1)
-        self._stats["dropped_nan"] += int((~finite).sum())
-        self._stats["dropped_far"] += int((finite & ~valid).sum())
-        keep_idx = np.flatnonzero(valid)
-        z = cog if keep_idx.size == cog.shape[0] else cog[keep_idx]
-        cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
-        dom_all = np.asarray(msg.dominant, dtype=bool).reshape(-1)
-        votes = np.asarray(msg.votes, dtype=float).reshape(-1)
-        n_cl = cog.shape[0]
-        cat = cat_all[keep_idx] if cat_all.size == n_cl else np.full(z.shape[0], -1, np.int64)
-        dom = dom_all[keep_idx] if dom_all.size == n_cl else np.zeros(z.shape[0], bool)
-        cat_ok = management.category_is_acceptable(cat, dom, votes)
-        mature = management.votes_mature(votes, cfg.management)
-
-        stamp = float(msg.stamp)
-        stamp_ok = bool(np.isfinite(stamp))
-        dt: float | None = None  # first frame: nothing to predict
-        if self._last_stamp is not None:
-            dt = stamp - self._last_stamp if stamp_ok else float("nan")  # NaN resets
-        if stamp_ok:
-            self._last_stamp = stamp
-        else:
-            stamp = self._last_stamp if self._last_stamp is not None else 0.0
-
-        table = self.tracks
+    def associate_and_update(self, pred: imm.Prediction, meas: Measurements
+                             ) -> tuple[FrameAssociation, F64, F64]:
+        """χ² gating, JPDA marginals over independent groups with the IMM mode-combined likelihood, then the
+        IMM-JPDA coupling and mode-matched PDA updates; returns the association and the combined estimates."""
+        cfg, table, z = self.config, self.tracks, meas.z
         T, M = table.count, z.shape[0]
-        pred = self._predict(dt)
         v, d2, lik = imm.innovations(pred, z)
-        gated: np.ndarray = np.asarray((d2 <= self._gamma).any(axis=1))
+        gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = (pred.cbar[:, None, :] @ lik)[:, 0, :]  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
         ell = jc.p_detect * L / jc.clutter_density
-        assoc = jpda.associate(ell, gated, 1.0 - jc.p_detect * jc.p_gate, jc, split=cfg.split_groups)
-        beta = assoc.beta
-        self._stats["groups"] = assoc.n_groups
-        self._stats["largest_group"] = assoc.largest_group
-        self._stats["approximate_groups"] += assoc.approximate_groups
+        result = jpda.associate(ell, gated_pairs, 1.0 - jc.p_detect * jc.p_gate, jc, split=cfg.split_groups)
+        beta = result.beta
+        self._stats["groups"] = result.n_groups
+        self._stats["largest_group"] = result.largest_group
+        self._stats["approximate_groups"] += result.approximate_groups
         mu, beta_mode = imm.mode_association_probabilities(beta, pred.cbar, lik)
         x, P = imm.update_pda(pred, v, beta_mode)
         table.x, table.P, table.mu = x, P, mu
         xbar, Pbar = imm.combine(x, P, mu)
-
-        # live metrics over confirmed tracks with a gated measurement (eq. 9–11)
-        est = table.confirmed & gated.any(axis=1)
-        rms, eps = metrics.frame_metrics(mu[est], beta_mode[est], v[est], pred.S[est])
-        self._nis.add(eps[np.isfinite(eps)])
-        nis, nis_lower, nis_upper = self._nis.value()
-
-        # management
-        mc = cfg.management
-        hit = (1.0 - beta[:, 0]) >= mc.hit_beta
         best = beta[:, 1:].argmax(axis=1) if M else np.zeros(T, np.int64)
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
-        management.record_frame(table, hit, cat[best] if M else np.full(T, -1, np.int64),
-                                cat_ok[best] if M else np.zeros(T, bool), z[best] if M else np.zeros((T, 2)))
-        newly = management.confirmable(table, xbar, stamp, mature, mc)
-        table.confirmed = table.confirmed | newly
+        hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
+        gated = np.asarray(gated_pairs.any(axis=1))
+        assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S)
+        return assoc, xbar, Pbar
+
+    def live_metrics(self, assoc: FrameAssociation) -> tuple[float, float, float, float]:
+        """RMS prediction error (eq. 9) and time-averaged NIS with its band (eq. 10–11) over the confirmed
+        tracks with a gated measurement."""
+        a = assoc
+        est = self.tracks.confirmed & a.gated
+        rms, eps = metrics.frame_metrics(a.mu[est], a.beta_mode[est], a.v[est], a.S[est])
+        self._nis.add(eps[np.isfinite(eps)])
+        nis, lower, upper = self._nis.value()
+        return rms, nis, lower, upper
+
+    def confirm(self, assoc: FrameAssociation, meas: Measurements, xbar: F64, Pbar: F64, stamp: float,
+                votes: F64) -> B1:
+        """Record the frame's hits and clusters, confirm tentative tracks (M-of-N, speed, categories) and
+        return the tracks to delete (management.py)."""
+        table, mc, M, T = self.tracks, self.config.management, meas.z.shape[0], self.tracks.count
+        best = assoc.best
+        mature = management.votes_mature(np.asarray(votes, dtype=float).reshape(-1), mc)
+        management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
+                                meas.category_ok[best] if M else np.zeros(T, bool),
+                                meas.z[best] if M else np.zeros((T, 2)))
+        table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, mature, mc)
         delete = management.to_delete(table, xbar, Pbar, mc)
         if delete.any():
             self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
+        return delete
 
-        # Verified: most probable cluster of each confirmed track with a hit, each cluster once
-        verifying = table.confirmed & hit & ~delete & (best_beta >= cfg.verify_beta_min)
-        v_clusters = np.zeros(0, np.int32)
-        v_ids = np.zeros(0, np.int32)
-        occ = np.zeros((0, 2), np.int64)
+    def verify(self, assoc: FrameAssociation, meas: Measurements, delete: B1, span: I64
+               ) -> tuple[NDArray[np.int32], NDArray[np.int32], I64]:
+        """``Verified``: the most probable cluster of each confirmed track with a hit (each cluster given to
+        its most probable track) and the beams it occludes, widened by ``occlusion_margin_beams``."""
+        cfg, table = self.config, self.tracks
+        verifying = table.confirmed & assoc.hit & ~delete & (assoc.best_beta >= cfg.verify_beta_min)
+        clusters, ids, occ = np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.int64)
         if verifying.any():
-            v_tracks = np.flatnonzero(verifying)
-            order = v_tracks[np.argsort(-best_beta[v_tracks], kind="stable")]
-            _, first = np.unique(best[order], return_index=True)
+            tracks = np.flatnonzero(verifying)
+            order = tracks[np.argsort(-assoc.best_beta[tracks], kind="stable")]
+            _, first = np.unique(assoc.best[order], return_index=True)
             chosen = np.sort(order[first])
-            v_clusters = keep_idx[best[chosen]].astype(np.int32)
-            v_ids = table.ids[chosen].astype(np.int32)
-            span = np.asarray(msg.beam_span, dtype=np.int64).reshape(-1, 2)
-            if span.shape[0] == n_cl:
-                occ = span[v_clusters]
+            clusters = meas.index[assoc.best[chosen]].astype(np.int32)
+            ids = table.ids[chosen].astype(np.int32)
+            if span.shape[0] == meas.n_message:
+                occ = span[clusters]
                 occ[:, 0] = np.maximum(occ[:, 0] - cfg.occlusion_margin_beams, 0)
                 occ[:, 1] = occ[:, 1] + cfg.occlusion_margin_beams
+        return clusters, ids, occ
 
-        # deletion, then initiation from clusters nobody claims
+    def delete(self, delete: B1, xbar: F64, Pbar: F64) -> tuple[F64, F64]:
+        """Drop the tracks management marked (their estimates with them)."""
         if delete.any():
             survivors = ~delete
             self._stats["deleted"] += int(delete.sum())
-            table = table.select(survivors)
+            self.tracks = self.tracks.select(survivors)
             xbar, Pbar = xbar[survivors], Pbar[survivors]
-        assigned = beta[:, 1:].sum(axis=0) if T else np.zeros(M)
+        return xbar, Pbar
+
+    def initiate(self, assoc: FrameAssociation, meas: Measurements, xbar: F64, Pbar: F64, stamp: float
+                 ) -> tuple[F64, F64]:
+        """Tentative tracks from the clusters no track claims (management.initiation_candidates), at most up
+        to ``max_tracks`` (a flood of clusters must not grow the table without bound)."""
+        mc, z = self.config.management, meas.z
+        assigned = assoc.beta[:, 1:].sum(axis=0) if assoc.beta.shape[0] else np.zeros(z.shape[0])
         new_idx = management.initiation_candidates(z, assigned, xbar[:, [models.IX, models.IY]], mc)
-        room = max(mc.max_tracks - table.count, 0)
-        if new_idx.size > room:  # a flood of clusters must not grow the track table without bound
+        room = max(mc.max_tracks - self.tracks.count, 0)
+        if new_idx.size > room:
             self._stats["initiation_refused"] += int(new_idx.size - room)
             new_idx = new_idx[:room]
         if new_idx.size:
-            born = management.new_tracks(z[new_idx], self._next_id, stamp,
-                                         self._mu0, cfg.imm.sigma_z, cat[new_idx], cat_ok[new_idx], mc)
+            born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
+                                         meas.category[new_idx], meas.category_ok[new_idx], mc)
             self._next_id += int(new_idx.size)
             self._stats["initiated"] += int(new_idx.size)
-            bx, bP = born.x[:, 0], born.P[:, 0]  # all modes start equal
-            table = table.extend(born)
-            xbar, Pbar = np.concatenate([xbar, bx]), np.concatenate([Pbar, bP])
-        self.tracks = table
+            self.tracks = self.tracks.extend(born)
+            xbar, Pbar = np.concatenate([xbar, born.x[:, 0]]), np.concatenate([Pbar, born.P[:, 0]])  # modes equal
+        return xbar, Pbar
+
+    def _messages(self, msg: schema.Clusters, xbar: F64, Pbar: F64, rms: float, nis: float, nis_lower: float,
+                  nis_upper: float,
+                  verified: tuple[NDArray[np.int32], NDArray[np.int32], I64]) -> tuple[schema.Tracks, schema.Verified]:
+        table = self.tracks
         self._stats["tracks"] = table.count
         self._stats["confirmed"] = int(table.confirmed.sum())
-
         seq = self._seq
         self._seq += 1
+        clusters, ids, occ = verified
         tracks_msg = schema.Tracks(
             robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
         verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
-                                       clusters=v_clusters, track_ids=v_ids, occluded=occ.astype(np.int32))
+                                       clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32))
         return tracks_msg, verified_msg

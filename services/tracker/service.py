@@ -11,34 +11,19 @@ import argparse
 
 from common import keys, schema
 from common.runtime import Service, add_common_arguments, service_from_args
-from services.tracker.pipeline import TrackerConfig, TrackerStage
+from services.tracker.pipeline import TrackerStage
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_common_arguments(p)
-    g = p.add_argument_group("tracker")
-    d = TrackerConfig()
-    g.add_argument("--clutter-density", type=float, default=d.jpda.clutter_density,
-                   help=f"λ, false clusters per m² and scan (default {d.jpda.clutter_density})")
-    g.add_argument("--p-detect", type=float, default=d.jpda.p_detect,
-                   help=f"P_D, detection probability (default {d.jpda.p_detect})")
-    g.add_argument("--max-dt", type=float, default=d.max_dt,
-                   help=f"a larger time step between scans resets prediction (default {d.max_dt} s)")
-
-
-def config_from_args(args: argparse.Namespace) -> TrackerConfig:
-    cfg = TrackerConfig(max_dt=args.max_dt)
-    cfg.jpda.clutter_density = args.clutter_density
-    cfg.jpda.p_detect = args.p_detect
-    return cfg
+    add_common_arguments(p)  # the tracker's parameters are the tree's `tracker` table (--params, --set)
 
 
 class TrackerService:
     """Wires a :class:`TrackerStage` to the bus (runs in the dispatch thread)."""
 
-    def __init__(self, service: Service, config: TrackerConfig) -> None:
+    def __init__(self, service: Service) -> None:
         self.service = service
-        self.stage = TrackerStage(config)
+        self.stage = TrackerStage(service.params)
         self.publish_verified = service.publisher(keys.VERIFIED)
         self.publish_tracks = service.publisher(keys.TRACKS)
 
@@ -51,7 +36,7 @@ class TrackerService:
 
 def run(args: argparse.Namespace) -> int:
     with service_from_args("tracker", args) as service:
-        node = TrackerService(service, config_from_args(args))
+        node = TrackerService(service)
         service.subscribe(service.key(keys.CLUSTERS), schema.Clusters, node.on_clusters)
         service.run()
     return 0

@@ -1,0 +1,542 @@
+"""The parameter tree: every parameter of the pipeline in one typed, validated place (pydantic).
+
+``Params`` has four tables, as ``artrack params`` prints them:
+
+- ``scanner``: what the sensor is and how it is mounted (rate, span, field of view used, range limit, range
+  noise). Presets (``s300`` — the paper's set-up —, ``lms1xx``, ``urg-04lx``, ``utm-30lx``) set what differs
+  between scanners (``common/presets/*.toml``).
+- ``background``: stationary background attenuation (paper section I.B–C, eq. 1–6), its registration (ICP)
+  and the pairing of scans with odometry.
+- ``classifier``: clustering and the local-minima filter (section II, eq. 7), the 14 features, Fuzzy ART and
+  the voting vector (section III, eq. 8).
+- ``tracker``: the IMM (CV + CT), JPDA and track management (section IV), RMS and NIS (eq. 9–11).
+
+Defaults are the paper's values where it gives one. Each field says its symbol and equation.
+
+Where the effective tree comes from, later winning: the defaults, a preset (``--preset`` or
+``$ARTRACK_PRESET``), a TOML file (``--params FILE`` or ``$ARTRACK_PARAMS``), the environment
+(``ARTRACK__<TABLE>__<KEY>…``, e.g. ``ARTRACK__CLASSIFIER__FUZZY_ART__RHO=0.9``) and ``--set key=value``
+(repeatable, e.g. ``--set classifier.fuzzy_art.rho=0.9``). An unknown key or a value out of range is a
+:class:`ParamsError` whose one line names the key, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tomllib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+ENV_PREFIX = "ARTRACK__"
+
+
+class ParamsError(ValueError):
+    """A parameter file, override or value that cannot be used (one line: key, value, what is allowed)."""
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+# --------------------------------------------------------------------------- scanner
+
+
+class ScannerParams(_Table):
+    """The laser scanner (paper section I.A: a SICK S300, its central 180° at 0.5°, 12.5 Hz, 9.6 m)."""
+
+    model: str = Field("s300", description="scanner model (informative; presets set the rest)")
+    rate_hz: float = Field(12.5, gt=0, le=200, description="scans per second")
+    span_deg: float = Field(270.0, gt=0, le=360, description="span of all readings of one telegram (S300: 270°)")
+    fov_deg: float = Field(180.0, gt=0, le=360, description="central span used (paper: 180°, 361 beams at 0.5°)")
+    resolution_deg: float = Field(0.5, gt=0, le=10, description="angular step between beams")
+    max_range_m: float = Field(9.6, gt=0, le=1000,
+                               description="readings beyond are ignored, read as no return (paper: 9.6 m)")
+    range_sigma_m: float = Field(0.05, ge=0, le=1, description="range noise, one σ (S300: 30–70 mm)")
+    mount_x_m: float = Field(0.0, ge=-100, le=100, description="laser position on the base, x (m)")
+    mount_y_m: float = Field(0.0, ge=-100, le=100, description="laser position on the base, y (m)")
+    mount_yaw_deg: float = Field(0.0, ge=-360, le=360, description="laser heading on the base (°)")
+    upside_down: bool = Field(False, description="mounted upside down: beam order reversed, angles negated")
+
+    @property
+    def scan_period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+# --------------------------------------------------------------------------- background (section I)
+
+
+class AttenuationParams(_Table):
+    """The 1D range map of eq. 2–6 as the paper gives it."""
+
+    delta_m: float = Field(0.4, ge=0, le=10, description="δ, range tolerance of eq. 4")
+    sigma_window: int = Field(10, ge=1, le=1000,
+                              description="background values per bin for the adaptive σ of eq. 4")
+    sigma_max_m: float = Field(math.inf, gt=0, description="cap on σ (not in the paper; inf = the paper)")
+    w_min: int = Field(1, ge=1, le=1000, description="lowest weight of eq. 6; a bin reaching it is refreshed")
+    w_max: int = Field(20, ge=1, le=1000, description="highest weight of eq. 6")
+    w_init: int = Field(10, ge=1, le=1000, description="weight of a bin seen for the first time (not in the paper)")
+    w_no_return: int = Field(2, ge=1, le=1000, description="... when what it saw was a no return (weak evidence)")
+    rebin_connect_m: float = Field(0.5, ge=0, le=10,
+                                   description="eq. 3: consecutive background points closer than this are one "
+                                               "surface and also fill the bins between them (0 = points only)")
+    rebin_max_fill_bins: int = Field(32, ge=0, le=100_000, description="eq. 3: at most this many bins filled "
+                                                                         "between two points")
+
+    @model_validator(mode="after")
+    def _weights_ordered(self) -> AttenuationParams:
+        lo, hi = min(self.w_init, self.w_no_return), max(self.w_init, self.w_no_return)
+        if not (self.w_min <= lo and hi <= self.w_max):
+            raise ValueError(f"weights must satisfy w_min ≤ w_init, w_no_return ≤ w_max (got w_min={self.w_min}, "
+                             f"w_init={self.w_init}, w_no_return={self.w_no_return}, w_max={self.w_max})")
+        return self
+
+
+class FreeSpaceParams(_Table):
+    """A nearer reading is moving only where the previous frame saw free space (the paper's "occupation of
+    previously unoccupied space"); elsewhere it is revealed static structure (attenuation docstring)."""
+
+    enabled: bool = Field(True, description="False: eq. 4 alone")
+    reveal_stable_sigma_m: float = Field(0.5, ge=0, description="only behind surfaces this stable (σ); inf = always")
+
+
+class SlowApproachParams(_Table):
+    """eq. 4 case 1: the fraction of the way a consistent nearer reading pulls the background (1 = eq. 4 as
+    printed), so a target approaching slower than δ + σ per scan accumulates until it is nearer."""
+
+    follow_nearer: float = Field(0.05, ge=0, le=1, description="fraction per scan")
+
+
+class VerifiedParams(_Table):
+    """Bins occluded by verified targets (eq. 6 freeze) and the completion of a verified target's surface."""
+
+    frozen_sigma_max_m: float = Field(0.2, gt=0, description="σ cap inside frozen bins (inf = σ as elsewhere)")
+    freeze_hold_frames: int = Field(4, ge=1, le=1000, description="scans a Verified keeps its bins frozen "
+                                                                  "(1 = the next scan only, as eq. 6 reads)")
+    completion_radius_m: float = Field(0.6, ge=0, le=10, description="a frozen beam joins the eq. 4 moving beams "
+                                                                     "of its segment within this (0 = off)")
+
+
+class SurfaceParams(_Table):
+    """A target's surface, for the completion and the recession cue: a compact free-standing scan segment."""
+
+    gap_m: float = Field(0.15, gt=0, le=10, description="neighbouring returns closer than this are one segment")
+    max_extent_m: float = Field(1.2, gt=0, le=100, description="at most this long end to end")
+    jump_m: float = Field(0.1, ge=0, le=100, description="the beams beside it at least this much farther")
+
+
+class RecessionParams(_Table):
+    """Receding surfaces: per bin, how far consistent farther readings pushed its background."""
+
+    decay: float = Field(0.9, ge=0, le=1, description="per scan")
+    threshold_m: float = Field(0.15, gt=0, description="above this the reading is moving (inf = off)")
+    max_incidence_deg: float = Field(55.0, ge=0, le=90, description="only on surfaces seen within this of their "
+                                                                    "normal")
+    min_fraction: float = Field(0.5, ge=0, le=1, description="of the segment's beams pushed back by half the "
+                                                             "threshold")
+
+
+class RegistrationParams(_Table):
+    """Frame-to-frame alignment, section I.B step 2: kiss-icp from the odometry motion, with checks (kiss-icp
+    reports no failure, so these decide when to fall back to the odometry guess)."""
+
+    enabled: bool = Field(True, description="False: odometry alone")
+    voxel_size_m: float = Field(0.2, gt=0, le=10, description="voxel of the reference map")
+    max_correspondence_m: float = Field(0.6, gt=0, le=10, description="ICP correspondence distance")
+    kernel_m: float = Field(0.066, gt=0, le=10, description="robust kernel scale")
+    max_iterations: int = Field(20, ge=1, le=1000)
+    convergence: float = Field(1e-3, gt=0, le=1)
+    threads: int = Field(1, ge=1, le=64)
+    densify_step_m: float = Field(0.03, ge=0, le=1, description="the reference scan gets points this close along "
+                                                                "its surfaces ...")
+    densify_gap_m: float = Field(0.5, ge=0, le=10, description="... between neighbours closer than this")
+    source_voxel_m: float = Field(0.0, ge=0, le=10, description="the current scan voxel-downsampled to this (0 = all)")
+    min_points: int = Field(30, ge=1, le=100_000, description="valid returns needed in both frames")
+    inlier_distance_m: float = Field(0.1, gt=0, le=10, description="a point is an inlier if its nearest neighbour "
+                                                                   "is nearer")
+    min_inlier_fraction: float = Field(0.5, ge=0, le=1)
+    max_residual_m: float = Field(0.05, gt=0, le=10, description="RMS nearest-neighbour distance of the inliers")
+    inlier_loss: float = Field(0.05, ge=0, le=1, description="fall back if ICP has this much smaller an inlier "
+                                                             "fraction than the guess")
+    max_correction_m: float = Field(0.5, ge=0, le=100, description="largest ICP change of the odometry motion")
+    max_correction_deg: float = Field(10.0, ge=0, le=180, description="... and of its rotation")
+
+
+class OdometryParams(_Table):
+    """Pairing scans with odometry by stamp."""
+
+    match_s: float = Field(0.002, ge=0, le=10, description="an Odom this close to a scan stamp is its odometry")
+    max_gap_s: float = Field(0.5, ge=0, le=100, description="interpolate only between Odoms at most this far apart")
+    buffer_s: float = Field(5.0, gt=0, le=3600, description="odometry history kept")
+
+
+class BackgroundParams(_Table):
+    attenuation: AttenuationParams = AttenuationParams()
+    free_space: FreeSpaceParams = FreeSpaceParams()
+    slow_approach: SlowApproachParams = SlowApproachParams()
+    verified: VerifiedParams = VerifiedParams()
+    surface: SurfaceParams = SurfaceParams()
+    recession: RecessionParams = RecessionParams()
+    registration: RegistrationParams = RegistrationParams()
+    odometry: OdometryParams = OdometryParams()
+    geometry_tol: float = Field(1e-6, ge=0, le=1, description="an angle_min / angle_increment change beyond this "
+                                                              "resets the map (rad)")
+
+
+# --------------------------------------------------------------------------- classifier (sections II–III)
+
+
+class ClusteringParams(_Table):
+    """Distance clustering of the moving points and the local-minima filter (section II, eq. 7)."""
+
+    break_distance_m: float = Field(0.5, gt=0, le=10, description="split consecutive moving points farther apart "
+                                                                  "(a person's two legs are one cluster)")
+    smoothing_beams: int = Field(5, ge=1, le=101, description="width (odd) of the binomial kernel of eq. 7")
+    local_minima_filter: bool = Field(True, description="eq. 7: keep clusters holding a local minimum")
+    min_points: int = Field(1, ge=1, le=10_000, description="smaller clusters are dropped (1: the paper)")
+    minimum_search_m: float = Field(0.3, ge=0, le=10, description="eq. 7 also accepts a minimum of the same raw-scan "
+                                                                  "object this close (0: eq. 7 strictly)")
+
+    @model_validator(mode="after")
+    def _odd_kernel(self) -> ClusteringParams:
+        if self.smoothing_beams % 2 == 0:
+            raise ValueError(f"smoothing_beams must be odd, got {self.smoothing_beams}")
+        return self
+
+
+#: The fixed normalisation bounds of the 14 features (features.py documents each), [lo, hi] per feature.
+FEATURE_BOUNDS: tuple[tuple[float, float], ...] = (
+    (1.0, 80.0), (0.0, 0.5), (0.0, 0.5), (0.0, 2.0), (0.0, 2.0), (0.0, 1.5), (0.0, 0.05), (0.0, 0.05),
+    (0.0, 1.0), (0.0, 3.0), (0.0, 0.3), (0.0, 50.0), (0.0, math.pi), (0.0, 2.5),
+)
+
+
+class FeatureParams(_Table):
+    """The 14 features of Arras et al. (ICRA 2007), normalised to [0, 1] with fixed bounds."""
+
+    bounds: tuple[tuple[float, float], ...] = Field(FEATURE_BOUNDS, description="[lo, hi] of each of the 14 "
+                                                                                 "features (features.py)")
+
+    @model_validator(mode="after")
+    def _fourteen(self) -> FeatureParams:
+        if len(self.bounds) != 14 or any(not (math.isfinite(lo) and math.isfinite(hi) and hi > lo)
+                                         for lo, hi in self.bounds):
+            raise ValueError("bounds must be 14 finite [lo, hi] pairs with hi > lo")
+        return self
+
+
+class FuzzyARTParams(_Table):
+    """Fuzzy ART (Carpenter, Grossberg, Rosen 1991), section III and V."""
+
+    rho: float = Field(0.85, ge=0, le=1, description="ρ, vigilance")
+    alpha: float = Field(1e-6, ge=0, le=1e3, description="α, choice parameter (the paper's bias)")
+    beta: float = Field(1.0, gt=0, le=1, description="β, learning rate (1: fast learning)")
+    max_categories: int = Field(10, ge=1, le=1000, description="the category cap (paper: ten)")
+
+
+class VotingParams(_Table):
+    """The voting vector B_vote (section III, eq. 8)."""
+
+    b_min: float = Field(0.0, ge=0, description="lowest belief")
+    b_max: float = Field(50.0, gt=0, le=1e6, description="highest belief")
+    dominance_margin: float = Field(15.0, ge=0, le=1e6, description="eq. 8: b_higher − margin ≤ b ≤ b_higher")
+    forget_every: int = Field(10, ge=1, le=1_000_000, description="iterations per forgotten count")
+    forget_amount: float = Field(1.0, ge=0, le=1e6, description="counts forgotten each time")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> VotingParams:
+        if self.b_min >= self.b_max:
+            raise ValueError(f"b_min ({self.b_min}) must be below b_max ({self.b_max})")
+        return self
+
+
+class ClassifierParams(_Table):
+    clustering: ClusteringParams = ClusteringParams()
+    features: FeatureParams = FeatureParams()
+    fuzzy_art: FuzzyARTParams = FuzzyARTParams()
+    voting: VotingParams = VotingParams()
+    feature_history: int = Field(8, ge=1, le=10_000, description="scans whose features wait for their Verified")
+
+
+# --------------------------------------------------------------------------- tracker (section IV)
+
+
+class IMMParams(_Table):
+    """The IMM of a constant-velocity (CV) and a coordinated-turn (CT) model."""
+
+    transition: tuple[tuple[float, float], tuple[float, float]] = Field(
+        ((0.95, 0.05), (0.05, 0.95)), description="M[i][j] = P(mode j at k | mode i at k−1), rows CV, CT, per scan")
+    mu0: tuple[float, float] = Field((0.5, 0.5), description="initial mode probabilities (CV, CT)")
+    q_cv: float = Field(0.05, ge=0, le=1e3, description="CV white-noise acceleration PSD (m²/s³)")
+    q_ct: float = Field(0.1, ge=0, le=1e3, description="CT white-noise acceleration PSD (m²/s³)")
+    q_omega: float = Field(0.3, ge=0, le=1e3, description="CT turn-rate random-walk PSD (rad²/s³)")
+    sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m)")
+
+    @model_validator(mode="after")
+    def _stochastic(self) -> IMMParams:
+        rows_ok = all(min(r) >= 0 and abs(sum(r) - 1.0) < 1e-9 for r in self.transition)
+        if not rows_ok:
+            raise ValueError(f"transition rows must be probabilities summing to 1, got {self.transition}")
+        if min(self.mu0) < 0 or sum(self.mu0) <= 0:
+            raise ValueError(f"mu0 must be non-negative and not all zero, got {self.mu0}")
+        return self
+
+
+class JPDAParams(_Table):
+    """Joint probabilistic data association; λ and P_D are the clutter and detection models."""
+
+    p_detect: float = Field(0.9, gt=0, lt=1, description="P_D, probability that a target gives a cluster")
+    p_gate: float = Field(0.999, gt=0, lt=1, description="P_G, probability the χ² gate holds a detected "
+                                                         "target's measurement")
+    clutter_density: float = Field(0.02, gt=0, le=1e3, description="λ, false moving clusters per m² and scan")
+    enumeration_max_events: int = Field(64, ge=0, le=1_000_000, description="groups with at most this many joint "
+                                                                            "events are enumerated")
+    ehm_max_nodes: int = Field(20000, ge=1, le=10_000_000, description="EHM stays exact up to this many nodes "
+                                                                       "in a layer")
+
+
+class ManagementParams(_Table):
+    """Track initiation, confirmation and deletion (management.py documents the rules)."""
+
+    confirm_m: int = Field(4, ge=1, le=1000, description="M of M-of-N confirmation")
+    confirm_n: int = Field(6, ge=1, le=1000, description="N of M-of-N confirmation")
+    min_speed: float = Field(0.1, ge=0, le=100, description="m/s")
+    max_speed: float = Field(3.0, gt=0, le=100, description="m/s")
+    min_displacement: float = Field(0.3, ge=0, le=100, description="net measured motion since birth (m)")
+    hit_beta: float = Field(0.5, ge=0, le=1, description="a hit when 1 − β_0 ≥ this")
+    vote_mature: float = Field(15.0, ge=0, description="highest belief at which the voting vector is mature")
+    category_min_fraction: float = Field(0.5, ge=0, le=1, description="of the hits with an acceptable category")
+    tentative_max_misses: int = Field(3, ge=1, le=10_000)
+    confirmed_max_misses: int = Field(10, ge=1, le=10_000)
+    max_position_std: float = Field(1.5, gt=0, le=1000, description="m")
+    merge_distance: float = Field(0.3, ge=0, le=100, description="m")
+    init_beta_max: float = Field(0.1, ge=0, le=1, description="a cluster with Σ_t β_tm below this starts a track")
+    init_min_separation: float = Field(0.4, ge=0, le=100, description="m")
+    init_velocity_std: float = Field(1.0, gt=0, le=100, description="m/s")
+    init_omega_std: float = Field(0.5, gt=0, le=100, description="rad/s")
+    max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
+
+    @model_validator(mode="after")
+    def _m_of_n(self) -> ManagementParams:
+        if self.confirm_m > self.confirm_n:
+            raise ValueError(f"confirm_m ({self.confirm_m}) must not exceed confirm_n ({self.confirm_n})")
+        if self.min_speed > self.max_speed:
+            raise ValueError(f"min_speed ({self.min_speed}) must not exceed max_speed ({self.max_speed})")
+        return self
+
+
+class TrackerParams(_Table):
+    imm: IMMParams = IMMParams()
+    jpda: JPDAParams = JPDAParams()
+    management: ManagementParams = ManagementParams()
+    nis_window: int = Field(20, ge=1, le=10_000, description="K of eq. 10 (frames)")
+    nis_confidence: float = Field(0.95, gt=0, lt=1, description="probability of the NIS band")
+    max_dt: float = Field(1.0, gt=0, le=3600, description="a larger time step between scans resets prediction (s)")
+    occlusion_margin_beams: int = Field(2, ge=0, le=10_000, description="beams added on each side of a verified "
+                                                                        "cluster's span")
+    verify_beta_min: float = Field(0.5, ge=0, le=1, description="a confirmed track verifies its most probable "
+                                                                "cluster only if that β is at least this")
+    split_groups: bool = Field(True, description="split tracks into independent groups before JPDA "
+                                                 "(False only for comparisons)")
+    max_coordinate: float = Field(1e5, gt=0, description="clusters beyond this (m) are dropped as corrupt")
+
+
+# --------------------------------------------------------------------------- the tree
+
+
+class Params(_Table):
+    """The effective parameter tree (module docstring)."""
+
+    scanner: ScannerParams = ScannerParams()
+    background: BackgroundParams = BackgroundParams()
+    classifier: ClassifierParams = ClassifierParams()
+    tracker: TrackerParams = TrackerParams()
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain nested dict (lists for tuples), as TOML and JSON write it."""
+        return _listify(self.model_dump())
+
+    def to_toml(self) -> str:
+        import tomli_w
+
+        return tomli_w.dumps(self.as_dict())
+
+    @property
+    def hash(self) -> str:
+        """SHA-256 (first 16 hex digits) of the tree as canonical JSON: equal trees, equal hashes."""
+        text = json.dumps(self.as_dict(), sort_keys=True, separators=(",", ":"), allow_nan=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> Params:
+        """A new validated tree with ``{"dotted.key": value}`` overrides (tests, presets, ``--set``)."""
+        tree = self.as_dict()
+        for key, value in overrides.items():
+            _assign(tree, key, value, source="override")
+        return validate_tree(tree, source="override")
+
+
+def _listify(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _listify(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_listify(x) for x in v]
+    return v
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _known_keys(path: tuple[str, ...]) -> list[str]:
+    model: Any = Params
+    for part in path:
+        field = model.model_fields.get(part)
+        if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return []
+        model = field.annotation
+    return sorted(model.model_fields)
+
+
+def _assign(tree: dict[str, Any], dotted: str, value: Any, *, source: str) -> None:
+    parts = [p for p in dotted.strip().split(".")]
+    if not parts or any(not p for p in parts):
+        raise ParamsError(f"{source}: {dotted!r} is not a dotted parameter key (e.g. classifier.fuzzy_art.rho)")
+    node = tree
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if not isinstance(child, dict):
+            known = _known_keys(tuple(parts[:i]))
+            raise ParamsError(f"{source}: unknown parameter table {'.'.join(parts[: i + 1])!r}"
+                              + (f" (known: {', '.join(known)})" if known else ""))
+        node = child
+    node[parts[-1]] = value
+
+
+def _format_error(exc: ValidationError, source: str) -> str:
+    err = exc.errors(include_url=False)[0]
+    loc = [str(p) for p in err["loc"] if not isinstance(p, int)]
+    key = ".".join(loc)
+    if err["type"] == "extra_forbidden":
+        known = _known_keys(tuple(loc[:-1]))
+        return f"{source}: unknown parameter {key!r}" + (f" (known in this table: {', '.join(known)})" if known else "")
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    value = err.get("input")
+    if isinstance(value, dict):  # a check across the keys of one table
+        return f"{source}: bad parameters in {key or 'the tree'}: {msg}{more}"
+    return f"{source}: bad parameter {key} = {value!r}: {msg}{more}"
+
+
+def validate_tree(tree: Mapping[str, Any], *, source: str) -> Params:
+    try:
+        return Params.model_validate(tree)
+    except ValidationError as exc:
+        raise ParamsError(_format_error(exc, source)) from None
+
+
+def read_toml(path: str | Path, *, what: str = "parameter file") -> dict[str, Any]:
+    p = Path(path).expanduser()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ParamsError(f"{p}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ParamsError(f"{p}: cannot read the {what}: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{p}: not valid TOML: {exc}") from None
+
+
+def presets() -> list[str]:
+    return sorted(q.stem for q in PRESET_DIR.glob("*.toml"))
+
+
+def preset_tree(name: str) -> dict[str, Any]:
+    if name not in presets():
+        raise ParamsError(f"no preset {name!r} (presets: {', '.join(presets())})")
+    return read_toml(PRESET_DIR / f"{name}.toml", what="preset")
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a TOML value (``0.9``, ``true``, ``[1, 2]``, ``"s"``, ``inf``), else the bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+        raise ParamsError(f"--set {item!r}: expected key=value (e.g. classifier.fuzzy_art.rho=0.9)")
+    return key.strip(), parse_value(value.strip())
+
+
+def env_overrides(environ: Mapping[str, str]) -> list[tuple[str, Any]]:
+    """``ARTRACK__TABLE__KEY=value`` as ("table.key", value) pairs (names are case-insensitive)."""
+    out = []
+    for name, value in sorted(environ.items()):
+        if name.upper().startswith(ENV_PREFIX) and len(name) > len(ENV_PREFIX):
+            out.append((name[len(ENV_PREFIX):].lower().replace("__", "."), parse_value(value)))
+    return out
+
+
+def load_params(*, preset: str | None = None, files: Iterable[str | Path] = (), sets: Iterable[str] = (),
+                environ: Mapping[str, str] | None = None, base: Mapping[str, Any] | None = None) -> Params:
+    """The effective tree: defaults < preset < ``base`` < files < environment < ``sets`` (module
+    docstring). ``base`` is a nested table that the input brings (a scenario's own scanner)."""
+    env = os.environ if environ is None else environ
+    preset = preset or env.get("ARTRACK_PRESET") or None
+    tree = Params().as_dict()
+    if preset:
+        tree = _deep_merge(tree, preset_tree(preset))
+        validate_tree(tree, source=f"preset {preset}")
+    if base:
+        tree = _deep_merge(tree, base)
+        validate_tree(tree, source="the source's own settings")
+    file_list = list(files) or ([env["ARTRACK_PARAMS"]] if env.get("ARTRACK_PARAMS") else [])
+    for f in file_list:
+        tree = _deep_merge(tree, read_toml(f))
+        validate_tree(tree, source=str(f))
+    for key, value in env_overrides(env):
+        _assign(tree, key, value, source=f"${ENV_PREFIX}{key.upper().replace('.', '__')}")
+    validate_tree(tree, source="environment")
+    for item in sets:
+        key, value = parse_set(item)
+        _assign(tree, key, value, source=f"--set {item}")
+        validate_tree(tree, source=f"--set {item}")
+    return validate_tree(tree, source="parameters")
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_params_arguments(p: Any) -> None:
+    """``--preset``, ``--params FILE`` and ``--set KEY=VALUE`` (an ``argparse.ArgumentParser``)."""
+    g = p.add_argument_group("parameters (artrack params prints the effective tree)")
+    g.add_argument("--preset", default=None, metavar="NAME",
+                   help=f"scanner preset ({', '.join(presets())}; default: $ARTRACK_PRESET or s300)")
+    g.add_argument("--params", action="append", default=None, metavar="FILE",
+                   help="a TOML parameter file (default: $ARTRACK_PARAMS); repeatable, later files win")
+    g.add_argument("--set", action="append", default=None, metavar="KEY=VALUE", dest="set_params",
+                   help="override one parameter, e.g. --set classifier.fuzzy_art.rho=0.9; repeatable")
+
+
+def params_from_args(args: Any, base: Mapping[str, Any] | None = None) -> Params:
+    """The effective tree from the options of :func:`add_params_arguments` (``base``: overrides that a
+    source brings, applied over the preset and under the files)."""
+    return load_params(preset=getattr(args, "preset", None), files=getattr(args, "params", None) or (),
+                       sets=getattr(args, "set_params", None) or (), base=base)
