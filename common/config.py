@@ -33,6 +33,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from common import schema
+
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 ENV_PREFIX = "ARTRACK__"
 
@@ -347,6 +349,63 @@ class TrackerParams(_Table):
     max_coordinate: float = Field(1e5, gt=0, description="clusters beyond this (m) are dropped as corrupt")
 
 
+# --------------------------------------------------------------------------- limits (hostile input)
+
+_WIRE = schema.DEFAULT_LIMITS
+
+
+class LimitsParams(_Table):
+    """Bounds on what enters: a message over a bound is refused and counted before any work is done on it,
+    a file over one is refused with a one-line error (docs/reliability.md lists each with what happens).
+    The defaults fit every real scanner (a UTM-30LX has 1,081 beams, an LMS5xx up to 4,561, an R2000 up to
+    8,400) and every bundled scenario and recording with room to spare."""
+
+    # one message (common/schema.py checks these before msgpack sees the payload / before any array copy)
+    max_message_bytes: int = Field(_WIRE.max_message_bytes, ge=1024, le=256 * 2**20,
+                                   description="bytes of one message on the bus")
+    max_beams: int = Field(_WIRE.max_beams, ge=2, le=1_000_000, description="beams of one scan (Scan, Moving, "
+                                                                             "Truth.beam_hit)")
+    max_points: int = Field(_WIRE.max_points, ge=2, le=1_000_000,
+                            description="moving points of one Moving, cluster points of one Clusters (at least "
+                                        "max_beams: every beam of a scan may be moving)")
+    max_clusters: int = Field(_WIRE.max_clusters, ge=1, le=1_000_000,
+                              description="clusters of one Clusters (the classifier keeps the first this many "
+                                          "in beam order, counted), verified clusters and occluded spans")
+    max_tracks: int = Field(_WIRE.max_tracks, ge=1, le=1_000_000, description="tracks of one Tracks "
+                                                                             "(tracker.management.max_tracks "
+                                                                             "must not exceed it)")
+    max_categories: int = Field(_WIRE.max_categories, ge=1, le=1_000_000,
+                                description="categories of one Model and of the fleet view (Clusters.votes)")
+    max_targets: int = Field(_WIRE.max_targets, ge=1, le=1_000_000, description="targets of a scenario and of "
+                                                                               "one Truth")
+    # the fleet
+    max_fleet_robots: int = Field(100, ge=0, le=100_000, description="other robots whose models are merged; "
+                                                                     "models of further robots are refused")
+    max_model_version: int = Field(2**53 - 1, ge=1, le=2**62, description="highest Model.version accepted "
+                                                                           "(room to count on in 64 bits)")
+    # one service
+    max_queued_messages: int = Field(1000, ge=1, le=1_000_000,
+                                     description="messages of one subscription waiting for the dispatch "
+                                                 "thread; beyond, the oldest is dropped (counted)")
+    max_queued_bytes: int = Field(32 * 2**20, ge=2**20, le=2**34,
+                                  description="bytes of one subscription's waiting messages; beyond, the "
+                                              "oldest are dropped (counted)")
+    alive_stall_s: float = Field(10.0, gt=0, le=3600, description="a dispatch thread busy in one piece of work "
+                                                                  "this long withdraws the liveliness token "
+                                                                  "until it comes back")
+    max_odometry: int = Field(100_000, ge=10, le=10_000_000, description="odometry poses buffered by the "
+                                                                         "background (oldest dropped)")
+    # files
+    max_line_bytes: int = Field(1 * 2**20, ge=1024, le=2**31, description="one line of a CARMEN log")
+    max_decompressed_bytes: int = Field(512 * 2**20, ge=2**20, le=2**40,
+                                        description="a recording's content once decompressed (npz members, "
+                                                    "gzip)")
+    max_frames: int = Field(1_000_000, ge=1, le=100_000_000, description="scans of a recording or frames of a "
+                                                                         "scenario")
+    max_scenario_walls: int = Field(10_000, ge=1, le=10_000_000, description="walls + boxes of a scenario")
+    max_duration_s: float = Field(86_400.0, gt=0, le=1e7, description="duration of a scenario")
+
+
 # --------------------------------------------------------------------------- the tree
 
 
@@ -357,6 +416,21 @@ class Params(_Table):
     background: BackgroundParams = BackgroundParams()
     classifier: ClassifierParams = ClassifierParams()
     tracker: TrackerParams = TrackerParams()
+    limits: LimitsParams = LimitsParams()
+
+    @model_validator(mode="after")
+    def _within_limits(self) -> Params:
+        lim = self.limits
+        if self.tracker.management.max_tracks > lim.max_tracks:
+            raise ValueError(f"tracker.management.max_tracks ({self.tracker.management.max_tracks}) must not "
+                             f"exceed limits.max_tracks ({lim.max_tracks})")
+        if self.classifier.fuzzy_art.max_categories > lim.max_categories:
+            raise ValueError(f"classifier.fuzzy_art.max_categories ({self.classifier.fuzzy_art.max_categories}) "
+                             f"must not exceed limits.max_categories ({lim.max_categories})")
+        if lim.max_points < lim.max_beams:
+            raise ValueError(f"limits.max_points ({lim.max_points}) must be at least limits.max_beams "
+                             f"({lim.max_beams}): every beam of a scan may be moving")
+        return self
 
     def as_dict(self) -> dict[str, Any]:
         """Plain nested dict (lists for tuples), as TOML and JSON write it."""

@@ -2,17 +2,28 @@
 
 A :class:`Service` opens one Zenoh session, declares the liveliness token ``…/<node>/alive``, publishes
 ``…/<node>/stats`` about once a second, and shuts down cleanly on SIGTERM and SIGINT. Subscriptions
-decode through :mod:`common.schema`; a payload that fails to decode is dropped, counted as ``invalid``
-and logged (rate limited); a handler that raises is counted as ``errors`` and logged. Neither ever stops
-the service. All handlers run in one dispatch thread, in arrival order, so pure cores need no locks.
+decode through :mod:`common.schema` within the parameter tree's ``limits``; a payload that fails to decode
+or is over a bound is dropped, counted as ``invalid`` (``extra.over_limit`` for a bound) and logged (rate
+limited). All work runs in one dispatch thread, in arrival order, so pure cores need no locks; every piece
+of it (a message handler, work deferred with :meth:`Service.call_soon`, a periodic task, the stats) runs
+under one guard: an exception is counted in ``extra.errors`` and logged, and the service goes on.
+
+Backlog: each subscription has its own bounded inbox (``limits.max_queued_messages`` and
+``limits.max_queued_bytes``); when a subscription cannot be kept up with, its oldest waiting message is
+dropped, counted in ``dropped`` and in ``extra.dropped_by`` per key, and stats say ``extra.overloaded``.
+One topic's flood never pushes out another topic's messages (a scan burst does not drop odometry).
+
+Alive: the token ``…/<node>/alive`` is held while the service is subscribed and its dispatch thread turns.
+A watchdog withdraws it when one piece of work has run longer than ``limits.alive_stall_s`` (the service is
+wedged) and the dispatch thread declares it again when that work returns.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -119,6 +130,58 @@ def settings_from_args(args: argparse.Namespace, mode: str = "client") -> ZenohS
 # --------------------------------------------------------------------------- the service
 
 
+class Inbox:
+    """The dispatch thread's waiting work: one bounded FIFO per subscription key (``None``: the service's
+    own deferred work, unbounded), served together in arrival order. Putting into a full one drops that
+    key's oldest entries (returned as a count). Thread-safe."""
+
+    def __init__(self, max_messages: int, max_bytes: int) -> None:
+        self.max_messages, self.max_bytes = max_messages, max_bytes
+        self._cond = threading.Condition()
+        self._queues: dict[str | None, deque[tuple[int, Callable[[Any], None], Any, int]]] = {}
+        self._bytes: dict[str | None, int] = {}
+        self._dropped: dict[str, int] = {}
+        self._arrival = 0
+
+    def put(self, key: str | None, fn: Callable[[Any], None], item: Any, nbytes: int) -> int:
+        with self._cond:
+            q = self._queues.setdefault(key, deque())
+            self._arrival += 1
+            q.append((self._arrival, fn, item, nbytes))
+            self._bytes[key] = self._bytes.get(key, 0) + nbytes
+            dropped = 0
+            if key is not None:
+                while len(q) > 1 and (len(q) > self.max_messages or self._bytes[key] > self.max_bytes):
+                    self._bytes[key] -= q.popleft()[3]
+                    dropped += 1
+                if dropped:
+                    self._dropped[key] = self._dropped.get(key, 0) + dropped
+            self._cond.notify()
+            return dropped
+
+    def get(self, timeout: float) -> tuple[Callable[[Any], None], Any] | None:
+        """The oldest waiting entry of all keys, or None after ``timeout`` seconds without one."""
+        with self._cond:
+            heads = [(q[0][0], k) for k, q in self._queues.items() if q]
+            if not heads:
+                self._cond.wait(timeout)
+                heads = [(q[0][0], k) for k, q in self._queues.items() if q]
+                if not heads:
+                    return None
+            _, key = min(heads, key=lambda h: h[0])
+            _, fn, item, nbytes = self._queues[key].popleft()
+            self._bytes[key] -= nbytes
+            return fn, item
+
+    def backlog(self) -> dict[str, int]:
+        with self._cond:
+            return {k: len(q) for k, q in self._queues.items() if k is not None}
+
+    def dropped_by(self) -> dict[str, int]:
+        with self._cond:
+            return dict(self._dropped)
+
+
 @dataclass
 class Counters:
     frames_in: int = 0
@@ -133,7 +196,6 @@ class Service:
     """One artrack process on the bus. Use as a context manager, then call :meth:`run`."""
 
     STATS_PERIOD_S = 1.0
-    QUEUE_LIMIT = 10_000
 
     def __init__(self, node: str, *, robot: str, fleet: str = keys.DEFAULT_FLEET,
                  settings: ZenohSettings | None = None, params: Params | None = None) -> None:
@@ -146,8 +208,12 @@ class Service:
         self.rlog = RateLimitedLog(self.log)
         self.counters = Counters()
         self._params_hash, self._params_tree = self.params.hash, self.params.as_dict()
+        self.limits = self.params.limits
         self.stop_event = threading.Event()
-        self._queue: queue.Queue[tuple[Callable[..., Any], Any]] = queue.Queue(self.QUEUE_LIMIT)
+        self._inbox = Inbox(self.limits.max_queued_messages, self.limits.max_queued_bytes)
+        self._busy_since: float | None = None  # monotonic start of the work the dispatch thread is in
+        self._withdrawn = False  # the watchdog took the token back (wedged)
+        self._dropped_seen = 0
         self._latencies: deque[float] = deque(maxlen=1000)
         self._seq: dict[str, int] = {}
         self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
@@ -194,14 +260,16 @@ class Service:
                   counts_as_frame: bool = True, with_key: bool = False) -> None:
         """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def deliver(kp: tuple[str, bytes]) -> None:
+            self._deliver(kp, cls, handler, counts_as_frame, with_key)
+
+        def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
             item = (str(sample.key_expr), sample.payload.to_bytes())
-            try:
-                self._queue.put_nowait((lambda kp: self._deliver(kp, cls, handler, counts_as_frame, with_key),
-                                        item))
-            except queue.Full:
-                self.counters.dropped += 1
-                self.rlog.warning("queue_full", "dispatch queue full; sample dropped", key=item[0])
+            dropped = self._inbox.put(key_expr, deliver, item, len(item[1]))
+            if dropped:
+                self.counters.dropped += dropped
+                self.rlog.warning("backlog", "cannot keep up; oldest waiting messages dropped", key=key_expr,
+                                  dropped=dropped)
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
@@ -209,9 +277,11 @@ class Service:
                  counts_as_frame: bool, with_key: bool) -> None:
         key_expr, payload = item
         try:
-            msg = schema.decode(payload, cls)
+            msg = schema.decode(payload, cls, self.limits)
         except schema.SchemaError as exc:
             self.counters.invalid += 1
+            if isinstance(exc, schema.LimitError):
+                self.counters.extra["over_limit"] = self.counters.extra.get("over_limit", 0) + 1
             self.rlog.warning("invalid", "invalid message dropped", key=key_expr, error=str(exc))
             return
         if counts_as_frame:
@@ -227,8 +297,9 @@ class Service:
             self._latencies.append((time.perf_counter() - t0) * 1e3)
 
     def call_soon(self, fn: Callable[[], None]) -> None:
-        """Run ``fn`` in the dispatch thread (e.g. from a Zenoh callback or another thread)."""
-        self._queue.put((lambda _: fn(), None))
+        """Run ``fn`` in the dispatch thread (e.g. from a Zenoh callback or another thread), under the guard.
+        The service's own deferred work is never dropped."""
+        self._inbox.put(None, lambda _: fn(), None, 0)
 
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
         """Run ``fn`` in the dispatch thread about every ``period_s`` seconds."""
@@ -245,6 +316,13 @@ class Service:
         lat = sorted(self._latencies)
         extra = dict(self.counters.extra)
         extra["errors"] = self.counters.errors
+        backlog, dropped_by = self._inbox.backlog(), self._inbox.dropped_by()
+        extra["backlog"] = backlog
+        extra["dropped_by"] = dropped_by
+        # cannot keep up: something was dropped since the last stats, or an inbox is more than half full
+        extra["overloaded"] = bool(self.counters.dropped > self._dropped_seen or any(
+            n > self.limits.max_queued_messages // 2 for n in backlog.values()))
+        self._dropped_seen = self.counters.dropped
         extra["params_hash"] = self._params_hash
         extra["params"] = self._params_tree
         if lat:
@@ -276,41 +354,65 @@ class Service:
         if threading.current_thread() is threading.main_thread():
             self.install_signal_handlers()
         self.declare_alive()
+        watchdog = threading.Thread(target=self._watch, name=f"{self.node}-watchdog", daemon=True)
+        watchdog.start()
         next_stats = time.monotonic()
         while not self.stop_event.is_set() and not (until and until()):
             now = time.monotonic()
             if now >= next_stats:
-                self._safe(self._publish_stats)
+                self._guarded(self._publish_stats, "stats_error")
                 next_stats = now + self.STATS_PERIOD_S
             for period, fn, due in self._timers:
                 if now >= due[0]:
-                    self._safe(fn)
+                    self._guarded(fn, "timer_error")
                     due[0] = now + period
-            try:
-                fn, item = self._queue.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            fn(item)
+            work = self._inbox.get(timeout=0.05)
+            if work is not None:
+                self._guarded(functools.partial(work[0], work[1]), "deferred_error")
+
+    def _guarded(self, fn: Callable[[], None], kind: str) -> None:
+        """Run one piece of work: count and log what it raises; time it for the watchdog."""
+        self._busy_since = time.monotonic()
+        try:
+            fn()
+        except Exception as exc:  # nothing a piece of work raises may stop the service
+            self.counters.errors += 1
+            self.rlog.warning(kind, "work raised; dropped", error=repr(exc), trace=traceback.format_exc(limit=4))
+        finally:
+            self._busy_since = None
+            if self._withdrawn:
+                self._withdrawn = False
+                self.declare_alive()
+                self.log.warning("dispatch thread back; liveliness token declared again")
+
+    def _watch(self) -> None:
+        """Withdraw the liveliness token while one piece of work has run longer than ``alive_stall_s``."""
+        stall = float(self.limits.alive_stall_s)
+        while not self.stop_event.wait(min(1.0, stall / 4)):
+            since = self._busy_since
+            if since is not None and not self._withdrawn and time.monotonic() - since > stall:
+                token, self._token = self._token, None
+                self._withdrawn = True
+                self.counters.extra["stalls"] = self.counters.extra.get("stalls", 0) + 1
+                if token is not None:
+                    try:
+                        token.undeclare()
+                    except Exception:
+                        pass
+                self.log.error("dispatch thread stalled; liveliness token withdrawn",
+                               extra={"fields": {"stall_s": round(time.monotonic() - since, 1)}})
 
     def declare_alive(self) -> None:
         """Declare ``…/<node>/alive``; :meth:`run` does it once the service's subscriptions exist."""
         if self._token is None:
             self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot, self.node))
 
-    def _safe(self, fn: Callable[[], None]) -> None:
-        try:
-            fn()
-        except Exception as exc:
-            self.counters.errors += 1
-            self.rlog.warning("timer_error", "periodic task raised", error=repr(exc),
-                              trace=traceback.format_exc(limit=4))
-
     def stop(self) -> None:
         self.stop_event.set()
 
     def close(self) -> None:
         try:
-            self._safe(self._publish_stats)
+            self._guarded(self._publish_stats, "stats_error")
             for e in reversed(self._entities):
                 try:
                     e.undeclare()

@@ -23,12 +23,33 @@ SCHEMA_MAJOR = 1
 SCHEMA_MINOR = 0
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
-#: Payloads larger than this are refused before msgpack looks at them (a 2D scan is ~10 kB).
-MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
-
-
 class SchemaError(ValueError):
     """A payload that is not a valid artrack message; the text says what is wrong."""
+
+
+class LimitError(SchemaError):
+    """A message over one of the bounds of :class:`Limits` (the text names the bound and its key)."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one message may hold. The parameter tree's ``limits`` table (``common.config.LimitsParams``,
+    where each bound is documented, with its key ``limits.<name>``) has these names and defaults; any
+    object with these attributes can be passed to :func:`decode` and :func:`check_bounds`."""
+
+    max_message_bytes: int = 4 * 1024 * 1024
+    max_beams: int = 10_000
+    max_points: int = 10_000
+    max_clusters: int = 1_000
+    max_tracks: int = 1_000
+    max_categories: int = 1_024
+    max_targets: int = 1_000
+
+
+DEFAULT_LIMITS = Limits()
+#: Payloads larger than this are refused before msgpack looks at them, whatever the limits say.
+MAX_PAYLOAD_BYTES = DEFAULT_LIMITS.max_message_bytes
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 
 # --------------------------------------------------------------------------- field specs
@@ -42,55 +63,26 @@ class _Spec:
     dtype: str = ""
     shape: tuple[int | str | None, ...] = ()  # None: any length; str: tied to another field's dim
     optional: bool = False
+    #: per axis (arrays) or for the length (strlist): the ``Limits`` attribute that bounds it, "+1" allowed
+    bound: tuple[str | None, ...] = ()
 
 
-def array(dtype: str, shape: tuple[int | str | None, ...], *, optional: bool = False) -> Any:
+def array(dtype: str, shape: tuple[int | str | None, ...], *, optional: bool = False,
+          bound: tuple[str | None, ...] = ()) -> Any:
     """A numpy array field. ``shape`` entries: an int (fixed), None (any) or a name shared between fields
-    (e.g. ``"n"``) that must have the same length everywhere it appears in the message."""
+    (e.g. ``"n"``) that must have the same length everywhere it appears in the message. ``bound`` names,
+    per axis, the :class:`Limits` attribute that caps it (``"max_clusters+1"``: one more)."""
     default: Any = dataclasses.MISSING if not optional else None
-    return field(default=default, metadata={"spec": _Spec("array", dtype, shape, optional)})
+    return field(default=default, metadata={"spec": _Spec("array", dtype, shape, optional, bound)})
 
 
-def scalar(kind: str, default: Any = dataclasses.MISSING) -> Any:
+def scalar(kind: str, default: Any = dataclasses.MISSING, *, bound: str | None = None) -> Any:
     optional = default is not dataclasses.MISSING
+    spec_bound = (bound,) if bound else ()
     if isinstance(default, list | dict):
         factory = (lambda d=default: type(d)(d))  # noqa: E731
-        return field(default_factory=factory, metadata={"spec": _Spec(kind, optional=True)})
-    return field(default=default, metadata={"spec": _Spec(kind, optional=optional)})
-
-
-def _encode_array(a: np.ndarray, dtype: str) -> dict[str, Any]:
-    a = np.ascontiguousarray(a, dtype=np.dtype(dtype))
-    return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
-
-
-def _check_shape(name: str, shape: list[int], spec: _Spec, dims: dict[str, int]) -> None:
-    if len(shape) != len(spec.shape):
-        raise SchemaError(f"{name}: {len(shape)} dimensions, expected {len(spec.shape)}")
-    for i, (got, want) in enumerate(zip(shape, spec.shape, strict=True)):
-        if isinstance(want, int) and got != want:
-            raise SchemaError(f"{name}: dimension {i} is {got}, expected {want}")
-        if isinstance(want, str) and dims.setdefault(want, got) != got:
-            raise SchemaError(f"{name}: dimension {i} is {got}, but {want} = {dims[want]} elsewhere")
-
-
-def _decode_array(name: str, obj: Any, spec: _Spec, dims: dict[str, int]) -> np.ndarray:
-    if not isinstance(obj, dict):
-        raise SchemaError(f"{name}: expected an array map, got {type(obj).__name__}")
-    dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
-    if dtype != spec.dtype:
-        raise SchemaError(f"{name}: dtype {dtype!r}, expected {spec.dtype!r}")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
-                                              for s in shape):
-        raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
-    _check_shape(name, shape, spec, dims)
-    if not isinstance(data, bytes):
-        raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
-    count = math.prod(shape)
-    itemsize = np.dtype(dtype).itemsize
-    if len(data) != count * itemsize:
-        raise SchemaError(f"{name}: {len(data)} bytes for shape {shape} of {dtype}")
-    return np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
+        return field(default_factory=factory, metadata={"spec": _Spec(kind, optional=True, bound=spec_bound)})
+    return field(default=default, metadata={"spec": _Spec(kind, optional=optional, bound=spec_bound)})
 
 
 def _check_scalar(name: str, value: Any, kind: str) -> Any:
@@ -101,6 +93,8 @@ def _check_scalar(name: str, value: Any, kind: str) -> Any:
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise SchemaError(f"{name}: expected an int, got {type(value).__name__}")
+        if not INT64_MIN <= value <= INT64_MAX:
+            raise SchemaError(f"{name}: {value} is outside the signed 64-bit range")
         return value
     if kind == "str":
         if not isinstance(value, str):
@@ -140,7 +134,7 @@ class Scan(Message):
     ``ranges`` are metres, NaN for no return. ``flags`` are the S300 per-beam bits 13–15 (0 if unknown)."""
 
     TYPE: ClassVar[str] = "scan"
-    ranges: np.ndarray = array("<f4", ("n",))
+    ranges: np.ndarray = array("<f4", ("n",), bound=("max_beams",))
     angle_min: float = scalar("float")
     angle_increment: float = scalar("float")
     range_max: float = scalar("float")
@@ -172,11 +166,11 @@ class Moving(Message):
 
     TYPE: ClassVar[str] = "moving"
     scan_seq: int = scalar("int")
-    ranges: np.ndarray = array("<f4", ("n",))
+    ranges: np.ndarray = array("<f4", ("n",), bound=("max_beams",))
     angle_min: float = scalar("float")
     angle_increment: float = scalar("float")
     moving: np.ndarray = array("|b1", ("n",))
-    points: np.ndarray = array("<f8", ("m", 2))
+    points: np.ndarray = array("<f8", ("m", 2), bound=("max_points", None))
     beams: np.ndarray = array("<i4", ("m",))
     pose: np.ndarray = array("<f8", (3,))
     icp_used: bool = scalar("bool", False)
@@ -192,14 +186,14 @@ class Clusters(Message):
     TYPE: ClassVar[str] = "clusters"
     scan_seq: int = scalar("int")
     pose: np.ndarray = array("<f8", (3,))
-    points: np.ndarray = array("<f8", ("p", 2))
-    offsets: np.ndarray = array("<i4", (None,))
-    cog: np.ndarray = array("<f8", ("q", 2))
+    points: np.ndarray = array("<f8", ("p", 2), bound=("max_points", None))
+    offsets: np.ndarray = array("<i4", (None,), bound=("max_clusters+1",))
+    cog: np.ndarray = array("<f8", ("q", 2), bound=("max_clusters", None))
     features: np.ndarray = array("<f8", ("q", 14))
     category: np.ndarray = array("<i4", ("q",))
     dominant: np.ndarray = array("|b1", ("q",))
     beam_span: np.ndarray = array("<i4", ("q", 2))
-    votes: np.ndarray = array("<f8", (None,))
+    votes: np.ndarray = array("<f8", (None,), bound=("max_categories",))
 
 
 @dataclass
@@ -209,7 +203,7 @@ class Tracks(Message):
     TYPE: ClassVar[str] = "tracks"
     scan_seq: int = scalar("int")
     pose: np.ndarray = array("<f8", (3,))
-    ids: np.ndarray = array("<i4", ("t",))
+    ids: np.ndarray = array("<i4", ("t",), bound=("max_tracks",))
     state: np.ndarray = array("<f8", ("t", 5))
     cov: np.ndarray = array("<f8", ("t", 5, 5))
     mu: np.ndarray = array("<f8", ("t", 2))
@@ -227,9 +221,9 @@ class Verified(Message):
 
     TYPE: ClassVar[str] = "verified"
     scan_seq: int = scalar("int")
-    clusters: np.ndarray = array("<i4", ("v",))
+    clusters: np.ndarray = array("<i4", ("v",), bound=("max_clusters",))
     track_ids: np.ndarray = array("<i4", ("v",))
-    occluded: np.ndarray = array("<i4", (None, 2))
+    occluded: np.ndarray = array("<i4", (None, 2), bound=("max_clusters", None))
 
 
 @dataclass
@@ -240,9 +234,9 @@ class Model(Message):
     TYPE: ClassVar[str] = "model"
     origin: str = scalar("str")
     version: int = scalar("int")
-    weights: np.ndarray = array("<f8", ("c", None))
+    weights: np.ndarray = array("<f8", ("c", None), bound=("max_categories", None))
     votes: np.ndarray = array("<f8", ("c",))
-    origins: list[str] = scalar("strlist", [])
+    origins: list[str] = scalar("strlist", [], bound="max_categories")
     iteration: int = scalar("int", 0)
 
 
@@ -253,12 +247,12 @@ class Truth(Message):
 
     TYPE: ClassVar[str] = "truth"
     scan_seq: int = scalar("int")
-    ids: np.ndarray = array("<i4", ("t",))
-    kinds: list[str] = scalar("strlist")
+    ids: np.ndarray = array("<i4", ("t",), bound=("max_targets",))
+    kinds: list[str] = scalar("strlist", bound="max_targets")
     poses: np.ndarray = array("<f8", ("t", 3))
     sizes: np.ndarray = array("<f8", ("t", 2))
     observer: np.ndarray = array("<f8", (3,))
-    beam_hit: np.ndarray = array("<i4", (None,))
+    beam_hit: np.ndarray = array("<i4", (None,), bound=("max_beams",))
 
 
 @dataclass
@@ -289,9 +283,13 @@ def _specs(cls: type[Message]) -> list[tuple[str, _Spec]]:
     return [(f.name, f.metadata["spec"]) for f in dataclasses.fields(cls)]
 
 
+# --------------------------------------------------------------------------- the codec (one path)
+
+
 @dataclass(frozen=True)
 class _Field:
-    """One field of a message type, with what encode/decode need precomputed (numpy dtype, itemsize)."""
+    """One field of a message type, with what encode/decode need computed once (numpy dtype, itemsize,
+    the constrained axes and the bounds)."""
 
     name: str
     spec: _Spec
@@ -303,10 +301,17 @@ class _Field:
     checks: tuple[tuple[int, int | None, str | None], ...]
     #: a scalar of exactly this type is valid as it is (what _check_scalar returns for it unchanged)
     exact: type | None = None
+    #: (axis, Limits attribute, allowance) for every bounded axis (axis 0 for a strlist's length)
+    bounds: tuple[tuple[int, str, int], ...] = ()
 
 
 _PLANS: dict[type, tuple[_Field, ...]] = {}
-_EXACT: dict[str, type] = {"float": float, "int": int, "str": str, "bool": bool}
+_EXACT: dict[str, type] = {"float": float, "str": str, "bool": bool}  # ints are range-checked
+
+
+def _parse_bound(b: str) -> tuple[str, int]:
+    name, _, extra = b.partition("+")
+    return name, int(extra or 0)
 
 
 def _plan(cls: type[Message]) -> tuple[_Field, ...]:
@@ -319,23 +324,46 @@ def _plan(cls: type[Message]) -> tuple[_Field, ...]:
             dt = np.dtype(spec.dtype) if is_array else None
             checks = tuple((i, w if isinstance(w, int) else None, w if isinstance(w, str) else None)
                            for i, w in enumerate(spec.shape) if w is not None)
+            bounds = tuple((i, *_parse_bound(b)) for i, b in enumerate(spec.bound) if b)
             fields.append(_Field(name, spec, is_array, dt, dt.itemsize if dt is not None else 0,
-                                 len(spec.shape), checks, _EXACT.get(spec.kind)))
+                                 len(spec.shape), checks, _EXACT.get(spec.kind), bounds))
         plan = _PLANS[cls] = tuple(fields)
     return plan
 
 
-def _check_shape_fast(f: _Field, shape: tuple[int, ...] | list[int], dims: dict[str, int]) -> None:
-    """:func:`_check_shape` with the constrained axes precomputed (the same errors)."""
+def _check_shape(f: _Field, shape: tuple[int, ...] | list[int], dims: dict[str, int]) -> None:
+    """The number of dimensions, the fixed axes and the axes shared between fields."""
     if len(shape) != f.ndim:
-        _check_shape(f.name, list(shape), f.spec, dims)  # raises
+        raise SchemaError(f"{f.name}: {len(shape)} dimensions, expected {f.ndim}")
     for i, fixed, shared in f.checks:
         got = shape[i]
-        if fixed is not None:
-            if got != fixed:
-                _check_shape(f.name, list(shape), f.spec, dims)  # raises
-        elif shared is not None and dims.setdefault(shared, got) != got:
-            _check_shape(f.name, list(shape), f.spec, dims)  # raises
+        if fixed is not None and got != fixed:
+            raise SchemaError(f"{f.name}: dimension {i} is {got}, expected {fixed}")
+        if shared is not None and dims.setdefault(shared, got) != got:
+            raise SchemaError(f"{f.name}: dimension {i} is {got}, but {shared} = {dims[shared]} elsewhere")
+
+
+def _check_bounds(f: _Field, lengths: tuple[int, ...] | list[int], limits: Any) -> None:
+    for i, attr, extra in f.bounds:
+        cap = int(getattr(limits, attr)) + extra
+        if lengths[i] > cap:
+            raise LimitError(f"{f.name}: {lengths[i]} over the bound limits.{attr} = {cap - extra}")
+
+
+def check_bounds(msg: Message, limits: Any = DEFAULT_LIMITS) -> None:
+    """Raise :class:`LimitError` if a decoded (or built) message is over a bound of ``limits`` (a stage's
+    entry check; :func:`decode` makes the same check before it copies any array)."""
+    for f in _plan(type(msg)):
+        if not f.bounds:
+            continue
+        value = getattr(msg, f.name)
+        if value is None:
+            continue
+        _check_bounds(f, np.shape(value) if f.is_array else (len(value),), limits)
+
+
+def _valid_shape(shape: Any) -> bool:
+    return type(shape) is list and all(type(s) is int and s >= 0 for s in shape)
 
 
 def encode(msg: Message) -> bytes:
@@ -351,7 +379,7 @@ def encode(msg: Message) -> bytes:
             continue
         if f.is_array:
             arr = np.asarray(value)
-            _check_shape_fast(f, arr.shape, dims)
+            _check_shape(f, arr.shape, dims)
             a = np.ascontiguousarray(arr, dtype=f.np_dtype)
             out[name] = {"dtype": spec.dtype, "shape": list(a.shape), "data": a.tobytes()}
         elif type(value) is f.exact:
@@ -366,14 +394,15 @@ def encode(msg: Message) -> bytes:
 
 def peek_type(payload: bytes) -> str:
     """The ``type`` of a payload without full validation (raises SchemaError)."""
-    return _unpack(payload).get("type", "")
+    return _unpack(payload, DEFAULT_LIMITS).get("type", "")
 
 
-def _unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+def _unpack(payload: bytes | bytearray | memoryview, limits: Any) -> dict[str, Any]:
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise SchemaError(f"payload must be bytes, got {type(payload).__name__}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise SchemaError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    cap = int(limits.max_message_bytes)
+    if len(payload) > cap:
+        raise LimitError(f"payload of {len(payload)} bytes over the bound limits.max_message_bytes = {cap}")
     try:
         obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many types (ExtraData, ValueError, TypeError, ...)
@@ -383,9 +412,12 @@ def _unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     return obj
 
 
-def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
-    """Decode and validate a payload as message type ``cls``. Raises SchemaError only."""
-    obj = _unpack(payload)
+def decode(payload: bytes | bytearray | memoryview, cls: type[M], limits: Any = None) -> M:
+    """Decode and validate a payload as message type ``cls``, within ``limits`` (default
+    :data:`DEFAULT_LIMITS`): the byte bound before msgpack sees the payload, every other bound before any
+    array is copied. Raises SchemaError (LimitError for a bound) only."""
+    limits = DEFAULT_LIMITS if limits is None else limits
+    obj = _unpack(payload, limits)
     v = obj.get("v")
     if not isinstance(v, str):
         raise SchemaError(f"v: expected a version string, got {type(v).__name__}")
@@ -399,52 +431,48 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
         raise SchemaError(f"v: schema version {v} is older than {SCHEMA_VERSION}")
     if obj.get("type") != cls.TYPE:
         raise SchemaError(f"type: {obj.get('type')!r}, expected {cls.TYPE!r}")
-    kwargs: dict[str, Any] = {}
+    plan = _plan(cls)
     dims: dict[str, int] = {}
-    for f in _plan(cls):
-        name, spec = f.name, f.spec
-        value = obj.get(name)
+    for f in plan:  # shapes and bounds of everything first: nothing is copied from a message over a bound
+        value = obj.get(f.name)
         if value is None:
-            if not spec.optional:
-                raise SchemaError(f"{name}: missing")
+            if not f.spec.optional:
+                raise SchemaError(f"{f.name}: missing")
+        elif f.is_array:
+            _check_array_header(f, value, dims, limits)
+        elif f.bounds:
+            _check_bounds(f, (len(value),) if isinstance(value, list) else (0,), limits)
+    kwargs: dict[str, Any] = {}
+    for f in plan:
+        value = obj.get(f.name)
+        if value is None:
             continue
         if f.is_array:
-            kwargs[name] = _decode_array_fast(f, value, dims)
+            kwargs[f.name] = np.frombuffer(value["data"], dtype=f.np_dtype).reshape(value["shape"]).copy()
         elif type(value) is f.exact:
-            kwargs[name] = value
+            kwargs[f.name] = value
         else:
-            kwargs[name] = _check_scalar(name, value, spec.kind)
+            kwargs[f.name] = _check_scalar(f.name, value, f.spec.kind)
     return cls(**kwargs)
 
 
-def _decode_array_fast(f: _Field, obj: Any, dims: dict[str, int]) -> np.ndarray:
-    """:func:`_decode_array` with the field's numpy dtype and itemsize precomputed; the same checks and
-    errors, in the same order."""
-    name, spec = f.name, f.spec
-    if type(obj) is not dict:
-        if not isinstance(obj, dict):
-            raise SchemaError(f"{name}: expected an array map, got {type(obj).__name__}")
+def _check_array_header(f: _Field, obj: Any, dims: dict[str, int], limits: Any) -> None:
+    """An array map: its dtype, shape (dimensions, fixed and shared axes, bounds) and data length."""
+    name = f.name
+    if not isinstance(obj, dict):
+        raise SchemaError(f"{name}: expected an array map, got {type(obj).__name__}")
     dtype, data = obj.get("dtype"), obj.get("data")
     shape: Any = obj.get("shape")
-    if dtype != spec.dtype:
-        raise SchemaError(f"{name}: dtype {dtype!r}, expected {spec.dtype!r}")
-    ok = type(shape) is list
-    if ok:
-        for s in shape:
-            if type(s) is not int or s < 0:
-                ok = False
-                break
-    if not ok and (not isinstance(shape, list) or not all(
-            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+    if dtype != f.spec.dtype:
+        raise SchemaError(f"{name}: dtype {dtype!r}, expected {f.spec.dtype!r}")
+    if not _valid_shape(shape):
         raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
-    _check_shape_fast(f, shape, dims)
-    if type(data) is not bytes:
-        if not isinstance(data, bytes):
-            raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
-    count = math.prod(shape)
-    if len(data) != count * f.itemsize:
+    _check_shape(f, shape, dims)
+    _check_bounds(f, shape, limits)
+    if not isinstance(data, bytes):
+        raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
+    if len(data) != math.prod(shape) * f.itemsize:
         raise SchemaError(f"{name}: {len(data)} bytes for shape {shape} of {dtype}")
-    return np.frombuffer(data, dtype=f.np_dtype).reshape(shape).copy()
 
 
 def messages_equal(a: Message, b: Message) -> bool:

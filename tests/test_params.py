@@ -78,7 +78,7 @@ DEFAULT_LEAVES = list(leaves(Params().as_dict()))
 
 def test_the_tree_has_the_four_tables_and_the_papers_values() -> None:
     p = Params()
-    assert set(p.as_dict()) == {"scanner", "background", "classifier", "tracker"}
+    assert set(p.as_dict()) == {"scanner", "background", "classifier", "tracker", "limits"}
     assert (p.scanner.max_range_m, p.scanner.rate_hz, p.scanner.fov_deg) == (9.6, 12.5, 180.0)  # section I.A
     assert p.background.attenuation.delta_m == 0.4 and p.background.attenuation.sigma_window == 10  # eq. 4
     assert (p.background.attenuation.w_min, p.background.attenuation.w_max) == (1, 20)  # eq. 6

@@ -146,5 +146,5 @@ def test_encoder_refuses_inconsistent_shapes() -> None:
 
 
 def test_oversized_payload_is_refused_before_unpacking() -> None:
-    with pytest.raises(SchemaError, match="exceeds"):
+    with pytest.raises(SchemaError, match="over the bound limits.max_message_bytes"):
         schema.decode(b"\0" * (schema.MAX_PAYLOAD_BYTES + 1), schema.Scan)

@@ -94,6 +94,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from common.blocks import row_blocks
 from common.config import BackgroundParams
 
 F64 = NDArray[np.float64]
@@ -531,10 +532,14 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
     free = free_standing(r, bearings, gap_m, max_extent_m, jump_m, segment)
     cand = np.flatnonzero(frozen & ~moving & free)
     src = np.flatnonzero(seeds)
-    same = segment[cand][:, None] == segment[src][None, :]
-    close = np.hypot(x[cand][:, None] - x[src][None, :], y[cand][:, None] - y[src][None, :]) < radius_m
+    hit = np.zeros(cand.size, dtype=bool)
+    for rows in row_blocks(cand.size, src.size):  # (candidates, seeds) in bounded blocks (common.blocks)
+        c = cand[rows]
+        same = segment[c][:, None] == segment[src][None, :]
+        close = np.hypot(x[c][:, None] - x[src][None, :], y[c][:, None] - y[src][None, :]) < radius_m
+        hit[rows] = (same & close).any(axis=1)
     out = moving.copy()
-    out[cand[(same & close).any(axis=1)]] = True
+    out[cand[hit]] = True
     return out
 
 

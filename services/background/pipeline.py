@@ -51,16 +51,23 @@ ODOM_SOURCES = ("odom", "interpolated", "icp_only")
 
 
 class OdometryBuffer:
-    """Recent odometry poses by stamp; gives the pose at a scan stamp (exact or interpolated)."""
+    """Recent odometry poses by stamp; gives the pose at a scan stamp (exact or interpolated).
 
-    def __init__(self, config: OdometryParams) -> None:
-        self.config = config
+    It keeps ``buffer_s`` of odometry before the last scan it paired (not before the newest odometry):
+    when scans queue up behind odometry (a burst, a slow driver), the poses they need are still there. At
+    most ``max_poses`` are kept (the oldest go first, counted in ``dropped``)."""
+
+    def __init__(self, config: OdometryParams, max_poses: int = 100_000) -> None:
+        self.config, self.max_poses = config, max_poses
         self._stamps: list[float] = []
         self._poses: list[F64] = []
+        self._paired = math.inf  # stamp of the last scan paired
+        self.dropped = 0
 
     def clear(self) -> None:
         self._stamps.clear()
         self._poses.clear()
+        self._paired = math.inf
 
     @property
     def latest_stamp(self) -> float:
@@ -76,15 +83,21 @@ class OdometryBuffer:
             return
         self._stamps.append(float(stamp))
         self._poses.append(np.asarray(pose, dtype=float))
-        cut = stamp - self.config.buffer_s
+        cut = min(stamp, self._paired) - self.config.buffer_s
         drop = 0
         while drop < len(self._stamps) - 2 and self._stamps[drop] < cut:
             drop += 1
+        over = len(self._stamps) - drop - self.max_poses
+        if over > 0:
+            self.dropped += over
+            drop += over
         if drop:
             del self._stamps[:drop], self._poses[:drop]
 
     def pose_at(self, stamp: float) -> tuple[F64 | None, str]:
         """The odometry pose at ``stamp`` and how it was found ("odom", "interpolated" or "icp_only")."""
+        if math.isfinite(stamp):
+            self._paired = stamp
         if not self._stamps:
             return None, "icp_only"
         t = np.asarray(self._stamps)
@@ -108,7 +121,7 @@ class BackgroundStage:
         self.params = params or Params()
         self.config = self.params.background
         self.max_range_m = self.params.scanner.max_range_m  # section I.A: readings beyond are ignored
-        self.odometry = OdometryBuffer(self.config.odometry)
+        self.odometry = OdometryBuffer(self.config.odometry, self.params.limits.max_odometry)
         self.registration = FrameRegistration(self.config.registration)
         self.map: BackgroundMap | None = None
         self.pose = np.zeros(3)
@@ -132,6 +145,7 @@ class BackgroundStage:
 
     def on_verified(self, msg: schema.Verified) -> None:
         """Keep the occluded beam spans of scan ``scan_seq``; they freeze weights on the next scan."""
+        schema.check_bounds(msg, self.params.limits)
         spans = np.asarray(msg.occluded, dtype=np.int32).reshape(-1, 2)
         self._verified = (int(msg.scan_seq), spans)
         theta = self._headings.get(int(msg.scan_seq))
@@ -184,6 +198,7 @@ class BackgroundStage:
 
     def on_scan(self, msg: schema.Scan) -> schema.Moving:
         """Attenuate the background of one scan and return its moving points (eq. 5)."""
+        schema.check_bounds(msg, self.params.limits)  # LimitError before any work
         c = self.config
         ranges = np.asarray(msg.ranges, dtype=np.float64)
         n = int(ranges.shape[0])

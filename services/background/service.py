@@ -140,6 +140,7 @@ class BackgroundService:
         self.counters["resets"] = self.stage.resets
         self.counters["odom_source"] = {s: int(self.stage.odom_sources.get(s, 0)) for s in ODOM_SOURCES}
         self.counters["moving_points_last"] = int(moving.beams.shape[0])
+        self.counters["odometry_dropped"] = self.stage.odometry.dropped
         self.counters["moving_points_per_frame"] = round(self.moving_points / self.frames, 3)
 
 

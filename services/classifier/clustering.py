@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.blocks import row_blocks
 from common.config import ClusteringParams
 
 F64 = NDArray[np.float64]
@@ -122,12 +123,15 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
     jump = np.ones(n, dtype=bool)
     jump[1:] = ~(finite[1:] & finite[:-1]) | (np.abs(np.diff(np.where(finite, r, 0.0))) > break_distance_m)
     obj = np.cumsum(jump)  # object label of each beam
-    b = np.clip(bm, 0, n - 1)
-    same = obj[b][:, None] == obj[m_idx][None, :]  # (points, minima)
-    dphi = np.abs(b[:, None] - m_idx[None, :]) * abs(angle_increment)
-    rb = np.where(finite[b], r[b], np.inf)[:, None]
-    dist = np.hypot(rb * dphi, rb - np.where(finite[m_idx], r[m_idx], np.inf)[None, :])
-    ok = (same & (dist <= search_m)).any(axis=1)
+    b_all = np.clip(bm, 0, n - 1)
+    ok = np.zeros(b_all.size, dtype=bool)
+    for rows in row_blocks(b_all.size, m_idx.size):  # (points, minima) in bounded blocks (common.blocks)
+        b = b_all[rows]
+        same = obj[b][:, None] == obj[m_idx][None, :]  # (points, minima)
+        dphi = np.abs(b[:, None] - m_idx[None, :]) * abs(angle_increment)
+        rb = np.where(finite[b], r[b], np.inf)[:, None]
+        dist = np.hypot(rb * dphi, rb - np.where(finite[m_idx], r[m_idx], np.inf)[None, :])
+        ok[rows] = (same & (dist <= search_m)).any(axis=1)
     return np.add.reduceat(ok.astype(np.int64), offsets[:-1]) > 0
 
 

@@ -4,13 +4,23 @@
 model (``origin``), the robot that created each category (``origins``), ``version`` (grows on every
 change) and ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart).
 
-**ModelStore(path)**: the model file is the msgpack encoding of that message. Saving is atomic: write a
-temporary file in the same folder, fsync it, rename it over the file, fsync the folder. A model is checked
-(encoded and decoded again) before it is written, so a bad model never replaces a good file. Loading a
-file that is corrupt, of a foreign schema version or not a valid model raises :class:`ModelFileError`;
-the file is first moved aside to ``<name>.rejected-<UTC time>`` so it is never silently overwritten.
-A full disk or read-only folder raises :class:`ModelFileError` from :meth:`ModelStore.save` (the caller
-logs it and keeps running; the previous file is untouched).
+**ModelStore(path, robot)**: the model file is a small msgpack envelope (:func:`encode_model_file`):
+``format`` ("artrack-model"), ``file_version``, ``writer`` (the robot that wrote it), ``sha256`` (of the
+model bytes) and ``model`` (the msgpack encoding of that message). Saving is atomic: write a temporary
+file in the same folder, fsync it, rename it over the file, fsync the folder. A model is checked (encoded
+and decoded again) before it is written, so a bad model never replaces a good file. Loading a file that
+is corrupt, whose checksum does not match, that another robot wrote or whose model (or one of whose
+categories) has another origin, of a foreign schema version or not a valid model raises
+:class:`ModelFileError`; the file is first moved aside to ``<name>.rejected-<UTC time>`` so it is never
+silently overwritten. A file of the older form (the bare Model message, no checksum) is still read when
+its origins are this robot's (``ModelStore.legacy`` is then True) and is rewritten with a checksum on the
+next save. A full disk or read-only folder raises :class:`ModelFileError` from :meth:`ModelStore.save` (the
+caller logs it and keeps running; the previous file is untouched).
+
+**Bounds** (:func:`check_model`): weights finite in [0, 1] of width 2·14, one finite vote per category
+within the voting vector's [b_min, b_max], at most ``max_categories`` categories, ``0 ≤ version ≤
+max_version`` (``limits.max_model_version``: a version that cannot be counted on from would stop every
+later save), the same for ``iteration``.
 
 **Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: higher
 ``version`` wins; equal versions are ordered by the bytes of the encoded weights and votes (larger wins),
@@ -19,7 +29,15 @@ origin: the own robot's categories first (in its order, so local category number
 other origins in sorted name order, each in its own category order. A category whose weights are
 bit-identical to one already in the view is not repeated; the kept one takes the larger vote. The view is
 therefore a deterministic function of the set of latest models: offering the same model twice changes
-nothing and the order of arrival does not matter. The view is not capped (each model is capped at 10).
+nothing and the order of arrival does not matter.
+
+**Bound to the sender** (:meth:`FleetModels.offer`): a model is taken only from the robot named in the key
+that carried it (``<fleet>/<robot>/classifier/model``, which the fleet router's access control lets only
+that robot write), and only if its ``origin`` and every category's origin are that robot; each model holds
+at most the category cap (``classifier.fuzzy_art.max_categories``) with bounded votes; at most
+``limits.max_fleet_robots`` other robots are followed, and the view holds at most
+``limits.max_categories`` categories. Anything else raises :class:`FleetModelRefused` (counted by the
+service) and leaves the view as it was.
 """
 
 from __future__ import annotations
@@ -34,6 +52,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
@@ -46,42 +65,107 @@ class ModelFileError(RuntimeError):
     """A model file that cannot be read or written; the text says what and what was done with it."""
 
 
-def check_model(msg: schema.Model, dim: int = 14) -> None:
-    """Raise ValueError if a model is not a usable complement-coded Fuzzy ART model of ``dim`` features."""
+#: The highest ``Model.version`` (and ``iteration``) accepted by default (``limits.max_model_version``).
+MAX_VERSION = 2**53 - 1
+FILE_FORMAT = "artrack-model"
+FILE_VERSION = 1
+
+
+def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None = None,
+                votes_range: tuple[float, float] | None = None, max_version: int = MAX_VERSION) -> None:
+    """Raise ValueError if a model is not a usable complement-coded Fuzzy ART model of ``dim`` features
+    within the bounds (module docstring)."""
     w = np.asarray(msg.weights)
     if w.ndim != 2 or (w.shape[0] and w.shape[1] != 2 * dim):
         raise ValueError(f"weights of shape {w.shape}, expected (c, {2 * dim})")
+    if max_categories is not None and w.shape[0] > max_categories:
+        raise ValueError(f"{w.shape[0]} categories, over the cap of {max_categories}")
     if w.size and (not np.all(np.isfinite(w)) or w.min() < 0.0 or w.max() > 1.0):
         raise ValueError("weights outside [0, 1]")
-    if np.asarray(msg.votes).shape != (w.shape[0],) or not np.all(np.isfinite(msg.votes)):
+    votes = np.asarray(msg.votes)
+    if votes.shape != (w.shape[0],) or not np.all(np.isfinite(votes)):
         raise ValueError("votes must be finite, one per category")
+    if votes_range is not None and votes.size and (votes.min() < votes_range[0] or votes.max() > votes_range[1]):
+        raise ValueError(f"votes outside [{votes_range[0]:g}, {votes_range[1]:g}]")
     if msg.origins and len(msg.origins) != w.shape[0]:
         raise ValueError(f"{len(msg.origins)} category origins for {w.shape[0]} categories")
-    if msg.version < 0:
-        raise ValueError("negative version")
+    if not 0 <= msg.version <= max_version:
+        raise ValueError(f"version {msg.version} outside [0, {max_version}]")
+    if not 0 <= msg.iteration <= max_version:
+        raise ValueError(f"iteration {msg.iteration} outside [0, {max_version}]")
+
+
+def check_origins(msg: schema.Model, robot: str) -> None:
+    """Raise ValueError unless the model and each of its categories come from ``robot``."""
+    if msg.origin != robot:
+        raise ValueError(f"origin {msg.origin!r} is not {robot!r}")
+    others = sorted({o for o in msg.origins if o != robot})
+    if others:
+        raise ValueError(f"categories of {', '.join(map(repr, others[:3]))} in a model of {robot!r}")
+
+
+def encode_model_file(msg: schema.Model, writer: str) -> bytes:
+    """The bytes of a model file (module docstring): the envelope with the writer and the checksum."""
+    model = schema.encode(msg)
+    return msgpack.packb({"format": FILE_FORMAT, "file_version": FILE_VERSION, "writer": writer,
+                          "sha256": hashlib.sha256(model).hexdigest(), "model": model}, use_bin_type=True)
+
+
+def decode_model_file(data: bytes, robot: str | None = None) -> tuple[schema.Model, bool]:
+    """The model of a file's bytes and whether the file was of the older form without a checksum. Raises
+    ValueError (schema.SchemaError is one) if it is corrupt, has a bad checksum, was written by another
+    robot than ``robot`` (None: any, but the model must be the writer's), or holds an invalid model."""
+    try:
+        env = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises many types
+        raise ValueError(f"not msgpack: {exc}") from None
+    legacy = not (isinstance(env, dict) and env.get("format") == FILE_FORMAT)
+    if legacy:  # the older form: the bare Model message
+        msg = schema.decode(data, schema.Model)
+        writer = msg.origin
+    else:
+        writer, digest, model = env.get("writer"), env.get("sha256"), env.get("model")
+        if env.get("file_version") != FILE_VERSION:
+            raise ValueError(f"file version {env.get('file_version')!r}, expected {FILE_VERSION}")
+        if not isinstance(writer, str) or not isinstance(digest, str) or not isinstance(model, bytes):
+            raise ValueError("writer, sha256 or model missing")
+        if hashlib.sha256(model).hexdigest() != digest:
+            raise ValueError("checksum mismatch (the file was changed or damaged)")
+        msg = schema.decode(model, schema.Model)
+    if robot is not None and writer != robot:
+        raise ValueError(f"written by robot {writer!r}, not {robot!r}")
+    check_origins(msg, writer)
+    check_model(msg)
+    return msg, legacy
 
 
 # --------------------------------------------------------------------------- persistence
 
 
 class ModelStore:
-    """The model file of one robot: atomic save, checked load, bad files moved aside."""
+    """The model file of one robot: atomic save, checked load, bad files moved aside. ``robot``: the robot
+    whose file it is (a file written by another is refused); None accepts any writer whose own model it is."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], robot: str | None = None,
+                 max_bytes: int = schema.DEFAULT_LIMITS.max_message_bytes) -> None:
         self.path = Path(path).expanduser()
+        self.robot, self.max_bytes = robot, max_bytes
+        self.legacy = False  # the last file loaded had no checksum (older form)
 
     def load(self) -> schema.Model | None:
         """The stored model, None if there is no file; ModelFileError (file moved aside) if it is bad."""
         try:
+            size = self.path.stat().st_size
+            if size > 2 * self.max_bytes:
+                raise self.reject(f"{size} bytes, over twice limits.max_message_bytes")
             data = self.path.read_bytes()
         except FileNotFoundError:
             return None
         except OSError as exc:
             raise ModelFileError(f"cannot read model file {self.path}: {exc}") from exc
         try:
-            msg = schema.decode(data, schema.Model)
-            check_model(msg)
-        except (schema.SchemaError, ValueError) as exc:
+            msg, self.legacy = decode_model_file(data, self.robot)
+        except ValueError as exc:
             aside = self._move_aside()
             raise ModelFileError(f"model file {self.path} refused ({exc}); kept aside as {aside}") from exc
         return msg
@@ -105,10 +189,11 @@ class ModelStore:
 
     def save(self, msg: schema.Model) -> None:
         """Write the model atomically (temp file, fsync, rename, fsync folder)."""
+        writer = self.robot if self.robot is not None else msg.origin
         try:
-            data = schema.encode(msg)
-            check_model(schema.decode(data, schema.Model))
-        except (schema.SchemaError, ValueError) as exc:
+            data = encode_model_file(msg, writer)
+            decode_model_file(data, writer)
+        except ValueError as exc:  # schema.SchemaError is a ValueError
             raise ModelFileError(f"refusing to save an invalid model: {exc}") from exc
         folder = self.path.parent
         tmp: str | None = None
@@ -201,22 +286,46 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
     return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins)
 
 
-class FleetModels:
-    """The latest model of each origin robot (own model excluded; it is passed to :meth:`view`)."""
+class FleetModelRefused(ValueError):
+    """A fleet model that is not taken (the text says why); the view is unchanged."""
 
-    def __init__(self, own: str, dim: int = 14) -> None:
+
+class FleetModels:
+    """The latest model of each origin robot (own model excluded; it is passed to :meth:`view`), within the
+    bounds of the module docstring."""
+
+    def __init__(self, own: str, dim: int = 14, *, max_categories: int = 10,
+                 votes_range: tuple[float, float] | None = None, max_robots: int = 100,
+                 max_view: int = schema.DEFAULT_LIMITS.max_categories, max_version: int = MAX_VERSION) -> None:
         self.own, self.dim = own, dim
+        self.max_categories, self.votes_range = max_categories, votes_range
+        self.max_robots, self.max_view, self.max_version = max_robots, max_view, max_version
         self.latest: dict[str, schema.Model] = {}
 
-    def offer(self, msg: schema.Model) -> bool:
-        """Take another robot's model; True if it became that origin's latest."""
-        if msg.origin == self.own:
-            return False
-        check_model(msg, self.dim)
-        cur = self.latest.get(msg.origin)
+    def offer(self, msg: schema.Model, sender: str | None = None) -> bool:
+        """Take the model that robot ``sender`` (the robot in the key that carried it; None: trust
+        ``msg.origin``, for in-process use) published; True if it became that robot's latest. Raises
+        :class:`FleetModelRefused` for a model that is not the sender's or is out of bounds."""
+        sender = msg.origin if sender is None else sender
+        if sender == self.own and msg.origin == self.own:
+            return False  # our own model, come back
+        try:
+            check_origins(msg, sender)
+            check_model(msg, self.dim, max_categories=self.max_categories, votes_range=self.votes_range,
+                        max_version=self.max_version)
+        except ValueError as exc:
+            raise FleetModelRefused(f"model on the key of {sender!r} refused: {exc}") from None
+        cur = self.latest.get(sender)
+        if cur is None and len(self.latest) >= self.max_robots:
+            raise FleetModelRefused(f"model of {sender!r} refused: already following {len(self.latest)} robots "
+                                    f"(limits.max_fleet_robots)")
         if cur is not None and not newer(msg, cur):
             return False
-        self.latest[msg.origin] = msg
+        others = sum(len(m.votes) for o, m in self.latest.items() if o != sender)
+        if others + len(msg.votes) + self.max_categories > self.max_view:
+            raise FleetModelRefused(f"model of {sender!r} refused: the fleet view would exceed "
+                                    f"{self.max_view} categories (limits.max_categories)")
+        self.latest[sender] = msg
         return True
 
     def view(self, own_model: schema.Model | None) -> FleetView:

@@ -20,8 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.blocks import row_blocks
 from common.config import FuzzyARTParams, Params
-from services.classifier.clustering import cluster_moving_points
+from services.classifier.clustering import cluster_moving_points, select_clusters
 from services.classifier.features import (
     N_FEATURES,
     align_previous_scan,
@@ -34,22 +35,27 @@ from services.classifier.fuzzy_art import (
     complement_code,
     l1_rows,
 )
-from services.classifier.model import FleetModels, FleetView, check_model
+from services.classifier.model import FleetModels, FleetView, check_model, check_origins
 from services.classifier.voting import VotingVector, dominant_mask
 
 F64 = NDArray[np.float64]
+#: Per-track category histograms kept: this many times ``limits.max_tracks`` (the oldest tracks' go first).
+HISTOGRAMS_PER_TRACK_LIMIT = 100
 
 
 def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTParams) -> NDArray[np.int32]:
     """Fuzzy ART classification (no learning) of each row of normalised features against the view."""
     if len(view_w) == 0 or len(x) == 0:
         return np.full(len(x), -1, dtype=np.int32)
-    # all clusters × all categories at once: T, M of shape (q, c), the same arithmetic as FuzzyART.classify
-    t, m = choice_and_match(complement_code(x)[:, None, :], view_w[None], view_norm[None], cfg.alpha,
-                            x.shape[1])
-    passing = m >= cfg.rho
-    best = np.argmax(np.where(passing, t, -np.inf), axis=1)  # largest T, lowest index on ties
-    return np.where(passing.any(axis=1), best, -1).astype(np.int32)
+    out = np.empty(len(x), dtype=np.int32)
+    for rows in row_blocks(len(x), view_w.size):  # (q, c, 2d) in bounded blocks (common.blocks)
+        # clusters × categories: T, M of shape (q, c), the same arithmetic as FuzzyART.classify
+        t, m = choice_and_match(complement_code(x[rows])[:, None, :], view_w[None], view_norm[None], cfg.alpha,
+                                x.shape[1])
+        passing = m >= cfg.rho
+        best = np.argmax(np.where(passing, t, -np.inf), axis=1)  # largest T, lowest index on ties
+        out[rows] = np.where(passing.any(axis=1), best, -1)
+    return out
 
 
 class ClassifierStage:
@@ -61,7 +67,10 @@ class ClassifierStage:
         self.art = FuzzyART.from_config(self.config.fuzzy_art, N_FEATURES)
         self.voting = VotingVector(self.config.voting)
         self.category_origins: list[str] = []
-        self.fleet = FleetModels(robot, N_FEATURES)
+        lim, vote = self.params.limits, self.config.voting
+        self.fleet = FleetModels(robot, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
+                                 votes_range=(vote.b_min, vote.b_max), max_robots=lim.max_fleet_robots,
+                                 max_view=lim.max_categories, max_version=lim.max_model_version)
         self._version = 0
         self._seq = -1
         self._stamp = 0.0
@@ -72,6 +81,7 @@ class ClassifierStage:
         self._view_norm = np.zeros(0)
         self.missing_verified = 0
         self.duplicate_verified = 0
+        self.clusters_over_limit = 0  # clusters beyond limits.max_clusters in one scan, not published
         self._learned: set[int] = set()  # scans of the feature history already learned (a Verified counts once)
 
     # ---- model
@@ -93,8 +103,12 @@ class ClassifierStage:
                             iteration=self.voting.iteration)
 
     def load_model(self, msg: schema.Model) -> None:
-        """Restore this robot's own model (e.g. from its file)."""
-        check_model(msg, N_FEATURES)
+        """Restore this robot's own model (e.g. from its file); ValueError if it is another robot's or out of
+        bounds."""
+        check_origins(msg, self.robot)
+        check_model(msg, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
+                    votes_range=(self.config.voting.b_min, self.config.voting.b_max),
+                    max_version=self.params.limits.max_model_version)
         self.art.set_weights(msg.weights)
         c = self.art.n_categories
         self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
@@ -103,10 +117,12 @@ class ClassifierStage:
         self._stamp = float(msg.stamp)
         self._view = None
 
-    def on_fleet_model(self, msg: schema.Model) -> bool:
-        """Merge another robot's model; True if the fleet view changed."""
+    def on_fleet_model(self, msg: schema.Model, sender: str | None = None) -> bool:
+        """Merge the model robot ``sender`` published (None: its origin, in process); True if the fleet view
+        changed. Raises ``FleetModelRefused`` (a ValueError) for a model that is not the sender's or is out of
+        bounds (model.py)."""
         before = self.view()
-        if not self.fleet.offer(msg):
+        if not self.fleet.offer(msg, sender):
             return False
         self._view = None
         return not self.view().same_as(before)
@@ -120,6 +136,7 @@ class ClassifierStage:
     # ---- one iteration
 
     def on_moving(self, msg: schema.Moving) -> schema.Clusters:
+        schema.check_bounds(msg, self.params.limits)  # LimitError before any work
         cfg = self.config
         self._stamp = float(msg.stamp)
         if self.voting.tick():  # forgetting: one count every 10 iterations
@@ -129,6 +146,9 @@ class ClassifierStage:
         no_return = max(self.params.scanner.max_range_m, float(finite.max()) if finite.size else 0.0)
         cs = cluster_moving_points(msg.points, msg.beams, ranges, no_return, cfg.clustering,
                                    angle_increment=float(msg.angle_increment))
+        if cs.count > self.params.limits.max_clusters:  # what is published must fit the tracker's bound
+            self.clusters_over_limit += cs.count - self.params.limits.max_clusters
+            cs = select_clusters(cs.points, cs.beams, cs.offsets, np.arange(cs.count) < self.params.limits.max_clusters)
         prev_aligned = None
         dt = self.params.scanner.scan_period_s
         if self._prev is not None:
@@ -158,6 +178,7 @@ class ClassifierStage:
 
     def on_verified(self, msg: schema.Verified) -> None:
         """Learn the verified clusters of scan ``msg.scan_seq`` and vote for their categories."""
+        schema.check_bounds(msg, self.params.limits)
         seq = int(msg.scan_seq)
         if seq in self._learned:  # a duplicated Verified (a retransmission, a replay) is learned once
             self.duplicate_verified += 1
@@ -180,6 +201,8 @@ class ClassifierStage:
             changed = True
             h = self._histograms.setdefault(int(track), np.zeros(self.config.fuzzy_art.max_categories))
             h[c] += 1.0
+            if len(self._histograms) > HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks:
+                del self._histograms[next(iter(self._histograms))]  # the oldest track's: memory stays bounded
         if changed:
             self._changed()
 

@@ -31,6 +31,7 @@ from services.classifier.model import ModelFileError, ModelStore
 from services.classifier.pipeline import ClassifierStage
 
 MODEL_PERIOD_S = 0.5  # publish and save the model at most at 2 Hz
+MAX_PENDING = 100  # scans waiting beyond this are processed without waiting for the tracker
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -61,13 +62,15 @@ class ClassifierService:
         self.publish_clusters = service.publisher(keys.CLUSTERS)
         self.publish_model = service.publisher(keys.MODEL)
         self.pending: deque[tuple[schema.Moving, float]] = deque()
+        self._timer_armed = False
         self.feedback = FeedbackGate(service, self.drain)
         self.published_version = -1
         self.saved_version = -1
         self.last_model_pub = 0.0
         self.model_bytes = schema.encode(self.stage.model())
         self.counters = service.counters.extra
-        self.counters.update(feedback_timeouts=0, fleet_models=0, fleet_invalid=0, save_errors=0)
+        self.counters.update(feedback_timeouts=0, fleet_models=0, fleet_invalid=0, fleet_refused=0, save_errors=0,
+                             clusters_over_limit=0)
 
     # ---- start
 
@@ -78,6 +81,9 @@ class ClassifierService:
         except ModelFileError as exc:
             log.error(str(exc))
             msg = None
+        if msg is not None and self.store.legacy:
+            log.warning("model file without checksum (older form); it is rewritten with one on the next save",
+                        extra={"fields": {"file": str(self.store.path)}})
         if msg is not None:
             try:
                 self.stage.load_model(msg)
@@ -103,23 +109,38 @@ class ClassifierService:
 
     def on_moving(self, msg: schema.Moving) -> None:
         self.pending.append((msg, time.monotonic()))
-        if self._must_wait():
-            threading.Timer(self.wait_s, lambda: self.service.call_soon(self.drain)).start()
         self.drain()
 
     def _must_wait(self) -> bool:
         return bool(self.pending) and self.feedback.waiting_for(self.pending[0][0].scan_seq - 1)
 
+    def _wake_in(self, delay: float) -> None:
+        """One timer at a time (a flood of scans must not start a thread each) drains again after ``delay``."""
+        if self._timer_armed:
+            return
+        self._timer_armed = True
+
+        def fire() -> None:
+            self._timer_armed = False
+            self.drain()
+
+        timer = threading.Timer(delay + 1e-3, lambda: self.service.call_soon(fire))
+        timer.daemon = True
+        timer.start()
+
     def drain(self) -> None:
         while self.pending:
             msg, arrived = self.pending[0]
             if self._must_wait():
-                if time.monotonic() - arrived < self.wait_s:
+                left = self.wait_s - (time.monotonic() - arrived)
+                if left > 0 and len(self.pending) <= MAX_PENDING:
+                    self._wake_in(left)
                     return
                 self.counters["feedback_timeouts"] += 1
             self.pending.popleft()
             self.publish_clusters(self.stage.on_moving(msg))
         self.counters["categories"] = self.stage.art.n_categories
+        self.counters["clusters_over_limit"] = self.stage.clusters_over_limit
 
     def on_verified(self, msg: schema.Verified) -> None:
         self.stage.on_verified(msg)
@@ -131,7 +152,7 @@ class ClassifierService:
 
     def on_fleet_model(self, key_expr: str, payload: bytes) -> None:
         try:
-            msg = schema.decode(payload, schema.Model)
+            msg = schema.decode(payload, schema.Model, self.service.limits)
         except schema.SchemaError as exc:
             self.counters["fleet_invalid"] += 1
             self.service.rlog.warning("fleet_invalid", "invalid fleet model", key=key_expr, error=str(exc))
@@ -143,13 +164,13 @@ class ClassifierService:
             robot = keys.split(key_expr)[1]
         except ValueError:
             return
-        if robot == self.service.robot or msg.origin == self.service.robot:
-            return
+        if robot == self.service.robot and msg.origin == self.service.robot:
+            return  # our own model, come back
         try:
-            changed = self.stage.on_fleet_model(msg)
-        except ValueError as exc:
-            self.counters["fleet_invalid"] += 1
-            self.service.rlog.warning("fleet_invalid", "unusable fleet model", key=key_expr, error=str(exc))
+            changed = self.stage.on_fleet_model(msg, sender=robot)
+        except ValueError as exc:  # FleetModelRefused: not the sender's, or out of bounds
+            self.counters["fleet_refused"] += 1
+            self.service.rlog.warning("fleet_refused", "fleet model refused", key=key_expr, error=str(exc))
             return
         self.counters["fleet_models"] = len(self.stage.fleet.latest)
         if changed:
@@ -194,7 +215,8 @@ class ClassifierService:
 
 def run(args: argparse.Namespace) -> int:
     with service_from_args("classifier", args) as service:
-        node = ClassifierService(service, ModelStore(model_path(args)), args.feedback_wait_ms / 1e3)
+        store = ModelStore(model_path(args), service.robot, service.limits.max_message_bytes)
+        node = ClassifierService(service, store, args.feedback_wait_ms / 1e3)
         node.restore()
         service.subscribe(service.key(keys.MOVING), schema.Moving, node.on_moving)
         service.subscribe(service.key(keys.VERIFIED), schema.Verified, node.on_verified)

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from common.config import ManagementParams
 from services.tracker import models
@@ -192,13 +193,20 @@ def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: Management
     if cand.size <= 1:
         return cand
     zc = z[cand]
-    close = np.sqrt(((zc[:, None, :] - zc[None, :, :]) ** 2).sum(axis=-1)) < cfg.init_min_separation
+    # the close pairs i < j from a k-d tree (not the all-pairs matrix: a flood of clusters stays linear), the
+    # tree's radius a hair wider and then the strict test, so the pairs are exactly those of the matrix
+    r = cfg.init_min_separation
+    pairs = cKDTree(zc).query_pairs(r * (1.0 + 1e-9), output_type="ndarray")
+    if pairs.size:
+        d = np.sqrt(((zc[pairs[:, 0]] - zc[pairs[:, 1]]) ** 2).sum(axis=-1))
+        pairs = pairs[d < r]
     keep = np.ones(cand.size, bool)
-    for i in range(cand.size):  # greedy over the few new clusters of one frame
-        if keep[i]:
-            later = close[i].copy()
-            later[: i + 1] = False
-            keep &= ~later
+    if pairs.size:
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        starts = np.searchsorted(pairs[:, 0], np.arange(cand.size + 1))
+        for i in np.unique(pairs[:, 0]):  # greedy in cluster order: a kept cluster removes the later close ones
+            if keep[i]:
+                keep[pairs[starts[i]:starts[i + 1], 1]] = False
     return cand[keep]
 
 

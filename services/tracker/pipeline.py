@@ -88,6 +88,7 @@ class TrackerStage:
 
     def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified]:
         """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate."""
+        schema.check_bounds(msg, self.params.limits)  # LimitError before any work
         meas = self.measurements(msg)
         stamp, dt = self.time_step(float(msg.stamp))
         pred = self.predict(dt)

@@ -80,10 +80,10 @@ def garbage(rng: np.random.Generator, topic: tuple[str, str], samples: dict[tupl
         return msgpack.packb(obj, use_bin_type=True)
     if kind == "huge":  # over the limit: refused before msgpack looks at it
         return bytes(schema.MAX_PAYLOAD_BYTES + 1)
-    if kind == "large":  # 4 MB under the limit, valid msgpack of the right type, but not a valid message
+    if kind == "large":  # 2 MB, under the limit, valid msgpack of the right type, but not a valid message
         obj = msgpack.unpackb(samples[topic], raw=False)
         name = next((k for k, v in obj.items() if isinstance(v, dict) and "data" in v), "x")
-        obj[name] = {"dtype": "<f4", "shape": [3], "data": rng.integers(0, 256, 4 << 20, dtype=np.uint8).tobytes()}
+        obj[name] = {"dtype": "<f4", "shape": [3], "data": rng.integers(0, 256, 2 << 20, dtype=np.uint8).tobytes()}
         return msgpack.packb(obj, use_bin_type=True)
     raise AssertionError(kind)
 

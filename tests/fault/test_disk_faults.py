@@ -20,7 +20,7 @@ import pytest
 import zenoh
 
 from common import keys, schema
-from services.classifier.model import ModelFileError, ModelStore
+from services.classifier.model import ModelFileError, ModelStore, decode_model_file
 from services.classifier.pipeline import ClassifierStage
 from tests.conftest import Router, stop_process
 from tests.fault import Collector, spawn, wait_for
@@ -122,7 +122,7 @@ def test_disk_full_keeps_the_good_file(small_fs: Tmpfs) -> None:
     assert store.path.read_bytes() == before  # untouched, not truncated
     assert _files(store.path.parent) == {"model.msgpack"}  # no temporary file left behind
     loaded = store.load()
-    assert loaded is not None and schema.messages_equal(loaded, schema.decode(before, schema.Model))
+    assert loaded is not None and schema.messages_equal(loaded, decode_model_file(before)[0])
     filler.unlink()
     store.save(bigger)  # space again: the save goes through
     got = store.load()
