@@ -19,6 +19,13 @@ Conventions kept from the files, so that a scan means the same thing everywhere 
 
 Anything malformed raises :class:`RecordingError` (a ``ValueError``) with the file and, for text logs,
 the line number; nothing else escapes.
+
+Bounds (the parameter tree's ``limits``, docs/reliability.md), each checked before the memory it guards is
+taken: an npz's members may hold at most ``max_decompressed_bytes`` together, as their zip entries declare
+them (the zip reader never inflates past a declared size, so a zip bomb is refused before anything is
+inflated), and its ``ranges`` header at most ``max_frames`` scans of ``max_beams`` beams; a CARMEN log is read
+line by line, each line at most ``max_line_bytes`` and all of them at most ``max_decompressed_bytes``, with at
+most ``max_frames`` scans of at most ``max_beams`` readings.
 """
 
 from __future__ import annotations
@@ -27,8 +34,10 @@ import gzip
 import math
 import zipfile
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,8 +81,13 @@ class Recording:
         return any(s.odom is not None for s in self.scans)
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Read a recording, choosing the reader by suffix. Raises :class:`RecordingError`."""
+def read_recording(path: str | Path, limits: Any = None) -> Recording:
+    """Read a recording, choosing the reader by suffix, within ``limits`` (the parameter tree's ``limits``
+    table; default: its defaults). Raises :class:`RecordingError`."""
+    if limits is None:
+        from common.config import LimitsParams
+
+        limits = LimitsParams()
     p = Path(path)
     name = p.name.lower()
     if not any(name.endswith(s) for s in SUFFIXES):
@@ -81,17 +95,47 @@ def read_recording(path: str | Path) -> Recording:
     if not p.is_file():
         raise RecordingError(f"{p}: no such file")
     if name.endswith(".npz"):
-        return read_npz(p)
-    return read_carmen(p)
+        return read_npz(p, limits)
+    return read_carmen(p, limits)
 
 
 # --------------------------------------------------------------------------- npz
 
 
-def read_npz(path: Path) -> Recording:
+def _check_npz_sizes(path: Path, limits: Any) -> None:
+    """Refuse an npz whose members would inflate past ``max_decompressed_bytes`` or whose ``ranges`` holds
+    more than ``max_frames`` × ``max_beams``, from the zip directory and the npy header alone."""
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        total = sum(i.file_size for i in infos)
+        if total > limits.max_decompressed_bytes:
+            raise RecordingError(f"{path}: its arrays inflate to {total} bytes, over the bound "
+                                 f"limits.max_decompressed_bytes = {limits.max_decompressed_bytes}")
+        member = next((i for i in infos if i.filename == "ranges.npy"), None)
+        if member is None:
+            return
+        with zf.open(member) as f:
+            version = np.lib.format.read_magic(f)
+            shape = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
+                     else np.lib.format.read_array_header_2_0(f))[0]
+    if len(shape) == 2 and shape[0] > limits.max_frames:
+        raise RecordingError(f"{path}: {shape[0]} scans, over the bound limits.max_frames = {limits.max_frames}")
+    if len(shape) == 2 and shape[1] > limits.max_beams:
+        raise RecordingError(f"{path}: {shape[1]} beams per scan, over the bound limits.max_beams = "
+                             f"{limits.max_beams}")
+
+
+def read_npz(path: Path, limits: Any = None) -> Recording:
+    if limits is None:
+        from common.config import LimitsParams
+
+        limits = LimitsParams()
     try:
+        _check_npz_sizes(path, limits)
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
+    except RecordingError:
+        raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, NotImplementedError,
             RuntimeError, MemoryError) as exc:  # damaged zips: unknown methods, 'encrypted', huge headers
         raise RecordingError(f"{path}: not a readable npz file: {exc}") from None
@@ -121,7 +165,34 @@ def read_npz(path: Path) -> Recording:
                         velocity=None if velocity is None else (float(velocity[i, 0]), float(velocity[i, 1])))
              for i in range(n)]
     labels = {k: arrays[k] for k in LABEL_KEYS if k in arrays}
+    _check_labels(path, labels)
     return Recording(path=str(path), scans=scans, labels=labels)
+
+
+def _check_labels(path: Path, labels: dict[str, NDArray[np.generic]]) -> None:
+    """The label arrays of data/README.md agree: per-label rows of one length, points (K, 2), numbers."""
+    for group in (("gt_scan_index", "gt_id", "gt_xy"), ("legs_scan_index", "legs_xy")):
+        present = [k for k in group if k in labels]
+        for k in present:
+            a = labels[k]
+            if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+                raise RecordingError(f"{path}: {k} must be numeric, got dtype {a.dtype}")
+            want = 2 if k.endswith("_xy") else 1
+            if a.ndim != want or (want == 2 and a.shape[1] != 2):
+                raise RecordingError(f"{path}: {k} must be {'(K, 2)' if want == 2 else '(K,)'}, got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise RecordingError(f"{path}: {k} holds values that are not finite")
+        lengths = {k: labels[k].shape[0] for k in present}
+        if len(set(lengths.values())) > 1:
+            raise RecordingError(f"{path}: label arrays disagree in length: "
+                                 + ", ".join(f"{k} {n}" for k, n in lengths.items()))
+    if "annotated_scan" in labels and labels["annotated_scan"].ndim != 1:
+        raise RecordingError(f"{path}: annotated_scan must be one flag per scan, got {labels['annotated_scan'].shape}")
+    if "gt_unique_people" in labels:
+        u = labels["gt_unique_people"]
+        if (u.size != 1 or not np.issubdtype(u.dtype, np.number) or np.issubdtype(u.dtype, np.complexfloating)
+                or not np.isfinite(u).all() or float(u.reshape(())) != int(u.reshape(())) or float(u.reshape(())) < 0):
+            raise RecordingError(f"{path}: gt_unique_people must be one whole number ≥ 0, got {u!r}")
 
 
 def _float_array(path: Path, arrays: dict[str, np.ndarray], key: str) -> NDArray[np.float64]:
@@ -181,37 +252,63 @@ def compose_batch(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.
 # --------------------------------------------------------------------------- CARMEN
 
 
-def read_carmen(path: Path) -> Recording:
-    try:
-        if path.name.lower().endswith(".gz"):
-            with gzip.open(path, "rb") as f:
-                raw = f.read()
-        else:
-            raw = path.read_bytes()
-        text = raw.decode("utf-8", errors="replace")
-    except (OSError, EOFError, zlib.error) as exc:
-        raise RecordingError(f"{path}: cannot read: {exc}") from None
+def _carmen_lines(path: Path, limits: Any) -> Iterator[tuple[int, str]]:
+    """(line number, text) of a CARMEN log, gzipped or not, within ``max_line_bytes`` per line and
+    ``max_decompressed_bytes`` in all."""
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    total = 0
+    with opener(path, "rb") as f:
+        lineno = 0
+        while True:
+            line = f.readline(limits.max_line_bytes + 1)
+            if not line:
+                return
+            lineno += 1
+            total += len(line)
+            if len(line) > limits.max_line_bytes:
+                raise RecordingError(f"{path}:{lineno}: a line longer than the bound limits.max_line_bytes = "
+                                     f"{limits.max_line_bytes}")
+            if total > limits.max_decompressed_bytes:
+                raise RecordingError(f"{path}: more than the bound limits.max_decompressed_bytes = "
+                                     f"{limits.max_decompressed_bytes} bytes of text")
+            yield lineno, line.decode("utf-8", errors="replace")
+
+
+def read_carmen(path: Path, limits: Any = None) -> Recording:
+    if limits is None:
+        from common.config import LimitsParams
+
+        limits = LimitsParams()
     scans: list[ScanRecord] = []
     odom_lines: list[tuple[float, float, float, float, float, float]] = []  # stamp, x, y, θ, v, w
     raw_without_odom: list[int] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        kind = parts[0]
-        try:
-            if kind == "FLASER":
-                scans.append(_flaser(parts, len(scans)))
-            elif kind == "ROBOTLASER1":
-                scans.append(_robotlaser1(parts, len(scans)))
-            elif kind == "RAWLASER1":
-                raw_without_odom.append(len(scans))
-                scans.append(_rawlaser1(parts, len(scans)))
-            elif kind == "ODOM":
-                x, y, th, v, w = (_num(p) for p in parts[1:6])
-                odom_lines.append((_num(parts[7]), x, y, th, v, w))
-        except (ValueError, IndexError) as exc:
-            raise RecordingError(f"{path}:{lineno}: malformed {kind} line: {exc}") from None
+    max_beams = int(limits.max_beams)
+    try:
+        for lineno, line in _carmen_lines(path, limits):
+            parts = line.split()
+            if not parts or parts[0].startswith("#"):
+                continue
+            kind = parts[0]
+            if kind in ("FLASER", "ROBOTLASER1", "RAWLASER1") and len(scans) >= limits.max_frames:
+                raise RecordingError(f"{path}:{lineno}: more scans than the bound limits.max_frames = "
+                                     f"{limits.max_frames}")
+            try:
+                if kind == "FLASER":
+                    scans.append(_flaser(parts, len(scans), max_beams))
+                elif kind == "ROBOTLASER1":
+                    scans.append(_robotlaser1(parts, len(scans), max_beams))
+                elif kind == "RAWLASER1":
+                    raw_without_odom.append(len(scans))
+                    scans.append(_rawlaser1(parts, len(scans), max_beams))
+                elif kind == "ODOM":
+                    if len(odom_lines) >= limits.max_frames:
+                        raise ValueError(f"more ODOM lines than the bound limits.max_frames = {limits.max_frames}")
+                    x, y, th, v, w = (_num(p) for p in parts[1:6])
+                    odom_lines.append((_num(parts[7]), x, y, th, v, w))
+            except (ValueError, IndexError) as exc:
+                raise RecordingError(f"{path}:{lineno}: malformed {kind} line: {exc}") from None
+    except (OSError, EOFError, zlib.error) as exc:
+        raise RecordingError(f"{path}: cannot read: {exc}") from None
     if not scans:
         raise RecordingError(f"{path}: no FLASER, ROBOTLASER1 or RAWLASER1 lines")
     if raw_without_odom and odom_lines:
@@ -232,10 +329,12 @@ def _num(s: str) -> float:
     return v
 
 
-def _count(s: str) -> int:
+def _count(s: str, max_beams: int) -> int:
     n = int(s)
-    if n < 2 or n > 100_000:
+    if n < 2:
         raise ValueError(f"implausible number of readings {n}")
+    if n > max_beams:
+        raise ValueError(f"{n} readings, over the bound limits.max_beams = {max_beams}")
     return n
 
 
@@ -247,9 +346,9 @@ def _ranges(parts: list[str], first: int, n: int, range_max: float) -> NDArray[n
     return np.where(valid, r, np.nan).astype(np.float32)
 
 
-def _flaser(parts: list[str], index: int) -> ScanRecord:
+def _flaser(parts: list[str], index: int, max_beams: int) -> ScanRecord:
     # FLASER n r1 … rn x y theta odom_x odom_y odom_theta ipc_timestamp host logger_timestamp
-    n = _count(parts[1])
+    n = _count(parts[1], max_beams)
     ranges = _ranges(parts, 2, n, FLASER_MAX_RANGE_M)
     tail = parts[2 + n:]
     if len(tail) < 7:
@@ -260,20 +359,20 @@ def _flaser(parts: list[str], index: int) -> ScanRecord:
                       angle_increment=math.pi / (n - 1), range_max=FLASER_MAX_RANGE_M, odom=odom)
 
 
-def _laser_config(parts: list[str]) -> tuple[float, float, float, int, int]:
+def _laser_config(parts: list[str], max_beams: int) -> tuple[float, float, float, int, int]:
     # <type> start_angle field_of_view angular_resolution maximum_range accuracy remission_mode n
     start, fov, res, rmax = (_num(p) for p in parts[2:6])
-    n = _count(parts[8])
+    n = _count(parts[8], max_beams)
     if rmax <= 0.0:
         raise ValueError(f"maximum range {rmax} must be positive")
     increment = res if res != 0.0 else fov / (n - 1)
     return start, increment, rmax, n, 9
 
 
-def _robotlaser1(parts: list[str], index: int) -> ScanRecord:
+def _robotlaser1(parts: list[str], index: int, max_beams: int) -> ScanRecord:
     # ROBOTLASER1 type start fov res max_range accuracy remission_mode n [r] m [rem] laser_x laser_y
     #   laser_theta robot_x robot_y robot_theta tv rv forward_safety side_safety turn_axis timestamp host …
-    start, increment, rmax, n, first = _laser_config(parts)
+    start, increment, rmax, n, first = _laser_config(parts, max_beams)
     ranges = _ranges(parts, first, n, rmax)
     m = int(parts[first + n])
     if m < 0:
@@ -287,9 +386,9 @@ def _robotlaser1(parts: list[str], index: int) -> ScanRecord:
                       velocity=(_num(tail[6]), _num(tail[7])))
 
 
-def _rawlaser1(parts: list[str], index: int) -> ScanRecord:
+def _rawlaser1(parts: list[str], index: int, max_beams: int) -> ScanRecord:
     # RAWLASER1 type start fov res max_range accuracy remission_mode n [r] m [rem] timestamp host …
-    start, increment, rmax, n, first = _laser_config(parts)
+    start, increment, rmax, n, first = _laser_config(parts, max_beams)
     ranges = _ranges(parts, first, n, rmax)
     m = int(parts[first + n])
     if m < 0:

@@ -149,8 +149,15 @@ class Scenario:
 class _Checker:
     """Type checks that raise ScenarioError with the source and field in the text."""
 
-    def __init__(self, source: str) -> None:
+    def __init__(self, source: str, limits: Any = None) -> None:
         self.source = source
+        self.limits = _limits(limits)
+
+    def count(self, lists: tuple[Any, ...], where: str, bound: str) -> None:
+        """Lists holding together no more entries than the ``limits`` bound (checked before any entry is)."""
+        cap, n = int(getattr(self.limits, bound)), sum(len(v) for v in lists if isinstance(v, list))
+        if n > cap:
+            raise self.fail(where, f"{n} entries, over the bound limits.{bound} = {cap}")
 
     def fail(self, where: str, what: str) -> ScenarioError:
         return ScenarioError(f"{self.source}: {where}: {what}")
@@ -259,8 +266,18 @@ def _scanner(c: _Checker, t: Any) -> ScannerSpec:
     return ScannerSpec(rate, fov, res, max_range, sigma)
 
 
+def _limits(limits: Any) -> Any:
+    """The parameter tree's ``limits`` (its defaults when none is given)."""
+    if limits is not None:
+        return limits
+    from common.config import LimitsParams
+
+    return LimitsParams()
+
+
 def _world(c: _Checker, t: Any) -> WorldSpec:
     t = c.keys(t, ("walls", "boxes"), "[world]")
+    c.count((t.get("walls"), t.get("boxes")), "[world] walls + boxes", "max_scenario_walls")
     walls = c.vectors(t.get("walls", []), 4, "[world] walls", allow_empty=True)
     for i, (x1, y1, x2, y2) in enumerate(walls):
         if x1 == x2 and y1 == y2:
@@ -335,9 +352,10 @@ def bundled_scenarios() -> list[str]:
     return sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
 
 
-def load_scenario(path_or_toml_text: str | Path) -> Scenario:
+def load_scenario(path_or_toml_text: str | Path, limits: Any = None) -> Scenario:
     """Parse and validate a scenario from a file path, a bundled name or TOML text (a string containing a
-    newline or ``=``). Raises :class:`ScenarioError` on anything wrong."""
+    newline or ``=``), within the parameter tree's ``limits`` (default: its defaults). Raises
+    :class:`ScenarioError` on anything wrong."""
     src = path_or_toml_text
     default_name = "scenario"
     if isinstance(src, Path) or ("\n" not in src and "=" not in src):
@@ -353,6 +371,9 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
                 raise ScenarioError(f"{src}: no such scenario file")
         source, default_name = str(p), p.stem
         try:
+            cap = int(_limits(limits).max_scenario_bytes)
+            if p.stat().st_size > cap:
+                raise ScenarioError(f"{p}: {p.stat().st_size} bytes, over the bound limits.max_scenario_bytes = {cap}")
             text = p.read_text(encoding="utf-8")
         except UnicodeDecodeError as exc:
             raise ScenarioError(f"{p}: not UTF-8 text: {exc}") from None
@@ -360,19 +381,20 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
             raise ScenarioError(f"{p}: cannot read: {exc}") from None
     else:
         source, text = "<scenario text>", src
-    return parse_scenario(text, source=source, default_name=default_name)
+    return parse_scenario(text, source=source, default_name=default_name, limits=limits)
 
 
-def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario") -> Scenario:
-    c = _Checker(source)
+def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario",
+                   limits: Any = None) -> Scenario:
+    c = _Checker(source, limits)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
     c.keys(doc, ("name", "duration_s", "seed", "scanner", "world", "observer", "targets"), "top level")
     name = c.string(doc.get("name", default_name), "name")
-    duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True, hi=MAX_DURATION_S,
-                        what="duration")
+    duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True,
+                        hi=min(MAX_DURATION_S, float(c.limits.max_duration_s)), what="duration")
     seed = c.integer(doc.get("seed", 0), "seed")
     scanner = _scanner(c, doc.get("scanner", {}))
     world = _world(c, doc.get("world", {}))
@@ -381,8 +403,11 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
     if not isinstance(raw_targets, list):
         raise c.fail("targets", "expected an array of tables ([[targets]]), got a single table"
                      if isinstance(raw_targets, dict) else f"expected [[targets]] tables, got {_tname(raw_targets)}")
+    c.count((raw_targets,), "targets", "max_targets")
     targets = tuple(_target(c, t, i) for i, t in enumerate(raw_targets))
     sc = Scenario(name, duration, seed, scanner, world, observer, targets)
     if sc.n_frames < 1:
         raise c.fail("duration_s", f"{duration:g} s at {scanner.rate_hz:g} Hz gives no frame")
+    if sc.n_frames > c.limits.max_frames:
+        raise c.fail("duration_s", f"{sc.n_frames} frames, over the bound limits.max_frames = {c.limits.max_frames}")
     return sc
