@@ -34,12 +34,13 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common import schema
+from common.errors import InputError
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 ENV_PREFIX = "ARTRACK__"
 
 
-class ParamsError(ValueError):
+class ParamsError(InputError):
     """A parameter file, override or value that cannot be used (one line: key, value, what is allowed)."""
 
 

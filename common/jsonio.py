@@ -4,9 +4,13 @@ arrays become plain numbers and lists."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-from typing import Any
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -30,3 +34,17 @@ def dumps(v: Any, *, indent: int | None = None) -> str:
     """Strict JSON text of ``v`` (see :func:`plain`); anything else that JSON has no type for (a path, an
     exception) as its ``str``."""
     return json.dumps(plain(v), indent=indent, allow_nan=False, default=str)
+
+
+@contextlib.contextmanager
+def atomic_text(path: str | os.PathLike[str]) -> Iterator[TextIO]:
+    """Write a text file whole or not at all: into ``<path>.part``, renamed over ``path`` when the block
+    ends; on an error (or an interrupt) the ``.part`` is removed and ``path`` is as it was."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".part")
+    try:
+        with tmp.open("w", encoding="utf-8") as fh:
+            yield fh
+        os.replace(tmp, p)
+    finally:
+        tmp.unlink(missing_ok=True)

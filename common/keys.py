@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 import socket
 
+from common.errors import InputError
+
 DEFAULT_FLEET = "artrack"
 _CHUNK = re.compile(r"^[a-z0-9_-]+$")
 
@@ -31,9 +33,13 @@ def default_robot() -> str:
     return sanitize(socket.gethostname().split(".")[0])
 
 
+class KeyChunkError(InputError):
+    """A fleet, robot, node or topic name that cannot be a chunk of a key expression."""
+
+
 def check_chunk(chunk: str, what: str = "chunk") -> str:
-    if not _CHUNK.match(chunk):
-        raise ValueError(f"{what} {chunk!r} must match [a-z0-9_-]+")
+    if not isinstance(chunk, str) or not _CHUNK.fullmatch(chunk):
+        raise KeyChunkError(f"{what} {chunk!r} must match [a-z0-9_-]+")
     return chunk
 
 

@@ -216,6 +216,7 @@ class Service:
         self._dropped_seen = 0
         self._latencies: deque[float] = deque(maxlen=1000)
         self._seq: dict[str, int] = {}
+        self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
         self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
         self._entities: list[Any] = []
         self._started = time.monotonic()
@@ -247,12 +248,25 @@ class Service:
             reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
         )
         self._entities.append(pub)
+        self._publishers[topic] = pub
 
         def publish(msg: schema.Message) -> None:
             pub.put(schema.encode(msg))
             self.counters.frames_out += 1
 
         return publish
+
+    def wait_for_subscribers(self, topic: tuple[str, str], timeout_s: float) -> bool:
+        """Wait until something subscribes to this service's publisher of ``topic`` (a publisher declared
+        just before its first put may not yet know its subscribers and silently not send); False on timeout
+        or stop."""
+        pub = self._publishers[topic]
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if self.stop_event.is_set() or time.monotonic() >= deadline:
+                return False
+            self.stop_event.wait(0.02)
+        return True
 
     # ---- subscribing
 

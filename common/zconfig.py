@@ -10,11 +10,29 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 
 import zenoh
 
+from common.errors import InputError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: The link protocols of Zenoh endpoints (``PROTO/ADDRESS``).
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixsock-stream", "unixpipe", "vsock")
+
+
+class ZenohConfigError(InputError):
+    """A Zenoh config file or endpoint that cannot be used (one line: which and why)."""
+
+
+def check_endpoint(endpoint: str, flag: str = "--connect") -> str:
+    """``endpoint`` if it reads as a Zenoh endpoint (``PROTO/ADDRESS``, e.g. ``tcp/127.0.0.1:7447``)."""
+    proto, sep, address = str(endpoint).partition("/")
+    if not sep or proto not in PROTOCOLS or not address.split("?")[0].split("#")[0].strip() or "://" in endpoint:
+        raise ZenohConfigError(f"{flag} {endpoint!r}: not a Zenoh endpoint (expected PROTO/ADDRESS, e.g. "
+                               f"{DEFAULT_ENDPOINT}; protocols: {', '.join(PROTOCOLS)})")
+    return endpoint
 
 
 @dataclass
@@ -41,8 +59,20 @@ class ZenohSettings:
 
 
 def make_config(settings: ZenohSettings) -> zenoh.Config:
-    """Build a zenoh.Config: the file (if any) first, then the explicit settings on top of it."""
-    conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    """Build a zenoh.Config: the file (if any) first, then the explicit settings on top of it. Raises
+    :class:`ZenohConfigError` for a file that cannot be read or an endpoint that is not one."""
+    for e in settings.connect:
+        check_endpoint(e, "--connect")
+    for e in settings.listen:
+        check_endpoint(e, "--listen")
+    if settings.config_file:
+        try:
+            conf = zenoh.Config.from_file(settings.config_file)
+        except zenoh.ZError as exc:
+            why = re.sub(r" at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))[:300]
+            raise ZenohConfigError(f"--zenoh-config {settings.config_file}: cannot be used: {why}") from None
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     if settings.connect or not settings.config_file:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))

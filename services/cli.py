@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from common.errors import InputError
+
 #: command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("services.observe.demo", "the embedded default: sim + pipeline under supervisord, report"),
@@ -56,13 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(rest)
     try:
         return int(module.run(args) or 0)
-    except Exception as exc:
-        # a bad parameter file, preset or --set: one line, no traceback (common.config is imported only by
-        # the commands that take parameters, so that `artrack s300 decode` does not pay for pydantic)
-        config = sys.modules.get("common.config")
-        if config is None or not isinstance(exc, config.ParamsError):
-            raise
-        print(f"artrack {command}: {exc}", file=sys.stderr)
+    except InputError as exc:
+        # a bad file, flag, parameter file, preset or --set (common/errors.py): one line, no traceback
+        print(f"artrack {command}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
 
 

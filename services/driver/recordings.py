@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.errors import InputError
 from common.geometry import wrap_angle
 
 #: Label arrays passed through from npz files when present.
@@ -53,7 +54,7 @@ FLASER_MAX_RANGE_M = 81.9
 SUFFIXES = (".npz", ".clf", ".clf.gz", ".log", ".log.gz")
 
 
-class RecordingError(ValueError):
+class RecordingError(InputError):
     """A recording that cannot be read; the message names the file and what is wrong."""
 
 

@@ -14,11 +14,16 @@ telegrams are stale: they are still delivered (none is lost), counted in ``stale
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
+import psutil
 import serial
 
 from services.driver.s300 import S300Telegram, TelegramDecoder
@@ -26,6 +31,52 @@ from services.driver.s300 import S300Telegram, TelegramDecoder
 log = logging.getLogger("artrack.driver.serial")
 
 Callback = Callable[[S300Telegram, float], None]
+
+
+# --------------------------------------------------------------------------- pty links of a simulator
+#
+# `artrack sim` points a symlink at the slave side of its pseudo-terminal and writes beside it
+# ``<link>.owner``: its pid, its process start time and the slave's name. After a kill -9 the link stays, and
+# the kernel may give the same /dev/pts number to another program's terminal: a link whose owner is not
+# alive (or whose target is no longer its slave) is stale and is never opened.
+
+
+def owner_path(link: str | os.PathLike[str]) -> Path:
+    p = Path(link)
+    return p.with_name(p.name + ".owner")
+
+
+def write_pty_owner(link: Path, slave: str) -> None:
+    """Record this process as the owner of ``link`` → ``slave`` (atomically)."""
+    me = psutil.Process()
+    data = json.dumps({"pid": me.pid, "started": me.create_time(), "slave": slave})
+    tmp = link.with_name(f".{link.name}.owner.{me.pid}")
+    tmp.write_text(data, encoding="utf-8")
+    os.replace(tmp, owner_path(link))
+
+
+def pty_link_owner(link: str | os.PathLike[str]) -> int | None:
+    """The pid of the live process that owns the pty link ``link`` (None: no owner file, or a stale one)."""
+    try:
+        info = json.loads(owner_path(link).read_text(encoding="utf-8"))
+        pid, started, slave = int(info["pid"]), float(info["started"]), str(info["slave"])
+        if os.readlink(link) != slave:
+            return None
+        proc = psutil.Process(pid)
+        return pid if abs(proc.create_time() - started) < 1e-3 and proc.status() != psutil.STATUS_ZOMBIE else None
+    except (OSError, ValueError, KeyError, TypeError, psutil.Error):
+        return None
+
+
+def check_pty_link(port: str) -> None:
+    """Raise OSError if ``port`` is a simulator's pty link whose simulator is gone (see above)."""
+    if os.path.islink(port) and owner_path(port).exists() and pty_link_owner(port) is None:
+        raise OSError(f"{port} is a stale pty link (its simulator is gone); not opening it")
+
+
+def remove_pty_owner(link: Path) -> None:
+    with contextlib.suppress(OSError):
+        owner_path(link).unlink()
 
 
 class _SerialKeepingInput(serial.Serial):
@@ -102,6 +153,7 @@ class SerialReader:
         backoff = self.min_backoff_s
         while not self._stop.is_set():
             try:
+                check_pty_link(self.port)
                 cls = _SerialKeepingInput if self.keep_input_on_open else serial.Serial
                 ser = cls(self.port, self.baud, bytesize=self.bytesize, parity=self.parity,
                           stopbits=self.stopbits, timeout=self.read_timeout_s)

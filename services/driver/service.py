@@ -26,6 +26,7 @@ import time
 import zenoh
 
 from common import keys, schema
+from common.errors import InputError
 from common.runtime import Service, add_common_arguments, service_from_args, setup_logging
 from services.driver.beams import telegram_to_scan
 from services.driver.capture import iter_capture
@@ -54,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--lockstep", action="store_true",
                    help="file sources: publish scan k+1 only after the tracker answered scan k")
     t.add_argument("--lockstep-timeout", type=float, default=2.0, help="seconds to wait for Tracks")
+    t.add_argument("--wait-subscribers", type=float, default=10.0, metavar="S",
+                   help="file sources: wait up to S seconds for a subscriber of the scans before the first "
+                        "(default 10)")
 
 
 class Driver:
@@ -164,8 +168,15 @@ class Driver:
     def _before_publish(self) -> bool:
         if self.service.stop_event.is_set():
             return False
-        if self.args.lockstep and self.seq == 0:
-            return self.wait_for_tracker()
+        if self.seq == 0:
+            if self.args.lockstep and not self.wait_for_tracker():
+                return False
+            # the first scans of a replay must not go out before anyone listens (they would be lost)
+            if not self.service.wait_for_subscribers(keys.SCAN, self.args.wait_subscribers):
+                if self.service.stop_event.is_set():
+                    return False
+                self.service.log.warning("no subscriber of the scans yet; replaying anyway",
+                                         extra={"fields": {"waited_s": self.args.wait_subscribers}})
         return True
 
     def _after_publish(self) -> None:
@@ -186,6 +197,10 @@ def _update_stats(service: Service, driver: Driver, reader: SerialReader | None)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.baud <= 0:
+        raise InputError(f"--baud {args.baud}: must be a positive number of bits per second (the S300: 500000)")
+    if args.wait_subscribers < 0:
+        raise InputError(f"--wait-subscribers {args.wait_subscribers}: must not be negative")
     # a bad file source is reported before connecting (the bus may not be there to say anything on)
     recording: Recording | None = None
     try:

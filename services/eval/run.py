@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from common import jsonio
-from common.config import Params, ParamsError, add_params_arguments, load_params
+from common.config import Params, add_params_arguments, load_params
+from common.errors import InputError
 from services.eval.scoring import RunLog, ScoringConfig, recall_within
 from services.eval.sources import Source, open_source
 
@@ -67,14 +68,15 @@ def progress_bar(total: int, label: str) -> Iterator[Callable[[int], None]]:
 
 def write_outputs(log: RunLog, metrics: dict[str, Any], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2) + "\n", encoding="utf-8")
-    with (out / "tracks.jsonl").open("w", encoding="utf-8") as fh:
+    with jsonio.atomic_text(out / "metrics.json") as fh:
+        fh.write(jsonio.dumps(metrics, indent=2) + "\n")
+    with jsonio.atomic_text(out / "tracks.jsonl") as fh:
         for s in log.stats:
             t = log.tracks.get(s.frame)
             rows = t.rows() if t is not None else []
             fh.write(jsonio.dumps({"frame": s.frame, "stamp": s.stamp, "tracks": rows}) + "\n")
     if log.truth:
-        with (out / "truth.jsonl").open("w", encoding="utf-8") as fh:
+        with jsonio.atomic_text(out / "truth.jsonl") as fh:
             for ft in log.truth:
                 fh.write(jsonio.dumps({"frame": ft.frame, "stamp": ft.stamp, "targets": ft.rows()}) + "\n")
 
@@ -109,7 +111,10 @@ def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float =
     from services.eval.chain import log_recorded, run_chain
 
     cfg = ScoringConfig(gate_m=gate)
-    src = open_source(source, robot=robot, max_frames=max_frames, recorded=score_recorded)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    limits = load_params(preset=preset, files=params_files, sets=sets).limits  # the files are read within them
+    src = open_source(source, robot=robot, max_frames=max_frames, recorded=score_recorded, limits=limits)
     params = source_params(src, preset=preset, files=params_files, sets=sets)
     log = RunLog(funnel_gate_m=gate)
     t0 = time.perf_counter()
@@ -141,8 +146,8 @@ def run(args: argparse.Namespace) -> int:
                            robot=args.robot, figures=not args.no_figures, score_recorded=args.score_recorded,
                            max_frames=args.max_frames, timeout=args.timeout, preset=args.preset,
                            params_files=tuple(args.params or ()), sets=tuple(args.set_params or ()))
-    except ParamsError as exc:
-        print(f"artrack eval: {exc}", file=sys.stderr)
+    except InputError as exc:  # a bad source, --out or parameter (ParamsError is one): one line
+        print(f"artrack eval: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError, RuntimeError, TimeoutError) as exc:
         print(f"artrack eval: {exc}", file=sys.stderr)

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import keys, schema
+from common.errors import InputError
 from services.eval.scoring import FrameTargets, chain_ids
 
 F64 = NDArray[np.float64]
@@ -77,16 +78,19 @@ def source_kind(source: str) -> str:
         return "recording"
     if s.endswith(".mcap"):
         return "mcap"
-    raise ValueError(f"{source}: unknown source type (want .toml, a bundled scenario name, "
+    raise InputError(f"{source}: unknown source type (want .toml, a bundled scenario name, "
                      f"{', '.join(RECORDING_SUFFIXES)} or .mcap)")
 
 
-def open_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False) -> Source:
+def open_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False,
+                limits: Any = None) -> Source:
+    """The frames of ``source``; files are read within ``limits`` (the parameter tree's; default its
+    defaults) and a bad one raises an ``InputError`` (one line)."""
     kind = source_kind(source)
     if kind == "scenario":
-        return scenario_source(source, robot=robot, max_frames=max_frames)
+        return scenario_source(source, robot=robot, max_frames=max_frames, limits=limits)
     if kind == "recording":
-        return recording_source(source, robot=robot, max_frames=max_frames)
+        return recording_source(source, robot=robot, max_frames=max_frames, limits=limits)
     return mcap_source(source, robot=robot, max_frames=max_frames, recorded=recorded)
 
 
@@ -108,14 +112,14 @@ def scenario_scanner(sc: Any) -> dict[str, Any]:
                         "range_sigma_m": s.range_sigma_m}}
 
 
-def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
+def scenario_source(source: str, *, robot: str, max_frames: int | None = None, limits: Any = None) -> Source:
     from common.config import ScannerParams
     from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
     from services.sim.simulator import Simulator, odom_message, truth_message
 
-    sc = load_scenario(source)
+    sc = load_scenario(source, limits)
     rate = float(sc.scanner.rate_hz)
     base = scenario_scanner(sc)
     cfg = ScannerParams(**base["scanner"])
@@ -172,11 +176,11 @@ def _npz_labels(path: Path, frames: list[SourceFrame]) -> tuple[str, dict[str, A
     return "", extra
 
 
-def recording_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
+def recording_source(source: str, *, robot: str, max_frames: int | None = None, limits: Any = None) -> Source:
     from services.driver.recordings import read_recording, record_to_odom, record_to_scan
 
     path = Path(source)
-    rec = read_recording(path)
+    rec = read_recording(path, limits)
     frames: list[SourceFrame] = []
     n_odom = 0
     for k, r in enumerate(rec.scans):
@@ -200,36 +204,33 @@ def recording_source(source: str, *, robot: str, max_frames: int | None = None) 
 def read_mcap(path: Path, robot: str | None = None) -> Iterator[tuple[str, schema.Message]]:
     """(``node/topic``, message) of every artrack message of one robot in an MCAP file, in log order;
     the robot is ``robot`` or, when None, that of the first scan recorded. Other payloads are skipped."""
-    from mcap.reader import make_reader
+    from services.observe.record import iter_mcap
 
     if robot is None:
         robot = _first_scan_robot(path)
-    with path.open("rb") as fh:
-        reader = make_reader(fh)
-        for sch, channel, message in reader.iter_messages(log_time_order=True):
-            name = sch.name if sch is not None else ""
-            mtype = name.removeprefix("artrack.")
-            cls = schema.MESSAGE_TYPES.get(mtype)
-            if cls is None:
+    for sch, channel, message in iter_mcap(path):
+        name = sch.name if sch is not None else ""
+        mtype = name.removeprefix("artrack.")
+        cls = schema.MESSAGE_TYPES.get(mtype)
+        if cls is None:
+            continue
+        try:
+            _, who, node, topic = keys.split(channel.topic)
+            if robot is not None and who != robot:
                 continue
-            try:
-                _, who, node, topic = keys.split(channel.topic)
-                if robot is not None and who != robot:
-                    continue
-                msg = schema.decode(message.data, cls)
-            except (schema.SchemaError, ValueError):
-                continue
-            yield f"{node}/{topic}", msg
+            msg = schema.decode(message.data, cls)
+        except (schema.SchemaError, ValueError):
+            continue
+        yield f"{node}/{topic}", msg
 
 
 def _first_scan_robot(path: Path) -> str | None:
-    from mcap.reader import make_reader
+    from services.observe.record import iter_mcap
 
-    with path.open("rb") as fh:
-        for _, channel, _ in make_reader(fh).iter_messages(log_time_order=True):
-            parts = channel.topic.split("/")
-            if len(parts) == 4 and parts[2:] == list(keys.SCAN):
-                return parts[1]
+    for _, channel, _ in iter_mcap(path):
+        parts = channel.topic.split("/")
+        if len(parts) == 4 and parts[2:] == list(keys.SCAN):
+            return parts[1]
     return None
 
 
@@ -247,6 +248,10 @@ def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recor
             odoms[float(msg.stamp)] = msg
         else:
             by_stamp.setdefault(topic, {})[float(msg.stamp)] = msg
+    if not scans:
+        from services.observe.record import McapError
+
+        raise McapError(f"{path}: no artrack scans in this MCAP file")
     truths = by_stamp.get("sim/truth", {})
     frames: list[SourceFrame] = []
     for k, scan in enumerate(scans):

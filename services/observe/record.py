@@ -15,14 +15,17 @@ import argparse
 import math
 import queue
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import msgpack
 import zenoh
+from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from common import schema
+from common.errors import InputError
 from common.runtime import add_common_arguments, service_from_args
 
 MESSAGE_ENCODING = "msgpack"
@@ -89,6 +92,25 @@ class McapRecorder:
             self.stream.flush()
 
 
+class McapError(InputError):
+    """An MCAP file that cannot be read (one line: the file and why)."""
+
+
+def iter_mcap(path: str | Path) -> Iterator[tuple[Any, Any, Any]]:
+    """(schema, channel, message) of every message of an MCAP file in log-time order (what `artrack eval`
+    and `artrack replay` read); :class:`McapError` for a folder, a missing, empty, truncated or garbage file."""
+    p = Path(path)
+    if p.is_dir():
+        raise McapError(f"{p}: is a folder, not an MCAP file")
+    if not p.is_file():
+        raise McapError(f"{p}: no such file")
+    try:
+        with p.open("rb") as fh:
+            yield from make_reader(fh).iter_messages(log_time_order=True)
+    except Exception as exc:  # the mcap readers raise many types (InvalidMagic, EndOfFile, struct.error, …)
+        raise McapError(f"{p}: not a readable MCAP file: {' '.join(str(exc).split()) or type(exc).__name__}") from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument("-o", "--output", required=True, type=Path, help="the MCAP file to write")
@@ -99,6 +121,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.output.is_dir():
+        raise InputError(f"-o {args.output}: is a folder; give the MCAP file to write")
     service = service_from_args("recorder", args)
     service.install_signal_handlers()  # from here on SIGTERM/SIGINT end the loop and the file is finished
     key_expr = args.key or f"{args.fleet}/**"
@@ -140,9 +164,12 @@ def run(args: argparse.Namespace) -> int:
             subscriber.undeclare()
             drain()  # what arrived before the stop is written before the file is finished
     finally:
-        recorder.finish()
-        stream.close()
-        tmp.replace(args.output)
+        try:
+            recorder.finish()
+            stream.close()
+            tmp.replace(args.output)
+        finally:
+            tmp.unlink(missing_ok=True)  # never a half-written .part left behind
     service.log.info("recorded", extra={"fields": {"file": str(args.output), "messages": recorder.messages,
                                                    "channels": len(recorder._channels)}})
     return 0

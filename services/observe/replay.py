@@ -18,20 +18,18 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import zenoh
-from mcap.reader import make_reader
 
 from common.runtime import add_common_arguments, settings_from_args, setup_logging
 from common.zconfig import open_session
+from services.observe.record import iter_mcap
 
 log = logging.getLogger("artrack.replay")
 
 
 def read_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:
     """(topic, log_time ns, payload) of every message of an MCAP file, in log-time order."""
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=True):
-            yield channel.topic, message.log_time, message.data
+    for _schema, channel, message in iter_mcap(path):
+        yield channel.topic, message.log_time, message.data
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     if args.speed <= 0:
         raise SystemExit("--speed must be > 0")
+    next(iter(read_messages(args.file)), None)  # a bad file: one line (McapError) before the bus is opened
     session = open_session(settings_from_args(args))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -60,6 +60,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.errors import InputError
+
 #: The full S300 span (section II-A of the paper): the telegram always covers it.
 S300_SPAN_DEG = 270.0
 #: No target or observer may be faster than this (m/s).
@@ -75,7 +77,7 @@ KINDS = ("person", "robot", "disc")
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario that cannot be used; the text names the file and field and says what is wrong."""
 
 

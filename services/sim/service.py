@@ -29,6 +29,7 @@ from pathlib import Path
 
 from common import keys, schema
 from common.runtime import Service, add_common_arguments, service_from_args
+from services.driver.serial_reader import pty_link_owner, remove_pty_owner, write_pty_owner
 from services.sim.scenario import ScenarioError, load_scenario
 from services.sim.simulator import Simulator, odom_message, truth_message
 
@@ -54,6 +55,11 @@ class PtyLink:
     def __init__(self, link: Path) -> None:
         if link.exists() and not link.is_symlink():
             raise FileExistsError(f"{link} exists and is not a symlink; refusing to replace it")
+        owner = pty_link_owner(link) if link.is_symlink() else None
+        if owner is not None and owner != os.getpid():
+            raise FileExistsError(f"{link} is the pty link of a running simulator (pid {owner}); refusing to "
+                                  f"replace it")
+        # a link left by a simulator that is gone (kill -9) is stale: it is replaced below
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)  # no echo, no line editing, no CR/LF translation: bytes pass unchanged
         self.slave_name = os.ttyname(self.slave)
@@ -63,6 +69,7 @@ class PtyLink:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         os.symlink(self.slave_name, tmp)
+        write_pty_owner(link, self.slave_name)  # before the link: a driver never sees the link ownerless
         os.replace(tmp, link)  # atomic: a driver polling the link never sees it missing
         self.pending = bytearray()
         self.flushes = 0
@@ -109,6 +116,7 @@ class PtyLink:
         with contextlib.suppress(OSError):
             if os.readlink(self.link) == self.slave_name:
                 self.link.unlink()
+                remove_pty_owner(self.link)
         os.close(self.master)
         os.close(self.slave)
 
