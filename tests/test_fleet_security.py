@@ -120,3 +120,83 @@ def test_client_without_certificate_is_refused(fleet: Fleet, tmp_path: Path) -> 
     path.write_text(json.dumps(conf))
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh.Config.from_file(str(path)))
+
+
+def _impostor_configs(fleet: Fleet, tmp_path: Path, impostor_port: int,
+                      robot_port: int) -> tuple[Path, Path, Path]:
+    """A router that presents robot r1's certificate where r2's router expects the fleet router (as after a
+    DNS or routing hijack by r1), with everything allowed; r2's router config pointed at it; and r1's own
+    client of the impostor (which does not check names)."""
+    conf = json.loads((fleet.out / "fleet-router.json5").read_text())
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{impostor_port}"]
+    tls = conf["transport"]["link"]["tls"]
+    tls["listen_private_key"], tls["listen_certificate"] = str(fleet.out / "r1.key"), str(fleet.out / "r1.pem")
+    conf["access_control"] = {"enabled": False}
+    impostor = tmp_path / "impostor-router.json5"
+    impostor.write_text(json.dumps(conf))
+    r2 = json.loads((fleet.out / "r2-router.json5").read_text())
+    r2["listen"]["endpoints"] = [f"tcp/127.0.0.1:{robot_port}"]
+    r2["connect"]["endpoints"] = [f"tls/127.0.0.1:{impostor_port}"]
+    victim = tmp_path / "r2-to-impostor.json5"
+    victim.write_text(json.dumps(r2))
+    att = json.loads((fleet.out / "laptop-client.json5").read_text())
+    att["connect"]["endpoints"] = [f"tls/127.0.0.1:{impostor_port}"]
+    att["transport"]["link"]["tls"]["verify_name_on_connect"] = False
+    attacker = tmp_path / "attacker-client.json5"
+    attacker.write_text(json.dumps(att))
+    return impostor, victim, attacker
+
+
+def test_robot_router_refuses_a_fleet_router_with_a_robots_certificate(fleet: Fleet, tmp_path: Path) -> None:
+    """Robot routers verify the fleet router's name: r2's router, sent to a router that presents r1's (valid,
+    CA-signed) certificate, does not link to it, so r1 can neither feed r2 forged fleet data nor read r2."""
+    impostor_port, victim_port = free_port(), free_port()
+    impostor, victim, attacker_conf = _impostor_configs(fleet, tmp_path, impostor_port, victim_port)
+    procs = []
+    try:
+        for conf, port in ((impostor, impostor_port), (victim, victim_port)):
+            procs.append(subprocess.Popen(artrack_cmd("router", "--robot", "fleet", "--zenoh-config", str(conf)),
+                                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            wait_port(port)
+        time.sleep(1.5)  # time for the TLS link, had it been accepted
+        attacker = open_session(ZenohSettings(mode="client", connect=[], config_file=str(attacker_conf)))
+        r2_local = open_session(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{victim_port}"]))
+        try:
+            got, sub = _collect(r2_local, "artrack/**")
+            time.sleep(0.5)
+            _put_repeatedly(attacker, "artrack/r2/classifier/model", b"forged-through-impostor")
+            time.sleep(1.0)
+            assert b"forged-through-impostor" not in {p for _, p in got}, \
+                "r2's router linked to a router that presented a robot's certificate"
+            sub.undeclare()
+        finally:
+            attacker.close()
+            r2_local.close()
+    finally:
+        for p in procs:
+            stop_process(p)
+
+
+def test_robot_router_still_links_to_the_real_fleet_router(fleet: Fleet) -> None:
+    """The same name check passes for the real fleet router (the fixture's routers link: a put of r1 reaches
+    r2), and no robot or laptop certificate names the fleet router's host."""
+    from cryptography import x509
+
+    for name in ("r1", "r2", "laptop"):
+        cert = x509.load_pem_x509_certificate((fleet.out / f"{name}.pem").read_bytes())
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert [str(v) for v in sans.get_values_for_type(x509.DNSName)] == [name]
+        assert not sans.get_values_for_type(x509.IPAddress)
+    conf = zenoh.Config.from_file(str(fleet.out / "r1-router.json5"))
+    assert json.loads(conf.get_json("transport/link/tls/verify_name_on_connect")) is True
+    r1, r2 = fleet.robot_session("r1"), fleet.robot_session("r2")
+    try:
+        got, sub = _collect(r2, "artrack/r1/**")
+        time.sleep(1.0)
+        _put_repeatedly(r1, "artrack/r1/classifier/model", b"genuine")
+        time.sleep(1.0)
+        assert b"genuine" in {p for _, p in got}
+        sub.undeclare()
+    finally:
+        r1.close()
+        r2.close()

@@ -69,9 +69,12 @@ def make_ca(out: Path, days: int) -> tuple[ec.EllipticCurvePrivateKey, x509.Cert
 
 def make_cert(out: Path, cn: str, ca_key: ec.EllipticCurvePrivateKey, ca: x509.Certificate,
               hosts: list[str], days: int) -> None:
+    """A certificate named ``cn``; ``hosts`` (only the fleet router's) are the addresses it may be reached at:
+    robot routers and laptops check them (``verify_name_on_connect``), so a robot's or a laptop's certificate,
+    which names no host, cannot pass for the fleet router."""
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
-    sans: list[x509.GeneralName] = [x509.DNSName(cn), x509.DNSName("localhost")]
+    sans: list[x509.GeneralName] = [x509.DNSName(cn)]
     for h in hosts:
         try:
             sans.append(x509.IPAddress(ipaddress.ip_address(h)))
@@ -90,8 +93,10 @@ def make_cert(out: Path, cn: str, ca_key: ec.EllipticCurvePrivateKey, ca: x509.C
 
 
 def _tls(out: Path, cn: str, *, listen: bool, connect: bool) -> dict:
+    # verify_name_on_connect: who connects (a robot router, a laptop) checks that the certificate presented
+    # names the host it connected to, which only the fleet router's certificate does
     tls: dict = {"root_ca_certificate": str(out / "ca.pem"), "enable_mtls": True,
-                 "verify_name_on_connect": False}
+                 "verify_name_on_connect": connect}
     if listen:
         tls |= {"listen_private_key": str(out / f"{cn}.key"), "listen_certificate": str(out / f"{cn}.pem")}
     if connect:
@@ -168,9 +173,12 @@ def main(argv: list[str] | None = None) -> int:
     if len(ports) != len(args.robots):
         p.error("--robot-ports needs one port per robot")
     ca_key, ca = make_ca(out, args.days)
-    hosts = [args.fleet_host, "127.0.0.1"]
+    router_names = sorted({args.fleet_host, "127.0.0.1", "localhost"})
+    clash = sorted({*args.robots, *args.laptops} & {"fleet-router", *router_names})
+    if clash:  # such a certificate would name the fleet router's host and could pass for it
+        p.error(f"robot and laptop names must not be the fleet router's names: {', '.join(clash)}")
     for name in ["fleet-router", *args.robots, *args.laptops]:
-        make_cert(out, name, ca_key, ca, hosts, args.days)
+        make_cert(out, name, ca_key, ca, router_names if name == "fleet-router" else [], args.days)
     configs = {"fleet-router.json5": fleet_router_config(out, args.fleet, args.robots, args.laptops,
                                                          args.fleet_port)}
     for robot, port in zip(args.robots, ports, strict=True):
