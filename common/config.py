@@ -385,7 +385,7 @@ class LimitsParams(_Table):
     max_model_version: int = Field(2**53 - 1, ge=1, le=2**62, description="highest Model.version accepted "
                                                                            "(room to count on in 64 bits)")
     # one service
-    max_queued_messages: int = Field(1000, ge=1, le=1_000_000,
+    max_queued_messages: int = Field(10_000, ge=1, le=1_000_000,
                                      description="messages of one subscription waiting for the dispatch "
                                                  "thread; beyond, the oldest is dropped (counted)")
     max_queued_bytes: int = Field(32 * 2**20, ge=2**20, le=2**34,
@@ -401,11 +401,11 @@ class LimitsParams(_Table):
     max_decompressed_bytes: int = Field(512 * 2**20, ge=2**20, le=2**40,
                                         description="a recording's content once decompressed (npz members, "
                                                     "gzip)")
-    max_frames: int = Field(1_000_000, ge=1, le=100_000_000, description="scans of a recording or frames of a "
+    max_frames: int = Field(200_000, ge=1, le=100_000_000, description="scans of a recording or frames of a "
                                                                          "scenario")
     max_scenario_walls: int = Field(10_000, ge=1, le=10_000_000, description="walls + boxes of a scenario")
     max_scenario_bytes: int = Field(16 * 2**20, ge=1024, le=2**32, description="a scenario file")
-    max_duration_s: float = Field(86_400.0, gt=0, le=1e7, description="duration of a scenario")
+    max_duration_s: float = Field(3_600.0, gt=0, le=1e7, description="duration of a scenario")
 
 
 # --------------------------------------------------------------------------- the tree

@@ -53,21 +53,22 @@ ODOM_SOURCES = ("odom", "interpolated", "icp_only")
 class OdometryBuffer:
     """Recent odometry poses by stamp; gives the pose at a scan stamp (exact or interpolated).
 
-    It keeps ``buffer_s`` of odometry before the last scan it paired (not before the newest odometry):
-    when scans queue up behind odometry (a burst, a slow driver), the poses they need are still there. At
-    most ``max_poses`` are kept (the oldest go first, counted in ``dropped``)."""
+    It keeps ``buffer_s`` of odometry before the last scan it paired (not before the newest odometry; all
+    of it before the first scan): when scans queue up behind odometry (a burst, a slow driver), the poses
+    they need are still there. At most ``max_poses`` are kept (the oldest go first, counted in
+    ``dropped``)."""
 
     def __init__(self, config: OdometryParams, max_poses: int = 100_000) -> None:
         self.config, self.max_poses = config, max_poses
         self._stamps: list[float] = []
         self._poses: list[F64] = []
-        self._paired = math.inf  # stamp of the last scan paired
+        self._paired = -math.inf  # stamp of the last scan paired (none yet: everything is kept)
         self.dropped = 0
 
     def clear(self) -> None:
         self._stamps.clear()
         self._poses.clear()
-        self._paired = math.inf
+        self._paired = -math.inf
 
     @property
     def latest_stamp(self) -> float:

@@ -208,9 +208,11 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
         procs.stop_one("classifier")
         model_file = tmp / "classifier" / robot / "model.msgpack"
         if model_file.is_file():
+            from services.classifier.model import decode_model_file
+
             try:
-                collector.model = schema.decode(model_file.read_bytes(), schema.Model)
-            except schema.SchemaError:
+                collector.model = decode_model_file(model_file.read_bytes(), robot)[0]
+            except ValueError:  # schema.SchemaError is one
                 pass
     finally:
         for s in subs:

@@ -395,8 +395,11 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
     c.keys(doc, ("name", "duration_s", "seed", "scanner", "world", "observer", "targets"), "top level")
     name = c.string(doc.get("name", default_name), "name")
-    duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True,
-                        hi=min(MAX_DURATION_S, float(c.limits.max_duration_s)), what="duration")
+    duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True, hi=MAX_DURATION_S,
+                        what="duration")
+    if duration > c.limits.max_duration_s:
+        raise c.fail("duration_s", f"{duration:g} s, over the bound limits.max_duration_s = "
+                                   f"{c.limits.max_duration_s:g}")
     seed = c.integer(doc.get("seed", 0), "seed")
     scanner = _scanner(c, doc.get("scanner", {}))
     world = _world(c, doc.get("world", {}))
