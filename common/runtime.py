@@ -262,7 +262,7 @@ class Service:
         or stop."""
         pub = self._publishers[topic]
         deadline = time.monotonic() + timeout_s
-        while not pub.matching_status.matching:
+        while not pub.matching_status.matching:  # type: ignore[attr-defined]  # the stub says bool; it is MatchingStatus
             if self.stop_event.is_set() or time.monotonic() >= deadline:
                 return False
             self.stop_event.wait(0.02)

@@ -1,10 +1,10 @@
 """Every decoder and every stage with messages at and beyond each bound of ``limits`` (issue 22), by hypothesis.
 
-The bounds are set small here (64 beams and points, 8 clusters and tracks, 24 categories, 4 targets) so that
-many sizes around each can be tried quickly (the category bound 24: room for the own model and one other); the code paths are the ones of the defaults. At or under a
-bound a message decodes, each stage takes it, and what the stage sends decodes under the same limits at
-the next service. One or more beyond, the decoder and the stage's entry refuse it with ``LimitError`` and
-the stage's state is unchanged.
+The bounds are set small here (64 beams and points, 8 clusters and tracks, 24 categories: room for the own
+model and one other, 4 targets) so that many sizes around each can be tried quickly; the code paths are the
+ones of the defaults. At or under a bound a message decodes, each stage takes it, and what the stage sends
+decodes under the same limits at the next service. One or more beyond, the decoder and the stage's entry
+refuse it with ``LimitError`` and the stage's state is unchanged.
 """
 
 from __future__ import annotations
