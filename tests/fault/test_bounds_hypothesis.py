@@ -9,7 +9,10 @@ refuse it with ``LimitError`` and the stage's state is unchanged.
 
 from __future__ import annotations
 
+import gzip
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +24,8 @@ from common.config import Params
 from services.background.pipeline import BackgroundStage
 from services.classifier.model import FleetModelRefused
 from services.classifier.pipeline import ClassifierStage
+from services.driver.recordings import RecordingError, read_recording
+from services.sim.scenario import ScenarioError, parse_scenario
 from services.tracker.pipeline import TrackerStage
 
 PARAMS = Params().with_overrides({
@@ -232,3 +237,89 @@ def test_tracker_at_and_beyond_the_cluster_bound(offset: int, seed: int) -> None
             with pytest.raises(schema.LimitError, match="limits.max_clusters"):
                 stage.on_clusters(msg)
             assert stage.tracks.count == 0 and stage._last_stamp is None
+
+
+# --------------------------------------------------------------------------- the file readers
+
+FILES = Params().with_overrides({"limits.max_beams": 64, "limits.max_points": 64, "limits.max_frames": 12,
+                                 "limits.max_line_bytes": 2048, "limits.max_scenario_walls": 6,
+                                 "limits.max_targets": 3, "limits.max_duration_s": 10.0}).limits
+
+
+def _flaser(n: int, k: int) -> str:
+    return " ".join(["FLASER", str(n), *["1.5"] * n, "0 0 0 0 0 0", f"{0.1 * k:.1f}", "host", f"{0.1 * k:.1f}"])
+
+
+@HYP
+@given(OFFSETS, OFFSETS, st.booleans())
+def test_carmen_reader_at_and_beyond_the_beam_and_frame_bounds(db: int, df: int, gz: bool) -> None:
+    n, frames = max(FILES.max_beams + db, 2), max(FILES.max_frames + df, 1)
+    text = "\n".join(_flaser(n, k) for k in range(frames)) + "\n"
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / ("log.clf.gz" if gz else "log.clf")
+        p.write_bytes(gzip.compress(text.encode()) if gz else text.encode())
+        if n <= FILES.max_beams and frames <= FILES.max_frames:
+            rec = read_recording(p, FILES)
+            assert len(rec.scans) == frames and rec.scans[0].ranges.size == n
+        else:
+            with pytest.raises(RecordingError, match="limits.max_beams|limits.max_frames"):
+                read_recording(p, FILES)
+
+
+@HYP
+@given(OFFSETS)
+def test_carmen_reader_at_and_beyond_the_line_bound(offset: int) -> None:
+    length = FILES.max_line_bytes + offset  # with its newline
+    text = "#" + "x" * (length - 2) + "\n" + _flaser(4, 0) + "\n"
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "log.log"
+        p.write_text(text)
+        if length <= FILES.max_line_bytes:
+            assert len(read_recording(p, FILES).scans) == 1
+        else:
+            with pytest.raises(RecordingError, match="log.log:1: .*limits.max_line_bytes"):
+                read_recording(p, FILES)
+
+
+@HYP
+@given(OFFSETS, OFFSETS)
+def test_npz_reader_at_and_beyond_the_beam_and_frame_bounds(db: int, df: int) -> None:
+    n, frames = max(FILES.max_beams + db, 2), max(FILES.max_frames + df, 1)
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "r.npz"
+        np.savez(p, ranges=np.ones((frames, n)), angle_min=np.array(-1.0), angle_increment=np.array(0.01))
+        if n <= FILES.max_beams and frames <= FILES.max_frames:
+            assert len(read_recording(p, FILES).scans) == frames
+        else:
+            with pytest.raises(RecordingError, match="limits.max_beams|limits.max_frames"):
+                read_recording(p, FILES)
+
+
+@HYP
+@given(OFFSETS, OFFSETS, st.sampled_from([-1.0, 0.0, 0.04, 5.0]))
+def test_scenario_at_and_beyond_the_wall_target_and_duration_bounds(dw: int, dt: int, dd: float) -> None:
+    walls, targets = max(FILES.max_scenario_walls + dw, 0), max(FILES.max_targets + dt, 0)
+    duration = FILES.max_duration_s + dd
+    wall_list = ", ".join(f"[{k}.0, 0.0, {k}.0, 1.0]" for k in range(walls))
+    text = (f"duration_s = {duration}\n[world]\nwalls = [{wall_list}]\n"
+            + '[[targets]]\nkind = "disc"\nwaypoints = [[1.0, 1.0]]\n' * targets)
+    limits = FILES.model_copy(update={"max_frames": 1000})  # 10 s at 12.5 Hz: the frame bound is not the one here
+    ok = walls <= FILES.max_scenario_walls and targets <= FILES.max_targets and duration <= FILES.max_duration_s
+    if ok:
+        sc = parse_scenario(text, limits=limits)
+        assert len(sc.world.walls) == walls and len(sc.targets) == targets
+    else:
+        with pytest.raises(ScenarioError, match="limits.max_scenario_walls|limits.max_targets|limits.max_duration_s"):
+            parse_scenario(text, limits=limits)
+
+
+@HYP
+@given(OFFSETS)
+def test_scenario_at_and_beyond_the_frame_bound(offset: int) -> None:
+    frames = FILES.max_frames + offset
+    text = f"duration_s = {frames / 12.5}\n"  # the default scanner: 12.5 Hz
+    if 1 <= frames <= FILES.max_frames:
+        assert parse_scenario(text, limits=FILES.model_copy(update={"max_duration_s": 1e6})).n_frames == frames
+    elif frames > FILES.max_frames:
+        with pytest.raises(ScenarioError, match="limits.max_frames"):
+            parse_scenario(text, limits=FILES.model_copy(update={"max_duration_s": 1e6}))
