@@ -439,12 +439,17 @@ def _walls_toml(n: int) -> str:
 
 def test_scenario_size_bounds(tmp_path: Path) -> None:
     """200,000 walls (4.6 GB before), 1,000,000 targets and duration_s = 1e6 (eval grew 26 MB/s) are refused,
-    each with the key of its bound, before the world or the frames are built."""
+    each with the key of its bound, before the world or the frames are built (the first two by the file's
+    size before it is parsed; 20,000 walls in a file under that bound by their count)."""
     walls = tmp_path / "walls.toml"
     walls.write_text(_walls_toml(200_000))
+    with peak_rss() as mem, pytest.raises(ScenarioError, match="limits.max_scenario_bytes"):
+        load_scenario(walls)
+    assert mem["mb"] < 20, mem
+    walls.write_text(_walls_toml(20_000))
     with peak_rss() as mem, pytest.raises(ScenarioError, match="limits.max_scenario_walls"):
         load_scenario(walls)
-    assert mem["mb"] < 400, mem
+    assert mem["mb"] < 200, mem
     targets = tmp_path / "targets.toml"
     targets.write_text('[[targets]]\nkind = "disc"\nwaypoints = [[1.0, 1.0]]\n' * 1_000_000)
     with peak_rss() as mem, pytest.raises(ScenarioError, match="limits.max_scenario_bytes"):
