@@ -404,8 +404,9 @@ class LimitsParams(_Table):
     max_frames: int = Field(200_000, ge=1, le=100_000_000, description="scans of a recording or frames of a "
                                                                          "scenario")
     max_scenario_walls: int = Field(10_000, ge=1, le=10_000_000, description="walls + boxes of a scenario")
-    max_scenario_bytes: int = Field(2**20, ge=1024, le=2**32, description="a scenario file (read and parsed "
-                                                                          "whole: 1 MiB of walls parsed in 3.3 s, 21 MB)")
+    max_scenario_bytes: int = Field(2**20, ge=1024, le=2**32,
+                                    description="a scenario file (read and parsed whole: 1 MiB of walls parsed "
+                                                "in 3.3 s, 21 MB)")
     max_duration_s: float = Field(3_600.0, gt=0, le=1e7, description="duration of a scenario")
 
 
