@@ -205,6 +205,46 @@ def test_background_keeps_odometry_for_queued_scans() -> None:
     assert stage.odom_sources["odom"] == len(frames), dict(stage.odom_sources)
 
 
+def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: Path) -> None:
+    """The issue's burst at service level: a real background process gets the odometry of 150 frames and
+    then their 150 scans as fast as they can be put; every scan runs on its own odometry (stats
+    ``odom_source``), none on ICP alone, and nothing is dropped."""
+    from services.eval.sources import scenario_source
+    from tests.fault import Collector, spawn
+
+    frames = scenario_source("paper", robot="burst", max_frames=150).frames
+    proc = spawn(router, "background", "--robot", "burst", log=tmp_path / "background.log")
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{router.port}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))
+    bus = Collector(session, "artrack/burst/**", {"stats": schema.Stats, "moving": schema.Moving})
+    try:
+        block = {"congestion_control": zenoh.CongestionControl.BLOCK, "reliability": zenoh.Reliability.RELIABLE}
+        scan_pub = session.declare_publisher(keys.key("artrack", "burst", *keys.SCAN), **block)
+        odom_pub = session.declare_publisher(keys.key("artrack", "burst", *keys.ODOM), **block)
+        # its stats come from the dispatch loop, after its subscriptions (the collector's own ** subscriber
+        # would make the publishers "match" at once)
+        bus.wait(lambda: bus.last_stats("background") is not None, 30, "the background's first stats")
+        for f in frames:
+            odom_pub.put(schema.encode(f.odom))  # type: ignore[arg-type]
+        for f in frames:
+            scan_pub.put(schema.encode(f.scan))
+        bus.wait(lambda: len(bus.of("background/moving")) == len(frames), 60, "the Moving of every scan")
+
+        def sources() -> dict[str, int]:
+            st = bus.last_stats("background")
+            return st.extra.get("odom_source", {}) if st is not None else {}  # type: ignore[return-value]
+
+        bus.wait(lambda: sum(sources().values()) == len(frames), 10, "the stats of every scan")
+        last = bus.last_stats("background")
+        assert sources() == {"odom": len(frames), "interpolated": 0, "icp_only": 0}
+        assert last is not None and last.dropped == 0 and last.extra["odometry_dropped"] == 0
+    finally:
+        bus.close()
+        session.close()
+        stop_process(proc)
+
+
 def test_background_odometry_buffer_is_bounded() -> None:
     params = Params().with_overrides({"limits.max_odometry": 50})
     stage = BackgroundStage(params)
