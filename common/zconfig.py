@@ -9,8 +9,10 @@ Overrides, weakest first: a JSON5 config file (``--zenoh-config`` or ``ARTRACK_Z
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
+import threading
 from dataclasses import dataclass, field
 
 import zenoh
@@ -18,6 +20,8 @@ import zenoh
 from common.errors import InputError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+CONNECT_WARN_S = 5.0
+log = logging.getLogger("artrack.zenoh")
 #: The link protocols of Zenoh endpoints (``PROTO/ADDRESS``).
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixsock-stream", "unixpipe", "vsock")
 
@@ -89,4 +93,20 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    return zenoh.open(make_config(settings))
+    """Open the session. A client keeps trying to reach its router (robot boot order); while it does, a
+    warning names the endpoints every ``CONNECT_WARN_S`` seconds, so a wrong address is not a silent wait."""
+    conf = make_config(settings)
+    done = threading.Event()
+
+    def warn() -> None:
+        waited = 0.0
+        while not done.wait(CONNECT_WARN_S):
+            waited += CONNECT_WARN_S
+            log.warning("still connecting: no router answers yet", extra={"fields": {
+                "connect": settings.connect or "(from --zenoh-config)", "waited_s": waited}})
+
+    threading.Thread(target=warn, name="zenoh-connect-warning", daemon=True).start()
+    try:
+        return zenoh.open(conf)
+    finally:
+        done.set()
