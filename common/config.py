@@ -104,6 +104,12 @@ class FreeSpaceParams(_Table):
 
     enabled: bool = Field(True, description="False: eq. 4 alone")
     reveal_stable_sigma_m: float = Field(0.5, ge=0, description="only behind surfaces this stable (σ); inf = always")
+    near_surface_m: float = Field(0.0, ge=0, le=10, description="a nearer reading this close to a background surface "
+                                                                "point of any bin is that surface, not occupation "
+                                                                "of free space (0 = off)")
+    near_surface_min_weight: int = Field(1, ge=1, le=1000, description="... a surface point whose bin has at least "
+                                                                       "this weight (eq. 6): established structure, "
+                                                                       "not a target the background absorbed")
 
 
 class SlowApproachParams(_Table):
@@ -147,6 +153,9 @@ class RegistrationParams(_Table):
     reports no failure, so these decide when to fall back to the odometry guess)."""
 
     enabled: bool = Field(True, description="False: odometry alone")
+    static_only: bool = Field(False, description="register only what the background holds static: the beams "
+                                                 "of verified targets and the moving beams of the previous "
+                                                 "frame are left out of both frames")
     voxel_size_m: float = Field(0.2, gt=0, le=10, description="voxel of the reference map")
     max_correspondence_m: float = Field(0.6, gt=0, le=10, description="ICP correspondence distance")
     kernel_m: float = Field(0.066, gt=0, le=10, description="robust kernel scale")
@@ -168,6 +177,24 @@ class RegistrationParams(_Table):
     max_correction_deg: float = Field(10.0, ge=0, le=180, description="... and of its rotation")
 
 
+class MotionSigma(_Table):
+    """One σ of a frame-to-frame motion estimate: ``floor + fraction × |motion|``, for translation and rotation."""
+
+    floor_m: float = Field(0.01, ge=0, le=10)
+    fraction: float = Field(0.02, ge=0, le=10, description="of the translation")
+    floor_deg: float = Field(0.2, ge=0, le=90)
+    fraction_rot: float = Field(0.02, ge=0, le=10, description="of the rotation")
+
+
+class PoseUncertaintyParams(_Table):
+    """How well each frame-to-frame motion is known, by where it came from; the tracker asks that a track's
+    motion exceed what these errors alone would make a static object appear to do."""
+
+    icp: MotionSigma = MotionSigma()
+    odometry: MotionSigma = MotionSigma(floor_m=0.02, fraction=0.05, floor_deg=0.5, fraction_rot=0.05)
+    constant_velocity: MotionSigma = MotionSigma(floor_m=0.05, fraction=0.5, floor_deg=1.0, fraction_rot=0.5)
+
+
 class OdometryParams(_Table):
     """Pairing scans with odometry by stamp."""
 
@@ -185,6 +212,7 @@ class BackgroundParams(_Table):
     recession: RecessionParams = RecessionParams()
     registration: RegistrationParams = RegistrationParams()
     odometry: OdometryParams = OdometryParams()
+    pose_uncertainty: PoseUncertaintyParams = PoseUncertaintyParams()
     geometry_tol: float = Field(1e-6, ge=0, le=1, description="an angle_min / angle_increment change beyond this "
                                                               "resets the map (rad)")
 
@@ -238,6 +266,8 @@ class FuzzyARTParams(_Table):
     alpha: float = Field(1e-6, ge=0, le=1e3, description="α, choice parameter (the paper's bias)")
     beta: float = Field(1.0, gt=0, le=1, description="β, learning rate (1: fast learning)")
     max_categories: int = Field(10, ge=1, le=1000, description="the category cap (paper: ten)")
+    recycle_forgotten: bool = Field(True, description="at the cap, a new shape takes the place of a category "
+                                                      "whose belief was forgotten to b_min (plasticity)")
 
 
 class VotingParams(_Table):
@@ -248,6 +278,8 @@ class VotingParams(_Table):
     dominance_margin: float = Field(15.0, ge=0, le=1e6, description="eq. 8: b_higher − margin ≤ b ≤ b_higher")
     forget_every: int = Field(10, ge=1, le=1_000_000, description="iterations per forgotten count")
     forget_amount: float = Field(1.0, ge=0, le=1e6, description="counts forgotten each time")
+    mature_belief: float = Field(15.0, ge=0, description="highest belief at which the voting vector is mature: "
+                                                         "before it, no category is dominant in a meaningful way")
 
     @model_validator(mode="after")
     def _ordered(self) -> VotingParams:
@@ -301,17 +333,50 @@ class JPDAParams(_Table):
                                                                        "in a layer")
 
 
+class ConfirmRule(_Table):
+    """M-of-N confirmation with a net measured motion since birth (management.py)."""
+
+    enabled: bool = Field(True, description="False: tracks of this kind are never confirmed")
+    m: int = Field(4, ge=1, le=1000, description="M: hits among the last N frames")
+    n: int = Field(6, ge=1, le=1000, description="N: frames of the window")
+    min_displacement_m: float = Field(0.3, ge=0, le=100, description="net measured motion since birth (m)")
+
+    @model_validator(mode="after")
+    def _m_of_n(self) -> ConfirmRule:
+        if self.m > self.n:
+            raise ValueError(f"m ({self.m}) must not exceed n ({self.n})")
+        return self
+
+
+class ConfirmationParams(_Table):
+    """Confirmation graded by what the classifier says of a track's clusters (section III, eq. 8): a track whose
+    hits are mostly of dominant categories (``familiar``) confirms on the familiar rule; one mostly of
+    categories that learned from targets but do not dominate (``outlier``) on the outlier rule; any other
+    (clusters no category fits, categories not voted for yet, a voting vector not yet mature) on the
+    ``unfamiliar`` rule."""
+
+    familiar: ConfirmRule = ConfirmRule()
+    unfamiliar: ConfirmRule = ConfirmRule()
+    outlier: ConfirmRule = ConfirmRule(enabled=False)
+    min_fraction: float = Field(0.5, ge=0, le=1, description="of a track's hits that make it familiar (outlier)")
+
+    @property
+    def window(self) -> int:
+        """Frames of history a track keeps: the longest N of the rules."""
+        return max(self.familiar.n, self.unfamiliar.n, self.outlier.n)
+
+
 class ManagementParams(_Table):
     """Track initiation, confirmation and deletion (management.py documents the rules)."""
 
-    confirm_m: int = Field(4, ge=1, le=1000, description="M of M-of-N confirmation")
-    confirm_n: int = Field(6, ge=1, le=1000, description="N of M-of-N confirmation")
+    confirmation: ConfirmationParams = ConfirmationParams()
     min_speed: float = Field(0.1, ge=0, le=100, description="m/s")
     max_speed: float = Field(3.0, gt=0, le=100, description="m/s")
-    min_displacement: float = Field(0.3, ge=0, le=100, description="net measured motion since birth (m)")
+    pose_error_sigmas: float = Field(0.0, ge=0, le=100, description="a track is confirmed only when its net motion "
+                                                                    "exceeds this many σ of the apparent motion the "
+                                                                    "robot's pose errors give a static object "
+                                                                    "(0 = off)")
     hit_beta: float = Field(0.5, ge=0, le=1, description="a hit when 1 − β_0 ≥ this")
-    vote_mature: float = Field(15.0, ge=0, description="highest belief at which the voting vector is mature")
-    category_min_fraction: float = Field(0.5, ge=0, le=1, description="of the hits with an acceptable category")
     tentative_max_misses: int = Field(3, ge=1, le=10_000)
     confirmed_max_misses: int = Field(10, ge=1, le=10_000)
     max_position_std: float = Field(1.5, gt=0, le=1000, description="m")
@@ -323,9 +388,7 @@ class ManagementParams(_Table):
     max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
 
     @model_validator(mode="after")
-    def _m_of_n(self) -> ManagementParams:
-        if self.confirm_m > self.confirm_n:
-            raise ValueError(f"confirm_m ({self.confirm_m}) must not exceed confirm_n ({self.confirm_n})")
+    def _speeds(self) -> ManagementParams:
         if self.min_speed > self.max_speed:
             raise ValueError(f"min_speed ({self.min_speed}) must not exceed max_speed ({self.max_speed})")
         return self

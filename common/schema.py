@@ -182,12 +182,19 @@ class Moving(Message):
     icp_used: bool = scalar("bool", False)
     icp_fallback: bool = scalar("bool", False)
     diagnostics: dict[str, Any] = scalar("map", {})
+    #: one σ of this frame's motion estimate: translation (m), rotation (rad) (background/pipeline.py)
+    pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
+
+
+#: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py)
+FAMILIAR, UNFAMILIAR, OUTLIER = 0, 1, 2
 
 
 @dataclass
 class Clusters(Message):
     """Clusters of one scan: points concatenated with ``offsets`` (q+1), centres of gravity, the 14
-    normalised features, Fuzzy ART category (-1: none fits) and the dominant flag (eq. 8)."""
+    normalised features, Fuzzy ART category (-1: none fits), the dominant flag (eq. 8) and the category
+    evidence for the tracker's confirmation."""
 
     TYPE: ClassVar[str] = "clusters"
     scan_seq: int = scalar("int")
@@ -200,6 +207,10 @@ class Clusters(Message):
     dominant: np.ndarray = array("|b1", ("q",))
     beam_span: np.ndarray = array("<i4", ("q", 2))
     votes: np.ndarray = array("<f8", (None,))
+    #: FAMILIAR, UNFAMILIAR or OUTLIER per cluster (absent: every cluster UNFAMILIAR)
+    evidence: np.ndarray | None = array("|i1", ("q",), optional=True)
+    #: the scan's ``Moving.pose_sigma`` (absent: no pose uncertainty known)
+    pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
 
 
 @dataclass

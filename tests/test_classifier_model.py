@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common import schema
+from common.config import Params
 from services.classifier.model import FleetModels, ModelFileError, ModelStore, merge_models
 from services.classifier.pipeline import ClassifierStage
 
@@ -232,3 +233,38 @@ def test_model_over_the_cap_is_refused_and_can_be_kept_aside(tmp_path: Path) -> 
     err = store.reject("11 categories")
     assert "kept aside" in str(err) and not store.path.exists()
     assert len(list(tmp_path.glob("model.msgpack.rejected-*"))) == 1
+
+
+def test_at_the_cap_a_new_shape_takes_the_place_of_a_forgotten_category() -> None:
+    """Fuzzy ART at its cap assigns an input that fits nothing without learning it; the classifier instead gives
+    it the place of a category whose belief was forgotten to 0, so a new shape is still learned on-line."""
+    from services.classifier.fuzzy_art import complement_code
+
+    params = Params().with_overrides({"classifier.fuzzy_art.max_categories": 2})
+    stage = ClassifierStage(params, robot="a")
+    rng = np.random.default_rng(5)
+    corners = [np.full(14, 0.05), np.full(14, 0.95)]
+    for x in corners:  # two categories, far apart: the cap is reached
+        assert stage._learn(x) == stage.art.n_categories - 1
+    stage.voting.resize(2)
+    stage.voting.b[:] = [7.0, 0.0]  # category 1 has been forgotten
+    new = np.clip(0.5 + 0.02 * rng.standard_normal(14), 0, 1)  # fits neither
+    assert stage.art.full and stage.art.classify(new) < 0
+    assert stage._learn(new) == 1
+    np.testing.assert_array_equal(stage.art.weights[1], complement_code(new))  # the new shape, as a new category
+    np.testing.assert_array_equal(stage.art.weights[0], complement_code(corners[0]))  # the remembered one kept
+    # nothing forgotten: the input is assigned to its best match and no weight changes (fuzzy_art.py, the cap)
+    stage.voting.b[:] = [7.0, 3.0]
+    before = stage.art.weights
+    other = np.full(14, 0.25)  # fits neither the first shape nor the new one
+    assert stage.art.classify(other) < 0 and stage._learn(other) in (0, 1)
+    np.testing.assert_array_equal(stage.art.weights, before)
+    # switched off: the cap as Fuzzy ART has it
+    off = ClassifierStage(params.with_overrides({"classifier.fuzzy_art.recycle_forgotten": False}), robot="a")
+    for x in corners:
+        off._learn(x)
+    off.voting.resize(2)
+    off.voting.b[:] = [7.0, 0.0]
+    kept = off.art.weights
+    off._learn(new)
+    np.testing.assert_array_equal(off.art.weights, kept)

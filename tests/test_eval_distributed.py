@@ -110,8 +110,8 @@ NON_DEFAULT = """
 delta_m = 0.35
 [classifier.fuzzy_art]
 rho = 0.9
-[tracker.management]
-confirm_m = 3
+[tracker.management.confirmation.unfamiliar]
+m = 3
 """
 
 

@@ -133,8 +133,10 @@ def test_presets_set_what_differs_between_scanners(name: str) -> None:
     ("classifier.fuzzy_art.rhoo=0.9", ["unknown parameter", "classifier.fuzzy_art.rhoo", "rho"]),
     ("classifier.fuzzy.rho=0.9", ["unknown parameter table", "classifier.fuzzy"]),
     ("scanner.rate_hz=fast", ["scanner.rate_hz", "'fast'", "valid number"]),
-    ("tracker.management.confirm_m=2.5", ["tracker.management.confirm_m", "2.5", "integer"]),
-    ("tracker.management.confirm_m=9", ["tracker.management", "confirm_m (9) must not exceed confirm_n (6)"]),
+    ("tracker.management.confirmation.familiar.m=2.5", ["tracker.management.confirmation.familiar.m", "2.5",
+                                                         "integer"]),
+    ("tracker.management.confirmation.familiar.m=9", ["tracker.management.confirmation.familiar",
+                                                       "m (9) must not exceed n (6)"]),
     ("background.attenuation.w_init=30", ["background.attenuation", "w_max"]),
     ("nonsense", ["key=value"]),
 ])
@@ -198,10 +200,10 @@ def test_the_stages_use_what_the_tree_says() -> None:
     c = ClassifierStage(load_params(sets=["classifier.fuzzy_art.rho=0.5", "classifier.fuzzy_art.max_categories=3"],
                                     environ={}))
     assert c.art.rho == 0.5 and c.art.max_categories == 3
-    # the tracker confirms after confirm_m hits: a target moving at 2 m/s, seen every scan
+    # the tracker confirms after m hits (the unfamiliar rule: no classifier votes): a target moving at 2 m/s
     confirmed_at = {}
     for m in (2, 4):
-        t = TrackerStage(load_params(sets=[f"tracker.management.confirm_m={m}"], environ={}))
+        t = TrackerStage(load_params(sets=[f"tracker.management.confirmation.unfamiliar.m={m}"], environ={}))
         for k in range(12):
             z = np.array([[2.0 + 0.16 * k, 1.0]])  # 2 m/s
             tracks, _ = t.on_clusters(schema.Clusters(

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import ManagementParams
+from common.config import ManagementParams, Params
+from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
 from services.tracker import imm, management
 
 
@@ -12,7 +13,7 @@ def _table(xy: list[tuple[float, float]], confirmed: list[bool], misses: list[in
     cfg = ManagementParams()
     z = np.asarray(xy, float)
     t = management.new_tracks(z, 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(len(xy), np.int64),
-                              np.ones(len(xy), bool), cfg)
+                              np.full(len(xy), UNFAMILIAR, np.int8), cfg)
     t.confirmed = np.asarray(confirmed)
     t.misses = np.asarray(misses, np.int64)
     return t
@@ -33,3 +34,47 @@ def test_coalesced_confirmed_tracks_keep_the_older_or_the_one_that_sees_the_targ
     assert _delete(_table([(0.0, 0.0), (0.35, 0.0)], [True, True], [0, 0])) == [False, False]
     # a tentative track near a confirmed one goes, whatever its id (the rule that was there before)
     assert _delete(_table([(0.0, 0.0), (0.1, 0.0)], [False, True], [0, 0])) == [True, False]
+
+
+def _walk(cfg: ManagementParams, evidence: int, frames: int, step_m: float = 0.11,
+          pose_sigma: tuple[float, float] = (0.0, 0.0), laser: tuple[float, float] = (0.0, 0.0)) -> int | None:
+    """A tentative track seen in every frame at 12.5 Hz, its cluster ``step_m`` further each frame, with the
+    given evidence; the frame it is confirmed in (None: not within ``frames``)."""
+    t = management.new_tracks(np.array([[3.0, 0.0]]), 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(1, np.int64),
+                              np.full(1, evidence, np.int8), cfg)
+    for k in range(1, frames):
+        z = np.array([[3.0 + step_m * k, 0.0]])
+        management.record_frame(t, np.array([True]), np.zeros(1, np.int64), np.full(1, evidence, np.int8), z,
+                                np.asarray(pose_sigma))
+        xbar = np.array([[z[0, 0], step_m * 12.5, 0.0, 0.0, 0.0]])
+        if management.confirmable(t, xbar, k / 12.5, np.asarray(laser), cfg)[0]:
+            return k
+    return None
+
+
+def test_confirmation_is_graded_by_what_the_classifier_says() -> None:
+    """Familiar clusters confirm on the familiar rule (4 of 6 hits, 0.3 m), unfamiliar ones on theirs (here 8
+    of 10, 0.6 m), outliers never (their rule is off)."""
+    cfg = Params().with_overrides({"tracker.management.confirmation.unfamiliar.m": 8,
+                                   "tracker.management.confirmation.unfamiliar.n": 10,
+                                   "tracker.management.confirmation.unfamiliar.min_displacement_m": 0.6}
+                                  ).tracker.management
+    assert cfg.confirmation.window == 10
+    assert _walk(cfg, FAMILIAR, 20) == 3  # 4 hits (birth + 3), 0.33 m moved
+    assert _walk(cfg, UNFAMILIAR, 20) == 7  # 8 hits, 0.77 m ≥ 0.6 m
+    assert _walk(cfg, OUTLIER, 40) is None
+    on = Params().with_overrides({"tracker.management.confirmation.outlier.enabled": True}).tracker.management
+    assert _walk(on, OUTLIER, 20) == 3
+
+
+def test_a_static_object_seen_from_a_robot_that_knows_its_pose_poorly_is_not_confirmed() -> None:
+    """Pose errors alone make a static object 4 m away seem to move: 2° of heading error a frame moves it
+    0.14 m a frame. Its apparent 0.05 m a frame is within 3σ of that, so it is never confirmed; a person 1.5 m
+    away walking 0.1 m a frame is, once its motion outgrows the √k growth of the pose error."""
+    cfg = Params().with_overrides({"tracker.management.pose_error_sigmas": 3.0}).tracker.management
+    poor = (0.02, np.radians(2.0))
+    assert _walk(cfg, FAMILIAR, 60, step_m=0.05, pose_sigma=poor, laser=(-1.0, 0.0)) is None
+    assert _walk(cfg, FAMILIAR, 60, step_m=0.05, laser=(-1.0, 0.0)) == 7  # a known pose: 0.35 m, confirmed
+    person = _walk(cfg, FAMILIAR, 60, step_m=0.1, pose_sigma=poor, laser=(1.5, 0.0))
+    print('the person is confirmed in frame', person)
+    assert person is not None and person > 3

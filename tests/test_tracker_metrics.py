@@ -6,6 +6,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from common.config import IMMParams, ManagementParams
+from common.schema import UNFAMILIAR
 from services.tracker import management, metrics, models
 
 
@@ -120,12 +121,9 @@ def test_summaries_for_metrics_json() -> None:
     assert n["inside_fraction"] == 0.0 and n["mean"] == 2.0 and n["upper"] == 2.5
 
 
-def test_frequent_category_and_acceptable_categories() -> None:
+def test_frequent_category() -> None:
     cats = np.array([[1, 1, 2, -2, -2, 2], [-2, -2, -2, -2, -2, -2], [3, -1, 3, 0, -2, 0]])
     assert management.frequent_category(cats).tolist() == [1, -1, 0]
-    ok = management.category_is_acceptable(np.array([0, 1, -1, 5, 2]), np.array([True, False, False, False, False]),
-                                           np.array([30.0, 12.0, 0.0]))
-    assert ok.tolist() == [True, False, True, True, True]
 
 
 def test_initiation_keeps_new_tracks_apart() -> None:
@@ -139,7 +137,7 @@ def test_initiation_keeps_new_tracks_apart() -> None:
 def test_deletion_on_covariance_growth() -> None:
     cfg = ManagementParams()
     table = management.new_tracks(np.zeros((2, 2)), 1, 0.0, np.array([0.5, 0.5]), 0.05, np.array([-1, -1]),
-                                  np.array([True, True]), cfg)
+                                  np.full(2, UNFAMILIAR, np.int8), cfg)
     xbar, Pbar = table.x[:, 0], table.P[:, 0].copy()
     Pbar[1, 0, 0] = 2.0**2  # position std 2 m > 1.5 m
     assert management.to_delete(table, xbar, Pbar, cfg).tolist() == [False, True]

@@ -18,7 +18,7 @@ DT = 1.0 / RATE
 
 def clusters(k: int, cog: np.ndarray, *, stamp: float | None = None, category: list[int] | None = None,
              dominant: list[bool] | None = None, votes: list[float] | None = None,
-             spans: np.ndarray | None = None) -> schema.Clusters:
+             spans: np.ndarray | None = None, evidence: list[int] | None = None) -> schema.Clusters:
     z = np.asarray(cog, dtype=float).reshape(-1, 2)
     q = z.shape[0]
     return schema.Clusters(
@@ -28,7 +28,8 @@ def clusters(k: int, cog: np.ndarray, *, stamp: float | None = None, category: l
         dominant=np.asarray(dominant if dominant is not None else [False] * q, dtype=bool),
         beam_span=(np.asarray(spans, dtype=np.int32) if spans is not None
                    else np.tile(np.array([[100, 110]], np.int32), (q, 1))),
-        votes=np.asarray(votes if votes is not None else [], dtype=float))
+        votes=np.asarray(votes if votes is not None else [], dtype=float),
+        evidence=None if evidence is None else np.asarray(evidence, dtype=np.int8))
 
 
 def walker(k: int, start: tuple[float, float] = (1.0, 0.0), v: tuple[float, float] = (1.0, 0.3)) -> np.ndarray:
@@ -101,29 +102,23 @@ def test_speed_limits_block_confirmation() -> None:
     assert slow_confirmed is not None and slow_confirmed * DT * 0.3 >= 0.3 - 0.1  # it had to move 0.3 m
 
 
-@pytest.mark.parametrize("dominant", [False, True])
-def test_dominant_categories_gate_confirmation_once_votes_are_mature(dominant: bool) -> None:
+@pytest.mark.parametrize("evidence,confirmed", [(schema.FAMILIAR, True), (schema.UNFAMILIAR, True),
+                                                (schema.OUTLIER, False)])
+def test_the_classifiers_evidence_gates_confirmation(evidence: int, confirmed: bool) -> None:
+    """Clusters of dominant categories (familiar) and of shapes not learned yet (unfamiliar) confirm; clusters
+    of categories that do not dominate a mature voting vector (outliers) do not, by default."""
     stage = TrackerStage()
     for k in range(40):
-        tracks, _ = stage.on_clusters(clusters(k, walker(k), category=[1], dominant=[dominant], votes=[40.0, 5.0]))
-    assert bool(tracks.confirmed.any()) is dominant
+        tracks, _ = stage.on_clusters(clusters(k, walker(k), category=[1], evidence=[evidence]))
+    assert bool(tracks.confirmed.any()) is confirmed
     assert tracks.category.tolist() == [1]
 
 
-def test_immature_votes_confirm_on_motion_alone() -> None:
+def test_a_classifier_that_says_nothing_leaves_the_clusters_unfamiliar() -> None:
     stage = TrackerStage()
     for k in range(40):
-        tracks, _ = stage.on_clusters(clusters(k, walker(k), category=[1], dominant=[False], votes=[3.0, 5.0]))
-    assert tracks.confirmed.tolist() == [True]
-
-
-def test_new_or_unknown_category_does_not_block_confirmation() -> None:
-    for cat in (-1, 2):  # -1: nothing fits; 2: a category with no vote yet
-        stage = TrackerStage()
-        for k in range(40):
-            tracks, _ = stage.on_clusters(clusters(k, walker(k), category=[cat], dominant=[False],
-                                                   votes=[40.0, 5.0, 0.0]))
-        assert tracks.confirmed.tolist() == [True]
+        tracks, _ = stage.on_clusters(clusters(k, walker(k), category=[1], dominant=[False], votes=[40.0, 5.0]))
+    assert tracks.confirmed.tolist() == [True]  # no evidence field: the unfamiliar rule
 
 
 def test_ids_increase_from_one_and_are_never_reused() -> None:

@@ -433,6 +433,13 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     if config.free_space.enabled:
         unobserved = ~observed_free(r, bearings, delta, bg.r_back, bg.angle_min, bg.angle_increment,
                                     config.attenuation.delta_m, sigma, config.free_space.reveal_stable_sigma_m, trig)
+        if config.free_space.near_surface_m > 0.0:
+            surface = ~no_return & np.isfinite(r_prior)
+            candidates = surface & (r < r_prior - config.attenuation.delta_m)
+            if candidates.any():
+                unobserved |= near_background_surface(r, cos_b, sin_b, moved, bg, candidates,
+                                                      config.free_space.near_surface_m,
+                                                      config.free_space.near_surface_min_weight)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
                                                                 prior_free)
@@ -479,6 +486,25 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                 "frozen": int(held.sum()), "receding": int(receding.sum())},
     )
     return nxt, result
+
+
+def near_background_surface(r: F64, cos_b: F64, sin_b: F64, moved: F64, bg: BackgroundMap, candidates: B,
+                            radius_m: float, min_weight: int = 1) -> B:
+    """Readings (of ``candidates``) within ``radius_m`` of a propagated background surface point of any bin
+    whose weight is at least ``min_weight``."""
+    from scipy.spatial import cKDTree
+
+    surf = ~bg.is_free if bg.is_free is not None else np.ones(bg.n, dtype=bool)
+    surf &= bg.weight >= min_weight
+    pts = moved[surf & np.isfinite(moved).all(axis=1)]
+    out = np.zeros(r.shape[0], dtype=bool)
+    if pts.shape[0] == 0:
+        return out
+    idx = np.flatnonzero(candidates)
+    q = np.stack([r[idx] * cos_b[idx], r[idx] * sin_b[idx]], axis=-1)
+    d, _ = cKDTree(pts).query(q, k=1, distance_upper_bound=radius_m)
+    out[idx] = np.isfinite(d)
+    return out
 
 
 def scan_segments(ranges: F64, bearings: F64, gap_m: float) -> I64:

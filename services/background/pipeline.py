@@ -15,7 +15,10 @@ Per scan k (paper section I.B–C):
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
    odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is
-   this pose and ``Moving.points`` are the moving beams in its frame.
+   this pose and ``Moving.points`` are the moving beams in its frame. ``Moving.pose_sigma`` says how well Δ_k
+   is known, by where it came from (ICP, odometry, or the constant-velocity guess;
+   ``background.pose_uncertainty``): the tracker uses it to tell a target's motion from the apparent motion
+   that pose errors give static structure.
 
 Resets (the map starts again from the scan, nothing moving): the first scan, a change of beam count or
 geometry, and a stamp earlier than the previous scan's. ``diagnostics["reset"]`` names the reason.
@@ -31,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
-from common.config import OdometryParams, Params
+from common.config import MotionSigma, OdometryParams, Params
 from common.geometry import compose, relative, wrap_angle
 from services.background.attenuation import (
     BackgroundMap,
@@ -201,6 +204,7 @@ class BackgroundStage:
         diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
                                 "icp_reason": "", "valid": int(valid.sum())}
         icp_used = icp_fallback = False
+        pose_sigma = np.zeros(2)
 
         reason = self._reset_reason(msg, n)
         if reason:
@@ -217,9 +221,18 @@ class BackgroundStage:
             assert self.map is not None
             from_odom = odom is not None and self._last_odom is not None
             guess = relative(self._last_odom, odom) if from_odom else self._last_delta  # type: ignore[arg-type]
-            reg = self.registration.register(points, guess, guess_from_odometry=from_odom)
+            if c.registration.static_only:
+                # the targets verified lately, where the guess puts them, are not registered
+                held = self._frozen_mask(n, float(compose(self.pose, guess)[2]))
+                src = points if held is None else points[~held[valid]]
+                reg = self.registration.align(src, guess, guess_from_odometry=from_odom)
+            else:
+                reg = self.registration.register(points, guess, guess_from_odometry=from_odom)
             delta = reg.delta
             icp_used, icp_fallback = reg.icp_used, reg.fallback
+            pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if icp_used
+                                      else c.pose_uncertainty.odometry if from_odom
+                                      else c.pose_uncertainty.constant_velocity)
             self.icp_fallbacks += int(icp_fallback)
             diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                         guess="odom" if from_odom else "constant_velocity")
@@ -230,6 +243,9 @@ class BackgroundStage:
                                        c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
+            if c.registration.static_only and c.registration.enabled:
+                static = valid & ~moving & (~frozen if frozen is not None else True)
+                self.registration.set_reference(points[static[valid]])
             self.pose = new_pose
             self._last_delta = delta
         self._last_odom = odom
@@ -246,7 +262,7 @@ class BackgroundStage:
             ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
             angle_increment=msg.angle_increment, moving=moving, points=pts, beams=beams,
             pose=self.pose.copy(), icp_used=icp_used, icp_fallback=icp_fallback,
-            diagnostics={k: _plain(v) for k, v in diag.items()},
+            diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma,
         )
 
 
@@ -261,6 +277,12 @@ class BackgroundStage:
             beams=np.zeros(0, dtype=np.int32), pose=self.pose.copy(),
             diagnostics={"reset": "", "skipped": "unusable_geometry", "resets": self.resets,
                          "icp_fallbacks": self.icp_fallbacks, "moving": 0})
+
+
+def motion_sigma(delta: F64, model: MotionSigma) -> F64:
+    """One σ of a frame-to-frame motion ``delta`` (x, y, θ) estimated by ``model``'s source: (m, rad)."""
+    return np.array([model.floor_m + model.fraction * math.hypot(float(delta[0]), float(delta[1])),
+                     math.radians(model.floor_deg) + model.fraction_rot * abs(float(delta[2]))])
 
 
 def _plain(v: Any) -> Any:

@@ -145,14 +145,18 @@ class FrameRegistration:
         return out
 
     def register(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
-        """Align ``points`` (the current frame) to the previous frame, starting from ``guess``."""
-        c = self.config
+        """Align ``points`` (the current frame) to the previous frame, starting from ``guess``, and make them
+        the reference of the next call."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        guess = np.asarray(guess, dtype=np.float64)
-        result = self._register(pts, guess, guess_from_odometry)
-        if c.enabled:
+        result = self.align(pts, guess, guess_from_odometry)
+        if self.config.enabled:
             self.set_reference(pts)
         return result
+
+    def align(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
+        """Align ``points`` (the current frame) to the reference, starting from ``guess``; the reference stays."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        return self._register(pts, np.asarray(guess, dtype=np.float64), guess_from_odometry)
 
     def _register(self, pts: F64, guess: F64, from_odom: bool) -> RegistrationResult:
         c = self.config

@@ -17,7 +17,9 @@ complement-coded inputs, labels and weights are identical until the cap binds.
 
 The cap (at most ``max_categories``, 10 in the paper): when an input resonates with no category and the
 cap is reached, it is assigned to the category with the highest match M_j (ties: lowest index) and the
-weights are NOT changed, so a stable category is never stretched by an input it does not match.
+weights are NOT changed, so a stable category is never stretched by an input it does not match. The caller
+may instead give the input the place of a category it no longer needs (:meth:`FuzzyART.recycle`: the
+classifier does so with a category whose belief has been forgotten), which keeps the network plastic.
 :attr:`FuzzyART.last_created` and :attr:`FuzzyART.last_resonated` tell what the last :meth:`learn` did.
 """
 
@@ -179,6 +181,21 @@ class FuzzyART:
             if self.n_categories == len(before) and np.array_equal(self.weights, before):
                 break
         return labels
+
+    @property
+    def full(self) -> bool:
+        return self.n_categories >= self.max_categories
+
+    def recycle(self, j: int, x: F64) -> int:
+        """Category ``j`` starts again as the input x (w_j = I, as a new category would)."""
+        if not 0 <= j < self.n_categories:
+            raise ValueError(f"no category {j} to recycle ({self.n_categories} categories)")
+        i = self._check(x)
+        self._w[j] = i
+        self._wT[:, j] = i
+        self._w_norm[j] = l1_rows(i[None, :])[0]
+        self.last_created, self.last_resonated = True, False
+        return j
 
     def _create(self, i: F64) -> int:
         j = self.n_categories

@@ -35,7 +35,7 @@ from services.classifier.fuzzy_art import (
     l1_rows,
 )
 from services.classifier.model import FleetModels, FleetView, check_model
-from services.classifier.voting import VotingVector, dominant_mask
+from services.classifier.voting import VotingVector, category_evidence, dominant_mask
 
 F64 = NDArray[np.float64]
 
@@ -143,6 +143,7 @@ class ClassifierStage:
         view = self.view()
         category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
+        evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief)
         self._prev = msg
         self._history[int(msg.scan_seq)] = x
         while len(self._history) > cfg.feature_history:
@@ -153,7 +154,8 @@ class ClassifierStage:
             robot=self.robot, seq=self._seq, stamp=float(msg.stamp), scan_seq=int(msg.scan_seq),
             pose=np.asarray(msg.pose, dtype=float), points=cs.points, offsets=cs.offsets.astype(np.int32),
             cog=cs.cog, features=x, category=category, dominant=dominant,
-            beam_span=cs.beam_span.astype(np.int32), votes=view.votes.copy(),
+            beam_span=cs.beam_span.astype(np.int32), votes=view.votes.copy(), evidence=evidence,
+            pose_sigma=None if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float),
         )
 
     def on_verified(self, msg: schema.Verified) -> None:
@@ -172,9 +174,7 @@ class ClassifierStage:
         for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
             if not 0 <= int(idx) < len(x):
                 continue
-            c = self.art.learn(x[int(idx)])
-            if self.art.last_created:
-                self.category_origins.append(self.robot)
+            c = self._learn(x[int(idx)])
             self.voting.resize(self.art.n_categories)
             self.voting.vote(c)
             changed = True
@@ -182,6 +182,28 @@ class ClassifierStage:
             h[c] += 1.0
         if changed:
             self._changed()
+
+    def _recyclable(self) -> int:
+        """An own category whose belief has been forgotten to b_min, to give a new shape its place at the cap
+        (the lowest such index), or -1."""
+        if not self.config.fuzzy_art.recycle_forgotten:
+            return -1
+        c = self.art.n_categories
+        self.voting.resize(c)
+        idle = np.flatnonzero(self.voting.b[:c] <= self.config.voting.b_min)
+        return int(idle[0]) if idle.size else -1
+
+    def _learn(self, x: F64) -> int:
+        """Fuzzy ART learning of one verified cluster; at the cap, a shape that fits no category takes the
+        place of a forgotten one (fuzzy_art.py, the cap)."""
+        if self.art.full and self.art.classify(x) < 0 and (j := self._recyclable()) >= 0:
+            self.art.recycle(j, x)
+            self.category_origins[j] = self.robot
+            return j
+        c = self.art.learn(x)
+        if self.art.last_created:
+            self.category_origins.append(self.robot)
+        return c
 
     def track_histograms(self) -> dict[int, NDArray[np.float64]]:
         """Per-track counts of the categories its verified clusters were learned into (Fig. 3)."""

@@ -6,6 +6,12 @@
 
 A cluster without a category (-1) is never dominant. With no votes at all (b_higher = 0), eq. 8 as
 written makes every existing category dominant; that is kept (nothing has been ruled out yet).
+
+What the votes say of a cluster, for the tracker's confirmation (:func:`category_evidence`): once the voting
+vector is mature (b_higher ≥ ``mature_belief``), a cluster of a dominant category is ``FAMILIAR`` (a shape that
+verified targets keep having) and one of a category that verified targets have voted for but that does not
+dominate is an ``OUTLIER`` (the paper's outlier clusters). A cluster that fits no category, one of a category
+nobody has voted for yet, and every cluster while the voting vector is immature are ``UNFAMILIAR``.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import VotingParams
+from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
 
 F64 = NDArray[np.float64]
 
@@ -28,6 +35,22 @@ def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 1
     known = (c >= 0) & (c < b.size)
     bc = b[np.where(known, c, 0)]
     return known & (bc >= b_higher - margin) & (bc <= b_higher)
+
+
+def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDArray[np.bool_],
+                      mature_belief: float) -> NDArray[np.int8]:
+    """FAMILIAR, UNFAMILIAR or OUTLIER for each cluster (module docstring)."""
+    b = np.asarray(votes, dtype=float)
+    c = np.asarray(categories, dtype=np.int64)
+    out = np.full(c.shape, UNFAMILIAR, dtype=np.int8)
+    if b.size == 0:
+        return out
+    known = (c >= 0) & (c < b.size)
+    voted = known & (b[np.where(known, c, 0)] > 0)
+    if b.max() >= mature_belief:
+        out[np.asarray(dominant, dtype=bool) & known] = FAMILIAR
+        out[voted & ~np.asarray(dominant, dtype=bool)] = OUTLIER
+    return out
 
 
 class VotingVector:

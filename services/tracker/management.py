@@ -1,6 +1,7 @@
 """Track initiation, confirmation and deletion (paper sections II and IV, after [3]).
 
-The rules, per frame, with the window of the last N = ``confirm_n`` frames of each track:
+The rules, per frame, with the window of the last N frames of each track (N: the longest window of the
+confirmation rules):
 
 - **Initiation**: a cluster whose total association probability to existing tracks Σ_t β_tm is below
   ``init_beta_max`` and that lies at least ``init_min_separation`` from every track and from every other
@@ -10,17 +11,25 @@ The rules, per frame, with the window of the last N = ``confirm_n`` frames of ea
 - **Detection**: a track counts a hit in a frame when P(detected) = 1 − β_t0 ≥ ``hit_beta``; its cluster
   of that frame is the one with the highest β_tm.
 - **Confirmation** (a tentative track becomes confirmed, once, and stays confirmed), all of:
-  1. M-of-N: at least ``confirm_m`` hits in the last ``confirm_n`` frames;
-  2. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
-     was born on and its cluster of this frame (measured positions, not predictions) is at least
-     ``min_displacement``, and d / age ≥ ``min_speed``. Confirmation happens only in a frame with a hit.
+  1. the classifier's word on its clusters (paper section III, eq. 8; ``Clusters.evidence``): a track is
+     FAMILIAR when at least ``confirmation.min_fraction`` of its hits in the window were clusters of a
+     dominant category of a mature voting vector, else an OUTLIER when that many were of categories that
+     verified targets voted for but that do not dominate (or fit no category when none can be learned), else
+     UNFAMILIAR (a shape not learned yet: the first targets teach the classifier, and a new shape is learned
+     on-line). Each kind has its own rule (``confirmation.familiar``, ``.unfamiliar``, ``.outlier``), so
+     that a shape the votes know confirms quickly, an unknown one on more evidence, and an outlier on much
+     more or never;
+  2. M-of-N of that rule: at least ``m`` hits in its last ``n`` frames;
+  3. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
+     was born on and its cluster of this frame (measured positions, not predictions) is at least the rule's
+     ``min_displacement_m``, and d / age ≥ ``min_speed``. Confirmation happens only in a frame with a hit.
      A static object (only noise, or a wall end seen from a moving robot, moves its centre of gravity
-     within its own extent) does not pass 2, so the static world yields no confirmed track;
-  3. dominant categories (paper section III, eq. 8): once the voting vector is mature (its highest belief
-     ≥ ``vote_mature``), at least a fraction ``category_min_fraction`` of the track's hits in the window
-     must have clusters of a dominant category, of category −1 (no category fits) or of a category that has
-     no vote yet (just created). While the voting vector is immature no category is dominant in a
-     meaningful way, and rules 1–2 alone confirm: the first targets teach the classifier.
+     within its own extent) does not pass 3, so the static world yields no confirmed track;
+  4. its motion is not what the robot's own pose errors make a static object seem to do: d is at least
+     ``pose_error_sigmas`` σ of that apparent motion, √(Σ σ_t² + r² Σ σ_θ²) summed over the frames since its
+     birth, with the σ of each frame's motion estimate that the background reports (``Clusters.pose_sigma``)
+     and r its distance from the laser. A robot that turns fast, or that runs on ICP alone when ICP fails,
+     knows its pose poorly, and a static object far from it needs to seem to move far before it counts.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``; any track whose position standard deviation (largest eigenvalue of the 2×2
   position covariance) exceeds ``max_position_std``, whose state is not finite, or (tentative only) that
@@ -39,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import ManagementParams
+from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
 from services.tracker import models
 
 F64 = NDArray[np.float64]
@@ -60,11 +70,12 @@ class TrackTable:
     confirmed: B1  # (T,)
     hits: B1  # (T, N) last N frames, newest last
     categories: I64  # (T, N) category of the frame's cluster, NO_CLUSTER without a hit
-    category_ok: B1  # (T, N) that cluster was dominant / new / −1
+    evidence: NDArray[np.int8]  # (T, N) what the classifier said of that cluster (voting.py), −1 without a hit
     misses: I64  # (T,) consecutive misses
     birth: F64  # (T, 2) position at initiation
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
+    pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
 
     @property
     def count(self) -> int:
@@ -72,24 +83,25 @@ class TrackTable:
 
     def select(self, keep: B1 | I64) -> TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
-                          self.hits[keep], self.categories[keep], self.category_ok[keep], self.misses[keep],
-                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep])
+                          self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
+                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
         return TrackTable(c([self.ids, other.ids]), c([self.x, other.x]), c([self.P, other.P]),
                           c([self.mu, other.mu]), c([self.confirmed, other.confirmed]), c([self.hits, other.hits]),
-                          c([self.categories, other.categories]), c([self.category_ok, other.category_ok]),
+                          c([self.categories, other.categories]), c([self.evidence, other.evidence]),
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
-                          c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]))
+                          c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
+                          c([self.pose_var, other.pose_var]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
     d = models.STATE_DIM
     return TrackTable(np.zeros(0, np.int64), np.zeros((0, n_modes, d)), np.zeros((0, n_modes, d, d)),
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
-                      np.zeros((0, window), np.int64), np.zeros((0, window), bool), np.zeros(0, np.int64),
-                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
+                      np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
+                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
 
 
 def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
@@ -100,9 +112,9 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               category_ok: B1, cfg: ManagementParams) -> TrackTable:
+               evidence: NDArray[np.int8], cfg: ManagementParams) -> TrackTable:
     """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit."""
-    n, r, N = z.shape[0], mu0.size, cfg.confirm_n
+    n, r, N = z.shape[0], mu0.size, cfg.confirmation.window
     x = np.zeros((n, models.STATE_DIM))
     x[:, models.IX], x[:, models.IY] = z[:, 0], z[:, 1]
     P = initial_covariance(n, position_std, cfg)
@@ -110,49 +122,61 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
     hits[:, -1] = True
     cats = np.full((n, N), NO_CLUSTER, np.int64)
     cats[:, -1] = category
-    ok = np.zeros((n, N), bool)
-    ok[:, -1] = category_ok
+    ev = np.full((n, N), NO_CLUSTER, np.int8)
+    ev[:, -1] = evidence
     return TrackTable(np.arange(first_id, first_id + n, dtype=np.int64),
                       np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
-                      np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ok,
-                      np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy())
+                      np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ev,
+                      np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)))
 
 
-def category_is_acceptable(category: I64, dominant: B1, votes: F64) -> B1:
-    """Per cluster: in a dominant category (eq. 8), category −1 (nothing fits) or a category with no vote
-    yet (just created)."""
-    known = (category >= 0) & (category < votes.size)
-    voted = np.zeros(category.shape, bool)
-    voted[known] = votes[category[known]] > 0
-    return dominant | (category < 0) | ~voted
-
-
-def votes_mature(votes: F64, cfg: ManagementParams) -> bool:
-    return bool(votes.size > 0 and np.max(votes) >= cfg.vote_mature)
-
-
-def record_frame(table: TrackTable, hit: B1, category: I64, category_ok: B1, z: F64) -> None:
-    """Shift the windows by one frame and record this frame's hits and their clusters z (T, 2) (in place)."""
+def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
+                 pose_sigma: F64) -> None:
+    """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) and the σ of the
+    robot's motion estimate (2,) (in place)."""
+    table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],
                                       axis=1)
-    table.category_ok = np.concatenate([table.category_ok[:, 1:], (hit & category_ok)[:, None]], axis=1)
+    table.evidence = np.concatenate([table.evidence[:, 1:], np.where(hit, evidence, NO_CLUSTER)[:, None]],
+                                    axis=1).astype(np.int8)
     table.misses = np.where(hit, 0, table.misses + 1)
 
 
-def confirmable(table: TrackTable, xbar: F64, stamp: float, mature: bool, cfg: ManagementParams) -> B1:
-    """Tentative tracks that pass rules 1–3 of the module docstring."""
-    hits = table.hits.sum(axis=1)
+def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
+    """What the classifier says of each track (T,): FAMILIAR when at least ``min_fraction`` of its hits in the
+    window are familiar clusters, else OUTLIER when that many are outliers, else UNFAMILIAR."""
+    hits = np.maximum(table.hits.sum(axis=1), 1)
+    familiar = (table.evidence == FAMILIAR).sum(axis=1) >= min_fraction * hits
+    outlier = (table.evidence == OUTLIER).sum(axis=1) >= min_fraction * hits
+    return np.where(familiar, FAMILIAR, np.where(outlier, OUTLIER, UNFAMILIAR)).astype(np.int8)
+
+
+def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
+    """σ of the motion that the robot's pose errors since each track's birth would give a static object at
+    the track's place (T,): √(Σ σ_t² + r² Σ σ_θ²), r its distance from the laser (a heading error moves what
+    is seen by r·δθ)."""
+    r2 = ((table.last_z - np.asarray(laser_xy, dtype=float)) ** 2).sum(axis=1)
+    return np.asarray(np.sqrt(table.pose_var[:, 0] + r2 * table.pose_var[:, 1]))
+
+
+def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: ManagementParams) -> B1:
+    """Tentative tracks that pass rules 1–4 of the module docstring."""
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
     moved = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
     age = np.maximum(stamp - table.birth_stamp, 1e-9)
-    ok = (table.hits[:, -1] & (hits >= cfg.confirm_m) & (speed >= cfg.min_speed) & (speed <= cfg.max_speed)
-          & (moved >= cfg.min_displacement) & (moved / age >= cfg.min_speed))
-    if mature:
-        good = table.category_ok.sum(axis=1)
-        ok &= good >= cfg.category_min_fraction * np.maximum(hits, 1)
-    return ok & ~table.confirmed
+    ok = (table.hits[:, -1] & (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed))
+    if cfg.pose_error_sigmas > 0.0:
+        ok &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
+    conf = cfg.confirmation
+    kind = track_evidence(table, conf.min_fraction)
+    passes = np.zeros(table.count, bool)
+    for code, rule in ((FAMILIAR, conf.familiar), (UNFAMILIAR, conf.unfamiliar), (OUTLIER, conf.outlier)):
+        if rule.enabled:
+            hits = table.hits[:, -rule.n:].sum(axis=1)
+            passes |= (kind == code) & (hits >= rule.m) & (moved >= rule.min_displacement_m)
+    return ok & passes & ~table.confirmed
 
 
 def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) -> B1:

@@ -39,13 +39,15 @@ B1 = NDArray[np.bool_]
 @dataclass
 class Measurements:
     """The usable clusters of one scan: centres of gravity z (M, 2), their index in the message, category
-    and whether the category is acceptable for confirmation (management.category_is_acceptable)."""
+    and what the classifier's votes say of them (``schema.Clusters.evidence``)."""
 
     z: F64
     index: I64
     category: I64
-    category_ok: B1
+    evidence: NDArray[np.int8]
     n_message: int  # clusters in the message, usable or not
+    laser: F64  # (3,) the laser pose of the scan (absolute frame)
+    pose_sigma: F64  # (2,) σ of the scan's motion estimate (m, rad); zeros when unknown
 
 
 @dataclass
@@ -69,7 +71,7 @@ class TrackerStage:
     def __init__(self, params: Params | None = None) -> None:
         self.params = params or Params()
         self.config = self.params.tracker
-        self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirm_n)
+        self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirmation.window)
         self._next_id = 1
         self._last_stamp: float | None = None
         self._seq = 0
@@ -93,7 +95,7 @@ class TrackerStage:
         pred = self.predict(dt)
         assoc, xbar, Pbar = self.associate_and_update(pred, meas)
         rms, nis, nis_lower, nis_upper = self.live_metrics(assoc)
-        delete = self.confirm(assoc, meas, xbar, Pbar, stamp, msg.votes)
+        delete = self.confirm(assoc, meas, xbar, Pbar, stamp)
         verified = self.verify(assoc, meas, delete, np.asarray(msg.beam_span, dtype=np.int64).reshape(-1, 2))
         xbar, Pbar = self.delete(delete, xbar, Pbar)
         xbar, Pbar = self.initiate(assoc, meas, xbar, Pbar, stamp)
@@ -111,13 +113,14 @@ class TrackerStage:
         self._stats["dropped_far"] += int((finite & ~valid).sum())
         keep = np.flatnonzero(valid)
         z = cog if keep.size == cog.shape[0] else cog[keep]
-        cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
-        dom_all = np.asarray(msg.dominant, dtype=bool).reshape(-1)
         n = cog.shape[0]
+        cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
         cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
-        dom = dom_all[keep] if dom_all.size == n else np.zeros(z.shape[0], bool)
-        votes = np.asarray(msg.votes, dtype=float).reshape(-1)
-        return Measurements(z, keep, cat, management.category_is_acceptable(cat, dom, votes), n)
+        ev_all = np.asarray(msg.evidence if msg.evidence is not None else (), dtype=np.int8).reshape(-1)
+        ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
+        sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
+        laser = np.asarray(msg.pose, dtype=float).reshape(3)
+        return Measurements(z, keep, cat, ev, n, laser, np.where(np.isfinite(sigma), sigma, 0.0))
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
@@ -190,17 +193,15 @@ class TrackerStage:
         nis, lower, upper = self._nis.value()
         return rms, nis, lower, upper
 
-    def confirm(self, assoc: FrameAssociation, meas: Measurements, xbar: F64, Pbar: F64, stamp: float,
-                votes: F64) -> B1:
-        """Record the frame's hits and clusters, confirm tentative tracks (M-of-N, speed, categories) and
-        return the tracks to delete (management.py)."""
+    def confirm(self, assoc: FrameAssociation, meas: Measurements, xbar: F64, Pbar: F64, stamp: float) -> B1:
+        """Record the frame's hits and clusters, confirm tentative tracks (M-of-N graded by the category
+        evidence, speed) and return the tracks to delete (management.py)."""
         table, mc, M, T = self.tracks, self.config.management, meas.z.shape[0], self.tracks.count
         best = assoc.best
-        mature = management.votes_mature(np.asarray(votes, dtype=float).reshape(-1), mc)
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
-                                meas.category_ok[best] if M else np.zeros(T, bool),
-                                meas.z[best] if M else np.zeros((T, 2)))
-        table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, mature, mc)
+                                meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
+                                meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma)
+        table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, meas.laser[:2], mc)
         delete = management.to_delete(table, xbar, Pbar, mc)
         if delete.any():
             self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
@@ -248,7 +249,7 @@ class TrackerStage:
             new_idx = new_idx[:room]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
-                                         meas.category[new_idx], meas.category_ok[new_idx], mc)
+                                         meas.category[new_idx], meas.evidence[new_idx], mc)
             self._next_id += int(new_idx.size)
             self._stats["initiated"] += int(new_idx.size)
             self.tracks = self.tracks.extend(born)
