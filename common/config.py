@@ -153,6 +153,18 @@ class RegistrationParams(_Table):
     reports no failure, so these decide when to fall back to the odometry guess)."""
 
     enabled: bool = Field(True, description="False: odometry alone")
+    velocity_guess: float = Field(1.0, ge=0, le=1, description="without odometry ICP starts from this fraction of "
+                                                              "the last motion (1: constant velocity, 0: standing "
+                                                              "still); below 1 a direction ICP cannot see (along a "
+                                                              "corridor) does not keep a drift going")
+    keyframe_distance_m: float = Field(0.0, ge=0, le=100, description="the reference scan is kept until the laser "
+                                                                      "moved this far from it (0: the previous "
+                                                                      "scan, frame to frame): a robot that stands "
+                                                                      "still does not drift")
+    keyframe_angle_deg: float = Field(5.0, ge=0, le=180, description="... or turned this much")
+    keyframe_max_frames: int = Field(25, ge=1, le=100_000, description="... or this many scans passed")
+    keyframe_min_inliers: float = Field(0.7, ge=0, le=1, description="... or fewer of the scan's points than this "
+                                                                     "found the reference")
     static_only: bool = Field(False, description="register only what the background holds static: the beams "
                                                  "of verified targets and the moving beams of the previous "
                                                  "frame are left out of both frames")
@@ -308,7 +320,10 @@ class IMMParams(_Table):
     q_cv: float = Field(0.05, ge=0, le=1e3, description="CV white-noise acceleration PSD (m²/s³)")
     q_ct: float = Field(0.1, ge=0, le=1e3, description="CT white-noise acceleration PSD (m²/s³)")
     q_omega: float = Field(0.3, ge=0, le=1e3, description="CT turn-rate random-walk PSD (rad²/s³)")
-    sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m)")
+    sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m) ...")
+    sigma_z_point: float = Field(0.0, ge=0, le=10, description="... is √(sigma_z² + sigma_z_point² / n) for a "
+                                                               "cluster of n points (m): the mean of few points "
+                                                               "scatters more")
 
     @model_validator(mode="after")
     def _stochastic(self) -> IMMParams:

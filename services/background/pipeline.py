@@ -126,6 +126,8 @@ class BackgroundStage:
         #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame) of recent Verifieds
         self._occluded: list[tuple[int, F64]] = []
         self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
+        self._keyframe_pose = np.zeros(3)  # pose of the registration's reference scan
+        self._keyframe_age = 0  # scans since it was taken (0: it is the previous scan)
 
     # ---- inputs
 
@@ -215,20 +217,24 @@ class BackgroundStage:
             if odom is not None:
                 self.pose = odom.copy()
             self.registration.set_reference(points)
+            self._keyframe_pose, self._keyframe_age = self.pose.copy(), 0
             moving = np.zeros(n, dtype=bool)
             diag["reset"] = reason
         else:
             assert self.map is not None
             from_odom = odom is not None and self._last_odom is not None
-            guess = relative(self._last_odom, odom) if from_odom else self._last_delta  # type: ignore[arg-type]
+            guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
+                     else c.registration.velocity_guess * self._last_delta)
+            src = points
             if c.registration.static_only:
                 # the targets verified lately, where the guess puts them, are not registered
                 held = self._frozen_mask(n, float(compose(self.pose, guess)[2]))
                 src = points if held is None else points[~held[valid]]
-                reg = self.registration.align(src, guess, guess_from_odometry=from_odom)
-            else:
-                reg = self.registration.register(points, guess, guess_from_odometry=from_odom)
-            delta = reg.delta
+            # against a keyframe older than the previous scan, the guess and the result are poses in its frame
+            kf = self._keyframe_pose if self._keyframe_age > 0 else None
+            reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
+                                          guess_from_odometry=from_odom)
+            delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
             icp_used, icp_fallback = reg.icp_used, reg.fallback
             pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if icp_used
                                       else c.pose_uncertainty.odometry if from_odom
@@ -243,9 +249,7 @@ class BackgroundStage:
                                        c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
-            if c.registration.static_only and c.registration.enabled:
-                static = valid & ~moving & (~frozen if frozen is not None else True)
-                self.registration.set_reference(points[static[valid]])
+            self._keep_keyframe(new_pose, reg.inliers, points, valid, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
         self._last_odom = odom
@@ -265,6 +269,29 @@ class BackgroundStage:
             diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma,
         )
 
+
+    def _keep_keyframe(self, pose: F64, inliers: float, points: F64, valid: NDArray[np.bool_],
+                       moving: NDArray[np.bool_], frozen: NDArray[np.bool_] | None) -> None:
+        """Make this scan the registration's reference, unless the keyframe is still close (in pose, time and
+        overlap: ``background.registration.keyframe_*``). The reference holds every return, or with
+        ``static_only`` the beams neither moving nor of a verified target."""
+        rc = self.config.registration
+        if not rc.enabled:
+            return
+        self._keyframe_age += 1
+        if rc.keyframe_distance_m > 0.0:
+            away = relative(self._keyframe_pose, pose)
+            if (math.hypot(away[0], away[1]) < rc.keyframe_distance_m
+                    and abs(away[2]) < math.radians(rc.keyframe_angle_deg)
+                    and self._keyframe_age < rc.keyframe_max_frames
+                    and not inliers < rc.keyframe_min_inliers):  # NaN (no ICP): keep
+                return
+        ref = points
+        if rc.static_only:
+            static = valid & ~moving & (~frozen if frozen is not None else True)
+            ref = points[static[valid]]
+        self.registration.set_reference(ref)
+        self._keyframe_pose, self._keyframe_age = pose.copy(), 0
 
     def _unusable(self, msg: schema.Scan) -> schema.Moving:
         """A scan whose geometry cannot be a scanner's (fewer than 2 beams, zero or non-finite increment, more

@@ -35,9 +35,13 @@ def transition_matrix(cfg: IMMParams) -> F64:
     return np.asarray(cfg.transition, dtype=float)
 
 
-def measurement_noise(cfg: IMMParams) -> F64:
-    """R = σ_z² I of a centre-of-gravity measurement."""
-    return cfg.sigma_z**2 * np.eye(models.MEAS_DIM)
+def measurement_noise(cfg: IMMParams, points: F64 | None = None) -> F64:
+    """R of a centre-of-gravity measurement: σ_z² I, or per track for its clusters of ``points`` (T,) points
+    (T, 2, 2) with σ² = σ_z² + σ_point² / n (the mean of n scattered points)."""
+    if points is None or cfg.sigma_z_point == 0.0:
+        return cfg.sigma_z**2 * np.eye(models.MEAS_DIM)
+    var = cfg.sigma_z**2 + cfg.sigma_z_point**2 / np.maximum(np.asarray(points, dtype=float), 1.0)
+    return var[:, None, None] * np.eye(models.MEAS_DIM)[None]
 
 
 @dataclass
@@ -91,8 +95,8 @@ def predict_measurement(x: F64, P: F64, R: F64) -> tuple[F64, F64]:
     return zhat, S
 
 
-def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams) -> Prediction:
-    """Steps 1–3 of the IMM cycle for all tracks at once."""
+def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, points: F64 | None = None) -> Prediction:
+    """Steps 1–3 of the IMM cycle for all tracks at once (``points``: see :func:`measurement_noise`)."""
     cbar, omega = mixing_probabilities(mu, transition_matrix(cfg))
     x0, P0 = mixed_initial_conditions(x, P, omega)
     xp = np.empty_like(x0)
@@ -100,11 +104,13 @@ def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams) -> Prediction:
     xp[:, CV], Pp[:, CV] = models.cv_predict(x0[:, CV], P0[:, CV], dt, models.cv_process_noise(dt, cfg.q_cv))
     xp[:, CT], Pp[:, CT] = models.ct_predict(x0[:, CT], P0[:, CT], dt,
                                              models.ct_process_noise(dt, cfg.q_ct, cfg.q_omega))
-    return with_measurement_prediction(xp, Pp, cbar, cfg)
+    return with_measurement_prediction(xp, Pp, cbar, cfg, points)
 
 
-def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams) -> Prediction:
-    zhat, S = predict_measurement(x, P, measurement_noise(cfg))
+def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, points: F64 | None = None
+                                ) -> Prediction:
+    R = measurement_noise(cfg, points)
+    zhat, S = predict_measurement(x, P, R if R.ndim == 2 else R[:, None])
     Sinv, det = inv2(S)
     return Prediction(x=x, P=P, cbar=cbar, zhat=zhat, S=S, Sinv=Sinv, S_det=det)
 

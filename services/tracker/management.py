@@ -76,6 +76,7 @@ class TrackTable:
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
+    points: F64  # (T,) points of the cluster of its latest hit (its measurement noise, imm.measurement_noise)
 
     @property
     def count(self) -> int:
@@ -84,7 +85,8 @@ class TrackTable:
     def select(self, keep: B1 | I64) -> TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
-                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep])
+                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
+                          self.points[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -93,7 +95,7 @@ class TrackTable:
                           c([self.categories, other.categories]), c([self.evidence, other.evidence]),
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
-                          c([self.pose_var, other.pose_var]))
+                          c([self.pose_var, other.pose_var]), c([self.points, other.points]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -101,7 +103,7 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
     return TrackTable(np.zeros(0, np.int64), np.zeros((0, n_modes, d)), np.zeros((0, n_modes, d, d)),
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
                       np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
-                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
+                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
 
 
 def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
@@ -112,7 +114,7 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               evidence: NDArray[np.int8], cfg: ManagementParams) -> TrackTable:
+               evidence: NDArray[np.int8], cfg: ManagementParams, points: F64 | None = None) -> TrackTable:
     """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit."""
     n, r, N = z.shape[0], mu0.size, cfg.confirmation.window
     x = np.zeros((n, models.STATE_DIM))
@@ -127,14 +129,17 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
     return TrackTable(np.arange(first_id, first_id + n, dtype=np.int64),
                       np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
                       np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ev,
-                      np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)))
+                      np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
+                      np.ones(n) if points is None else np.asarray(points, dtype=float).copy())
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
-                 pose_sigma: F64) -> None:
-    """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) and the σ of the
-    robot's motion estimate (2,) (in place)."""
+                 pose_sigma: F64, points: F64 | None = None) -> None:
+    """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
+    ``points``) and the σ of the robot's motion estimate (2,) (in place)."""
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
+    if points is not None:
+        table.points = np.where(hit, points, table.points)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],

@@ -47,6 +47,7 @@ class Measurements:
     evidence: NDArray[np.int8]
     n_message: int  # clusters in the message, usable or not
     laser: F64  # (3,) the laser pose of the scan (absolute frame)
+    points: F64  # (M,) points of each cluster
     pose_sigma: F64  # (2,) σ of the scan's motion estimate (m, rad); zeros when unknown
 
 
@@ -120,7 +121,9 @@ class TrackerStage:
         ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
         sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
         laser = np.asarray(msg.pose, dtype=float).reshape(3)
-        return Measurements(z, keep, cat, ev, n, laser, np.where(np.isfinite(sigma), sigma, 0.0))
+        offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
+        counts = np.diff(offsets).astype(float) if offsets.size == n + 1 else np.ones(n)
+        return Measurements(z, keep, cat, ev, n, laser, counts[keep], np.where(np.isfinite(sigma), sigma, 0.0))
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
@@ -139,7 +142,7 @@ class TrackerStage:
         """IMM mixing and mode-matched prediction by dt; a dt ≤ 0 or > ``max_dt`` resets prediction."""
         t = self.tracks
         if dt is not None and 0.0 < dt <= self.config.max_dt:
-            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm)
+            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm, t.points)
         if dt is not None:  # a time fault, counted whether or not there are tracks to reset
             self._stats["resets"] += 1
         return self._reset_prediction()
@@ -154,7 +157,7 @@ class TrackerStage:
             t.P[:, :, [models.IX, models.IY], [models.IX, models.IY]].max(axis=1))
         P = np.repeat(P[:, None], imm.N_MODES, axis=1)
         cbar = np.broadcast_to(self._mu0, t.mu.shape).copy()
-        return imm.with_measurement_prediction(x, P, cbar, self.config.imm)
+        return imm.with_measurement_prediction(x, P, cbar, self.config.imm, t.points)
 
     def associate_and_update(self, pred: imm.Prediction, meas: Measurements
                              ) -> tuple[FrameAssociation, F64, F64]:
@@ -200,7 +203,8 @@ class TrackerStage:
         best = assoc.best
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
-                                meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma)
+                                meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
+                                meas.points[best] if M else None)
         table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, meas.laser[:2], mc)
         delete = management.to_delete(table, xbar, Pbar, mc)
         if delete.any():
@@ -249,7 +253,7 @@ class TrackerStage:
             new_idx = new_idx[:room]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
-                                         meas.category[new_idx], meas.evidence[new_idx], mc)
+                                         meas.category[new_idx], meas.evidence[new_idx], mc, meas.points[new_idx])
             self._next_id += int(new_idx.size)
             self._stats["initiated"] += int(new_idx.size)
             self.tracks = self.tracks.extend(born)
