@@ -29,7 +29,10 @@ confirmation rules):
      ``pose_error_sigmas`` σ of that apparent motion, √(Σ σ_t² + r² Σ σ_θ²) summed over the frames since its
      birth, with the σ of each frame's motion estimate that the background reports (``Clusters.pose_sigma``)
      and r its distance from the laser. A robot that turns fast, or that runs on ICP alone when ICP fails,
-     knows its pose poorly, and a static object far from it needs to seem to move far before it counts.
+     knows its pose poorly, and a static object far from it needs to seem to move far before it counts;
+  5. its clusters were where it predicted them: the mean squared Mahalanobis distance of its hits in the
+     window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
+     gate (clutter, a low scan rate) gathers motion without being one target.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``; any track whose position standard deviation (largest eigenvalue of the 2×2
   position covariance) exceeds ``max_position_std``, whose state is not finite, or (tentative only) that
@@ -42,6 +45,7 @@ and are never reused. Everything is batched over tracks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +81,7 @@ class TrackTable:
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
     points: F64  # (T,) points of the cluster of its latest hit (its measurement noise, imm.measurement_noise)
+    d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
 
     @property
     def count(self) -> int:
@@ -86,7 +91,7 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.points[keep])
+                          self.points[keep], self.d2[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -95,7 +100,8 @@ class TrackTable:
                           c([self.categories, other.categories]), c([self.evidence, other.evidence]),
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
-                          c([self.pose_var, other.pose_var]), c([self.points, other.points]))
+                          c([self.pose_var, other.pose_var]), c([self.points, other.points]),
+                          c([self.d2, other.d2]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -103,7 +109,8 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
     return TrackTable(np.zeros(0, np.int64), np.zeros((0, n_modes, d)), np.zeros((0, n_modes, d, d)),
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
                       np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
-                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+                      np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0),
+                      np.zeros((0, window)))
 
 
 def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
@@ -130,13 +137,17 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
                       np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
-                      np.ones(n) if points is None else np.asarray(points, dtype=float).copy())
+                      np.ones(n) if points is None else np.asarray(points, dtype=float).copy(),
+                      np.full((n, N), np.nan))
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
-                 pose_sigma: F64, points: F64 | None = None) -> None:
+                 pose_sigma: F64, points: F64 | None = None, d2: F64 | None = None) -> None:
     """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
-    ``points``) and the σ of the robot's motion estimate (2,) (in place)."""
+    ``points`` and squared Mahalanobis distances ``d2``) and the σ of the robot's motion estimate (2,)
+    (in place)."""
+    d2_now = np.full(table.count, np.nan) if d2 is None else np.where(hit, d2, np.nan)
+    table.d2 = np.concatenate([table.d2[:, 1:], d2_now[:, None]], axis=1)
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
     if points is not None:
         table.points = np.where(hit, points, table.points)
@@ -174,6 +185,10 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     ok = (table.hits[:, -1] & (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed))
     if cfg.pose_error_sigmas > 0.0:
         ok &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
+    if math.isfinite(cfg.max_mean_d2):
+        seen = np.isfinite(table.d2)
+        mean_d2 = np.where(seen, table.d2, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+        ok &= mean_d2 <= cfg.max_mean_d2
     conf = cfg.confirmation
     kind = track_evidence(table, conf.min_fraction)
     passes = np.zeros(table.count, bool)

@@ -64,6 +64,7 @@ class FrameAssociation:
     beta_mode: F64  # (T, r, M+1) mode-conditioned β
     v: F64  # (T, r, M, 2) innovations
     S: F64  # (T, r, 2, 2) innovation covariances
+    d2_best: F64  # (T,) squared Mahalanobis distance of the best cluster (the mode it fits best)
 
 
 class TrackerStage:
@@ -183,7 +184,8 @@ class TrackerStage:
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
-        assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S)
+        d2_best = d2.min(axis=1)[np.arange(T), best] if M else np.full(T, np.nan)
+        assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best)
         return assoc, xbar, Pbar
 
     def live_metrics(self, assoc: FrameAssociation) -> tuple[float, float, float, float]:
@@ -204,7 +206,7 @@ class TrackerStage:
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
-                                meas.points[best] if M else None)
+                                meas.points[best] if M else None, assoc.d2_best)
         table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, meas.laser[:2], mc)
         delete = management.to_delete(table, xbar, Pbar, mc)
         if delete.any():
