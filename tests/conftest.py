@@ -1,54 +1,50 @@
-"""Shared fixtures: a real Zenoh router process on a free loopback port, and the shared data folder."""
+"""Shared fixtures: a real Zenoh router process on a free loopback port (a launcher for the processes that
+connect to it), and the shared data folder."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from common.net import free_port, wait_port  # noqa: F401  (used by tests through this module)
+from common.launch import Launcher, artrack_command, wait_for, wait_port  # noqa: F401  (used through this module)
+from common.net import free_port  # noqa: F401  (used by tests through this module)
 from common.processes import stop_process  # noqa: F401  (used by tests through this module)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = (ROOT.parent / "shared" / "data").resolve()
+artrack_cmd = artrack_command
 
 
-def artrack_cmd(*args: str) -> list[str]:
-    """The artrack command line, run with this interpreter (works without the console script on PATH)."""
-    return [sys.executable, "-m", "services.cli", *args]
+class Router(Launcher):
+    """``artrack router`` on a loopback port, and the launcher of the processes that connect to it: every
+    child it starts gets ``ARTRACK_ZENOH_CONNECT`` = its endpoint; logs in ``logdir``."""
 
+    def __init__(self, logdir: str | Path | None = None, port: int | None = None, *extra: str) -> None:
+        super().__init__(logdir)
+        self.port = port or free_port()
+        self.endpoint = self.start_router("router", self.port, *extra)
+        self.child_env["ARTRACK_ZENOH_CONNECT"] = self.endpoint
 
-class Router:
-    def __init__(self, port: int, proc: subprocess.Popen[bytes]) -> None:
-        self.port, self.proc = port, proc
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+    @property
+    def proc(self):  # type: ignore[no-untyped-def]
+        return self.process("router")
 
     def env(self, **extra: str) -> dict[str, str]:
-        """Environment for a child process that should connect to this router."""
-        e = dict(os.environ)
-        e.update({"ARTRACK_ZENOH_CONNECT": self.endpoint, "PYTHONPATH": str(ROOT), **extra})
-        return e
+        """Environment for a child process, started by hand, that should connect to this router."""
+        return {**self.child_env, **extra}
 
 
 def start_router(port: int | None = None, *extra: str) -> Router:
-    port = port or free_port()
-    proc = subprocess.Popen(artrack_cmd("router", "--listen", f"tcp/127.0.0.1:{port}", *extra), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    wait_port(port)
-    return Router(port, proc)
+    return Router(tempfile.mkdtemp(prefix="artrack-test-"), port, *extra)
 
 
 @pytest.fixture
-def router() -> Iterator[Router]:
-    r = start_router()
-    try:
+def router(tmp_path: Path) -> Iterator[Router]:
+    with Router(tmp_path / "logs") as r:
         yield r
-    finally:
-        stop_process(r.proc)
 
 
 @pytest.fixture

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,48 +10,20 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.zconfig import ZenohSettings, open_session
-from tests.conftest import ROOT, artrack_cmd, free_port, stop_process, wait_port
-
-MAKE_FLEET = ROOT / "deploy" / "fleet" / "make_fleet.py"
-
-
-class Fleet:
-    def __init__(self, out: Path, fleet_port: int, robot_ports: dict[str, int]) -> None:
-        self.out, self.fleet_port, self.robot_ports = out, fleet_port, robot_ports
-        self.procs: list[subprocess.Popen[bytes]] = []
-
-    def start_router(self, config: str, port: int) -> None:
-        self.procs.append(subprocess.Popen(artrack_cmd("router", "--robot", "fleet", "--zenoh-config",
-                                                       str(self.out / config)),
-                                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        wait_port(port)
-
-    def robot_session(self, robot: str) -> zenoh.Session:
-        """A local service of ``robot``: a plain client on the robot's own loopback router."""
-        return open_session(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{self.robot_ports[robot]}"]))
-
-    def laptop_session(self) -> zenoh.Session:
-        return open_session(ZenohSettings(mode="client", connect=[], config_file=str(self.out / "laptop-client.json5")))
+from common.launch import Launcher
+from services.eval.fleet import FleetNet
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FleetNet]:
     out = tmp_path_factory.mktemp("fleet")
-    fleet_port, p1, p2 = free_port(), free_port(), free_port()
-    subprocess.run([sys.executable, str(MAKE_FLEET), "--out", str(out), "--robots", "r1", "r2", "--laptops",
-                    "laptop", "--fleet-port", str(fleet_port), "--robot-ports", str(p1), str(p2)], check=True,
-                   capture_output=True)
-    f = Fleet(out, fleet_port, {"r1": p1, "r2": p2})
-    try:
-        f.start_router("fleet-router.json5", fleet_port)
-        f.start_router("r1-router.json5", p1)
-        f.start_router("r2-router.json5", p2)
+    with Launcher(out / "logs") as procs:
+        f = FleetNet(out, procs, ["r1", "r2"]).make()
+        f.start_fleet_router()
+        f.start_robot_router("r1")
+        f.start_robot_router("r2")
         time.sleep(1.5)  # robot routers connect to the fleet router over TLS
         yield f
-    finally:
-        for p in f.procs:
-            stop_process(p)
 
 
 def _collect(session: zenoh.Session, key: str) -> tuple[list[tuple[str, bytes]], zenoh.Subscriber]:
@@ -68,7 +38,7 @@ def _put_repeatedly(session: zenoh.Session, key: str, payload: bytes, n: int = 1
         time.sleep(0.05)
 
 
-def test_generated_configs_are_real_zenoh_configs(fleet: Fleet) -> None:
+def test_generated_configs_are_real_zenoh_configs(fleet: FleetNet) -> None:
     for name in ("fleet-router.json5", "r1-router.json5", "laptop-client.json5"):
         conf = zenoh.Config.from_file(str(fleet.out / name))
         assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
@@ -76,7 +46,7 @@ def test_generated_configs_are_real_zenoh_configs(fleet: Fleet) -> None:
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
 
 
-def test_robot_put_under_its_own_prefix_crosses_the_fleet_but_under_another_is_dropped(fleet: Fleet) -> None:
+def test_robot_put_under_its_own_prefix_crosses_the_fleet_but_under_another_is_dropped(fleet: FleetNet) -> None:
     r1, r2 = fleet.robot_session("r1"), fleet.robot_session("r2")
     try:
         got, sub = _collect(r2, "artrack/**")
@@ -93,7 +63,7 @@ def test_robot_put_under_its_own_prefix_crosses_the_fleet_but_under_another_is_d
         r2.close()
 
 
-def test_laptop_reads_the_fleet_but_cannot_publish_a_model(fleet: Fleet) -> None:
+def test_laptop_reads_the_fleet_but_cannot_publish_a_model(fleet: FleetNet) -> None:
     laptop, r1 = fleet.laptop_session(), fleet.robot_session("r1")
     try:
         seen_by_laptop, sub_l = _collect(laptop, "artrack/**")
@@ -112,7 +82,7 @@ def test_laptop_reads_the_fleet_but_cannot_publish_a_model(fleet: Fleet) -> None
         r1.close()
 
 
-def test_client_without_certificate_is_refused(fleet: Fleet, tmp_path: Path) -> None:
+def test_client_without_certificate_is_refused(fleet: FleetNet, tmp_path: Path) -> None:
     conf = {"mode": "client", "connect": {"endpoints": [f"tls/127.0.0.1:{fleet.fleet_port}"], "timeout_ms": 2000},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {"link": {"tls": {"root_ca_certificate": str(fleet.out / "ca.pem")}}}}

@@ -18,19 +18,17 @@ simulator in process). The tests run in file order along that timeline:
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from types import ModuleType
-from typing import Any
 
 import numpy as np
 import pytest
 
 from common import schema
-from tests.conftest import ROOT
+from common.config import Params
+from common.launch import Launcher
+from services.eval import fleet as fr
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -39,24 +37,12 @@ RUN_S = 120.0  # simulated seconds: ample for all tests; the fixture stops the r
 CONVERGE_S = 5.0
 
 
-def _load_fleet_run() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("fleet_run", ROOT / "deploy" / "fleet" / "fleet_run.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["fleet_run"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-fr = _load_fleet_run()
-
-
 @dataclass
 class TwoRobots:
-    procs: Any  # the classes of deploy/fleet/fleet_run.py, loaded from its path
-    net: Any
-    watch: Any
-    pipes: dict[str, Any]
+    procs: Launcher
+    net: fr.FleetNet
+    watch: fr.FleetWatch
+    pipes: dict[str, fr.RobotPipeline]
     targets_gone_frame: int  # from this frame on no target is in sight of either robot
 
     def frame(self, robot: str) -> int:
@@ -64,7 +50,7 @@ class TwoRobots:
 
     def restart_classifier(self, robot: str) -> float:
         """kill -9 the classifier of ``robot`` and start it again; the monotonic time of the restart."""
-        self.procs.kill9(f"{robot}-classifier")
+        self.procs.kill(f"{robot}-classifier")
         self.watch.forget(robot, "classifier")
         t = time.monotonic()
         self.pipes[robot].start_classifier()
@@ -77,31 +63,24 @@ class TwoRobots:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TwoRobots]:
     out = tmp_path_factory.mktemp("fleet-sharing")
-    procs = fr.Processes(out / "logs")
-    net = fr.FleetNet(out / "fleet", procs, ["r1", "r2"]).make()
-    laptop = watch = None
-    try:
+    with Launcher(out / "logs", params=Params()) as procs:
+        net = fr.FleetNet(out / "fleet", procs, ["r1", "r2"]).make()
         net.start_fleet_router()
         for r in net.robots:
             net.start_robot_router(r)
-        laptop = net.laptop_session()  # the laptop watches; its certificate may read the fleet, not write
-        watch = fr.FleetWatch(laptop, net.fleet, track_robots=("r1", "r2"))
-        pipes = {r: fr.RobotPipeline(procs, r, net.endpoint(r), fr.FLEET_SCENARIOS[r], out / "state", net.fleet,
-                                     speed=SPEED, lockstep=False, duration_s=RUN_S) for r in net.robots}
-        for p in pipes.values():
-            p.start_services()
-        for r in pipes:
-            fr.wait_alive(laptop, net.fleet, r, ("background", "classifier", "tracker"), timeout=60.0, procs=procs)
-        for p in pipes.values():
-            p.start_source()
-        gone = fr.targets_gone_frame([fr.FLEET_SCENARIOS[r] for r in net.robots])
-        yield TwoRobots(procs, net, watch, pipes, gone)
-    finally:
-        if watch is not None:
-            watch.close()
-        if laptop is not None:
-            laptop.close()
-        procs.stop_all()
+        # the laptop watches; its certificate may read the fleet, not write
+        with net.laptop_session() as laptop, fr.FleetWatch(laptop, net.fleet, track_robots=("r1", "r2")) as watch:
+            pipes = {r: fr.RobotPipeline(procs, r, net.endpoint(r), fr.FLEET_SCENARIOS[r], out / "state",
+                                         net.fleet, speed=SPEED, lockstep=False, duration_s=RUN_S)
+                     for r in net.robots}
+            for p in pipes.values():
+                p.start_services()
+            for p in pipes.values():
+                p.wait_services(laptop)
+            for p in pipes.values():
+                p.start_source()
+            gone = fr.targets_gone_frame([fr.FLEET_SCENARIOS[r] for r in net.robots])
+            yield TwoRobots(procs, net, watch, pipes, gone)
 
 
 def _model(origin: str, seed: int, c: int = 3) -> schema.Model:
@@ -134,18 +113,18 @@ def _contains(after: schema.Model, before: schema.Model) -> bool:
 
 def test_classifier_killed_while_learning_comes_back_with_every_published_category(run: TwoRobots) -> None:
     w = run.watch
-    fr.wait_for(lambda: all(w.view(r)[1].get(o, 0) >= 2 for r in ("r1", "r2") for o in ("r1", "r2"))
-                and min(run.frame("r1"), run.frame("r2")) >= 100, 60.0, run.procs,
-                "both robots learning, each with categories of both")
+    run.procs.wait_for(lambda: all(w.view(r)[1].get(o, 0) >= 2 for r in ("r1", "r2") for o in ("r1", "r2"))
+                       and min(run.frame("r1"), run.frame("r2")) >= 100, 60.0,
+                       "both robots learning, each with categories of both")
     assert run.frame("r1") < run.targets_gone_frame - 100, "the pipelines were too slow to kill while learning"
     before = w.latest_model("r1")
     assert before is not None and len(before.votes) >= 2
     r2_view_before = w.view("r2")[1]
 
     t_restart = run.restart_classifier("r1")
-    fr.wait_for(lambda: "r1" in w.alive_at, 30.0, run.procs, "the restarted classifier is alive")
+    run.procs.wait_for(lambda: "r1" in w.alive_at, 30.0, "the restarted classifier is alive")
     back = w.alive_at["r1"]
-    fr.wait_for(lambda: bool(w.models_since("r1", t_restart)), 10.0, run.procs, "a model from the new r1")
+    run.procs.wait_for(lambda: bool(w.models_since("r1", t_restart)), 10.0, "a model from the new r1")
     first_after = w.models_since("r1", t_restart)[0]
     assert first_after.version >= before.version
     assert _contains(first_after, before), "a category r1 had published was lost across kill -9"
@@ -156,8 +135,8 @@ def test_classifier_killed_while_learning_comes_back_with_every_published_catego
         want = {"r1": len(m1.votes), "r2": len(m2.votes)} if m1 and m2 else None
         return w.view("r1")[1] == want and w.view("r2")[1] == want
 
-    fr.wait_for(counts_agree, back + CONVERGE_S - time.monotonic(), run.procs,
-                "within 5 s of the restart both views count the categories of both robots' models")
+    run.procs.wait_for(counts_agree, back + CONVERGE_S - time.monotonic(),
+                       "within 5 s of the restart both views count the categories of both robots' models")
     assert all(w.view("r2")[1][o] >= n for o, n in r2_view_before.items()), "r2 lost categories"
     print(f"\nrestart while learning: alive {back - t_restart:.2f} s after the restart, counts agreed "
           f"{time.monotonic() - t_restart:.2f} s after it; r1 model v{before.version} -> v{first_after.version}")
@@ -165,9 +144,9 @@ def test_classifier_killed_while_learning_comes_back_with_every_published_catego
 
 def test_both_robots_end_with_the_same_fleet_view(run: TwoRobots) -> None:
     w = run.watch
-    fr.wait_for(lambda: min(run.frame("r1"), run.frame("r2")) >= run.targets_gone_frame, 90.0, run.procs,
-                "the corridor is empty")
-    fr.wait_for(run.views_agree, 10.0, run.procs, "the same fleet view on both robots")
+    run.procs.wait_for(lambda: min(run.frame("r1"), run.frame("r2")) >= run.targets_gone_frame, 90.0,
+                       "the corridor is empty")
+    run.procs.wait_for(run.views_agree, 10.0, "the same fleet view on both robots")
     d1, per1 = w.view("r1")
     d2, per2 = w.view("r2")
     m1, m2 = w.latest_model("r1"), w.latest_model("r2")
@@ -178,22 +157,22 @@ def test_both_robots_end_with_the_same_fleet_view(run: TwoRobots) -> None:
     assert set(m1.origins) == {"r1"} and set(m2.origins) == {"r2"}, "a robot's own model holds only its own"
     for r in ("r1", "r2"):  # both pipelines really tracked the people they learned from
         assert "person" in w.first[r].tracked, f"{r} never confirmed a track on a person"
-    run.procs.check_alive()
+    run.procs.check()
     assert w.errors == 0, "the laptop could not decode what it received"
 
 
 def test_views_converge_within_5_s_of_a_restart_and_no_learned_category_is_lost(run: TwoRobots) -> None:
     w = run.watch
-    fr.wait_for(run.views_agree, 10.0, run.procs, "the fleet at rest before the kill")
+    run.procs.wait_for(run.views_agree, 10.0, "the fleet at rest before the kill")
     before = {r: w.latest_model(r) for r in ("r1", "r2")}
     digest_before = w.view("r1")[0]
     frame_before = run.frame("r1")
 
     t_restart = run.restart_classifier("r1")
-    fr.wait_for(lambda: "r1" in w.alive_at, 30.0, run.procs, "the restarted classifier is alive")
+    run.procs.wait_for(lambda: "r1" in w.alive_at, 30.0, "the restarted classifier is alive")
     back = w.alive_at["r1"]
-    fr.wait_for(run.views_agree, back + CONVERGE_S - time.monotonic(), run.procs,
-                "within 5 s of the restart the same fleet view on both robots")
+    run.procs.wait_for(run.views_agree, back + CONVERGE_S - time.monotonic(),
+                       "within 5 s of the restart the same fleet view on both robots")
     converged = time.monotonic()
     assert run.frame("r1") > frame_before, "the run went on: r1 kept scanning through the restart"
 

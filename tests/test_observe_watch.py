@@ -13,7 +13,7 @@ import zenoh
 
 from common import schema
 from services.observe.watch import NodeHealth, plain_lines, track_rows
-from tests.conftest import ROOT, Router, artrack_cmd, start_router, stop_process
+from tests.conftest import ROOT, Router, artrack_cmd, start_router, stop_process, wait_for
 
 ROBOT = "watchbot"
 STATE = np.array([[1.0, 0.6, 2.0, 0.8, 0.0], [-3.0, 0.0, 0.5, -1.5, 0.1]])
@@ -82,6 +82,24 @@ def test_watch_plain_lines_name_each_service_and_track() -> None:
     assert lines[1].startswith("  track 3 x=-3.00 y=0.50 v=1.50 cat=-1 tentative")
 
 
+def test_watch_json_is_strict_json_with_nan_as_null_at_any_depth() -> None:
+    from services.observe.watch import Snapshot, snapshot_json
+
+    def strict(text: str) -> dict:  # type: ignore[type-arg]
+        def refuse(name: str) -> None:
+            raise ValueError(f"not JSON: {name}")
+        return json.loads(text, parse_constant=refuse)  # type: ignore[no-any-return]
+
+    node = {"robot": ROBOT, "node": "tracker", "status": "up", "latency_ms": float("nan"), "cpu": np.float32(0.25)}
+    snap = Snapshot(connected=True, age_s=0.1, scan_hz=12.5, scans=10, tracks_msgs=10, robot=ROBOT,
+                    tracks=track_rows(tracks_msg(0)), categories=1, nodes=[node], nis=float("nan"),
+                    rms=float("inf"))
+    d = strict(snapshot_json(snap, 1.0))
+    assert d["nis"] is None and d["rms"] is None and d["t"] == 1.0 and d["status"] == "connected"
+    assert d["nodes"][0]["latency_ms"] is None and d["nodes"][0]["cpu"] == 0.25
+    assert [t["id"] for t in d["tracks"]] == [3, 7]
+
+
 def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client: zenoh.Session) -> None:
     robot = FakeRobot(zenoh_client)
     robot.thread.start()
@@ -93,19 +111,15 @@ def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client:
                                               if ln.startswith("{")], daemon=True)
     reader.start()
 
-    def wait_for(pred, timeout: float) -> dict:  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + timeout
+    def snapshot(pred, timeout: float) -> dict:  # type: ignore[no-untyped-def]
+        """The first snapshot printed from now on for which ``pred`` holds."""
         seen = len(lines)
-        while time.monotonic() < deadline:
-            for snap in lines[seen:]:
-                if pred(snap):
-                    return snap
-            time.sleep(0.1)
-        raise AssertionError(f"condition not met; last: {lines[-1] if lines else None}")
+        return wait_for(lambda: next((snap for snap in lines[seen:] if pred(snap)), None), timeout,
+                        "a watch snapshot as expected", period=0.1)
 
     second = None
     try:
-        up = wait_for(lambda s: s["connected"] and len(s["tracks"]) == 2 and
+        up = snapshot(lambda s: s["connected"] and len(s["tracks"]) == 2 and
                       {n["node"] for n in s["nodes"] if n["status"] == "up"} >= {"driver", "tracker"}, 15)
         assert [t["id"] for t in up["tracks"]] == [3, 7]
         assert up["tracks"][1]["speed"] == 1.0 and up["tracks"][1]["category"] == 2
@@ -114,11 +128,11 @@ def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client:
         assert {(n["node"], n["status"]) for n in up["nodes"] if n["robot"] != ROBOT} == {("router", "up")}
 
         stop_process(router.proc)  # the robot goes away
-        gone = wait_for(lambda s: not s["connected"], 10)
+        gone = snapshot(lambda s: not s["connected"], 10)
         assert gone["tracks"] == [] and all(n["status"] == "down" for n in gone["nodes"])
 
         second = start_router(router.port)  # and comes back on the same address
-        back = wait_for(lambda s: s["connected"] and len(s["tracks"]) == 2 and
+        back = snapshot(lambda s: s["connected"] and len(s["tracks"]) == 2 and
                         all(n["status"] == "up" for n in s["nodes"]), 20)
         assert back["scans"] > up["scans"]
     finally:

@@ -24,7 +24,7 @@ from common import schema
 from common.zconfig import ZenohSettings, open_session
 from services.ros2.conventions import Attachment, make_gid, topic_key
 from services.ros2.messages import LASER_SCAN, RosTypes, scan_to_laserscan
-from tests.conftest import ROOT, Router, artrack_cmd, start_router, stop_process
+from tests.conftest import ROOT, Router, artrack_cmd, wait_for
 
 MSG_DIR = ROOT / "services" / "ros2" / "msg"
 TYPES = RosTypes("jazzy")
@@ -35,12 +35,9 @@ TIMEOUT_S = 15.0
 
 
 @pytest.fixture(scope="module")
-def rt() -> Iterator[Router]:
-    r = start_router()
-    try:
+def rt(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
+    with Router(tmp_path_factory.mktemp("ros2-bridge")) as r:
         yield r
-    finally:
-        stop_process(r.proc)
 
 
 @pytest.fixture(scope="module")
@@ -68,32 +65,17 @@ def sdk(rt: Router) -> Iterator[ZenohSession]:
 
 @pytest.fixture
 def bridge(rt: Router) -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
+    names: list[str] = []
 
     def start(*args: str) -> subprocess.Popen[bytes]:
-        p = subprocess.Popen(artrack_cmd("ros2", *args), cwd=ROOT, env=rt.env(), stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
-        procs.append(p)
-        return p
+        names.append(f"ros2-{len(rt.children)}")
+        return rt.start(names[-1], "ros2", *args)
 
     try:
         yield start
     finally:
-        for p in procs:
-            stop_process(p)
-
-
-def wait_for(cond: Callable[[], Any], what: str, timeout: float = TIMEOUT_S, poll: Callable[[], None] | None = None,
-             period: float = 0.1) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if poll:
-            poll()
-        value = cond()
-        if value:
-            return value
-        time.sleep(period)
-    raise AssertionError(f"timed out waiting for {what}")
+        for n in names:
+            rt.stop(n)
 
 
 def graph(rt: Router, domain: int) -> dict[str, list[str]]:
@@ -156,7 +138,7 @@ def test_sdk_graph_lists_artrack_topics_with_their_types(rt: Router, sdk: ZenohS
         g = graph(rt, 11)
         return g if all(k in g for k in want) else None
 
-    got = wait_for(complete, "artrack in the graph")
+    got = wait_for(complete, TIMEOUT_S, "artrack in the graph")
     assert {k: got[k] for k in want} == want
     assert graph(rt, 12) == {}  # another domain sees nothing
     info = get_topic_info("/robot1/artrack/tracks", domain_id=11, router_port=rt.port, verbose=True)
@@ -201,9 +183,8 @@ def test_sdk_subscribers_decode_artrack_scan_markers_poses_and_points(
             angle_increment=0.1, moving=np.ones(3, bool), points=points, beams=np.arange(3, dtype=np.int32),
             pose=np.array([0.5, -1.0, 0.25]))))
 
-    wait_for(lambda: min(len(scans), len(markers), len(poses), len(clouds), len(tfs)) > 0, "ROS 2 samples",
-             poll=publish,
-             period=0.2)
+    wait_for(lambda: min(len(scans), len(markers), len(poses), len(clouds), len(tfs)) > 0, TIMEOUT_S,
+             "ROS 2 samples", poll=publish, period=0.2)
     ls = scans.items[0]
     src = make_scan(int(round((ls.header.stamp.sec + ls.header.stamp.nanosec * 1e-9 - 100.0) / 0.08)))
     assert ls.header.frame_id == "laser" and len(ls.ranges) == 181
@@ -287,7 +268,7 @@ def test_sdk_publishers_feed_artrack_scan_and_odom(rt: Router, bus: zenoh.Sessio
         publish_laserscan(sdk, scan_pub, 50.25, ranges, -0.3, 0.1)
         publish_odometry(sdk, odom_pub, 50.25, 1.0, 2.0, 0.5, v=0.3, w=0.05)
 
-    wait_for(lambda: len(scans) and len(odoms), "artrack Scan and Odom", poll=publish, period=0.2)
+    wait_for(lambda: len(scans) and len(odoms), TIMEOUT_S, "artrack Scan and Odom", poll=publish, period=0.2)
     scan: schema.Scan = scans.items[0]
     assert scan.robot == "i1" and scan.source == "ros2:/front/scan" and scan.stamp == pytest.approx(50.25)
     assert np.array_equal(np.isnan(scan.ranges), [False, False, True, True, True, True, False])
@@ -303,9 +284,9 @@ def test_sdk_publishers_feed_artrack_scan_and_odom(rt: Router, bus: zenoh.Sessio
     time.sleep(0.3)
     assert not any(t == 60.0 for _, t in order.items)
     publish_odometry(sdk, odom_pub, 60.0, 1.0, 2.0, 0.5)
-    wait_for(lambda: ("scan", 60.0) in order.items, "the held scan")  # well before its 20 s timeout
+    wait_for(lambda: ("scan", 60.0) in order.items, TIMEOUT_S, "the held scan")  # well before its 20 s timeout
     assert order.items.index(("odom", 60.0)) < order.items.index(("scan", 60.0))
-    extra = wait_for(lambda: len(stats) and stats.items[-1].extra, "stats")
+    extra = wait_for(lambda: len(stats) and stats.items[-1].extra, TIMEOUT_S, "stats")
     assert extra["odom_wait_timeouts"] == 0  # released by the odometry, not by the wait running out
     for e in (scan_pub, odom_pub, s_sub, o_sub, a_sub, st_sub):
         e.close() if hasattr(e, "close") else e.undeclare()
@@ -333,7 +314,8 @@ def test_bad_samples_are_dropped_counted_and_the_bridge_keeps_working(
         scan.stamp = stamp
         return TYPES.to_cdr(scan_to_laserscan(scan, "laser"))
 
-    wait_for(lambda: len(scans), "first good scan", poll=lambda: bus.put(key, good(1.0), attachment=attachment()))
+    wait_for(lambda: len(scans), TIMEOUT_S, "first good scan",
+             poll=lambda: bus.put(key, good(1.0), attachment=attachment()))
     empty = scan_to_laserscan(make_scan(1, n=11), "laser")
     empty.ranges = np.zeros(0, np.float32)
     bad = [
@@ -352,7 +334,8 @@ def test_bad_samples_are_dropped_counted_and_the_bridge_keeps_working(
         else:
             bus.put(k, payload, attachment=att)
     bus.put(key, good(3.0), attachment=attachment())
-    wait_for(lambda: any(s.stamp == pytest.approx(3.0) for s in scans.items), "the good scan after the bad ones")
+    wait_for(lambda: any(s.stamp == pytest.approx(3.0) for s in scans.items), TIMEOUT_S,
+             "the good scan after the bad ones")
     assert proc.poll() is None
     stamps = [s.stamp for s in scans.items]
     assert [t for t in stamps if t != pytest.approx(1.0)] == [pytest.approx(3.0)]  # no bad one reached the bus
@@ -362,7 +345,7 @@ def test_bad_samples_are_dropped_counted_and_the_bridge_keeps_working(
         last = stats.items[-1] if len(stats) else None
         return last.extra if last is not None and last.extra.get("ros_in", 0) >= total else None
 
-    extra = wait_for(counted, "stats after the good scan")
+    extra = wait_for(counted, TIMEOUT_S, "stats after the good scan")
     assert {k: extra[k] for k in ("wrong_hash", "wrong_type", "bad_attachment", "bad_cdr", "bad_content")} == {
         "wrong_hash": 2, "wrong_type": 1, "bad_attachment": 2, "bad_cdr": 2, "bad_content": 1}
     assert stats.items[-1].invalid == 8
@@ -375,7 +358,8 @@ def test_own_samples_are_not_fed_back_when_an_out_topic_is_also_an_in_topic(
     bridge("--robot", "l1", "--domain-id", "51", "--input", "--scan-out", "scan", "--scan-in", "scan")
     scans, s_sub = artrack_subscriber(bus, "artrack/l1/driver/scan", schema.Scan)
     stats, st_sub = stats_subscriber(bus, "l1")
-    wait_for(lambda: len(stats) and stats.items[-1].extra.get("own_samples", 0) >= 3, "own samples skipped",
+    wait_for(lambda: len(stats) and stats.items[-1].extra.get("own_samples", 0) >= 3, TIMEOUT_S,
+             "own samples skipped",
              poll=lambda: bus.put("artrack/l1/driver/scan", schema.encode(make_scan(5))), period=0.2)
     time.sleep(0.3)
     assert all(s.source == "" for s in scans.items)  # only our own puts, never an echo from ROS
@@ -390,14 +374,14 @@ def test_transient_local_markers_reach_a_late_joining_subscriber(
     # one-chunk topic: the SDK's late-publisher discovery does not mangle nested topic names
     bridge("--robot", "t1", "--domain-id", "71", "--zenoh-config", str(conf), "--durability", "transient_local",
            "--depth", "3", "--markers-out", "tracks")
-    wait_for(lambda: "/tracks" in graph(rt, 71), "the transient_local publisher")
+    wait_for(lambda: "/tracks" in graph(rt, 71), TIMEOUT_S, "the transient_local publisher")
     for k in range(5):
         bus.put("artrack/t1/tracker/tracks", schema.encode(make_tracks(k)))
     time.sleep(0.5)  # let the bridge publish them all before anyone subscribes
     late = Collector()
     sub = ROS2Subscriber("/tracks", "visualization_msgs/msg/MarkerArray", late, domain_id=71, router_port=rt.port,
                          qos=sdk_qos.QosProfile(durability=sdk_qos.QosDurability.TRANSIENT_LOCAL, history_depth=3))
-    wait_for(lambda: len(late), "cached MarkerArray")
+    wait_for(lambda: len(late), TIMEOUT_S, "cached MarkerArray")
     stamps = [m.markers[1].header.stamp for m in late.items]
     assert (stamps[-1].sec, stamps[-1].nanosec) == (100, 320_000_000)  # the last one published (k = 4)
     info = get_topic_info("/tracks", domain_id=71, router_port=rt.port, verbose=True)

@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +17,8 @@ from zenoh_ros2_sdk.session import ZenohSession
 
 from common import schema
 from common.zconfig import ZenohSettings, open_session
-from tests.conftest import ROOT, Router, artrack_cmd, start_router, stop_process
-from tests.test_ros2_bridge import MSG_DIR, Collector, publish_laserscan, publish_odometry, wait_for
+from tests.conftest import Router, wait_for
+from tests.test_ros2_bridge import MSG_DIR, TIMEOUT_S, Collector, publish_laserscan, publish_odometry
 
 STAGES = ("background", "classifier", "tracker")
 pytestmark = pytest.mark.skipif(
@@ -56,22 +54,11 @@ def room_scan(k: int, rng: np.random.Generator) -> np.ndarray:
     return np.where(r > 9.6, np.inf, r).astype(np.float32)
 
 
-@pytest.fixture
-def rt() -> Iterator[Router]:
-    r = start_router()
-    try:
-        yield r
-    finally:
-        stop_process(r.proc)
-
-
-def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: Router, tmp_path: Path) -> None:
-    robot = "p1"
-    env = rt.env(ARTRACK_STATE_DIR=str(tmp_path))  # a fresh classifier model
-    procs = [subprocess.Popen(artrack_cmd(cmd, "--robot", robot, *extra), cwd=ROOT, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-             for cmd, extra in (("background", ()), ("classifier", ()), ("tracker", ()),
-                                ("ros2", ("--input", "--domain-id", "61")))]
+def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(router: Router, tmp_path: Path) -> None:
+    robot, rt = "p1", router
+    for cmd, extra in (("background", ()), ("classifier", ()), ("tracker", ()),
+                       ("ros2", ("--input", "--domain-id", "61"))):
+        rt.start(cmd, cmd, "--robot", robot, *extra, env={"ARTRACK_STATE_DIR": str(tmp_path)})  # a fresh model
     bus = open_session(ZenohSettings(mode="client", connect=[rt.endpoint]))
     ZenohSession._instance = None
     sdk = ZenohSession.get_instance("127.0.0.1", rt.port)
@@ -88,11 +75,7 @@ def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: R
                                router_port=rt.port)
         scan_pub = ROS2Publisher("/scan", "sensor_msgs/msg/LaserScan", domain_id=61, router_port=rt.port)
         odom_pub = ROS2Publisher("/odom", "nav_msgs/msg/Odometry", domain_id=61, router_port=rt.port)
-        def alive() -> set[str]:
-            return {str(r.ok.key_expr) for r in bus.liveliness().get(f"artrack/{robot}/*/alive", timeout=1.0)
-                    if r.ok is not None}
-
-        wait_for(lambda: {f"artrack/{robot}/{n}/alive" for n in (*STAGES, "ros2")} <= alive(), "all services")
+        rt.wait_alive(bus, "artrack", robot, (*STAGES, "ros2"), TIMEOUT_S)
         # the routes to the bridge's subscriptions take a moment: prime with scans of the empty room (their
         # own noise, stamps before the run) until the tracker answers
         prime_rng, primed = np.random.default_rng(8), [0]
@@ -103,7 +86,7 @@ def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: R
             publish_odometry(sdk, odom_pub, stamp, 0.0, 0.0, 0.0)
             publish_laserscan(sdk, scan_pub, stamp, room_scan(0, prime_rng), ANGLE_MIN, ANGLE_INC, 9.6)
 
-        wait_for(lambda: len(tracks), "a first Tracks", period=0.3, poll=prime)
+        wait_for(lambda: len(tracks), TIMEOUT_S, "a first Tracks", period=0.3, poll=prime)
         rng = np.random.default_rng(7)
         t0 = 10.0
         for k in range(FRAMES):
@@ -112,8 +95,9 @@ def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: R
             publish_laserscan(sdk, scan_pub, stamp, room_scan(k, rng), ANGLE_MIN, ANGLE_INC, 9.6)
             time.sleep(1.0 / RATE_HZ)
         last = t0 + (FRAMES - 1) / RATE_HZ
-        wait_for(lambda: any(abs(t.stamp - last) < 1e-6 for t in tracks.items), "tracks of the last scan")
-        assert all(p.poll() is None for p in procs)
+        wait_for(lambda: any(abs(t.stamp - last) < 1e-6 for t in tracks.items), TIMEOUT_S,
+                 "tracks of the last scan")
+        assert rt.dead() == []
 
         # the disc is tracked: a confirmed track within 0.5 m of it over the last 20 frames, moving at 1 m/s
         errors, speeds = [], []
@@ -130,7 +114,8 @@ def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: R
         assert abs(np.median(speeds) - 1.0) < 0.3
         # and ROS 2 sees it: labelled markers and a pose near the disc
         wait_for(lambda: any(m.ns == "artrack/labels" and "cat" in m.text and "tentative" not in m.text
-                             for ma in markers.items for m in ma.markers), "a confirmed track marker in ROS 2")
+                             for ma in markers.items for m in ma.markers), TIMEOUT_S,
+                 "a confirmed track marker in ROS 2")
         near = [pa for pa in poses.items if pa.poses and min(
             math.hypot(p.position.x - disc_at(FRAMES - 1)[0], p.position.y - disc_at(FRAMES - 1)[1])
             for p in pa.poses) < 0.5]
@@ -142,6 +127,4 @@ def test_ros2_scans_and_odometry_drive_the_pipeline_to_tracks_seen_in_ros2(rt: R
         sdk.close()
         sdk_registry._registry = saved
         bus.close()
-        for p in procs:
-            stop_process(p)
 

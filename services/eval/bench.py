@@ -434,8 +434,8 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: P
     import psutil
     import zenoh
 
+    from common.launch import Launcher
     from common.zconfig import ZenohSettings, open_session
-    from services.eval.distributed import Processes, artrack, free_port, wait_alive, wait_port
 
     n_total = min(len(frames.scans), max(1, round((seconds + warmup_s) * RATE_HZ)))
     n_warm = min(n_total - 1, round(warmup_s * RATE_HZ))
@@ -443,13 +443,8 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: P
     odom_bytes = [schema.encode(o) for o in frames.odoms[:n_total]]
     stamps = [float(s.stamp) for s in frames.scans[:n_total]]
     tmp = Path(tempfile.mkdtemp(prefix="artrack-bench-"))
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    env = dict(os.environ)
-    env.update({"ARTRACK_ZENOH_CONNECT": endpoint, "PYTHONPATH": str(Path(__file__).resolve().parents[2]),
-                "ARTRACK_ROBOT": ROBOT, "ARTRACK_FLEET": FLEET, "ARTRACK_LOG_LEVEL": "warning"})
-    env.pop("ARTRACK_ZENOH_CONFIG", None)
-    procs = Processes(env, tmp)
+    procs = Launcher(tmp, env={"ARTRACK_ROBOT": ROBOT, "ARTRACK_FLEET": FLEET, "ARTRACK_LOG_LEVEL": "warning"},
+                     params=params)
     published: dict[float, float] = {}
     received: dict[float, float] = {}
     lock = threading.Lock()
@@ -476,8 +471,7 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: P
             stats[msg.node] = msg
 
     try:
-        procs.start("router", artrack("router", "--listen", endpoint))
-        wait_port(port)
+        endpoint = procs.start_router()
         session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
         entities.append(session.declare_subscriber(keys.key(FLEET, ROBOT, *keys.TRACKS), on_tracks))
         entities.append(session.declare_subscriber(f"{FLEET}/{ROBOT}/*/stats", on_stats))
@@ -486,18 +480,15 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: P
                                                         reliability=zenoh.Reliability.RELIABLE)
                               for topic in (keys.SCAN, keys.ODOM))
         entities += [scan_pub, odom_pub]
-        params_file = tmp / "params.toml"
-        params_file.write_text(params.to_toml(), encoding="utf-8")
-        common = ["--robot", ROBOT, "--fleet", FLEET, "--params", str(params_file)]
-        services = {"background": procs.start("background", artrack("background", *common)),
-                    "classifier": procs.start("classifier", artrack("classifier", *common, "--state-dir",
-                                                                    str(tmp / "classifier"),
-                                                                    "--fleet-query-s", "0.5")),
-                    "tracker": procs.start("tracker", artrack("tracker", *common))}
-        wait_alive(session, FLEET, ROBOT, tuple(services), procs)
+        common = ["--robot", ROBOT, "--fleet", FLEET, "--connect", endpoint]
+        services = {"background": procs.start("background", "background", *common),
+                    "classifier": procs.start("classifier", "classifier", *common, "--state-dir",
+                                              str(tmp / "classifier"), "--fleet-query-s", "0.5"),
+                    "tracker": procs.start("tracker", "tracker", *common)}
+        procs.wait_alive(session, FLEET, ROBOT, tuple(services))
         time.sleep(min(1.0, warmup_s))  # the classifier's fleet query at start (0.5 s)
         ps = {name: psutil.Process(p.pid) for name, p in services.items()}
-        router_ps = psutil.Process(procs.procs[0][1].pid)
+        router_ps = psutil.Process(procs.process("router").pid)
         log(f"distributed: streaming {n_total} scans at {RATE_HZ} Hz ({n_warm} warm-up)")
         period = 1.0 / RATE_HZ
         cpu0: dict[str, float] = {}
@@ -528,14 +519,14 @@ def bench_distributed(frames: Frames, seconds: float, warmup_s: float, params: P
                     break
             time.sleep(0.02)
         time.sleep(1.1)  # one more round of stats
-        procs.check_alive()
+        procs.check()
     finally:
         for e in reversed(entities):
             try:
                 e.undeclare()
             except Exception:
                 pass
-        procs.stop()
+        procs.stop_all()
         if session is not None:
             session.close()
         shutil.rmtree(tmp, ignore_errors=True)

@@ -12,10 +12,7 @@ of the in-process run), so both runs give the same tracks under any parameters.
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -27,21 +24,15 @@ import numpy as np
 
 from common import keys, schema
 from common.config import Params
-from common.net import free_port, wait_port  # noqa: F401  (re-exported for callers of this module)
-from common.processes import stop_process, stop_processes
+from common.launch import Launcher
 from services.eval.scoring import RunLog
 from services.eval.sources import Source, targets_from_truth
 
-ROOT = Path(__file__).resolve().parents[2]
 PIPELINE = ("background", "classifier", "tracker")
 TOPICS: dict[tuple[str, str], type[schema.Message]] = {
     keys.MOVING: schema.Moving, keys.CLUSTERS: schema.Clusters, keys.TRACKS: schema.Tracks,
     keys.VERIFIED: schema.Verified, keys.TRUTH: schema.Truth, keys.MODEL: schema.Model,
 }
-
-
-def artrack(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
 
 
 class Collector:
@@ -80,53 +71,6 @@ class Collector:
             return len(self.by_topic[topic])
 
 
-class Processes:
-    """Child processes started here, stopped here (SIGTERM, then SIGKILL), in reverse order."""
-
-    def __init__(self, env: dict[str, str], logdir: Path) -> None:
-        self.env, self.logdir = env, logdir
-        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
-
-    def start(self, name: str, cmd: list[str]) -> subprocess.Popen[bytes]:
-        log = (self.logdir / f"{name}.log").open("wb")
-        p = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL)
-        self.procs.append((name, p))
-        return p
-
-    def check_alive(self) -> None:
-        for name, p in self.procs:
-            if p.poll() is not None and p.returncode != 0:
-                tail = (self.logdir / f"{name}.log").read_text(errors="replace")[-1500:]
-                raise RuntimeError(f"{name} exited with {p.returncode}:\n{tail}")
-
-    def stop_one(self, name: str, timeout: float = 5.0) -> None:
-        for n, p in self.procs:
-            if n == name:
-                stop_process(p, timeout)
-
-    def stop(self, timeout: float = 5.0) -> None:
-        stop_processes((p for _, p in reversed(self.procs)), timeout)
-
-
-def wait_alive(session: Any, fleet: str, robot: str, nodes: tuple[str, ...], procs: Processes,
-               timeout: float = 30.0) -> None:
-    """Until each node's liveliness token ``…/<node>/alive`` is seen."""
-    deadline = time.monotonic() + timeout
-    missing = set(nodes)
-    while missing and time.monotonic() < deadline:
-        procs.check_alive()
-        for reply in session.liveliness().get(f"{fleet}/{robot}/*/alive", timeout=1.0):
-            try:
-                missing.discard(keys.split(str(reply.ok.key_expr))[2])
-            except (AttributeError, ValueError):
-                continue
-        if missing:
-            time.sleep(0.1)
-    if missing:
-        raise TimeoutError(f"services not alive after {timeout} s: {sorted(missing)}")
-
-
 def run_distributed(src: Source, source: str, robot: str, log: RunLog, params: Params,
                     progress: Callable[[int], None] | None = None, timeout: float | None = None,
                     fleet: str = keys.DEFAULT_FLEET) -> RunLog:
@@ -145,45 +89,30 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
 
     stall_s = timeout or 30.0
     tmp = Path(tempfile.mkdtemp(prefix="artrack-eval-"))
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    env = dict(os.environ)
-    env.update({"ARTRACK_ZENOH_CONNECT": endpoint, "PYTHONPATH": str(ROOT), "ARTRACK_ROBOT": robot,
-                "ARTRACK_FLEET": fleet})
-    env.pop("ARTRACK_ZENOH_CONFIG", None)
-    procs = Processes(env, tmp)
+    procs = Launcher(tmp, env={"ARTRACK_ROBOT": robot, "ARTRACK_FLEET": fleet}, params=params)
     collector = Collector()
     session = None
     subs: list[Any] = []
     try:
-        procs.start("router", artrack("router", "--listen", endpoint))
-        wait_port(port)
+        endpoint = procs.start_router()
         session = open_session(ZenohSettings(mode="client", connect=[endpoint]))
         subs = [session.declare_subscriber(keys.key(fleet, robot, *t), collector.handler(t)) for t in TOPICS]
-        params_file = tmp / "params.toml"
-        params_file.write_text(params.to_toml(), encoding="utf-8")
-        common = ["--robot", robot, "--fleet", fleet, "--params", str(params_file)]
-        procs.start("background", artrack("background", *common))
-        procs.start("classifier", artrack("classifier", *common, "--state-dir", str(tmp / "classifier")))
-        procs.start("tracker", artrack("tracker", *common))
-        wait_alive(session, fleet, robot, PIPELINE, procs)
+        common = ["--robot", robot, "--fleet", fleet, "--connect", endpoint]
+        procs.start("background", "background", *common)
+        procs.start("classifier", "classifier", *common, "--state-dir", str(tmp / "classifier"))
+        procs.start("tracker", "tracker", *common)
+        procs.wait_alive(session, fleet, robot, PIPELINE)
         if src.kind == "scenario":
             pty = tmp / "pty"
             # lockstep: frame k+1 only after the Tracks of frame k; --speed: no real-time pacing on top
             sim_args = ["--lockstep", "--speed", "1000", "--pty-link", str(pty)]
             if src.n_frames < round(src.scenario.duration_s * src.rate_hz):
                 sim_args += ["--duration", repr(src.n_frames / src.rate_hz)]
-            procs.start("sim", artrack("sim", source, *common, *sim_args))
-            deadline = time.monotonic() + 30.0
-            while not pty.exists():
-                procs.check_alive()
-                if time.monotonic() > deadline:
-                    raise TimeoutError("the simulator did not create its pseudo-terminal")
-                time.sleep(0.05)
-            procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan"))
+            procs.start("sim", "sim", source, *common, *sim_args)
+            procs.wait_path(pty)
+            procs.start("driver", "driver", *common, "--serial", str(pty), "--clock", "scan")
         elif src.kind == "recording":
-            procs.start("driver", artrack("driver", *common, "--recording", source, "--speed", "fast",
-                                          "--lockstep"))
+            procs.start("driver", "driver", *common, "--recording", source, "--speed", "fast", "--lockstep")
         else:
             raise ValueError("--distributed runs scenarios and recordings (.toml, .npz, CARMEN), "
                              "not own recordings; replay those with `artrack replay`")
@@ -193,7 +122,7 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
         t_start = time.monotonic()
         while done < expected:
             time.sleep(0.05)
-            procs.check_alive()
+            procs.check()
             n = collector.count(keys.TRACKS)
             if progress is not None and n > done:
                 progress(n - done)
@@ -205,7 +134,7 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
         time.sleep(0.2)  # the last verified messages
         # The classifier publishes its model at most at 2 Hz, and saves it at shutdown: its file holds the
         # final model (after the last learning and forgetting), as the in-process run takes it.
-        procs.stop_one("classifier")
+        procs.stop("classifier")
         model_file = tmp / "classifier" / robot / "model.msgpack"
         if model_file.is_file():
             try:
@@ -218,7 +147,7 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
                 s.undeclare()
             except Exception:
                 pass
-        procs.stop()
+        procs.stop_all()
         if session is not None:
             session.close()
     shutil.rmtree(tmp, ignore_errors=True)  # kept (logs of every child) only when the run failed

@@ -11,7 +11,6 @@ object per refresh.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import keys, schema
+from common import jsonio, keys, schema
 from common.runtime import add_common_arguments, settings_from_args, setup_logging
 from common.zconfig import open_session
 
@@ -282,11 +281,7 @@ def snapshot_json(snap: Snapshot, elapsed: float) -> str:
     d = dict(snap.__dict__)
     d["t"] = round(elapsed, 2)
     d["status"] = "connected" if snap.connected else "disconnected"
-    return json.dumps(_nan_to_none(d), default=str)
-
-
-def _nan_to_none(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+    return jsonio.dumps(d)
 
 
 # --------------------------------------------------------------------------- command

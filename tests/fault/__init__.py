@@ -1,13 +1,13 @@
 """Fault tests (issue 11): serial, bus, process, time and disk faults, fuzzing and a soak run.
 
 Shared helpers of the fault test modules live here: a raw pseudo-terminal behind a symlink that can
-vanish and come back, a bus collector that decodes what it hears, and polling with a deadline.
+vanish and come back, a bus collector that decodes what it hears, the pipeline services as processes and a
+feeder that plays the driver in lockstep. Processes are started and waited for with common/launch.py.
 """
 
 from __future__ import annotations
 
 import os
-import subprocess
 import threading
 import time
 import tty
@@ -17,17 +17,8 @@ from pathlib import Path
 import zenoh
 
 from common import schema
-from common.processes import stop_processes
-from tests.conftest import ROOT, Router, artrack_cmd
-
-
-def wait_for(pred: Callable[[], bool], timeout: float, what: str, step: float = 0.01) -> None:
-    """Poll ``pred`` until it is true; TimeoutError naming ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(step)
+from common.launch import Launcher, alive_nodes, wait_for  # noqa: F401  (used by the fault tests from here)
+from tests.conftest import Router
 
 
 class Pty:
@@ -114,61 +105,28 @@ class Collector:
         self.sub.undeclare()
 
 
-def spawn(router: Router, command: str, *args: str, log: Path | None = None,
-          env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-    """Start ``artrack <command> args`` as a child process connected to ``router``."""
-    out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115
-    try:
-        return subprocess.Popen(artrack_cmd(command, *args), cwd=ROOT, env=env or router.env(),
-                                stdout=subprocess.DEVNULL, stderr=out)
-    finally:
-        if log:
-            out.close()  # type: ignore[union-attr]
-
-
-def alive_nodes(session: zenoh.Session, fleet: str, robot: str) -> set[str]:
-    """Nodes whose liveliness token is present now."""
-    out = set()
-    for reply in session.liveliness().get(f"{fleet}/{robot}/*/alive", timeout=2.0):
-        if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).split("/")[2])
-    return out
-
-
-def stop_all(procs: Sequence[subprocess.Popen[bytes]], timeout: float = 5.0) -> None:
-    stop_processes(procs, timeout)
-
-
 PIPELINE = ("background", "classifier", "tracker")
 
 
-class Pipeline:
+class Pipeline(Launcher):
     """background, classifier and tracker as processes on ``router`` for ``robot``, each logging to
     ``folder/<node>.log``; the classifier keeps its model under ``folder/state``."""
 
     def __init__(self, router: Router, robot: str, folder: Path, *, extra: dict[str, Sequence[str]] | None = None,
                  ) -> None:
-        self.router, self.robot, self.folder = router, robot, folder
-        folder.mkdir(parents=True, exist_ok=True)
+        super().__init__(folder, env={"ARTRACK_ZENOH_CONNECT": router.endpoint})
+        self.robot = robot
         self.state_dir = folder / "state"
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
         extra = extra or {}
         for node in PIPELINE:
             args = ["--robot", robot, *extra.get(node, ())]
             if node == "classifier":
                 args += ["--state-dir", str(self.state_dir), "--fleet-query-s", "0.2"]
-            self.procs[node] = spawn(router, node, *args, log=folder / f"{node}.log")
+            self.start(node, node, *args)
 
     @property
     def model_path(self) -> Path:
         return self.state_dir / self.robot / "model.msgpack"
-
-    def dead(self) -> list[str]:
-        return [n for n, p in self.procs.items() if p.poll() is not None]
-
-    def stop(self) -> dict[str, int]:
-        stop_all(list(self.procs.values()))
-        return {n: int(p.returncode) for n, p in self.procs.items()}
 
 
 class LockstepFeeder:

@@ -123,7 +123,7 @@ def run_pipeline(router: Router, session: zenoh.Session, frames: list[SourceFram
     feeder = LockstepFeeder(session, bus, FLEET, ROBOT)
     try:
         # the liveliness token is declared before the subscriptions; the first stats come after them
-        bus.wait(lambda: all(bus.last_stats(n) is not None for n in pipe.procs), 30, "the pipeline to be up")
+        bus.wait(lambda: all(bus.last_stats(n) is not None for n in pipe.children), 30, "the pipeline to be up")
         feeder.wait_matching()
         tracks: dict[int, schema.Tracks] = {}
         for f in frames:
@@ -143,12 +143,12 @@ def run_pipeline(router: Router, session: zenoh.Session, frames: list[SourceFram
         wait_for(lambda: all(bus.last_stats(n) is not None for n in LISTENERS), 5, "stats")
         stats = {n: bus.last_stats(n) for n in LISTENERS}
         assert pipe.dead() == [], f"died: {pipe.dead()}"
-        assert set(pipe.procs) <= alive_nodes(session, FLEET, ROBOT)
+        assert set(pipe.children) <= alive_nodes(session, FLEET, ROBOT)
     finally:
         feeder.close()
-        codes = pipe.stop()
+        codes = pipe.stop_all()
         bus.close()
-    assert codes == dict.fromkeys(pipe.procs, 0)  # and each still shuts down cleanly
+    assert codes == dict.fromkeys(pipe.children, 0)  # and each still shuts down cleanly
     return tracks, stats  # type: ignore[return-value]
 
 

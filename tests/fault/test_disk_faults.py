@@ -22,8 +22,8 @@ import zenoh
 from common import keys, schema
 from services.classifier.model import ModelFileError, ModelStore
 from services.classifier.pipeline import ClassifierStage
-from tests.conftest import Router, stop_process
-from tests.fault import Collector, spawn, wait_for
+from tests.conftest import Router
+from tests.fault import Collector, wait_for
 
 ROBOT = "diskfault"
 
@@ -225,9 +225,9 @@ def test_classifier_survives_a_read_only_and_a_full_disk(router: Router, bus: Co
     good = learned_model(4)
     store.save(good)
     good_bytes = store.path.read_bytes()
-    log = tmp_path / "classifier.log"
-    proc = spawn(router, "classifier", "--robot", ROBOT, "--model-file", str(store.path), "--fleet-query-s", "0.2",
-                 log=log)
+    proc = router.start("classifier", "classifier", "--robot", ROBOT, "--model-file", str(store.path),
+                        "--fleet-query-s", "0.2")
+    log = router.log("classifier")
     feeder = Feeder(zenoh_client, bus)
     try:
         bus.wait(lambda: "save_errors" in _extra(bus), 20, "the classifier's stats")
@@ -261,7 +261,7 @@ def test_classifier_survives_a_read_only_and_a_full_disk(router: Router, bus: Co
         final = store.load()
         assert final is not None and final.weights.shape[0] >= saved.weights.shape[0]
     finally:
-        stop_process(proc)
+        router.stop("classifier")
     assert proc.returncode == 0
     assert {p for p in _files(small_fs.path) if not p.startswith("model.msgpack")} == set()
 
@@ -272,16 +272,16 @@ def test_classifier_with_a_truncated_model_file_starts_empty(router: Router, bus
     store.save(learned_model(12))
     data = store.path.read_bytes()
     store.path.write_bytes(data[:-7])
-    log = tmp_path / "classifier.log"
-    proc = spawn(router, "classifier", "--robot", ROBOT, "--model-file", str(store.path), "--fleet-query-s", "0.2",
-                 log=log)
+    proc = router.start("classifier", "classifier", "--robot", ROBOT, "--model-file", str(store.path),
+                        "--fleet-query-s", "0.2")
+    log = router.log("classifier")
     try:
         bus.wait(lambda: "save_errors" in _extra(bus), 20, "the classifier's stats")
         Feeder(zenoh_client, bus).learn(3)
         wait_for(lambda: store.path.exists(), 10, "a new model file")
         assert proc.poll() is None
     finally:
-        stop_process(proc)
+        router.stop("classifier")
     aside = [p for p in store.path.parent.iterdir() if ".rejected-" in p.name]
     assert len(aside) == 1 and aside[0].read_bytes() == data[:-7]  # the bad file is kept for a human
     assert any("refused" in m for m in _log_errors(log))

@@ -21,8 +21,8 @@ import zenoh
 from common import schema
 from services.driver import s300
 from services.driver.serial_reader import SerialReader
-from tests.conftest import Router, stop_process
-from tests.fault import Collector, Pty, spawn, wait_for
+from tests.conftest import Router
+from tests.fault import Collector, Pty, wait_for
 
 N_READINGS = 541  # an S300 telegram at 0.5°
 KINDS = ("clean", "burst", "zeros", "flip", "flip_data", "cut")
@@ -204,8 +204,7 @@ def test_driver_process_recovers_reconnects_and_counts_every_error(router: Route
     exp = decode_offline(fs)
     link = tmp_path / "ttyS300"
     port = Pty(link)
-    proc = spawn(router, "driver", "--robot", ROBOT, "--serial", str(link), "--clock", "scan",
-                 log=tmp_path / "driver.log")
+    proc = router.start("driver", "driver", "--robot", ROBOT, "--serial", str(link), "--clock", "scan")
     try:
         bus.wait(lambda: _driver_stats(bus).get("connected") is True, 20, "the driver to open the port")
         for i, s in enumerate(fs.sessions):
@@ -224,7 +223,7 @@ def test_driver_process_recovers_reconnects_and_counts_every_error(router: Route
         bus.wait(lambda: _driver_stats(bus).get("telegrams") == total, 10, "the final stats")
         assert proc.poll() is None, "the driver died"
     finally:
-        stop_process(proc)
+        router.stop("driver")
         port.close()
     scans = bus.of("driver/scan")
     assert [m.scan_number for m in scans] == fs.intact  # type: ignore[attr-defined]

@@ -25,7 +25,7 @@ import zenoh
 
 from common import keys, schema
 from tests.conftest import Router
-from tests.fault import Pipeline, spawn, stop_all, wait_for
+from tests.fault import Pipeline, wait_for
 
 ROBOT = "soak"
 FLEET = "artrack"
@@ -104,16 +104,14 @@ def test_soak(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> No
     link = tmp_path / "tty-s300"
     watch = SeqWatch(zenoh_client)
     pipe = Pipeline(router, ROBOT, tmp_path)
-    driver = spawn(router, "driver", "--robot", ROBOT, "--serial", str(link), "--clock", "scan",
-                   log=tmp_path / "driver.log")
+    pipe.start("driver", "driver", "--robot", ROBOT, "--serial", str(link), "--clock", "scan")
     sim = None
     report: dict[str, object] = {"frames_requested": FRAMES}
     try:
         time.sleep(3.0)  # the services declare their subscriptions after their liveliness tokens
-        sim = spawn(router, "sim", "paper", "--robot", ROBOT, "--pty-link", str(link), "--lockstep",
-                    "--speed", "1000", "--duration", str(FRAMES / RATE_HZ), "--lockstep-timeout", "5",
-                    log=tmp_path / "sim.log")
-        pids = {**{n: p.pid for n, p in pipe.procs.items()}, "driver": driver.pid}
+        sim = pipe.start("sim", "sim", "paper", "--robot", ROBOT, "--pty-link", str(link), "--lockstep",
+                         "--speed", "1000", "--duration", str(FRAMES / RATE_HZ), "--lockstep-timeout", "5")
+        pids = {n: c.proc.pid for n, c in pipe.children.items() if n != "sim"}
         wait_for(lambda: watch.count[keys.TRACKS] >= WARMUP, 600, "the warm-up frames")
         t0, n0 = time.monotonic(), watch.count[keys.TRACKS]
         rss0, priv0 = _rss_mb(pids), _private_mb(pids)
@@ -122,7 +120,7 @@ def test_soak(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> No
         next_sample = 0
         while sim.poll() is None:
             time.sleep(2.0)
-            assert not pipe.dead() and driver.poll() is None, f"died: {pipe.dead()} driver={driver.poll()}"
+            assert set(pipe.dead()) <= {"sim"}, f"died: {pipe.dead()}"
             now = _rss_mb(pids)
             for n, v in now.items():
                 peak[n] = max(peak[n], v)
@@ -134,11 +132,9 @@ def test_soak(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> No
         elapsed = time.monotonic() - t0
         rss1, priv1 = _rss_mb(pids), _private_mb(pids)
         assert sim.returncode == 0
-        assert not pipe.dead() and driver.poll() is None
+        assert pipe.dead() == ["sim"], f"died: {pipe.dead()}"
     finally:
-        procs = [p for p in (sim, driver) if p is not None]
-        stop_all(procs)
-        pipe.stop()
+        pipe.stop_all()
         watch.close()
     growth = {n: round(rss1[n] - rss0[n], 2) for n in rss0}
     private_growth = {n: round(priv1[n] - priv0[n], 2) for n in priv0}

@@ -24,8 +24,8 @@ from services.classifier.pipeline import ClassifierStage
 from services.eval.chain import Chain, StepOutput
 from services.eval.sources import SourceFrame, scenario_source
 from services.tracker.pipeline import TrackerStage
-from tests.conftest import Router, stop_process
-from tests.fault import Collector, spawn
+from tests.conftest import Router
+from tests.fault import Collector
 
 N_FRAMES = 200
 JUMP_AT = 100  # the frame at which faults are injected
@@ -238,7 +238,7 @@ def test_tracker_process_handles_time_faults_like_the_stage(router: Router, bus:
         m.seq = i  # the messages as a classifier would number them
     stage = TrackerStage()
     want = [stage.on_clusters(m)[0] for m in seq]  # type: ignore[arg-type]
-    proc = spawn(router, "tracker", "--robot", ROBOT)
+    proc = router.start("tracker", "tracker", "--robot", ROBOT)
     pub = zenoh_client.declare_publisher(keys.key("artrack", ROBOT, *keys.CLUSTERS))
     try:
         bus.wait(lambda: bus.last_stats("tracker") is not None, 20, "the tracker")
@@ -249,7 +249,7 @@ def test_tracker_process_handles_time_faults_like_the_stage(router: Router, bus:
                  == len(seq), 5, "the tracker's stats")
         assert proc.poll() is None
     finally:
-        stop_process(proc)
+        router.stop("tracker")
     got = bus.of("tracker/tracks")
     assert len(got) == len(seq)
     for g, w in zip(got, want, strict=True):
