@@ -117,6 +117,8 @@ class VerifiedParams(_Table):
     """Bins occluded by verified targets (eq. 6 freeze) and the completion of a verified target's surface."""
 
     frozen_sigma_max_m: float = Field(0.2, gt=0, description="σ cap inside frozen bins (inf = σ as elsewhere)")
+    # a target whose track misses a frame (a split cluster, β below the verify threshold) keeps its bins: one
+    # unfrozen scan lets bins held near w_min refresh at once and absorb a verified target for good
     freeze_hold_frames: int = Field(4, ge=1, le=1000, description="scans a Verified keeps its bins frozen "
                                                                   "(1 = the next scan only, as eq. 6 reads)")
     completion_radius_m: float = Field(0.6, ge=0, le=10, description="a frozen beam joins the eq. 4 moving beams "
@@ -273,8 +275,12 @@ class IMMParams(_Table):
     transition: tuple[tuple[float, float], tuple[float, float]] = Field(
         ((0.95, 0.05), (0.05, 0.95)), description="M[i][j] = P(mode j at k | mode i at k−1), rows CV, CT, per scan")
     mu0: tuple[float, float] = Field((0.5, 0.5), description="initial mode probabilities (CV, CT)")
+    # CV is the quiet, straight-walking model: it has the smaller total noise, so it wins on straight paths and
+    # CT (which adds turn-rate noise) in turns; people and robots hold their speed between turns (±0.22 m/s of
+    # speed drift per second). More noise widens the gates and lets a track take far clusters.
     q_cv: float = Field(0.05, ge=0, le=1e3, description="CV white-noise acceleration PSD (m²/s³)")
     q_ct: float = Field(0.1, ge=0, le=1e3, description="CT white-noise acceleration PSD (m²/s³)")
+    # ω can change by ~0.55 rad/s within a second
     q_omega: float = Field(0.3, ge=0, le=1e3, description="CT turn-rate random-walk PSD (rad²/s³)")
     sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m)")
 
@@ -292,6 +298,9 @@ class JPDAParams(_Table):
     """Joint probabilistic data association; λ and P_D are the clutter and detection models."""
 
     p_detect: float = Field(0.9, gt=0, lt=1, description="P_D, probability that a target gives a cluster")
+    # χ² gate 13.8 in 2D. The centre of gravity jumps 0.2–0.3 m when a passing person's cluster merges with a
+    # robot's and splits again; in a narrower gate (0.99: 9.2) the jump falls outside, the robot's track coasts
+    # and its bins are learned into the background; a wider one lets a coasting track take far clusters
     p_gate: float = Field(0.999, gt=0, lt=1, description="P_G, probability the χ² gate holds a detected "
                                                          "target's measurement")
     clutter_density: float = Field(0.02, gt=0, le=1e3, description="λ, false moving clusters per m² and scan")
@@ -306,13 +315,19 @@ class ManagementParams(_Table):
 
     confirm_m: int = Field(4, ge=1, le=1000, description="M of M-of-N confirmation")
     confirm_n: int = Field(6, ge=1, le=1000, description="N of M-of-N confirmation")
+    # people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
     min_speed: float = Field(0.1, ge=0, le=100, description="m/s")
     max_speed: float = Field(3.0, gt=0, le=100, description="m/s")
+    # 5σ of the centre-of-gravity noise of a walking person's cluster (σ ≈ 0.06 m per axis), and more than the
+    # wander of a static object's centre of gravity as the robot's view of it changes; much more keeps slow
+    # targets (a cart at 0.5 m/s) tentative long enough for a short detection gap to delete them unconfirmed
     min_displacement: float = Field(0.3, ge=0, le=100, description="net measured motion since birth (m)")
     hit_beta: float = Field(0.5, ge=0, le=1, description="a hit when 1 − β_0 ≥ this")
     vote_mature: float = Field(15.0, ge=0, description="highest belief at which the voting vector is mature")
     category_min_fraction: float = Field(0.5, ge=0, le=1, description="of the hits with an acceptable category")
     tentative_max_misses: int = Field(3, ge=1, le=10_000)
+    # ≈ 0.8 s at 12.5 Hz: a person passing behind another; longer, a coasting track's gate grows until it
+    # takes a far cluster in its last frames
     confirmed_max_misses: int = Field(10, ge=1, le=10_000)
     max_position_std: float = Field(1.5, gt=0, le=1000, description="m")
     merge_distance: float = Field(0.3, ge=0, le=100, description="m")
@@ -320,6 +335,7 @@ class ManagementParams(_Table):
     init_min_separation: float = Field(0.4, ge=0, le=100, description="m")
     init_velocity_std: float = Field(1.0, gt=0, le=100, description="m/s")
     init_omega_std: float = Field(0.5, gt=0, le=100, description="rad/s")
+    # a flood of clutter must not stall the tracker
     max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
 
     @model_validator(mode="after")

@@ -45,9 +45,5 @@ def transform_vectors(pose: F64, vec: F64) -> F64:
     return np.asarray(vec, dtype=float).reshape(-1, 2) @ rot(float(pose[2])).T
 
 
-def polar_to_xy(ranges: F64, angles: F64) -> F64:
-    return np.stack([ranges * np.cos(angles), ranges * np.sin(angles)], axis=-1)
-
-
 def beam_angles(n: int, angle_min: float, angle_increment: float) -> F64:
     return angle_min + angle_increment * np.arange(n, dtype=float)

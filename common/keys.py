@@ -18,7 +18,6 @@ VERIFIED = ("tracker", "verified")
 MODEL = ("classifier", "model")
 TRUTH = ("sim", "truth")
 DATA_TOPICS = (SCAN, ODOM, MOVING, CLUSTERS, TRACKS, VERIFIED, MODEL, TRUTH)
-NODES = ("driver", "background", "classifier", "tracker", "sim", "recorder", "ros2", "router")
 
 
 def sanitize(chunk: str) -> str:

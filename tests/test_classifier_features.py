@@ -21,15 +21,6 @@ from services.classifier.features import (
 INC = np.deg2rad(0.5)
 
 
-def scan_with(points_by_beam: dict[int, tuple[float, float]], n: int = 361,
-              angle_min: float = -np.pi / 2) -> np.ndarray:
-    """Ranges of a scan whose beam b returns the given laser-frame point's range (others NaN)."""
-    r = np.full(n, np.nan)
-    for b, (x, y) in points_by_beam.items():
-        r[b] = np.hypot(x, y)
-    return r
-
-
 def features_of(pts: np.ndarray, beams: np.ndarray | None = None, ranges: np.ndarray | None = None,
                 **kw: object) -> np.ndarray:
     pts = np.asarray(pts, dtype=float)

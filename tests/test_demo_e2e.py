@@ -9,7 +9,6 @@ import os
 import re
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,41 +19,41 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from common.launch import Launcher, wait_for
+from common.net import free_port
 from common.zconfig import ZenohSettings, open_session
 from services.observe.supervisor import rpc
-from tests.conftest import ROOT, artrack_cmd, free_port
 
 ROBOT = "demobot"
 STATS_NODES = ("sim", "driver", "background", "classifier", "tracker", "recorder")
 
 
 class DemoRun:
+    """``artrack demo`` as a child process; its output in ``<out>/../logs/demo.log``."""
+
     def __init__(self, out: Path, duration: float, *extra: str) -> None:
         self.out, self.port = out, free_port()
-        self.proc = subprocess.Popen(
-            artrack_cmd("demo", "--duration", f"{duration:g}", "--out", str(out), "--port", str(self.port),
-                        "--robot", ROBOT, *extra),
-            cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
+        self.launcher = Launcher(out.parent / "logs")
+        self.proc = self.launcher.start("demo", "demo", "--duration", f"{duration:g}", "--out", str(out),
+                                        "--port", str(self.port), "--robot", ROBOT, *extra)
 
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
+    @property
+    def lines(self) -> list[str]:
+        log = self.launcher.log("demo")
+        return log.read_text(errors="replace").splitlines() if log.is_file() else []
 
     def wait_line(self, pattern: str, timeout: float) -> re.Match[str]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for ln in list(self.lines):
-                if m := re.search(pattern, ln):
-                    return m
-            if self.proc.poll() is not None and not self.reader.is_alive():
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"no line matching {pattern!r}; output:\n" + "\n".join(self.lines[-30:]))
+        def match() -> re.Match[str] | None:
+            ended = self.proc.poll() is not None  # before reading: a line written just before the end counts
+            found = next((m for ln in self.lines if (m := re.search(pattern, ln))), None)
+            if found is None and ended:
+                raise AssertionError(f"the demo ended without a line matching {pattern!r}")
+            return found
+
+        try:
+            return wait_for(match, timeout, f"a line matching {pattern!r}", period=0.1)
+        except (TimeoutError, AssertionError) as exc:
+            raise AssertionError(f"{exc}; output:\n" + "\n".join(self.lines[-30:])) from None
 
     @property
     def socket(self) -> str:

@@ -16,6 +16,7 @@ from services.eval.scoring import (
     category_profiles,
     chain_ids,
     clear_mot,
+    finite_summary,
     gospa,
     nis_summary,
     recall_within,
@@ -119,6 +120,12 @@ def test_to_truth_frame_world_and_laser() -> None:
 
 
 # --------------------------------------------------------------------------- run statistics
+
+
+def test_rms_summary_skips_frames_without_a_value() -> None:
+    s = finite_summary(np.array([0.1, np.nan, 0.3, np.inf]))
+    np.testing.assert_allclose([s["mean"], s["std"], s["max"]], [0.2, 0.1, 0.3], rtol=1e-12)
+    assert all(np.isnan(v) for v in finite_summary(np.array([np.nan])).values())
 
 
 def test_nis_summary_counts_frames_inside_band() -> None:

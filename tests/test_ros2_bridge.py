@@ -381,9 +381,13 @@ def test_transient_local_markers_reach_a_late_joining_subscriber(
     late = Collector()
     sub = ROS2Subscriber("/tracks", "visualization_msgs/msg/MarkerArray", late, domain_id=71, router_port=rt.port,
                          qos=sdk_qos.QosProfile(durability=sdk_qos.QosDurability.TRANSIENT_LOCAL, history_depth=3))
-    wait_for(lambda: len(late), TIMEOUT_S, "cached MarkerArray")
-    stamps = [m.markers[1].header.stamp for m in late.items]
-    assert (stamps[-1].sec, stamps[-1].nanosec) == (100, 320_000_000)  # the last one published (k = 4)
+
+    def last_stamp() -> tuple[int, int] | None:  # the cached samples arrive one by one
+        st = late.items[-1].markers[1].header.stamp if len(late) else None
+        return (st.sec, st.nanosec) if st is not None else None
+
+    # the last one published (k = 4) reaches the late subscriber
+    wait_for(lambda: last_stamp() == (100, 320_000_000), TIMEOUT_S, "the last cached MarkerArray")
     info = get_topic_info("/tracks", domain_id=71, router_port=rt.port, verbose=True)
     assert info is not None and info.publishers[0].qos == ":1:,3:,:,:,,"
     sub.close()

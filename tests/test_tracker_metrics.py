@@ -113,13 +113,6 @@ def test_time_averaged_nis_of_a_consistent_filter_sits_inside_its_band() -> None
     assert np.mean(inside) > 0.75
 
 
-def test_summaries_for_metrics_json() -> None:
-    s = metrics.summarize_rms(np.array([0.1, np.nan, 0.3]))
-    np.testing.assert_allclose([s["mean"], s["std"], s["max"]], [0.2, 0.1, 0.3], rtol=1e-12)
-    n = metrics.summarize_nis(np.array([1.0, 3.0, np.nan]), np.array([1.5, 1.5, 1.5]), np.array([2.5, 2.5, 2.5]))
-    assert n["inside_fraction"] == 0.0 and n["mean"] == 2.0 and n["upper"] == 2.5
-
-
 def test_frequent_category_and_acceptable_categories() -> None:
     cats = np.array([[1, 1, 2, -2, -2, 2], [-2, -2, -2, -2, -2, -2], [3, -1, 3, 0, -2, 0]])
     assert management.frequent_category(cats).tolist() == [1, -1, 0]

@@ -78,9 +78,8 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   at least ``target_jump_m`` farther) of which at least ``recession_min_fraction`` of the beams have been
   pushed back by half the threshold (the surface moved away as a whole), so that a stretch of wall, a
   surface beside a box corner or a few beams of a chair leg, whose background drifts with pose errors while
-  the observer turns, are not. On mit-csail (a real robot with odometry and ICP, 4.7 Hz) the cue still
-  marks about 0.9 beams a scan of static structure (10.6 moving beams a scan instead of 9.7).
-  ``recession_threshold_m = inf`` switches it off (eq. 4 alone).
+  the observer turns, are not. On a real robot it still marks some static structure as moving (what it
+  costs: docs/evaluation.md). ``recession_threshold_m = inf`` switches it off (eq. 4 alone).
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
   than two); the history stays with the bin index, not with the moved points, so σ grows while the observer
   moves, as the paper intends ("additional uncertainty when the robotic observer is moving").

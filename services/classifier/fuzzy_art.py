@@ -135,11 +135,6 @@ class FuzzyART:
         t, m = self._tm(self._check(x))
         return resonant_category(t, m, self.rho)
 
-    def classify_batch(self, x: F64) -> NDArray[np.int64]:
-        """:meth:`classify` for each row of (n, M)."""
-        x = np.asarray(x, dtype=float).reshape(-1, self.dim)
-        return np.array([self.classify(row) for row in x], dtype=np.int64)
-
     def learn(self, x: F64) -> int:
         """One on-line step: resonate and learn, or create a category, or (at the cap) assign only."""
         i = self._check(x)

@@ -142,7 +142,7 @@ class Supervisord:
                     pass
         return info
 
-    def stop_in_order(self, names: Sequence[str], timeout_each: float = 10.0) -> None:
+    def stop_in_order(self, names: Sequence[str]) -> None:
         """Stop programs one by one (e.g. the source first, the recorder last) so data drains."""
         for name in names:
             try:

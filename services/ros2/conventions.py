@@ -33,7 +33,6 @@ HUMBLE_TYPE_HASH = "TypeHashNotSupported"
 GID_LENGTH = 16
 _ATTACHMENT = struct.Struct("<qqB16s")
 ATTACHMENT_LENGTH = _ATTACHMENT.size  # 33
-DEFAULT_ROUTER = "tcp/localhost:7447"
 
 _NAME_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 

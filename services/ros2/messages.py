@@ -96,7 +96,6 @@ from common.geometry import compose, wrap_angle
 
 from .conventions import CDR_LE_HEADER, HUMBLE_TYPE_HASH
 
-F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"

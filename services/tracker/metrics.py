@@ -49,18 +49,6 @@ def innovation_weights(mu: F64, beta_mode: F64) -> F64:
     return np.divide(w, total, out=np.zeros_like(w), where=total > 0)
 
 
-def rms_prediction_error(mu: F64, beta_mode: F64, v: F64, tracks: B1) -> float:
-    """σ_RMS of eq. 9 over the selected tracks (bool (T,)); NaN when no track is selected."""
-    if not tracks.any():
-        return float("nan")
-    return frame_metrics(mu[tracks], beta_mode[tracks], v[tracks], None)[0]
-
-
-def nis_per_track(mu: F64, beta_mode: F64, v: F64, S: F64) -> F64:
-    """ε^n of eq. 11 for every track (T,)."""
-    return frame_metrics(mu, beta_mode, v, S)[1]
-
-
 def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float, F64]:
     """σ_RMS of eq. 9 and ε^n of eq. 11 (T,) of the given tracks in one pass (ε empty without S)."""
     if mu.shape[0] == 0:
@@ -152,23 +140,3 @@ class NisWindow:
             return float("nan"), float("nan"), float("nan")
         lower, upper = nis_band(n, self.confidence)
         return sum(self.sums) / n, lower, upper
-
-
-def summarize_rms(per_frame: F64) -> dict[str, float]:
-    """metrics.json ``rms_pred_error_m``: mean, std and max of the per-frame σ_RMS (NaN frames skipped)."""
-    r = np.asarray(per_frame, dtype=float)
-    r = r[np.isfinite(r)]
-    if r.size == 0:
-        return {"mean": float("nan"), "std": float("nan"), "max": float("nan")}
-    return {"mean": float(r.mean()), "std": float(r.std()), "max": float(r.max())}
-
-
-def summarize_nis(nis: F64, lower: F64, upper: F64) -> dict[str, float]:
-    """metrics.json ``nis``: mean ε̄, mean band and the fraction of frames with ε̄ inside its band."""
-    e, lo, up = (np.asarray(a, dtype=float) for a in (nis, lower, upper))
-    ok = np.isfinite(e) & np.isfinite(lo) & np.isfinite(up)
-    if not ok.any():
-        return {"mean": float("nan"), "lower": float("nan"), "upper": float("nan"), "inside_fraction": float("nan")}
-    e, lo, up = e[ok], lo[ok], up[ok]
-    return {"mean": float(e.mean()), "lower": float(lo.mean()), "upper": float(up.mean()),
-            "inside_fraction": float(np.mean((e >= lo) & (e <= up)))}
