@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from common import schema
-from tests.conftest import ROOT, artrack_cmd, stop_process
 
 FLEET, ROBOT = "bgtest", "r1"
 N, AMIN, INC = 361, -math.pi / 2, math.pi / 360
@@ -41,15 +40,11 @@ def odom(seq: int, stamp: float) -> schema.Odom:
 @pytest.fixture
 def background(router):
     def start(*extra: str) -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen(artrack_cmd("background", "--robot", ROBOT, "--fleet", FLEET, *extra), cwd=ROOT,
-                                env=router.env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        procs.append(proc)
-        return proc
+        """``artrack background`` on the router (stopped with it at the end of the test)."""
+        return router.start(f"background-{len(router.children)}", "background", "--robot", ROBOT, "--fleet", FLEET,
+                            *extra)
 
-    procs: list[subprocess.Popen[bytes]] = []
-    yield start
-    for p in procs:
-        stop_process(p)
+    return start
 
 
 def _subscribe(session, got: queue.Queue):

@@ -15,15 +15,14 @@ import zenoh
 
 from common import schema
 from services.classifier.model import ModelStore
-from tests.conftest import ROOT, Router, artrack_cmd, stop_process
+from tests.conftest import Router, stop_process
 from tests.test_classifier_model import arc_scan, verified
 
 
 def start_classifier(router: Router, robot: str, model_file: Path, *extra: str) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        artrack_cmd("classifier", "--robot", robot, "--model-file", str(model_file), "--fleet-query-s", "1.0",
-                    *extra),
-        cwd=ROOT, env=router.env(ARTRACK_LOG_FORMAT="text"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    """``artrack classifier`` for ``robot``, logging (as text) to the router's ``classifier-<robot>.log``."""
+    return router.start(f"classifier-{robot}", "classifier", "--robot", robot, "--model-file", str(model_file),
+                        "--fleet-query-s", "1.0", *extra, env={"ARTRACK_LOG_FORMAT": "text"})
 
 
 class Bus:
@@ -151,8 +150,7 @@ def test_corrupt_model_file_is_kept_aside_and_service_runs(router: Router, zenoh
         assert len(aside) == 1 and aside[0].read_bytes() == b"garbage"
     finally:
         stop_process(proc)
-    err = proc.stderr.read().decode() if proc.stderr else ""
-    assert "refused" in err
+    assert "refused" in router.log("classifier-r3").read_text()
 
 
 def test_waits_for_feedback_of_the_previous_scan(router: Router, zenoh_client: zenoh.Session,

@@ -3,12 +3,10 @@ reopens, `artrack driver` publishing over a real router, replay of recordings an
 
 from __future__ import annotations
 
-import os
 import queue
 import subprocess
 import threading
 import time
-import tty
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -19,45 +17,11 @@ import zenoh
 from common import keys, schema
 from services.driver import s300
 from services.driver.serial_reader import SerialReader
-from tests.conftest import ROOT, Router, artrack_cmd, need_data, stop_process
+from tests.conftest import Router, need_data, stop_process
+from tests.fault import Collector, Pty
 
 ROBOT = "drvtest"
 RATE_HZ = 12.5
-
-
-class Collector:
-    """Decoded messages of one key expression, in arrival order, with (key, message) pairs."""
-
-    def __init__(self, session: zenoh.Session, key_expr: str, classes: dict[str, type[schema.Message]]) -> None:
-        self.items: list[tuple[str, schema.Message]] = []
-        self.cond = threading.Condition()
-        self.classes = classes
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            topic = key.rsplit("/", 1)[-1]
-            cls = self.classes.get(topic)
-            if cls is None:
-                return
-            msg = schema.decode(sample.payload.to_bytes(), cls)
-            with self.cond:
-                self.items.append((key, msg))
-                self.cond.notify_all()
-
-        self.sub = session.declare_subscriber(key_expr, on_sample)
-
-    def of(self, topic: str) -> list[schema.Message]:
-        with self.cond:
-            return [m for k, m in self.items if k.endswith("/" + topic)]
-
-    def wait(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(f"timed out waiting for {what}")
-                self.cond.wait(min(left, 0.1))
 
 
 @pytest.fixture
@@ -69,30 +33,7 @@ def bus(router: Router, zenoh_client: zenoh.Session) -> Iterator[Collector]:
 
 
 def driver(router: Router, *args: str) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(artrack_cmd("driver", "--robot", ROBOT, *args), cwd=ROOT, env=router.env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-class Pty:
-    """A pseudo-terminal pair in raw mode, reachable through a symlink that survives reopening."""
-
-    def __init__(self, link: Path) -> None:
-        self.link = link
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        tmp = link.with_suffix(".new")
-        os.symlink(os.ttyname(self.slave), tmp)
-        os.replace(tmp, link)
-
-    def write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            n = os.write(self.master, view)
-            view = view[n:]
-
-    def close(self) -> None:
-        os.close(self.master)
-        os.close(self.slave)
+    return router.start("driver", "driver", "--robot", ROBOT, *args)
 
 
 def _words(rng: np.random.Generator, n: int = 541) -> np.ndarray:
@@ -255,7 +196,7 @@ def test_replay_of_mit_csail_publishes_odometry_then_scan_in_order(router: Route
     path = need_data("mit-csail.clf.gz")
     proc = driver(router, "--recording", str(path), "--speed", "fast")
     try:
-        assert proc.wait(timeout=90) == 0, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+        assert proc.wait(timeout=90) == 0, router.tail("driver")
         bus.wait(lambda: len(bus.of("scan")) == 1988, 20, "1988 scans")
     finally:
         stop_process(proc)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import struct
-import subprocess
 import threading
 import time
 
@@ -13,6 +12,7 @@ import zenoh
 from websockets.sync.client import connect
 
 from common import schema
+from common.net import accepts, free_port
 from services.observe.foxglove import (
     TOPICS,
     cluster_points,
@@ -22,7 +22,7 @@ from services.observe.foxglove import (
     point_cloud,
     track_scene,
 )
-from tests.conftest import ROOT, Router, artrack_cmd, free_port, stop_process, wait_port
+from tests.conftest import Router
 
 ROBOT = "foxbot"
 T0 = 1.8e9  # wall-clock stamps, so the bridge keeps them and the bytes are predictable
@@ -77,8 +77,7 @@ def test_scene_of_tracks_has_one_entity_per_track_with_its_velocity() -> None:
 
 def test_foxglove_advertises_channels_and_streams_messages(router: Router, zenoh_client: zenoh.Session) -> None:
     port = free_port()
-    bridge = subprocess.Popen(artrack_cmd("foxglove", "--port", str(port), "--duration", "60"), cwd=ROOT,
-                              env=router.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    router.start("foxglove", "foxglove", "--port", str(port), "--duration", "60")
     stop = threading.Event()
     sent: dict[int, tuple[schema.Scan, schema.Tracks]] = {}
 
@@ -97,7 +96,7 @@ def test_foxglove_advertises_channels_and_streams_messages(router: Router, zenoh
             k += 1
 
     try:
-        wait_port(port, 20)
+        router.wait_for(lambda: accepts(port), 20, f"the Foxglove server on port {port}")
         # foxglove-sdk 0.30 speaks "foxglove.sdk.v1" (the successor of "foxglove.websocket.v1"); offer both.
         with connect(f"ws://127.0.0.1:{port}", open_timeout=10,
                      subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:  # type: ignore[list-item]
@@ -132,7 +131,7 @@ def test_foxglove_advertises_channels_and_streams_messages(router: Router, zenoh
             assert min(len(v) for v in got.values()) >= 3, {k: len(v) for k, v in got.items()}
     finally:
         stop.set()
-        stop_process(bridge)  # type: ignore[arg-type]
+        code = router.stop("foxglove")
     # The bytes are exactly the Foxglove encoding of the messages published on the bus.
     expected_scans = {laser_scan(s).encode() for s, _ in sent.values()}
     expected_tracks = {track_scene(t).encode() for _, t in sent.values()}
@@ -144,4 +143,4 @@ def test_foxglove_advertises_channels_and_streams_messages(router: Router, zenoh
     assert all(p in {cluster_scene(clusters(k)).encode() for k in sent} for p in got["/clusters"])
     stats = [json.loads(p) for p in got["/stats"]]
     assert all(s["node"] == "tracker" and s["frames_out"] == 2 * s["frames_in"] for s in stats)
-    assert bridge.returncode == 0, bridge.stderr.read().decode() if bridge.stderr else ""  # type: ignore
+    assert code == 0, router.tail("foxglove")

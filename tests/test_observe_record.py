@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -49,14 +48,14 @@ def wait_recorder(session: zenoh.Session, timeout: float = 30.0) -> None:
         raise TimeoutError("the recorder published no stats")
 
 
-def start_recorder(router: Router, out: Path, key: str) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(artrack_cmd("record", "-o", str(out), "--key", key, "--robot", "rec"),
-                            cwd=ROOT, env=router.env(), stderr=subprocess.PIPE)
+def start_recorder(router: Router, out: Path, key: str) -> str:
+    """``artrack record`` of ``key`` into ``out`` on the router; its name there."""
+    router.start(name := f"record-{out.stem}", "record", "-o", str(out), "--key", key, "--robot", "rec")
+    return name
 
 
-def stop_recorder(proc: subprocess.Popen[bytes]) -> None:
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(15) == 0, proc.stderr.read().decode() if proc.stderr else ""
+def stop_recorder(router: Router, name: str) -> None:
+    assert router.stop(name, timeout=15) == 0, router.tail(name)
 
 
 def read_mcap(path: Path) -> list[tuple[str, str, str, int, int, bytes]]:
@@ -90,7 +89,7 @@ def test_record_then_replay_is_byte_identical(router: Router, zenoh_client: zeno
             time.sleep(0.005)
         time.sleep(0.5)
     finally:
-        stop_recorder(rec)
+        stop_recorder(router, rec)
 
     recorded = read_mcap(first)
     assert [(t, d) for t, *_, d in recorded] == sent
@@ -112,7 +111,7 @@ def test_record_then_replay_is_byte_identical(router: Router, zenoh_client: zeno
         assert replay.returncode == 0, replay.stderr.decode()
         time.sleep(0.5)
     finally:
-        stop_recorder(rec2)
+        stop_recorder(router, rec2)
     replayed = read_mcap(second)
     assert [(t, d) for t, *_, d in replayed] == sent
     def stamps(rows: list[tuple[str, str, str, int, int, bytes]]) -> list[int]:
@@ -128,6 +127,6 @@ def test_recorder_file_is_valid_after_sigterm_with_no_messages(router: Router, z
     try:
         wait_recorder(zenoh_client)
     finally:
-        stop_recorder(rec)
+        stop_recorder(router, rec)
     assert out.exists() and not (tmp_path / "empty.mcap.part").exists()
     assert read_mcap(out) == []

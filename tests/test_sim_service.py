@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import select
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -15,7 +14,7 @@ import numpy as np
 from common import schema
 from services.sim.scenario import load_scenario
 from services.sim.simulator import Simulator, odom_message, truth_message
-from tests.conftest import ROOT, artrack_cmd, stop_process
+from tests.conftest import Router
 
 SCENARIO = """
 name = "svc"
@@ -30,12 +29,9 @@ waypoints = [[3, 1], [6, -1]]
 """
 
 
-def wait_link(link: Path, proc: subprocess.Popen[bytes], timeout: float = 15.0) -> int:
-    deadline = time.monotonic() + timeout
-    while not link.is_symlink():
-        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-        assert time.monotonic() < deadline, "the pty link never appeared"
-        time.sleep(0.02)
+def wait_link(router: Router, link: Path, timeout: float = 15.0) -> int:
+    """The sim's pseudo-terminal, opened for reading once its link appears (ChildDied if the sim dies)."""
+    router.wait_for(link.is_symlink, timeout, f"the pty link {link}", period=0.02)
     return os.open(link, os.O_RDONLY | os.O_NOCTTY)
 
 
@@ -79,16 +75,14 @@ def test_sim_streams_the_fast_mode_telegrams_and_publishes_odom_and_truth(router
     stats = Collector(zenoh_client, "artrack/simtest/sim/stats", schema.Stats)
     time.sleep(0.3)
     link = tmp_path / "s300"
-    proc = subprocess.Popen(artrack_cmd("sim", str(scenario), "--pty-link", str(link), "--speed", "4",
-                                        "--robot", "simtest"), cwd=ROOT, env=router.env(),
-                            stderr=subprocess.PIPE)
+    proc = router.start("sim", "sim", str(scenario), "--pty-link", str(link), "--speed", "4", "--robot", "simtest")
     try:
-        fd = wait_link(link, proc)
+        fd = wait_link(router, link)
         got = read_bytes(fd, len(expected), timeout=10.0)
         os.close(fd)
         assert proc.wait(20) == 0
     finally:
-        stop_process(proc)
+        router.stop("sim")
     assert len(frames) == 20 and got == expected  # byte-identical to the fast mode
     assert not link.exists()  # the link is removed at the end
     time.sleep(0.3)
@@ -115,12 +109,11 @@ def test_lockstep_waits_for_the_pipeline(router, zenoh_client, tmp_path) -> None
     link = tmp_path / "s300"
     tracks_pub = zenoh_client.declare_publisher("artrack/lock/tracker/tracks")
     # --speed 1000: without lockstep all six frames would come at once
-    proc = subprocess.Popen(artrack_cmd("sim", str(scenario), "--pty-link", str(link), "--speed", "1000",
-                                        "--lockstep", "--lockstep-timeout", "20", "--robot", "lock"),
-                            cwd=ROOT, env=router.env(), stderr=subprocess.PIPE)
+    proc = router.start("sim", "sim", str(scenario), "--pty-link", str(link), "--speed", "1000", "--lockstep",
+                        "--lockstep-timeout", "20", "--robot", "lock")
     tokens = []
     try:
-        fd = wait_link(link, proc)
+        fd = wait_link(router, link)
         # no driver or tracker yet: nothing is written
         assert read_bytes(fd, 1, timeout=1.0) == b""
         tokens.append(zenoh_client.liveliness().declare_token("artrack/lock/driver/alive"))
@@ -136,7 +129,7 @@ def test_lockstep_waits_for_the_pipeline(router, zenoh_client, tmp_path) -> None
         os.close(fd)
         assert proc.wait(20) == 0
     finally:
-        stop_process(proc)
+        router.stop("sim")
         for t in tokens:
             t.undeclare()
     assert got == list(range(6))
@@ -152,10 +145,9 @@ def test_a_late_reader_gets_fresh_telegrams_not_a_backlog(router, zenoh_client, 
     truths = Collector(zenoh_client, "artrack/late/sim/truth", schema.Truth)
     time.sleep(0.3)
     link = tmp_path / "s300"
-    proc = subprocess.Popen(artrack_cmd("sim", str(scenario), "--pty-link", str(link), "--speed", "25",
-                                        "--robot", "late"), cwd=ROOT, env=router.env(), stderr=subprocess.PIPE)
+    proc = router.start("sim", "sim", str(scenario), "--pty-link", str(link), "--speed", "25", "--robot", "late")
     try:
-        fd = wait_link(link, proc)
+        fd = wait_link(router, link)
         deadline = time.monotonic() + 20
         while len(truths.msgs) < 50 and time.monotonic() < deadline:  # every frame written, none read
             time.sleep(0.02)
@@ -163,7 +155,7 @@ def test_a_late_reader_gets_fresh_telegrams_not_a_backlog(router, zenoh_client, 
         os.close(fd)
         assert proc.wait(20) == 0
     finally:
-        stop_process(proc)
+        router.stop("sim")
     telegrams, _ = decode_bytes(got)
     assert len(truths.msgs) == 50
     assert 0 < len(got) <= 24 * 1024, len(got)  # at most the kernel's pty buffer, not the 55 kB backlog
@@ -187,20 +179,15 @@ def test_the_driver_reads_the_sim_pty_like_a_serial_port(router, zenoh_client, t
 
     sub = zenoh_client.declare_subscriber("artrack/e2e/driver/scan", on_scan)
     token = zenoh_client.liveliness().declare_token("artrack/e2e/tracker/alive")
-    sim = subprocess.Popen(artrack_cmd("sim", str(scenario), "--pty-link", str(link), "--speed", "4",
-                                       "--lockstep", "--robot", "e2e"), cwd=ROOT, env=router.env(),
-                           stderr=subprocess.PIPE)
-    driver = None
+    sim = router.start("sim", "sim", str(scenario), "--pty-link", str(link), "--speed", "4", "--lockstep",
+                       "--robot", "e2e")
     try:
-        os.close(wait_link(link, sim))
-        driver = subprocess.Popen(artrack_cmd("driver", "--serial", str(link), "--clock", "scan", "--robot", "e2e"),
-                                  cwd=ROOT, env=router.env(), stderr=subprocess.PIPE)
+        os.close(wait_link(router, link))
+        router.start("driver", "driver", "--serial", str(link), "--clock", "scan", "--robot", "e2e")
         assert sim.wait(60) == 0
         time.sleep(0.5)
     finally:
-        stop_process(sim)
-        if driver is not None:
-            stop_process(driver)
+        router.stop_all()
         token.undeclare()
         sub.undeclare()
     fov = Simulator(load_scenario(scenario)).fov

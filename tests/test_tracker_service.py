@@ -4,7 +4,6 @@ message, a walking target confirmed and verified, bad payloads and NaN clusters 
 from __future__ import annotations
 
 import json
-import subprocess
 import threading
 import time
 
@@ -13,7 +12,7 @@ import zenoh
 
 from common import schema
 from common.config import Params
-from tests.conftest import ROOT, Router, artrack_cmd, stop_process
+from tests.conftest import Router
 from tests.test_tracker_pipeline import clusters, walker
 
 ROBOT = "trk-test"
@@ -21,9 +20,8 @@ ROBOT = "trk-test"
 
 def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_client: zenoh.Session) -> None:
     # a non-default tree: the occluded spans are widened by 3 beams instead of 2
-    proc = subprocess.Popen(artrack_cmd("tracker", "--robot", ROBOT, "--set", "tracker.occlusion_margin_beams=3"),
-                            cwd=ROOT, env=router.env(ARTRACK_LOG_FORMAT="json"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = router.start("tracker", "tracker", "--robot", ROBOT, "--set", "tracker.occlusion_margin_beams=3",
+                        env={"ARTRACK_LOG_FORMAT": "json"})
     received: list[tuple[str, schema.Message]] = []
     stats: list[schema.Stats] = []
     lock = threading.Lock()
@@ -46,10 +44,7 @@ def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_cl
                                          congestion_control=zenoh.CongestionControl.BLOCK,
                                          reliability=zenoh.Reliability.RELIABLE)
     try:
-        deadline = time.monotonic() + 20
-        while not list(zenoh_client.liveliness().get(f"artrack/{ROBOT}/tracker/alive", timeout=1.0)):
-            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-            assert time.monotonic() < deadline, "tracker did not come up"
+        router.wait_alive(zenoh_client, "artrack", ROBOT, ("tracker",), 20)
         time.sleep(0.5)  # let its subscription propagate through the router
         n = 40
         for k in range(n):
@@ -70,8 +65,8 @@ def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_cl
         for s in subs:
             s.undeclare()
         pub.undeclare()
-        stop_process(proc)
-    first_log_line = json.loads(proc.stderr.readline()) if proc.stderr else {}
+        router.stop("tracker")
+    first_log_line = json.loads(router.log("tracker").read_text().splitlines()[0])
     with lock:
         order = [(t, m.scan_seq) for t, m in received]  # type: ignore[attr-defined]
         last_stats = stats[-1]
