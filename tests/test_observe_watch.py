@@ -13,7 +13,7 @@ import zenoh
 
 from common import schema
 from services.observe.watch import NodeHealth, plain_lines, track_rows
-from tests.conftest import ROOT, Router, artrack_cmd, start_router, stop_process, wait_for
+from tests.conftest import Router, wait_for
 
 ROBOT = "watchbot"
 STATE = np.array([[1.0, 0.6, 2.0, 0.8, 0.0], [-3.0, 0.0, 0.5, -1.5, 0.1]])
@@ -103,12 +103,10 @@ def test_watch_json_is_strict_json_with_nan_as_null_at_any_depth() -> None:
 def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client: zenoh.Session) -> None:
     robot = FakeRobot(zenoh_client)
     robot.thread.start()
-    watch = subprocess.Popen(artrack_cmd("watch", "--json", "--period", "0.5", "--duration", "30"),
-                             cwd=ROOT, env=router.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True)
+    watch = router.start("watch", "watch", "--json", "--period", "0.5", "--duration", "30", stdout=subprocess.PIPE)
     lines: list[dict] = []
     reader = threading.Thread(target=lambda: [lines.append(json.loads(ln)) for ln in watch.stdout  # type: ignore
-                                              if ln.startswith("{")], daemon=True)
+                                              if ln.startswith(b"{")], daemon=True)
     reader.start()
 
     def snapshot(pred, timeout: float) -> dict:  # type: ignore[no-untyped-def]
@@ -117,7 +115,6 @@ def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client:
         return wait_for(lambda: next((snap for snap in lines[seen:] if pred(snap)), None), timeout,
                         "a watch snapshot as expected", period=0.1)
 
-    second = None
     try:
         up = snapshot(lambda s: s["connected"] and len(s["tracks"]) == 2 and
                       {n["node"] for n in s["nodes"] if n["status"] == "up"} >= {"driver", "tracker"}, 15)
@@ -127,17 +124,15 @@ def test_watch_live_robot_goes_away_and_comes_back(router: Router, zenoh_client:
         # the router's own token (robot = this host) is listed too
         assert {(n["node"], n["status"]) for n in up["nodes"] if n["robot"] != ROBOT} == {("router", "up")}
 
-        stop_process(router.proc)  # the robot goes away
+        router.stop("router")  # the robot goes away
         gone = snapshot(lambda s: not s["connected"], 10)
         assert gone["tracks"] == [] and all(n["status"] == "down" for n in gone["nodes"])
 
-        second = start_router(router.port)  # and comes back on the same address
+        router.start_router("router-again", router.port)  # and comes back on the same address
         back = snapshot(lambda s: s["connected"] and len(s["tracks"]) == 2 and
                         all(n["status"] == "up" for n in s["nodes"]), 20)
         assert back["scans"] > up["scans"]
     finally:
         robot.stop.set()
-        stop_process(watch)  # type: ignore[arg-type]
-        if second is not None:
-            stop_process(second.proc)
-    assert watch.returncode == 0, watch.stderr.read() if watch.stderr else ""  # type: ignore[union-attr]
+        code = router.stop("watch")
+    assert code == 0, router.tail("watch")

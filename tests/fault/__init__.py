@@ -7,6 +7,7 @@ feeder that plays the driver in lockstep. Processes are started and waited for w
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -103,6 +104,19 @@ class Collector:
 
     def close(self) -> None:
         self.sub.undeclare()
+
+
+def log_records(log: Path) -> list[dict[str, object]]:
+    """The JSON records of a service's log file (other lines skipped)."""
+    out = []
+    for line in log.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict):
+            out.append(rec)
+    return out
 
 
 PIPELINE = ("background", "classifier", "tracker")

@@ -9,7 +9,6 @@ chmod does not stop root, a read-only remount does). Without the right to mount,
 from __future__ import annotations
 
 import errno
-import json
 import os
 import subprocess
 from collections.abc import Iterator
@@ -23,7 +22,7 @@ from common import keys, schema
 from services.classifier.model import ModelFileError, ModelStore
 from services.classifier.pipeline import ClassifierStage
 from tests.conftest import Router
-from tests.fault import Collector, wait_for
+from tests.fault import Collector, log_records, wait_for
 
 ROBOT = "diskfault"
 
@@ -208,15 +207,7 @@ def _extra(bus: Collector) -> dict[str, object]:
 
 
 def _log_errors(log: Path) -> list[str]:
-    out = []
-    for line in log.read_text(errors="replace").splitlines():
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        if rec.get("level") in ("warning", "error"):
-            out.append(str(rec.get("msg")))
-    return out
+    return [str(r.get("msg")) for r in log_records(log) if r.get("level") in ("warning", "error")]
 
 
 def test_classifier_survives_a_read_only_and_a_full_disk(router: Router, bus: Collector, small_fs: Tmpfs,

@@ -10,7 +10,6 @@ The supervisord configuration is written with ``services.observe.supervisor.rend
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import threading
@@ -25,7 +24,7 @@ import zenoh
 from common import keys, schema
 from services.observe.supervisor import Program, Supervisord, render_config
 from tests.conftest import ROOT, Router, artrack_cmd
-from tests.fault import Collector, wait_for
+from tests.fault import Collector, log_records, wait_for
 
 ROBOT = "procfault"
 FLEET = "artrack"
@@ -96,15 +95,7 @@ def _pid(sup: Supervisord, name: str, states: tuple[str, ...] = ("RUNNING",)) ->
 
 
 def _restored_categories(log: Path) -> list[int]:
-    out = []
-    for line in log.read_text(errors="replace").splitlines():
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        if rec.get("msg") == "model restored":
-            out.append(int(rec["categories"]))
-    return out
+    return [int(r["categories"]) for r in log_records(log) if r.get("msg") == "model restored"]  # type: ignore[call-overload]
 
 
 def test_kill_9_each_service_during_a_scenario(router: Router, zenoh_client: zenoh.Session,
