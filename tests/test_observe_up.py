@@ -4,16 +4,14 @@ a serial port that then starts sending is what `artrack demo` does, with the sim
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import time
 from pathlib import Path
 
 import psutil
-import zenoh
 
 from common import schema
+from common.launch import Launcher, alive_nodes
 from common.zconfig import ZenohSettings, open_session
 from tests.conftest import ROOT, artrack_cmd, free_port
 
@@ -21,31 +19,23 @@ ROBOT = "upbot"
 SERVICES = ("router", "driver", "background", "classifier", "tracker")
 
 
-def alive_nodes(session: zenoh.Session) -> set[str]:
-    return {str(r.ok.key_expr).split("/")[2] for r in session.liveliness().get(f"artrack/{ROBOT}/*/alive",
-                                                                              timeout=1.0) if r.ok}
-
-
 def test_up_runs_the_robot_services_and_stops_them(tmp_path: Path) -> None:
     port = free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), ARTRACK_LISTEN=f"tcp/127.0.0.1:{port}",
-               ARTRACK_CONNECT=f"tcp/127.0.0.1:{port}", ARTRACK_SERIAL=str(tmp_path / "s300"),
-               ARTRACK_ROBOT=ROBOT, ARTRACK_RUN_DIR=str(tmp_path / "run"), ARTRACK_LOG_DIR=str(tmp_path / "log"),
-               ARTRACK_STATE_DIR=str(tmp_path / "state"))
-    up = subprocess.Popen(artrack_cmd("up"), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
+    launcher = Launcher(tmp_path / "logs", env={
+        "ARTRACK_LISTEN": f"tcp/127.0.0.1:{port}", "ARTRACK_CONNECT": f"tcp/127.0.0.1:{port}",
+        "ARTRACK_SERIAL": str(tmp_path / "s300"), "ARTRACK_ROBOT": ROBOT, "ARTRACK_RUN_DIR": str(tmp_path / "run"),
+        "ARTRACK_LOG_DIR": str(tmp_path / "log"), "ARTRACK_STATE_DIR": str(tmp_path / "state")})
+    env = launcher.child_env
+    up = launcher.start("up", "up")
     session = open_session(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
     stats: dict[str, schema.Stats] = {}
     sub = session.declare_subscriber(f"artrack/{ROBOT}/*/stats", lambda s: stats.__setitem__(
         str(s.key_expr).split("/")[2], schema.decode(s.payload.to_bytes(), schema.Stats)))
     children: list[psutil.Process] = []
     try:
-        deadline = time.monotonic() + 60
-        while (set(SERVICES) - alive_nodes(session) or set(SERVICES) - {"router"} - set(stats)) \
-                and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert alive_nodes(session) >= set(SERVICES)
-        assert set(stats) >= set(SERVICES) - {"router"}  # the router publishes a token only
+        # every service on the bus, and each but the router (a token only) with stats
+        launcher.wait_for(lambda: set(SERVICES) <= alive_nodes(session, "artrack", ROBOT)
+                          and set(SERVICES) - {"router"} <= set(stats), 60, "every service alive", period=0.2)
         children = psutil.Process(up.pid).children(recursive=True)
         assert len(children) >= len(SERVICES)
         states: dict[str, str] = {}
@@ -61,8 +51,7 @@ def test_up_runs_the_robot_services_and_stops_them(tmp_path: Path) -> None:
     finally:
         sub.undeclare()
         session.close()
-        up.send_signal(signal.SIGTERM)  # `artrack up` became supervisord: it stops every program
-        rc = up.wait(40)
+        rc = launcher.stop("up", timeout=40)  # `artrack up` became supervisord: SIGTERM stops every program
     assert rc == 0
     assert not [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     assert (tmp_path / "log" / "driver.log").exists()
