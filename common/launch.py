@@ -20,7 +20,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -64,11 +63,6 @@ def wait_for(cond: Callable[[], T], timeout: float, what: str, *, period: float 
         time.sleep(period)
 
 
-def wait_port(port: int, timeout: float = 15.0) -> None:
-    """Until something accepts connections on 127.0.0.1:``port``."""
-    wait_for(lambda: accepts(port), timeout, f"something listening on 127.0.0.1:{port}")
-
-
 class ChildDied(RuntimeError):
     """A child exited with an error while the launcher waited; the message ends with the tail of its log."""
 
@@ -85,9 +79,9 @@ class Launcher:
     """Child processes of one run, by name (see the module docstring). A context manager: leaving it stops
     every child."""
 
-    def __init__(self, logdir: str | Path | None = None, *, env: Mapping[str, str] | None = None,
+    def __init__(self, logdir: str | Path, *, env: Mapping[str, str] | None = None,
                  params: Params | None = None) -> None:
-        self.logdir = Path(logdir) if logdir is not None else Path(tempfile.mkdtemp(prefix="artrack-"))
+        self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
         #: the environment of every child
         self.child_env = {k: v for k, v in os.environ.items() if k not in BUS_ENV}

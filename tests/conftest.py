@@ -3,13 +3,12 @@ connect to it), and the shared data folder."""
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from common.launch import Launcher, artrack_command, wait_for, wait_port  # noqa: F401  (used through this module)
+from common.launch import Launcher, artrack_command, wait_for  # noqa: F401  (used by tests through this module)
 from common.net import free_port  # noqa: F401  (used by tests through this module)
 from common.processes import stop_process  # noqa: F401  (used by tests through this module)
 
@@ -22,23 +21,15 @@ class Router(Launcher):
     """``artrack router`` on a loopback port, and the launcher of the processes that connect to it: every
     child it starts gets ``ARTRACK_ZENOH_CONNECT`` = its endpoint; logs in ``logdir``."""
 
-    def __init__(self, logdir: str | Path | None = None, port: int | None = None, *extra: str) -> None:
+    def __init__(self, logdir: str | Path, port: int | None = None, *extra: str) -> None:
         super().__init__(logdir)
         self.port = port or free_port()
         self.endpoint = self.start_router("router", self.port, *extra)
         self.child_env["ARTRACK_ZENOH_CONNECT"] = self.endpoint
 
-    @property
-    def proc(self):  # type: ignore[no-untyped-def]
-        return self.process("router")
-
     def env(self, **extra: str) -> dict[str, str]:
         """Environment for a child process, started by hand, that should connect to this router."""
         return {**self.child_env, **extra}
-
-
-def start_router(port: int | None = None, *extra: str) -> Router:
-    return Router(tempfile.mkdtemp(prefix="artrack-test-"), port, *extra)
 
 
 @pytest.fixture

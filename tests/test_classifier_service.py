@@ -4,7 +4,6 @@ a corrupt model file, and waiting for the tracker's feedback."""
 from __future__ import annotations
 
 import queue
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -15,7 +14,7 @@ import zenoh
 
 from common import schema
 from services.classifier.model import ModelStore
-from tests.conftest import Router, stop_process
+from tests.conftest import Router
 from tests.test_classifier_model import arc_scan, verified
 
 
@@ -96,7 +95,7 @@ def wait_file_version(path: Path, version: int, timeout: float = 10.0) -> schema
 
 def test_model_survives_kill_9(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
     path = tmp_path / "r1" / "model.msgpack"
-    proc = start_classifier(router, "r1", path)
+    start_classifier(router, "r1", path)
     bus = Bus(zenoh_client, "r1")
     try:
         learn_legs(bus, 12)
@@ -105,9 +104,8 @@ def test_model_survives_kill_9(router: Router, zenoh_client: zenoh.Session, tmp_
         published = bus.wait_model(12)
         on_disk = wait_file_version(path, published.version)
         assert on_disk.weights.shape == (1, 28) and on_disk.votes[0] >= 10.0  # 12 votes, ≥ 1 forgotten
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-        proc = start_classifier(router, "r1", path)
+        router.kill("classifier-r1")
+        start_classifier(router, "r1", path)
         restored = bus.query_model()
         assert restored.version == on_disk.version
         np.testing.assert_array_equal(restored.weights, on_disk.weights)
@@ -115,33 +113,31 @@ def test_model_survives_kill_9(router: Router, zenoh_client: zenoh.Session, tmp_
         c = bus.scan(arc_scan(100, (2.0, 0.35)))
         assert c.category.tolist() == [0] and c.dominant.tolist() == [True]
     finally:
-        stop_process(proc)
+        router.stop("classifier-r1")
 
 
 def test_new_robot_recognises_fleet_shapes_from_first_frame(router: Router, zenoh_client: zenoh.Session,
                                                             tmp_path: Path) -> None:
-    p1 = start_classifier(router, "r1", tmp_path / "r1.msgpack")
-    procs = [p1]
+    start_classifier(router, "r1", tmp_path / "r1.msgpack")
     try:
         bus1 = Bus(zenoh_client, "r1")
         learn_legs(bus1, 6)
         bus1.wait_model(6)
-        procs.append(start_classifier(router, "r2", tmp_path / "r2.msgpack"))
+        start_classifier(router, "r2", tmp_path / "r2.msgpack")
         bus2 = Bus(zenoh_client, "r2")
         first = bus2.scan(arc_scan(0, (2.5, -0.4)))
         assert first.category.tolist() == [0] and first.dominant.tolist() == [True]
         assert first.votes.tolist() == bus1.query_model().votes.tolist() and first.votes[0] >= 5.0
         assert bus2.query_model().weights.shape == (0, 28)  # r2's own model is still empty
     finally:
-        for p in procs:
-            stop_process(p)
+        router.stop_all()
 
 
 def test_corrupt_model_file_is_kept_aside_and_service_runs(router: Router, zenoh_client: zenoh.Session,
                                                            tmp_path: Path) -> None:
     path = tmp_path / "model.msgpack"
     path.write_bytes(b"garbage")
-    proc = start_classifier(router, "r3", path)
+    start_classifier(router, "r3", path)
     try:
         bus = Bus(zenoh_client, "r3")
         c = bus.scan(arc_scan(0, (2.0, 0.3)))
@@ -149,7 +145,7 @@ def test_corrupt_model_file_is_kept_aside_and_service_runs(router: Router, zenoh
         aside = list(tmp_path.glob("model.msgpack.rejected-*"))
         assert len(aside) == 1 and aside[0].read_bytes() == b"garbage"
     finally:
-        stop_process(proc)
+        router.stop("classifier-r3")
     assert "refused" in router.log("classifier-r3").read_text()
 
 
@@ -157,7 +153,7 @@ def test_waits_for_feedback_of_the_previous_scan(router: Router, zenoh_client: z
                                                  tmp_path: Path) -> None:
     """With a live tracker that has sent Verified before, scan k is classified only after Verified k−1
     (here it arrives 0.3 s late, inside a 5 s wait), so scan k already sees what k−1 taught."""
-    proc = start_classifier(router, "r4", tmp_path / "m.msgpack", "--feedback-wait-ms", "5000")
+    start_classifier(router, "r4", tmp_path / "m.msgpack", "--feedback-wait-ms", "5000")
     token: Any = zenoh_client.liveliness().declare_token("artrack/r4/tracker/alive")
     try:
         bus = Bus(zenoh_client, "r4")
@@ -174,12 +170,12 @@ def test_waits_for_feedback_of_the_previous_scan(router: Router, zenoh_client: z
         assert c2.scan_seq == 2 and c2.category.tolist() == [0]
     finally:
         token.undeclare()
-        stop_process(proc)
+        router.stop("classifier-r4")
 
 
 def test_model_saved_at_shutdown(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
     path = tmp_path / "model.msgpack"
-    proc = start_classifier(router, "r5", path, "--feedback-wait-ms", "5000")
+    start_classifier(router, "r5", path, "--feedback-wait-ms", "5000")
     token: Any = zenoh_client.liveliness().declare_token("artrack/r5/tracker/alive")
     try:
         bus = Bus(zenoh_client, "r5")
@@ -187,8 +183,7 @@ def test_model_saved_at_shutdown(router: Router, zenoh_client: zenoh.Session, tm
         final = bus.scan(arc_scan(3, (2.0, 0.33)))  # gated: processed after Verified 2 was learned
         assert final.votes[0] >= 2.0
     finally:
-        proc.terminate()
-        assert proc.wait(10) == 0
+        assert router.stop("classifier-r5", timeout=10) == 0
         token.undeclare()
     saved = ModelStore(path).load()
     assert saved is not None and saved.weights.shape == (1, 28)

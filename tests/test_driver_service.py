@@ -17,7 +17,7 @@ import zenoh
 from common import keys, schema
 from services.driver import s300
 from services.driver.serial_reader import SerialReader
-from tests.conftest import Router, need_data, stop_process
+from tests.conftest import Router, need_data
 from tests.fault import Collector, Pty
 
 ROBOT = "drvtest"
@@ -178,7 +178,7 @@ def test_driver_process_reconnects_and_loses_no_intact_telegram(router: Router, 
         bus.wait(stats_say(telegrams=30), 5, "stats to count 30 telegrams")
         assert proc.poll() is None
     finally:
-        stop_process(proc)
+        router.stop("driver")
         port.close()
     scans: list[schema.Scan] = bus.of("scan")  # type: ignore[assignment]
     assert [s.scan_number for s in scans] == sent
@@ -199,7 +199,7 @@ def test_replay_of_mit_csail_publishes_odometry_then_scan_in_order(router: Route
         assert proc.wait(timeout=90) == 0, router.tail("driver")
         bus.wait(lambda: len(bus.of("scan")) == 1988, 20, "1988 scans")
     finally:
-        stop_process(proc)
+        router.stop("driver")
     with bus.cond:
         data = [(k.rsplit("/", 1)[-1], m) for k, m in bus.items if not k.endswith("/stats")]
     assert len(data) == 2 * 1988
@@ -232,7 +232,7 @@ def test_capture_replay_with_scan_clock(router: Router, bus: Collector, tmp_path
         assert proc.wait(timeout=60) == 0
         bus.wait(lambda: len(bus.of("scan")) == 20, 10, "20 scans")
     finally:
-        stop_process(proc)
+        router.stop("driver")
     scans: list[schema.Scan] = bus.of("scan")  # type: ignore[assignment]
     assert [s.scan_number for s in scans] == [40 + 2 * k for k in range(20)]
     assert [s.stamp for s in scans] == pytest.approx([(40 + 2 * k) / 25 for k in range(20)])
@@ -274,7 +274,7 @@ def test_lockstep_waits_for_the_tracker_and_for_tracks_of_each_scan(router: Rout
         token.undeclare()
         bus.wait(lambda: len(bus.of("scan")) == 71, 10, "71 scans")
     finally:
-        stop_process(proc)
+        router.stop("driver")
         todo.put(None)
         worker.join(5)
         sub.undeclare()

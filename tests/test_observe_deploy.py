@@ -18,7 +18,7 @@ import zenoh
 
 from services.cli import COMMANDS
 from services.observe.up import robot_environment
-from tests.conftest import ROOT, artrack_cmd, free_port, start_router, stop_process
+from tests.conftest import ROOT, Router, artrack_cmd
 
 DEPLOY = ROOT / "deploy"
 UNITS = sorted((DEPLOY / "systemd").glob("artrack-*.service"))
@@ -116,14 +116,10 @@ def test_zenoh_configs_robot_router_and_laptop_client() -> None:
     assert get(laptop, "scouting/multicast/enabled") is False
 
 
-def test_laptop_watch_reaches_a_router_started_with_the_robot_config() -> None:
-    port = free_port()
-    router = start_router(port, "--zenoh-config", str(DEPLOY / "zenoh" / "robot.json5"), "--robot", "cfgbot")
-    try:
+def test_laptop_watch_reaches_a_router_started_with_the_robot_config(tmp_path: Path) -> None:
+    with Router(tmp_path, None, "--zenoh-config", str(DEPLOY / "zenoh" / "robot.json5"), "--robot", "cfgbot") as r:
         res = subprocess.run(artrack_cmd("watch", "--zenoh-config", str(DEPLOY / "zenoh" / "laptop.json5"),
-                                         "--connect", f"tcp/127.0.0.1:{port}", "--once", "--settle", "1.5"),
+                                         "--connect", r.endpoint, "--once", "--settle", "1.5"),
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
-    finally:
-        stop_process(router.proc)
     assert res.returncode == 0, res.stderr
     assert "connected" in res.stdout.splitlines()[0] and "service cfgbot/router up" in res.stdout
