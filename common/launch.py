@@ -130,10 +130,6 @@ class Launcher:
     def process(self, name: str) -> subprocess.Popen[bytes]:
         return self.children[name].proc
 
-    def running(self, name: str) -> bool:
-        c = self.children.get(name)
-        return c is not None and c.proc.poll() is None
-
     def exited(self, name: str) -> bool:
         """``name`` was started and its process has ended."""
         c = self.children.get(name)
