@@ -34,7 +34,7 @@ class Router(Launcher):
 
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[Router]:
-    with Router(tmp_path / "logs") as r:
+    with Router(tmp_path / "processes") as r:
         yield r
 
 
