@@ -210,10 +210,10 @@ def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: 
     then their 150 scans as fast as they can be put; every scan runs on its own odometry (stats
     ``odom_source``), none on ICP alone, and nothing is dropped."""
     from services.eval.sources import scenario_source
-    from tests.fault import Collector, spawn
+    from tests.fault import Collector
 
     frames = scenario_source("paper", robot="burst", max_frames=150).frames
-    proc = spawn(router, "background", "--robot", "burst", log=tmp_path / "background.log")
+    router.start("background", "background", "--robot", "burst")
     session = zenoh.open(zenoh.Config.from_json5(json.dumps({
         "mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{router.port}"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))
@@ -242,7 +242,6 @@ def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: 
     finally:
         bus.close()
         session.close()
-        stop_process(proc)
 
 
 def test_background_odometry_buffer_is_bounded() -> None:
