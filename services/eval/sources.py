@@ -91,7 +91,7 @@ def open_source(source: str, *, robot: str, max_frames: int | None = None, recor
         return scenario_source(source, robot=robot, max_frames=max_frames, limits=limits)
     if kind == "recording":
         return recording_source(source, robot=robot, max_frames=max_frames, limits=limits)
-    return mcap_source(source, robot=robot, max_frames=max_frames, recorded=recorded)
+    return mcap_source(source, robot=robot, max_frames=max_frames, recorded=recorded, limits=limits)
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -234,7 +234,8 @@ def _first_scan_robot(path: Path) -> str | None:
     return None
 
 
-def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False) -> Source:
+def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recorded: bool = False,
+                limits: Any = None) -> Source:
     """Frames of an own recording, keyed by the stamp of each scan (every stage stamps its output with
     the stamp of the scan it came from)."""
     path = Path(source)
@@ -244,6 +245,10 @@ def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recor
     for topic, msg in read_mcap(path, robot=None):
         if topic == "driver/scan" and isinstance(msg, schema.Scan):
             scans.append(msg)
+            if limits is not None and len(scans) > limits.max_frames:
+                from services.observe.record import McapError
+
+                raise McapError(f"{path}: more scans than the bound limits.max_frames = {limits.max_frames}")
         elif topic == "base/odom" and isinstance(msg, schema.Odom):
             odoms[float(msg.stamp)] = msg
         else:

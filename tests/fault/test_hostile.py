@@ -227,6 +227,9 @@ def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: 
         bus.wait(lambda: bus.last_stats("background") is not None, 30, "the background's first stats")
         for f in frames:
             odom_pub.put(schema.encode(f.odom))  # type: ignore[arg-type]
+        # the odometry is 12 s of stamps ahead of every scan (more than buffer_s); Zenoh calls each
+        # subscriber from its own thread, so the scans are held back until the odometry is surely in
+        time.sleep(1.0)
         for f in frames:
             scan_pub.put(schema.encode(f.scan))
         bus.wait(lambda: len(bus.of("background/moving")) == len(frames), 60, "the Moving of every scan")
