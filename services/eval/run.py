@@ -99,6 +99,9 @@ def score(log: RunLog, src: Source, cfg: ScoringConfig) -> dict[str, Any]:
         confirmed = {f: t.xy[t.confirmed] for f, t in log.tracks.items()}
         m["leg_recall"] = recall_within(log.truth, confirmed, cfg.gate_m)
         m["leg_recall_clusters"] = recall_within(log.truth, log.cogs, cfg.gate_m)
+    if src.static_world is not None:  # recordings and augmented scenarios: tracks on static structure
+        m.update(log.static_track_metrics(src.static_world))
+        m["offline_world"] = src.extra.get("offline_world")
     if "gt_unique_people" in src.extra:
         m["gt_unique_people"] = src.extra["gt_unique_people"]
         m["distinct_confirmed_tracks"] = m["tracks_confirmed"]

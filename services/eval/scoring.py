@@ -7,6 +7,24 @@ per-frame :class:`FrameTracks` and :class:`FrameTargets`.
 - CLEAR-MOT (Bernardin & Stiefelhagen 2008) through ``motmetrics``: confirmed tracks are the hypotheses,
   a pair is admissible when its Euclidean distance is below the gate (0.5 m by default); MOTP is the mean
   distance of matched pairs in metres.
+- Targets that do not count in a frame are "don't care" (as the distractors of the MOT16 benchmark): a
+  confirmed track on one is neither a hit nor a false positive. The rule, per frame: confirmed tracks are
+  assigned to all targets of the frame, counting or not, by an optimal assignment of the pairs within
+  the gate (``scipy.optimize.linear_sum_assignment`` on the distances); a track assigned to a don't-care
+  target, or assigned to none and within the gate of a don't-care target, is removed before the
+  ``motmetrics`` accumulator update. Targets of kind ``"unknown"`` (the recording's own people in an
+  augmented scenario) never count: ``mota`` is over all other targets. ``mota_visible`` counts a target
+  in a frame when a beam hit it within the last ``VISIBLE_GRACE_S`` (by stamps; sources without per-beam
+  truth, such as labelled recordings: every labelled target counts). A track is a *false track* when it
+  was a scored hypothesis (not don't care) in some labelled frame and never matched a target;
+  ``false_tracks_per_min`` divides their number by the run's duration.
+- ``static_tracks_per_min`` (recordings and augmented scenarios: :class:`StaticWorld`, the recording's
+  occupancy grid and the laser poses of the offline registration): confirmed tracks whose positions, put
+  in the grid's frame, lie within ``STATIC_NEAR_M`` of an occupied cell (centre to centre) in more than
+  half of their confirmed frames (``near_static``), or whose positions over their confirmed life all lie
+  within ``STATIC_MOTION_M`` of each other (``short_motion``); the union per minute. A lower bound on
+  false tracks that needs no labels (a person who stands still all the time they are tracked is counted
+  too).
 - GOSPA (Rahmathullah, García-Fernández, Svensson 2017) with cut-off c = gate, order p = 2 and α = 2:
   ``d = (min_γ Σ_(i,j)∈γ d(x_i, y_j)^p + c^p/2 · (|X| + |Y| − 2|γ|))^(1/p)`` over assignments γ of pairs
   closer than c, solved with ``scipy.optimize.linear_sum_assignment`` on ``min(d, c)^p`` (a pair at the
@@ -19,18 +37,28 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from common.geometry import compose, inverse, transform_points, transform_vectors
+from services.sim.scenario import UNKNOWN_KIND
 from services.tracker.metrics import nis_upper_one_sided, terms_of_band
+
+if TYPE_CHECKING:
+    from services.sim.recording_world import OccupancyGrid
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 B = NDArray[np.bool_]
+
+#: A target counts for ``mota_visible`` this long after a beam last hit it (s).
+VISIBLE_GRACE_S = 1.0
+#: Static tracks: within this of an occupied cell (m) most of their life, or moving less than STATIC_MOTION_M.
+STATIC_NEAR_M = 0.3
+STATIC_MOTION_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -145,23 +173,54 @@ class MotResult:
     counts: dict[str, int] = field(default_factory=dict)  # objects, matches, misses, false positives
 
 
-def clear_mot(tracks: dict[int, FrameTracks], truth: list[FrameTargets], gate_m: float = 0.5) -> MotResult:
+def dont_care_hypotheses(target_xy: F64, counting: B, hyp_xy: F64, gate_m: float) -> B:
+    """Which hypotheses (confirmed tracks) are "don't care" in one frame (see the module docstring)."""
+    n_h = len(hyp_xy)
+    out = np.zeros(n_h, bool)
+    if n_h == 0 or len(target_xy) == 0 or bool(np.all(counting)):
+        return out
+    d = pairwise_distance(target_xy, hyp_xy)
+    cost = np.where(d < gate_m, d, 1e6)
+    r, c = linear_sum_assignment(cost)
+    ok = cost[r, c] < gate_m
+    owner = np.full(n_h, -1)
+    owner[c[ok]] = r[ok]
+    assigned = owner >= 0
+    out[assigned] = ~counting[owner[assigned]]
+    near_dont_care = (d[~counting] < gate_m).any(axis=0)
+    return np.asarray(out | (~assigned & near_dont_care))
+
+
+def known_targets(ft: FrameTargets) -> B:
+    """Targets that can count at all (every kind but "unknown")."""
+    return np.array([k != UNKNOWN_KIND for k in ft.kinds], dtype=bool)
+
+
+def clear_mot(tracks: dict[int, FrameTracks], truth: list[FrameTargets], gate_m: float = 0.5,
+              counting: list[B] | None = None) -> MotResult:
     """CLEAR-MOT over the labelled frames (``truth``) with the confirmed tracks of the same frames.
-    Confirmed tracks of unlabelled frames count for nothing (unannotated scans are not empty)."""
+    Confirmed tracks of unlabelled frames count for nothing (unannotated scans are not empty).
+    ``counting[i]`` marks the targets of ``truth[i]`` that count (default: all but "unknown"); tracks on
+    the others are don't care (:func:`dont_care_hypotheses`)."""
     import motmetrics as mm
 
     acc = mm.MOTAccumulator(auto_id=False)
     confirmed: set[int] = set()
+    scored: set[int] = set()
     targets: set[int] = set()
-    for ft in truth:
+    for i, ft in enumerate(truth):
         tr = tracks.get(ft.frame) or FrameTracks.empty(ft.frame, ft.stamp)
         hyp_ids = tr.ids[tr.confirmed]
         hyp_xy = tr.xy[tr.confirmed]
-        d = pairwise_distance(ft.xy, hyp_xy)
-        d[d >= gate_m] = np.nan
-        acc.update([int(i) for i in ft.ids], [int(h) for h in hyp_ids], d, frameid=ft.frame)
         confirmed.update(int(h) for h in hyp_ids)
-        targets.update(int(i) for i in ft.ids)
+        count = counting[i] if counting is not None else known_targets(ft)
+        keep = ~dont_care_hypotheses(ft.xy, count, hyp_xy, gate_m)
+        hyp_ids, hyp_xy = hyp_ids[keep], hyp_xy[keep]
+        d = pairwise_distance(ft.xy[count], hyp_xy)
+        d[d >= gate_m] = np.nan
+        acc.update([int(t) for t in ft.ids[count]], [int(h) for h in hyp_ids], d, frameid=ft.frame)
+        scored.update(int(h) for h in hyp_ids)
+        targets.update(int(t) for t in ft.ids[count])
     ev = acc.mot_events
     matched = ev[ev["Type"].isin(["MATCH", "SWITCH"])] if len(ev) else ev
     matches = [(int(f), int(o), int(h))
@@ -178,7 +237,7 @@ def clear_mot(tracks: dict[int, FrameTracks], truth: list[FrameTargets], gate_m:
     motp = float(s["motp"].iloc[0]) if matches else float("nan")
     return MotResult(
         mota=mota, motp_m=motp, id_switches=int(s["num_switches"].iloc[0]),
-        false_tracks=len(confirmed - matched_hyps), missed_targets=len(targets - matched_objs),
+        false_tracks=len(scored - matched_hyps), missed_targets=len(targets - matched_objs),
         matches=matches, confirmed_ids=sorted(confirmed), target_ids=sorted(targets),
         counts={k: int(s[f"num_{k}"].iloc[0]) for k in ("objects", "matches", "misses", "false_positives",
                                                           "switches")},
@@ -186,13 +245,17 @@ def clear_mot(tracks: dict[int, FrameTracks], truth: list[FrameTargets], gate_m:
 
 
 def gospa_mean(tracks: dict[int, FrameTracks], truth: list[FrameTargets], cfg: ScoringConfig) -> float:
-    """Mean over the labelled frames of the GOSPA distance between confirmed tracks and targets."""
+    """Mean over the labelled frames of the GOSPA distance between confirmed tracks and the targets that
+    can count (tracks on "unknown" targets left out, as for CLEAR-MOT)."""
     if not truth:
         return float("nan")
     vals = []
     for ft in truth:
         tr = tracks.get(ft.frame) or FrameTracks.empty(ft.frame, ft.stamp)
-        vals.append(gospa(tr.xy[tr.confirmed], ft.xy, cfg.gate_m, cfg.gospa_p, cfg.gospa_alpha))
+        known = known_targets(ft)
+        hyp = tr.xy[tr.confirmed]
+        hyp = hyp[~dont_care_hypotheses(ft.xy, known, hyp, cfg.gate_m)]
+        vals.append(gospa(hyp, ft.xy[known], cfg.gate_m, cfg.gospa_p, cfg.gospa_alpha))
     return float(np.mean(vals))
 
 
@@ -312,8 +375,10 @@ class RunLog:
 
     tracks: dict[int, FrameTracks] = field(default_factory=dict)
     truth: list[FrameTargets] = field(default_factory=list)
-    #: the same restricted to targets that at least one beam hit in that frame (scenarios)
-    truth_visible: list[FrameTargets] = field(default_factory=list)
+    #: per labelled frame, the targets that count for ``mota_visible`` (a beam hit them within the last
+    #: VISIBLE_GRACE_S; without per-beam truth every target but "unknown" ones)
+    visible: list[B] = field(default_factory=list)
+    last_hit: dict[int, float] = field(default_factory=dict)  # target id -> stamp a beam last hit it
     stats: list[FrameStats] = field(default_factory=list)
     cogs: dict[int, F64] = field(default_factory=dict)  # cluster centres, truth frame
     histograms: dict[int, F64] = field(default_factory=dict)  # track id -> category counts (verified)
@@ -346,18 +411,19 @@ class RunLog:
                                                st[:, [1, 3]], self.tracks[frame].category,
                                                self.tracks[frame].confirmed)
         self.est_poses.append(est_pose)
-        if targets is not None:
-            self.truth.append(targets)
-            if beam_hit is not None:
-                vis = np.isin(targets.ids, np.asarray(beam_hit))
-                self.truth_visible.append(FrameTargets(targets.frame, targets.stamp, targets.ids[vis],
-                                                       [k for k, v in zip(targets.kinds, vis, strict=True) if v],
-                                                       targets.xy[vis]))
-        if true_pose is not None:
-            self.observer.append(np.asarray(true_pose, dtype=float))
         if beam_hit is not None:
             for tid in np.unique(np.asarray(beam_hit)[np.asarray(beam_hit) > 0]):
                 self.first_seen.setdefault(int(tid), float(stamp))
+                self.last_hit[int(tid)] = float(stamp)
+        if targets is not None:
+            self.truth.append(targets)
+            vis = known_targets(targets)
+            if beam_hit is not None:
+                last = np.array([self.last_hit.get(int(i), -np.inf) for i in targets.ids], dtype=float)
+                vis &= last >= float(stamp) - VISIBLE_GRACE_S
+            self.visible.append(vis)
+        if true_pose is not None:
+            self.observer.append(np.asarray(true_pose, dtype=float))
         static_beams = static_moving = 0
         if beam_hit is not None and moving is not None and len(beam_hit) == len(moving.moving):
             on_static = np.asarray(beam_hit) == 0
@@ -411,6 +477,8 @@ class RunLog:
                else np.ones(len(targets.ids), bool))
         stages = {"visible": hit, "moving": near(moving), "clustered": near(cogs), "tracked": near(confirmed)}
         for i, kind in enumerate(targets.kinds):
+            if kind == UNKNOWN_KIND:
+                continue
             c = self.funnel.setdefault(kind, Counter())
             c["frames"] += 1
             for name, flags in stages.items():
@@ -449,11 +517,11 @@ class RunLog:
                 "mot_counts": mot.counts,
                 "true_targets": len(mot.target_ids),
             })
+            out["false_tracks_per_min"] = mot.false_tracks / (duration / 60.0) if duration > 0 else float("nan")
             out["time_to_track_s"] = self.time_to_track(mot)
-            if self.truth_visible:
-                vis = clear_mot(self.tracks, self.truth_visible, cfg.gate_m)
-                out["mota_visible"] = vis.mota  # only targets some beam hit in that frame
-                out["mot_counts_visible"] = vis.counts
+            vis = clear_mot(self.tracks, self.truth, cfg.gate_m, counting=self.visible)
+            out["mota_visible"] = vis.mota  # targets a beam hit within the last VISIBLE_GRACE_S
+            out["mot_counts_visible"] = vis.counts
             out["detection_funnel"] = {k: dict(v) for k, v in sorted(self.funnel.items())}
         if scenario:
             sb = sum(s.static_beams for s in st)
@@ -467,7 +535,8 @@ class RunLog:
         appeared: dict[int, tuple[float, str]] = {}
         for ft in self.truth:
             for i, k in zip(ft.ids, ft.kinds, strict=True):
-                appeared.setdefault(int(i), (ft.stamp, k))
+                if k != UNKNOWN_KIND:
+                    appeared.setdefault(int(i), (ft.stamp, k))
         tracked: dict[int, float] = {}
         for frame, oid, _ in mot.matches:
             t = stamp_of.get(frame, float("nan"))
@@ -482,3 +551,74 @@ class RunLog:
 
     def mot(self, cfg: ScoringConfig) -> MotResult:
         return clear_mot(self.tracks, self.truth, cfg.gate_m)
+
+    def static_track_metrics(self, world: StaticWorld) -> dict[str, Any]:
+        """``static_tracks`` {``near_static``, ``short_motion``, ``union``, ``confirmed``} and
+        ``static_tracks_per_min`` (the union per minute of the run)."""
+        counts = static_tracks(self.tracks, world)
+        stamps = [s.stamp for s in self.stats]
+        n = len(stamps)
+        duration = (stamps[-1] - stamps[0]) * n / (n - 1) if n > 1 else 0.0
+        return {"static_tracks": counts,
+                "static_tracks_per_min": counts["union"] / (duration / 60.0) if duration > 0 else float("nan")}
+
+
+# --------------------------------------------------------------------------- static tracks (no labels)
+
+
+@dataclass(frozen=True)
+class StaticWorld:
+    """The recording's occupancy grid and, per frame, the laser pose in the grid's frame (None: the
+    tracks are already in the grid's frame, as in an augmented scenario)."""
+
+    grid: OccupancyGrid
+    poses: dict[int, F64] | None = None
+
+
+def static_tracks(tracks: dict[int, FrameTracks], world: StaticWorld, near_m: float = STATIC_NEAR_M,
+                  motion_m: float = STATIC_MOTION_M) -> dict[str, int]:
+    """Count the confirmed tracks that lie on static structure or barely move (module docstring)."""
+    ids, xy = [], []
+    for frame in sorted(tracks):
+        t = tracks[frame]
+        if not t.confirmed.any():
+            continue
+        pts = t.xy[t.confirmed]
+        if world.poses is not None:
+            pose = world.poses.get(frame)
+            if pose is None:
+                continue
+            pts = transform_points(pose, pts)
+        ids.append(t.ids[t.confirmed])
+        xy.append(pts)
+    if not ids:
+        return {"near_static": 0, "short_motion": 0, "union": 0, "confirmed": 0}
+    all_ids, all_xy = np.concatenate(ids), np.concatenate(xy)
+    near = world.grid.distance_to_occupied(all_xy) <= near_m
+    order = np.argsort(all_ids, kind="stable")
+    uniq, starts = np.unique(all_ids[order], return_index=True)
+    bounds = [*starts[1:], len(order)]
+    near_static = short_motion = union = 0
+    for a, b in zip(starts, bounds, strict=True):
+        rows = order[a:b]
+        on_static = bool(near[rows].mean() > 0.5)
+        still = _extent(all_xy[rows]) < motion_m
+        near_static += on_static
+        short_motion += still
+        union += on_static or still
+    return {"near_static": near_static, "short_motion": short_motion, "union": union, "confirmed": len(uniq)}
+
+
+def _extent(pts: F64) -> float:
+    """Largest distance between two of the points (over their convex hull when there are many)."""
+    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial.distance import pdist
+
+    if len(pts) < 2:
+        return 0.0
+    if len(pts) > 500:
+        try:
+            pts = pts[ConvexHull(pts).vertices]
+        except QhullError:  # all on one line: its two ends are among the extremes of x or y
+            pts = pts[[np.argmin(pts[:, 0]), np.argmax(pts[:, 0]), np.argmin(pts[:, 1]), np.argmax(pts[:, 1])]]
+    return float(pdist(pts).max())

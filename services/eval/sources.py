@@ -4,9 +4,17 @@
   decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
   :class:`BeamConfig` from the scenario), each preceded by the odometry message of the same frame;
   ground truth in the world frame;
+- an augmented scenario (a scenario whose ``[world] recording`` is a real recording; kind ``"augment"``):
+  the recording read by the driver's reader, its offline world (``services/sim/recording_world.py``), the
+  targets ray-cast into its scans (``services/sim/augment.py``); each scan as the driver would publish the
+  recording (its own stamps, beam geometry and odometry, the odometry first), with the truth in the world
+  frame of the offline trajectory, ``true_pose`` the registered (or fixed) laser pose of the scan, so
+  that the scoring transform ``true_pose ⊕ (est_pose⁻¹ ⊕ p)`` is exact; the recording's own people are
+  targets of kind ``"unknown"``;
 - a recording in the format of ``data/README.md`` (``.npz``) or a CARMEN log (``.clf``, ``.log``, gzipped
   or not), through the driver's reader; labels (``gt_*`` person tracks, ``legs_*`` leg centroids) in the
-  laser frame of their scan; ``gt_unique_people`` as an extra;
+  laser frame of their scan; ``gt_unique_people`` as an extra; and the offline world of the scans (their
+  registered trajectory and occupancy grid) for ``static_tracks_per_min``;
 - an own recording (``.mcap``, written by ``artrack record``): channel topic = key expression, payload =
   the message bytes. The recorded scans and odometry are run again; recorded truth scores them. With
   ``recorded=True`` the recorded pipeline output is scored as it is.
@@ -25,7 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import keys, schema
-from services.eval.scoring import FrameTargets, chain_ids
+from common.geometry import transform_points
+from services.eval.scoring import FrameTargets, StaticWorld, chain_ids
 
 F64 = NDArray[np.float64]
 
@@ -51,7 +60,7 @@ class SourceFrame:
 
 @dataclass
 class Source:
-    kind: str  # "scenario" | "recording" | "mcap"
+    kind: str  # "scenario" | "augment" | "recording" | "mcap"
     name: str
     path: Path
     rate_hz: float
@@ -61,6 +70,8 @@ class Source:
     labels: str = ""  # "world", "gt", "legs", "" (none)
     extra: dict[str, Any] = field(default_factory=dict)
     scenario: Any = None
+    #: the recording's occupied cells and the laser poses in their frame (static tracks), when known
+    static_world: StaticWorld | None = None
 
     def frame_of_stamp(self) -> dict[float, int]:
         return {f.stamp: f.frame for f in self.frames}
@@ -102,6 +113,8 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
     from services.sim.simulator import Simulator, odom_message, truth_message
 
     sc = load_scenario(source)
+    if sc.world.recording:
+        return augment_source(sc, source, robot=robot, max_frames=max_frames)
     rate = float(sc.scanner.rate_hz)
     cfg = BeamConfig(fov_deg=sc.scanner.fov_deg, max_range_m=sc.scanner.max_range_m)
     decoder = TelegramDecoder()
@@ -127,6 +140,63 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
 
 
 # --------------------------------------------------------------------------- recordings (npz, CARMEN)
+
+
+def _offline_world(scans: list[Any], rec: Any, *, pose: Any = None, traffic: str = "keep") -> tuple[Any, float]:
+    """The offline world of the scans used (timed: registration and grid)."""
+    import time
+
+    from services.sim.recording_world import offline_world
+
+    odom = np.array([s.odom for s in scans]) if scans and all(s.odom is not None for s in scans) else None
+    t0 = time.perf_counter()
+    world = offline_world(scans, odom, rec.labels, pose=None if pose is None else np.array(
+        [pose[0], pose[1], np.radians(pose[2])]), traffic=traffic)
+    return world, time.perf_counter() - t0
+
+
+def _offline_extra(world: Any, seconds: float) -> dict[str, Any]:
+    return {"offline_world": {"seconds": seconds, "scans": int(len(world.poses)),
+                              "refused_scans": int(world.refused.sum()),
+                              "occupied_cells": int(world.grid.occupied.sum()),
+                              "resolution_m": float(world.grid.resolution)}}
+
+
+def augment_source(sc: Any, source: str, *, robot: str, max_frames: int | None = None) -> Source:
+    """An augmented scenario: the targets of ``sc`` ray-cast into the scans of its recording."""
+    from services.driver.recordings import ScanRecord, read_recording, record_to_odom, record_to_scan
+    from services.sim.augment import UNKNOWN_ID_BASE, augment_frames, check_paths, scans_within
+
+    rec = read_recording(sc.world.recording)
+    scans = scans_within(rec.scans, sc.duration_s)
+    if max_frames is not None:
+        scans = scans[:max_frames]
+    if not scans:
+        raise ValueError(f"{source}: the recording {sc.world.recording} has no scan within duration_s")
+    world, seconds = _offline_world(scans, rec, pose=sc.world.pose, traffic=sc.world.traffic)
+    check_paths(sc.targets, world.grid, source)
+    people = chain_ids([(k, s.stamp, transform_points(world.poses[k], world.people[k]))
+                        for k, s in enumerate(scans)])
+    unknown_ids = [t.ids + UNKNOWN_ID_BASE - 1 for t in people]
+    frames: list[SourceFrame] = []
+    n_odom = 0
+    for k, (s, a) in enumerate(zip(scans, augment_frames(sc, scans, world, unknown_ids), strict=True)):
+        r = ScanRecord(index=s.index, stamp=s.stamp, ranges=a.ranges, angle_min=s.angle_min,
+                       angle_increment=s.angle_increment, range_max=s.range_max, odom=s.odom, velocity=s.velocity)
+        scan = record_to_scan(r, robot=robot, seq=k)
+        odom = record_to_odom(r, robot=robot, seq=n_odom)
+        n_odom += odom is not None
+        truth = schema.Truth(robot=robot, seq=k, stamp=float(scan.stamp), scan_seq=k, ids=a.ids.astype(np.int32),
+                             kinds=list(a.kinds), poses=a.poses, sizes=a.sizes, observer=a.pose, beam_hit=a.beam_hit)
+        frames.append(SourceFrame(frame=a.index, stamp=float(scan.stamp), scan=scan, odom=odom, truth=truth,
+                                  targets=FrameTargets(a.index, float(scan.stamp), a.ids, list(a.kinds),
+                                                       a.poses[:, :2].copy()),
+                                  true_pose=a.pose, beam_hit=a.beam_hit))
+    stamps = np.array([f.stamp for f in frames])
+    rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
+    return Source("augment", sc.name, Path(source), rate, len(frames), frames, has_static_truth=True,
+                  labels="world", extra={"recording": sc.world.recording, **_offline_extra(world, seconds)},
+                  scenario=sc, static_world=StaticWorld(world.grid, None))
 
 
 def _npz_labels(path: Path, frames: list[SourceFrame]) -> tuple[str, dict[str, Any]]:
@@ -176,7 +246,11 @@ def recording_source(source: str, *, robot: str, max_frames: int | None = None) 
     stamps = np.array([f.stamp for f in frames])
     rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
     name = path.name.split(".")[0]
-    return Source("recording", name, path, rate, len(frames), frames, labels=labels, extra=extra)
+    world, seconds = _offline_world(rec.scans[:len(frames)], rec)
+    extra.update(_offline_extra(world, seconds))
+    static = StaticWorld(world.grid, {f.frame: world.poses[k] for k, f in enumerate(frames)})
+    return Source("recording", name, path, rate, len(frames), frames, labels=labels, extra=extra,
+                  static_world=static)
 
 
 # --------------------------------------------------------------------------- own recordings (MCAP)

@@ -21,10 +21,38 @@ Top level
     ``range_sigma_m`` (float ≥ 0, default 0.05) — standard deviation of the Gaussian range noise
     (30–70 mm in the paper).
 
-``[world]`` — the static world.
+``[world]`` — the static world: simulated walls and boxes, or a real recording.
     ``walls`` (list of [x1, y1, x2, y2] m, default []) — line segments of non-zero length.
     ``boxes`` (list of [cx, cy, w, h, yaw_deg], default []) — oriented rectangles; ``w`` along the box's
     own x axis (rotated by ``yaw_deg``), ``h`` across it; both > 0.
+
+    A real recording as the world (an *augmented* scenario; ``services/sim/augment.py`` builds its scans):
+    ``recording`` (str) — a ``.npz`` in the format of ``data/README.md`` or a CARMEN log (``.clf``,
+    ``.clf.gz``, ``.log``, ``.log.gz``). A relative path is looked up in the scenario file's folder, then
+    in the current directory; a missing file is an error. The scans are the recording's: beam geometry,
+    ``range_max``, stamps and odometry as recorded, each beam the nearer of the real range and the
+    targets' (the targets occlude the real background exactly). So ``[scanner]`` and ``[observer]`` are
+    refused, and so are ``walls`` and ``boxes``. ``duration_s`` (default: the whole recording) keeps the
+    scans within that many seconds of the first; ``seed`` seeds the range noise of the target beams.
+    Targets move in a world frame that agrees with the real background: the recording's trajectory
+    registered offline (``services/sim/recording_world.py``; the first scan at its odometry pose, or at
+    the origin without odometry), or the fixed ``pose``. The pipeline is fed the recording's own
+    odometry, never this trajectory. Target paths must keep clear of the recording's occupied cells (by
+    the target's half-size: person ``leg_separation / 2 + leg_radius``, robot half its diagonal, disc its
+    radius) and stay in the space its beams observed; a path that does not names the target and the
+    waypoint segment.
+    ``pose`` ([x, y, yaw_deg], default: none) — the scanner stood still at this pose for the whole
+    recording (no registration). Only then is the recording's own traffic found, against the per-beam
+    background (the median reading of each beam over the file; readings more than 0.3 m nearer are
+    traffic), and ``traffic`` applies.
+    ``traffic`` (``"keep"`` or ``"remove"``, default ``"keep"``) — ``"keep"``: the recording's moving
+    people stay in the scans; they are targets of kind ``"unknown"`` in the truth (neither a hit nor a
+    false positive when tracked) and their beams are not scored (``beam_hit`` −2). ``"remove"`` (needs
+    ``pose``): each traffic reading is replaced by the same beam's reading in the nearest scan in which it
+    saw the background. Labelled people of the file (``gt_*`` person tracks, ``legs_*`` leg labels) are
+    always kept, as "unknown" targets.
+    ``range_sigma_m`` (float in [0, 1], default 0.01) — Gaussian noise on the ranges of beams that hit a
+    target (the real beams keep their own noise).
 
 ``[observer]`` — the robot carrying the scanner; the laser sits at its pose (x forward, y left).
     ``start`` ([x, y, yaw_deg], default [0, 0, 0]) — initial pose; the odometry frame equals the world
@@ -98,10 +126,21 @@ class ScannerSpec:
         return round(self.fov_deg / self.resolution_deg) + 1
 
 
+TRAFFIC = ("keep", "remove")
+#: Kind of the recording's own people in the truth of an augmented scenario: scored as "don't care".
+UNKNOWN_KIND = "unknown"
+#: Suffixes of recordings a scenario can take as its world (those of services.driver.recordings).
+RECORDING_SUFFIXES = (".npz", ".clf", ".clf.gz", ".log", ".log.gz")
+
+
 @dataclass(frozen=True)
 class WorldSpec:
     walls: tuple[tuple[float, float, float, float], ...] = ()
     boxes: tuple[tuple[float, float, float, float, float], ...] = ()
+    recording: str = ""  # resolved path of the recording that is the world ("" = simulated walls and boxes)
+    pose: tuple[float, float, float] | None = None  # fixed laser pose x, y, yaw_deg of a stationary recording
+    traffic: str = "keep"
+    range_sigma_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -259,8 +298,13 @@ def _scanner(c: _Checker, t: Any) -> ScannerSpec:
     return ScannerSpec(rate, fov, res, max_range, sigma)
 
 
-def _world(c: _Checker, t: Any) -> WorldSpec:
-    t = c.keys(t, ("walls", "boxes"), "[world]")
+def _world(c: _Checker, t: Any, base_dir: Path | None = None) -> WorldSpec:
+    t = c.keys(t, ("walls", "boxes", "recording", "pose", "traffic", "range_sigma_m"), "[world]")
+    if "recording" in t:
+        return _recording_world(c, t, base_dir)
+    for key in ("pose", "traffic", "range_sigma_m"):
+        if key in t:
+            raise c.fail(f"[world] {key}", "applies only to a recording world (give [world] recording)")
     walls = c.vectors(t.get("walls", []), 4, "[world] walls", allow_empty=True)
     for i, (x1, y1, x2, y2) in enumerate(walls):
         if x1 == x2 and y1 == y2:
@@ -271,6 +315,43 @@ def _world(c: _Checker, t: Any) -> WorldSpec:
             if b[j] <= 0:
                 raise c.fail(f"[world] boxes[{i}]", f"size {name} = {b[j]:g} must be > 0")
     return WorldSpec(walls=walls, boxes=boxes)  # type: ignore[arg-type]
+
+
+def _recording_world(c: _Checker, t: dict[str, Any], base_dir: Path | None) -> WorldSpec:
+    for key in ("walls", "boxes"):
+        if key in t:
+            raise c.fail(f"[world] {key}", "a recording is the whole static world; walls and boxes cannot be "
+                         "added to it")
+    name = c.string(t["recording"], "[world] recording")
+    if not name.lower().endswith(RECORDING_SUFFIXES):
+        raise c.fail("[world] recording", f"{name!r} is not a recording (want {', '.join(RECORDING_SUFFIXES)})")
+    path = resolve_recording(name, base_dir)
+    if path is None:
+        places = [str(d) for d in (base_dir, Path.cwd()) if d is not None]
+        raise c.fail("[world] recording", f"no such file {name!r} (looked in {' and '.join(places)})"
+                     if not Path(name).is_absolute() else f"no such file {name!r}")
+    pose = c.vector(t["pose"], 3, "[world] pose") if "pose" in t else None
+    traffic = c.string(t.get("traffic", "keep"), "[world] traffic")
+    if traffic not in TRAFFIC:
+        raise c.fail("[world] traffic", f"unknown value {traffic!r} (allowed: {', '.join(TRAFFIC)})")
+    if traffic == "remove" and pose is None:
+        raise c.fail("[world] traffic", "\"remove\" needs a stationary scanner: give [world] pose = [x, y, yaw_deg]")
+    sigma = c.number(t.get("range_sigma_m", WorldSpec.range_sigma_m), "[world] range_sigma_m", lo=0.0, hi=1.0)
+    return WorldSpec(recording=str(path), pose=pose, traffic=traffic, range_sigma_m=sigma)  # type: ignore[arg-type]
+
+
+def resolve_recording(name: str, base_dir: Path | None) -> Path | None:
+    """The recording a scenario names: an absolute path as it is; a relative one in ``base_dir`` (the
+    scenario file's folder), then in the current directory. None when it is in neither."""
+    p = Path(name)
+    candidates = [p] if p.is_absolute() else [d / p for d in (base_dir, Path.cwd()) if d is not None]
+    for q in candidates:
+        try:
+            if q.is_file():
+                return q.resolve()
+        except (OSError, ValueError):
+            continue
+    return None
 
 
 def _observer(c: _Checker, t: Any) -> ObserverSpec:
@@ -340,6 +421,7 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
     newline or ``=``). Raises :class:`ScenarioError` on anything wrong."""
     src = path_or_toml_text
     default_name = "scenario"
+    base_dir: Path | None = None
     if isinstance(src, Path) or ("\n" not in src and "=" not in src):
         p = Path(src)
         try:
@@ -351,7 +433,7 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
                 p = scenario_path(src)
             else:
                 raise ScenarioError(f"{src}: no such scenario file")
-        source, default_name = str(p), p.stem
+        source, default_name, base_dir = str(p), p.stem, p.parent
         try:
             text = p.read_text(encoding="utf-8")
         except UnicodeDecodeError as exc:
@@ -360,10 +442,13 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
             raise ScenarioError(f"{p}: cannot read: {exc}") from None
     else:
         source, text = "<scenario text>", src
-    return parse_scenario(text, source=source, default_name=default_name)
+    return parse_scenario(text, source=source, default_name=default_name, base_dir=base_dir)
 
 
-def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario") -> Scenario:
+def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario",
+                   base_dir: Path | None = None) -> Scenario:
+    """Parse and validate scenario text; ``base_dir`` is where a relative ``[world] recording`` is looked
+    up first (the scenario file's folder), then the current directory."""
     c = _Checker(source)
     try:
         doc = tomllib.loads(text)
@@ -375,7 +460,14 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
                         what="duration")
     seed = c.integer(doc.get("seed", 0), "seed")
     scanner = _scanner(c, doc.get("scanner", {}))
-    world = _world(c, doc.get("world", {}))
+    world = _world(c, doc.get("world", {}), base_dir)
+    if world.recording:
+        for table in ("scanner", "observer"):
+            if table in doc:
+                raise c.fail(f"[{table}]", f"a recording world takes the {table} from the recording (as "
+                             "recorded); remove this table")
+        if "duration_s" not in doc:
+            duration = MAX_DURATION_S  # the whole recording
     observer = _observer(c, doc.get("observer", {}))
     raw_targets = doc.get("targets", [])
     if not isinstance(raw_targets, list):
