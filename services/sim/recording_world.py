@@ -63,6 +63,9 @@ TRAFFIC_LINK_M = 0.3
 TRAFFIC_MIN_BEAMS = 2
 #: Most free-space samples drawn for one grid (passes are counted on every k-th scan beyond it).
 PASS_SAMPLES = 8_000_000
+#: Gaps of up to twice this many cells between the beams of a scan count as observed (far from the
+#: scanner neighbouring beams are more than a cell apart).
+OBSERVED_CLOSING = 2
 #: The inlier test of a registration looks at this many recent accepted scans.
 INLIER_SCANS = 20
 
@@ -199,7 +202,7 @@ class GridConfig:
     min_hits: int = 2
     occupied_ratio: float = 0.3
     max_trace_m: float = 30.0  # returns beyond this are left out (hits and passes)
-    no_return_free_m: float = 8.0  # a no-return beam passes this far (capped at the scanner's range)
+    no_return_free_m: float = 0.0  # a no-return beam passes this far (capped at the scanner's range)
 
 
 @dataclass(frozen=True)
@@ -213,10 +216,8 @@ class OccupancyGrid:
     passes: I32
     occupied: B
     distance_m: F64
+    observed: B  # cells with a hit or a pass, gaps between diverging beams closed
 
-    @property
-    def observed(self) -> B:
-        return np.asarray((self.hits + self.passes) > 0)
 
     @property
     def extent(self) -> tuple[float, float, float, float]:
@@ -269,12 +270,13 @@ def build_grid(scans: Sequence[tuple[F32 | F64, float, float, float]], poses: F6
     org = np.concatenate(origins) if origins else np.zeros((0, 2))
     hit = np.concatenate(hit_ok) if hit_ok else np.zeros(0, bool)
     free = np.concatenate(lengths) if lengths else np.zeros(0)
-    pts = np.concatenate([end[hit], org]) if len(org) else np.zeros((1, 2))
+    pts = np.concatenate([end, org]) if len(org) else np.zeros((1, 2))
     lo = np.floor(pts.min(axis=0) / res) * res - 1.0
     hi = pts.max(axis=0) + 1.0
     nx, ny = (int(v) for v in np.ceil((hi - lo) / res))
     grid = OccupancyGrid((float(lo[0]), float(lo[1])), res, np.zeros((ny, nx), np.int32),
-                         np.zeros((ny, nx), np.int32), np.zeros((ny, nx), bool), np.full((ny, nx), np.inf))
+                         np.zeros((ny, nx), np.int32), np.zeros((ny, nx), bool), np.full((ny, nx), np.inf),
+                         np.zeros((ny, nx), bool))
     hits = _count(grid, end[hit])
     # passes: samples one cell apart along each beam, on every ``stride``-th scan (scaled by the stride)
     # so that at most PASS_SAMPLES samples are drawn
@@ -296,7 +298,9 @@ def build_grid(scans: Sequence[tuple[F32 | F64, float, float, float]], poses: F6
         distance = ndimage.distance_transform_edt(~occupied) * res
     else:
         distance = np.full((ny, nx), np.inf)
-    return OccupancyGrid(grid.origin, res, hits2.astype(np.int32), passes2, occupied, np.asarray(distance, float))
+    seen = ndimage.binary_closing((hits2 + passes2) > 0, iterations=OBSERVED_CLOSING)
+    return OccupancyGrid(grid.origin, res, hits2.astype(np.int32), passes2, occupied, np.asarray(distance, float),
+                         np.asarray(seen | ((hits2 + passes2) > 0)))
 
 
 def _count(grid: OccupancyGrid, xy: F64) -> NDArray[np.int64]:
