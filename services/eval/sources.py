@@ -143,15 +143,20 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
 
 
 def _offline_world(scans: list[Any], rec: Any, *, pose: Any = None, traffic: str = "keep") -> tuple[Any, float]:
-    """The offline world of the scans used (timed: registration and grid)."""
+    """The offline world of the scans used (timed: registration and grid). The trajectory and the grid are
+    those of the scans used (registration is causal: their poses are those of the whole file's); the
+    per-beam background of a stationary scanner is that of the whole file."""
     import time
 
-    from services.sim.recording_world import offline_world
+    from services.sim.recording_world import beam_background, offline_world
 
     odom = np.array([s.odom for s in scans]) if scans and all(s.odom is not None for s in scans) else None
     t0 = time.perf_counter()
+    background = None
+    if pose is not None and len({len(s.ranges) for s in rec.scans}) == 1:
+        background = beam_background(np.stack([s.ranges for s in rec.scans]))
     world = offline_world(scans, odom, rec.labels, pose=None if pose is None else np.array(
-        [pose[0], pose[1], np.radians(pose[2])]), traffic=traffic)
+        [pose[0], pose[1], np.radians(pose[2])]), traffic=traffic, background=background)
     return world, time.perf_counter() - t0
 
 

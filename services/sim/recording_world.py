@@ -420,11 +420,13 @@ def labelled_people(labels: dict[str, NDArray[np.generic]], n: int) -> tuple[lis
 
 
 def offline_world(scans: Sequence[ScanRecord], odom: F64 | None, labels: dict[str, NDArray[np.generic]],
-                  *, pose: F64 | None = None, traffic: str = "keep",
+                  *, pose: F64 | None = None, traffic: str = "keep", background: F64 | None = None,
                   registration: RegistrationConfig | None = None, grid: GridConfig | None = None) -> RecordingWorld:
     """The offline world of ``scans`` (the recording's first n scans, with their laser ``odom`` (n, 3) when
     the file has it, and its label arrays). ``pose``: the scanner stood still there (no registration;
-    the recording's traffic is found against the per-beam background and kept or removed, ``traffic``).
+    the recording's traffic is found against the per-beam ``background``, by default that of these scans
+    (:func:`beam_background`; give that of the whole file when the scans are a part of it), and kept or
+    removed, ``traffic``).
     Otherwise the trajectory is registered (see :func:`register_trajectory`) with the labelled people
     left out of the points."""
     n = len(scans)
@@ -437,7 +439,7 @@ def offline_world(scans: Sequence[ScanRecord], odom: F64 | None, labels: dict[st
         refused = np.zeros(n, bool)
         if n and len({len(r) for r in ranges}) == 1:
             stacked = np.stack(ranges)
-            moving = traffic_mask(stacked, beam_background(stacked))
+            moving = traffic_mask(stacked, beam_background(stacked) if background is None else background)
             if traffic == "remove":
                 cleaned = remove_traffic(stacked, moving)
                 ranges = list(cleaned)
