@@ -88,22 +88,22 @@ def test_mota_visible_counts_a_target_for_a_second_after_a_beam_hit_it() -> None
 
 
 def test_false_tracks_per_minute() -> None:
-    """Two minutes at 10 Hz: a track on the target, one on an unknown person, and three false ones (one of
-    them the whole time, two for a few frames each); three false tracks in 2 min: 1.5 a minute."""
+    """A minute at 10 Hz: a track on the target, one on an unknown person, and three false ones (one of
+    them the whole time, two for a few frames each): 3 a minute."""
     log = RunLog()
-    for k in range(1200):
+    for k in range(600):
         rows = [(1, 2.0, 0.0), (2, 5.0, 5.0)]
         if k < 10:
             rows.append((3, -4.0, 0.0))
-        if 500 <= k < 520:
+        if 300 <= k < 320:
             rows.append((4, 0.0, -6.0))
         rows.append((5, 9.0, 9.0))
         log.add(k, k * 0.1, **_msgs(rows), targets=_targets(k, [(1, "person", 2.0, 0.0),
                                                                  (100001, "unknown", 5.0, 5.2)]),
                 true_pose=np.zeros(3), beam_hit=np.array([1]))
     m = log.metrics(ScoringConfig(), scenario=True, rate_hz=10.0)
-    assert m["duration_s"] == pytest.approx(120.0)
-    assert m["false_tracks"] == 3 and m["false_tracks_per_min"] == pytest.approx(1.5)
+    assert m["duration_s"] == pytest.approx(60.0)
+    assert m["false_tracks"] == 3 and m["false_tracks_per_min"] == pytest.approx(3.0)
     assert m["tracks_confirmed"] == 5
 
 

@@ -1,12 +1,12 @@
 """`artrack eval --distributed`: the same input through the real processes on loopback.
 
-A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir
-TMP``, ``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link
-TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan --rate-hz R`` reading it like a serial port,
-for a recording ``artrack driver --recording FILE --speed fast --lockstep``. This process subscribes to
-moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan (every stage
-stamps its output with the stamp of the scan it came from) and logs them for the same scoring as the
-in-process run.
+A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir TMP``,
+``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link TMP/pty``
+with ``artrack driver --serial TMP/pty --clock scan --rate-hz R`` reading it like a serial port, for a recording
+``artrack driver --recording FILE --speed fast --lockstep``, for an augmented scenario the same with the
+augmented scans written as an npz recording (the bytes the in-process run read back). This process subscribes to
+moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan (every stage stamps
+its output with the stamp of the scan it came from) and logs them for the same scoring as the in-process run.
 """
 
 from __future__ import annotations
@@ -177,12 +177,16 @@ def collect(src: Source, source: str, robot: str, progress: Callable[[int], None
                 time.sleep(0.05)
             procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan",
                                           "--rate-hz", repr(src.rate_hz)))
-        elif src.kind == "recording":
-            procs.start("driver", artrack("driver", *common, "--recording", source, "--speed", "fast",
+        elif src.kind in ("recording", "augment"):
+            recording = source
+            if src.kind == "augment":  # the augmented scans, as the in-process run read them (sources.py)
+                recording = str(tmp / "augmented.npz")
+                Path(recording).write_bytes(src.extra["augmented_npz"])
+            procs.start("driver", artrack("driver", *common, "--recording", recording, "--speed", "fast",
                                           "--lockstep"))
         else:
-            raise ValueError("--distributed runs scenarios and recordings (.toml, .npz, CARMEN), "
-                             "not own recordings; replay those with `artrack replay`")
+            raise ValueError("--distributed runs scenarios (augmented ones too) and recordings (.toml, .npz, "
+                             "CARMEN), not own recordings; replay those with `artrack replay`")
         expected = src.n_frames
         done = 0
         collector.last_tracks = time.monotonic()

@@ -143,9 +143,10 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
 
 
 def _offline_world(scans: list[Any], rec: Any, *, pose: Any = None, traffic: str = "keep") -> tuple[Any, float]:
-    """The offline world of the scans used (timed: registration and grid). The trajectory and the grid are
-    those of the scans used (registration is causal: their poses are those of the whole file's); the
-    per-beam background of a stationary scanner is that of the whole file."""
+    """The offline world of ``scans`` (timed: registration and grid): for an augmented scenario the scans
+    within its ``duration_s`` (the whole file unless it is cut short), for a recording the scans run.
+    Registration is causal, so these poses are those of the whole file's. The per-beam background of a
+    stationary scanner is always that of the whole file."""
     import time
 
     from services.sim.recording_world import beam_background, offline_world
@@ -168,26 +169,42 @@ def _offline_extra(world: Any, seconds: float) -> dict[str, Any]:
 
 
 def augment_source(sc: Any, source: str, *, robot: str, max_frames: int | None = None) -> Source:
-    """An augmented scenario: the targets of ``sc`` ray-cast into the scans of its recording."""
-    from services.driver.recordings import ScanRecord, read_recording, record_to_odom, record_to_scan
-    from services.sim.augment import UNKNOWN_ID_BASE, augment_frames, check_paths, scans_within
+    """An augmented scenario: the targets of ``sc`` ray-cast into the scans of its recording. The augmented
+    scans are written as an npz recording and read back by the driver's reader, as ``--distributed`` has
+    the driver replay them (``extra["augmented_npz"]``), so that both runs see the same bytes."""
+    import io
+    import tempfile
+
+    from services.driver.recordings import read_recording, record_to_odom, record_to_scan
+    from services.sim.augment import (
+        UNKNOWN_ID_BASE,
+        augment_frames,
+        check_paths,
+        recording_arrays,
+        scans_within,
+    )
 
     rec = read_recording(sc.world.recording)
-    scans = scans_within(rec.scans, sc.duration_s)
-    if max_frames is not None:
-        scans = scans[:max_frames]
+    scans = scans_within(rec.scans, sc.duration_s)  # the scenario's world: its paths are checked against it
     if not scans:
         raise ValueError(f"{source}: the recording {sc.world.recording} has no scan within duration_s")
     world, seconds = _offline_world(scans, rec, pose=sc.world.pose, traffic=sc.world.traffic)
     check_paths(sc.targets, world.grid, source)
+    if max_frames is not None:  # fewer frames to run, the same world
+        scans = scans[:max_frames]
     people = chain_ids([(k, s.stamp, transform_points(world.poses[k], world.people[k]))
                         for k, s in enumerate(scans)])
     unknown_ids = [t.ids + UNKNOWN_ID_BASE - 1 for t in people]
+    augmented = list(augment_frames(sc, scans, world, unknown_ids))
+    buffer = io.BytesIO()
+    np.savez(buffer, **recording_arrays(scans, augmented))
+    with tempfile.TemporaryDirectory(prefix="artrack-augment-") as tmp:
+        npz = Path(tmp) / "augmented.npz"
+        npz.write_bytes(buffer.getvalue())
+        replayed = read_recording(npz).scans
     frames: list[SourceFrame] = []
     n_odom = 0
-    for k, (s, a) in enumerate(zip(scans, augment_frames(sc, scans, world, unknown_ids), strict=True)):
-        r = ScanRecord(index=s.index, stamp=s.stamp, ranges=a.ranges, angle_min=s.angle_min,
-                       angle_increment=s.angle_increment, range_max=s.range_max, odom=s.odom, velocity=s.velocity)
+    for k, (r, a) in enumerate(zip(replayed, augmented, strict=True)):
         scan = record_to_scan(r, robot=robot, seq=k)
         odom = record_to_odom(r, robot=robot, seq=n_odom)
         n_odom += odom is not None
@@ -199,9 +216,9 @@ def augment_source(sc: Any, source: str, *, robot: str, max_frames: int | None =
                                   true_pose=a.pose, beam_hit=a.beam_hit))
     stamps = np.array([f.stamp for f in frames])
     rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
+    extra = {"recording": sc.world.recording, "augmented_npz": buffer.getvalue(), **_offline_extra(world, seconds)}
     return Source("augment", sc.name, Path(source), rate, len(frames), frames, has_static_truth=True,
-                  labels="world", extra={"recording": sc.world.recording, **_offline_extra(world, seconds)},
-                  scenario=sc, static_world=StaticWorld(world.grid, None))
+                  labels="world", extra=extra, scenario=sc, static_world=StaticWorld(world.grid, None))
 
 
 def _npz_labels(path: Path, frames: list[SourceFrame]) -> tuple[str, dict[str, Any]]:

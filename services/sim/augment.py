@@ -168,3 +168,27 @@ def augment_frames(scenario: Scenario, scans: Sequence[ScanRecord], world: Recor
             sizes=np.concatenate([truth.sizes, np.zeros((m, 2))]),
         )
 
+
+
+def recording_arrays(scans: Sequence[ScanRecord], frames: Sequence[AugmentedFrame]) -> dict[str, np.ndarray]:
+    """The augmented scans as a recording in the ``.npz`` format of ``data/README.md`` (what the driver
+    replays, in process and through the real processes alike): ranges, beam geometry and stamps as recorded,
+    and the recorded laser odometry as base odometry at the scan stamps with the laser at the base's origin.
+    Raises ``ValueError`` when the scans do not share one beam geometry (an npz holds one)."""
+    geometry = {(len(s.ranges), s.angle_min, s.angle_increment, s.range_max) for s in scans}
+    if len(geometry) != 1:
+        raise ValueError(f"an augmented recording needs one beam geometry for all its scans; this one has "
+                         f"{len(geometry)}")
+    s0 = scans[0]
+    out: dict[str, np.ndarray] = {
+        "ranges": np.stack([f.ranges for f in frames]).astype(np.float32),
+        "angle_min": np.array(s0.angle_min), "angle_increment": np.array(s0.angle_increment),
+        "range_max": np.array(s0.range_max), "stamp": np.array([s.stamp for s in scans], dtype=np.float64),
+    }
+    if all(s.odom is not None for s in scans):
+        vw = [s.velocity if s.velocity is not None else (0.0, 0.0) for s in scans]
+        out["odom_stamp"] = out["stamp"].copy()
+        out["odom_x_y_yaw_v_w"] = np.array([[*np.asarray(s.odom, float), v, w]
+                                            for s, (v, w) in zip(scans, vw, strict=True)])
+        out["base_to_laser_x_y_yaw"] = np.zeros(3)
+    return out
