@@ -34,6 +34,8 @@ Top level
     targets' (the targets occlude the real background exactly). So ``[scanner]`` and ``[observer]`` are
     refused, and so are ``walls`` and ``boxes``. ``duration_s`` (default: the whole recording) keeps the
     scans within that many seconds of the first; ``seed`` seeds the range noise of the target beams.
+    The offline world (trajectory, occupancy grid) is that of the scans within ``duration_s``;
+    ``--max-frames`` of ``artrack eval`` cuts the run, not the world.
     Targets move in a world frame that agrees with the real background: the recording's trajectory
     registered offline (``services/sim/recording_world.py``; the first scan at its odometry pose, or at
     the origin without odometry), or the fixed ``pose``. The pipeline is fed the recording's own
