@@ -14,14 +14,14 @@ from tests.conftest import ROOT, artrack_cmd, need_data
 
 @pytest.mark.timeout(150)
 def test_distributed_augmented_scenario_equals_in_process(tmp_path: Path) -> None:
-    need_data("leigh_negative_2_left_scan.npz")  # a moving robot, ICP alone
+    need_data("tamu_example2.npz")  # stationary, no odometry, 512 beams; its own people "unknown"
     for name, extra in (("inproc", []), ("dist", ["--distributed", "--timeout", "20"])):
-        r = subprocess.run(artrack_cmd("eval", "augment_leigh_negative_2", "--out", str(tmp_path / name),
-                                       "--no-figures", "--max-frames", "80", *extra),
+        r = subprocess.run(artrack_cmd("eval", "augment_tamu_example2", "--out", str(tmp_path / name),
+                                       "--no-figures", "--max-frames", "60", *extra),
                            cwd=ROOT, capture_output=True, text=True, timeout=140)
         assert r.returncode == 0, r.stderr[-3000:]
     a = (tmp_path / "inproc" / "tracks.jsonl").read_text()
-    assert a.count("\n") == 80 and '"confirmed": true' in a
+    assert a.count("\n") == 60 and '"confirmed": true' in a
     assert (tmp_path / "dist" / "tracks.jsonl").read_text() == a
     assert (tmp_path / "dist" / "truth.jsonl").read_text() == (tmp_path / "inproc" / "truth.jsonl").read_text()
     ma = json.loads((tmp_path / "inproc" / "metrics.json").read_text())

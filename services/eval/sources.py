@@ -212,7 +212,7 @@ def augment_source(sc: Any, source: str, *, robot: str, max_frames: int | None =
     unknown_ids = [t.ids + UNKNOWN_ID_BASE - 1 for t in people]
     augmented = list(augment_frames(sc, scans, world, unknown_ids))
     buffer = io.BytesIO()
-    np.savez(buffer, **recording_arrays(scans, augmented))
+    np.savez(buffer, **recording_arrays(scans, augmented))  # type: ignore[arg-type]  # (allow_pickle is not a key)
     with tempfile.TemporaryDirectory(prefix="artrack-augment-") as tmp:
         npz = Path(tmp) / "augmented.npz"
         npz.write_bytes(buffer.getvalue())

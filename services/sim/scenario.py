@@ -51,8 +51,9 @@ Top level
     people stay in the scans; they are targets of kind ``"unknown"`` in the truth (neither a hit nor a
     false positive when tracked) and their beams are not scored (``beam_hit`` −2). ``"remove"`` (needs
     ``pose``): each traffic reading is replaced by the same beam's reading in the nearest scan in which it
-    saw the background. Labelled people of the file (``gt_*`` person tracks, ``legs_*`` leg labels) are
-    always kept, as "unknown" targets.
+    saw the background; the recording's people, labelled or not, go with it. Without ``pose`` (a moving
+    scanner) the labelled people of the file (``gt_*`` person tracks, ``legs_*`` leg labels) are the
+    "unknown" targets, and unlabelled ones stay unlabelled (a track on one is a false track).
     ``range_sigma_m`` (float in [0, 1], default 0.01) — Gaussian noise on the ranges of beams that hit a
     target (the real beams keep their own noise).
 
