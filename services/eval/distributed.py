@@ -3,11 +3,12 @@
 A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir
 TMP``, ``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link
 TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan`` reading it like a serial port,
-for a recording ``artrack driver --recording FILE --speed fast --lockstep``. This process subscribes to
-moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan (every stage
-stamps its output with the stamp of the scan it came from) and logs them for the same scoring as the
-in-process run. Every process gets the same parameter tree (``--params TMP/params.toml``, the effective tree
-of the in-process run), so both runs give the same tracks under any parameters.
+for a recording ``artrack driver --recording FILE --speed fast --lockstep``, for an augmented scenario the
+same with the augmented scans written as an npz recording (the bytes the in-process run read back). This
+process subscribes to moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their
+scan (every stage stamps its output with the stamp of the scan it came from) and logs them for the same
+scoring as the in-process run. Every process gets the same parameter tree (``--params TMP/params.toml``, the
+effective tree of the in-process run), so both runs give the same tracks under any parameters.
 """
 
 from __future__ import annotations
@@ -111,11 +112,15 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
             procs.start("sim", "sim", source, *common, *sim_args)
             procs.wait_path(pty)
             procs.start("driver", "driver", *common, "--serial", str(pty), "--clock", "scan")
-        elif src.kind == "recording":
-            procs.start("driver", "driver", *common, "--recording", source, "--speed", "fast", "--lockstep")
+        elif src.kind in ("recording", "augment"):
+            recording = source
+            if src.kind == "augment":  # the augmented scans, as the in-process run read them (sources.py)
+                recording = str(tmp / "augmented.npz")
+                Path(recording).write_bytes(src.extra["augmented_npz"])
+            procs.start("driver", "driver", *common, "--recording", recording, "--speed", "fast", "--lockstep")
         else:
-            raise ValueError("--distributed runs scenarios and recordings (.toml, .npz, CARMEN), "
-                             "not own recordings; replay those with `artrack replay`")
+            raise ValueError("--distributed runs scenarios (augmented ones too) and recordings (.toml, .npz, "
+                             "CARMEN), not own recordings; replay those with `artrack replay`")
         expected = src.n_frames
         done = 0
         collector.last_tracks = time.monotonic()
