@@ -508,6 +508,6 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
     sc = Scenario(name, duration, seed, scanner, world, observer, targets)
     if sc.n_frames < 1:
         raise c.fail("duration_s", f"{duration:g} s at {scanner.rate_hz:g} Hz gives no frame")
-    if sc.n_frames > c.limits.max_frames:
+    if sc.n_frames > c.limits.max_frames and not world.recording:  # a recording world: the reader bounds it
         raise c.fail("duration_s", f"{sc.n_frames} frames, over the bound limits.max_frames = {c.limits.max_frames}")
     return sc
