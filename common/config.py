@@ -110,6 +110,10 @@ class FreeSpaceParams(_Table):
     near_surface_min_weight: int = Field(1, ge=1, le=1000, description="... a surface point whose bin has at least "
                                                                        "this weight (eq. 6): established structure, "
                                                                        "not a target the background absorbed")
+    dropout_gap_m: float = Field(0.0, ge=0, le=10, description="no-return beams between two returns closer than "
+                                                               "this are a dropout on one surface (a dark or "
+                                                               "shiny spot): they read as that surface, "
+                                                               "interpolated, not as free space (0 = off)")
 
 
 class SlowApproachParams(_Table):

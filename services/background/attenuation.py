@@ -487,6 +487,34 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     return nxt, result
 
 
+def fill_dropouts(ranges: F64, bearings: F64, gap_m: float) -> F64:
+    """The scan (NaN: no return) with every run of no-return beams that lies between two returns less than
+    ``gap_m`` apart filled by the range interpolated between them (linear in bearing): a dropout on one
+    continuous surface (a dark or shiny spot, a grazing beam) says nothing of free space behind it. Runs at
+    the edges of the scan, and gaps wider than ``gap_m`` (a doorway, open space), stay no return."""
+    r = np.asarray(ranges, dtype=np.float64)
+    ok = np.isfinite(r)
+    if ok.all() or not ok.any() or gap_m <= 0.0:
+        return r
+    idx = np.flatnonzero(ok)
+    gaps = np.flatnonzero(np.diff(idx) > 1)  # returns idx[g] and idx[g + 1] enclose a run of no returns
+    if gaps.size == 0:
+        return r
+    a, b = idx[gaps], idx[gaps + 1]
+    xa, ya = r[a] * np.cos(bearings[a]), r[a] * np.sin(bearings[a])
+    xb, yb = r[b] * np.cos(bearings[b]), r[b] * np.sin(bearings[b])
+    close = np.hypot(xa - xb, ya - yb) < gap_m
+    out = r.copy()
+    if close.any():
+        a, b = a[close], b[close]
+        span = b - a
+        rep = np.repeat(np.arange(a.size), span - 1)
+        k = np.arange(rep.size) - np.repeat(np.cumsum(span - 1) - (span - 1), span - 1) + 1
+        t = k / span[rep]
+        out[a[rep] + k] = r[a[rep]] + t * (r[b[rep]] - r[a[rep]])
+    return out
+
+
 def near_background_surface(r: F64, cos_b: F64, sin_b: F64, moved: F64, bg: BackgroundMap, candidates: B,
                             radius_m: float, min_weight: int = 1) -> B:
     """Readings (of ``candidates``) within ``radius_m`` of a propagated background surface point of any bin

@@ -41,6 +41,7 @@ from services.background.attenuation import (
     attenuate_background,
     beam_bearings,
     complete_verified,
+    fill_dropouts,
     initialise_background,
     moving_points,
     occlusion_mask,
@@ -244,7 +245,11 @@ class BackgroundStage:
                         guess="odom" if from_odom else "constant_velocity")
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(n, float(new_pose[2]))
-            self.map, result = attenuate_background(self.map, clean, delta, c, frozen)
+            seen = clean
+            if c.free_space.dropout_gap_m > 0.0:
+                seen = fill_dropouts(clean, bearings, c.free_space.dropout_gap_m)
+            self.map, result = attenuate_background(self.map, seen, delta, c, frozen)
+            result.moving &= valid  # a filled dropout is no return: nothing there can be moving
             moving = complete_verified(result.moving, clean, bearings, frozen, c.surface.gap_m,
                                        c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
