@@ -9,12 +9,34 @@ Overrides, weakest first: a JSON5 config file (``--zenoh-config`` or ``ARTRACK_Z
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
+import threading
 from dataclasses import dataclass, field
 
 import zenoh
 
+from common.errors import InputError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+CONNECT_WARN_S = 5.0
+log = logging.getLogger("artrack.zenoh")
+#: The link protocols of Zenoh endpoints (``PROTO/ADDRESS``).
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixsock-stream", "unixpipe", "vsock")
+
+
+class ZenohConfigError(InputError):
+    """A Zenoh config file or endpoint that cannot be used (one line: which and why)."""
+
+
+def check_endpoint(endpoint: str, flag: str = "--connect") -> str:
+    """``endpoint`` if it reads as a Zenoh endpoint (``PROTO/ADDRESS``, e.g. ``tcp/127.0.0.1:7447``)."""
+    proto, sep, address = str(endpoint).partition("/")
+    if not sep or proto not in PROTOCOLS or not address.split("?")[0].split("#")[0].strip() or "://" in endpoint:
+        raise ZenohConfigError(f"{flag} {endpoint!r}: not a Zenoh endpoint (expected PROTO/ADDRESS, e.g. "
+                               f"{DEFAULT_ENDPOINT}; protocols: {', '.join(PROTOCOLS)})")
+    return endpoint
 
 
 @dataclass
@@ -41,8 +63,20 @@ class ZenohSettings:
 
 
 def make_config(settings: ZenohSettings) -> zenoh.Config:
-    """Build a zenoh.Config: the file (if any) first, then the explicit settings on top of it."""
-    conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    """Build a zenoh.Config: the file (if any) first, then the explicit settings on top of it. Raises
+    :class:`ZenohConfigError` for a file that cannot be read or an endpoint that is not one."""
+    for e in settings.connect:
+        check_endpoint(e, "--connect")
+    for e in settings.listen:
+        check_endpoint(e, "--listen")
+    if settings.config_file:
+        try:
+            conf = zenoh.Config.from_file(settings.config_file)
+        except zenoh.ZError as exc:
+            why = re.sub(r" at \S+\.rs:\d+\.?", "", " ".join(str(exc).split()))[:300]
+            raise ZenohConfigError(f"--zenoh-config {settings.config_file}: cannot be used: {why}") from None
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     if settings.connect or not settings.config_file:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
@@ -59,4 +93,20 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    return zenoh.open(make_config(settings))
+    """Open the session. A client keeps trying to reach its router (robot boot order); while it does, a
+    warning names the endpoints every ``CONNECT_WARN_S`` seconds, so a wrong address is not a silent wait."""
+    conf = make_config(settings)
+    done = threading.Event()
+
+    def warn() -> None:
+        waited = 0.0
+        while not done.wait(CONNECT_WARN_S):
+            waited += CONNECT_WARN_S
+            log.warning("still connecting: no router answers yet", extra={"fields": {
+                "connect": settings.connect or "(from --zenoh-config)", "waited_s": waited}})
+
+    threading.Thread(target=warn, name="zenoh-connect-warning", daemon=True).start()
+    try:
+        return zenoh.open(conf)
+    finally:
+        done.set()

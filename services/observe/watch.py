@@ -281,7 +281,7 @@ def snapshot_json(snap: Snapshot, elapsed: float) -> str:
     d = dict(snap.__dict__)
     d["t"] = round(elapsed, 2)
     d["status"] = "connected" if snap.connected else "disconnected"
-    return jsonio.dumps(d)
+    return jsonio.dumps(d)  # strict JSON: NaN and ±inf anywhere in it become null
 
 
 # --------------------------------------------------------------------------- command

@@ -91,6 +91,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.errors import InputError
+
 #: The full S300 span (section II-A of the paper): the telegram always covers it.
 S300_SPAN_DEG = 270.0
 #: No target or observer may be faster than this (m/s).
@@ -106,7 +108,7 @@ KINDS = ("person", "robot", "disc")
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario that cannot be used; the text names the file and field and says what is wrong."""
 
 
@@ -191,8 +193,15 @@ class Scenario:
 class _Checker:
     """Type checks that raise ScenarioError with the source and field in the text."""
 
-    def __init__(self, source: str) -> None:
+    def __init__(self, source: str, limits: Any = None) -> None:
         self.source = source
+        self.limits = _limits(limits)
+
+    def count(self, lists: tuple[Any, ...], where: str, bound: str) -> None:
+        """Lists holding together no more entries than the ``limits`` bound (checked before any entry is)."""
+        cap, n = int(getattr(self.limits, bound)), sum(len(v) for v in lists if isinstance(v, list))
+        if n > cap:
+            raise self.fail(where, f"{n} entries, over the bound limits.{bound} = {cap}")
 
     def fail(self, where: str, what: str) -> ScenarioError:
         return ScenarioError(f"{self.source}: {where}: {what}")
@@ -301,6 +310,15 @@ def _scanner(c: _Checker, t: Any) -> ScannerSpec:
     return ScannerSpec(rate, fov, res, max_range, sigma)
 
 
+def _limits(limits: Any) -> Any:
+    """The parameter tree's ``limits`` (its defaults when none is given)."""
+    if limits is not None:
+        return limits
+    from common.config import LimitsParams
+
+    return LimitsParams()
+
+
 def _world(c: _Checker, t: Any, base_dir: Path | None = None) -> WorldSpec:
     t = c.keys(t, ("walls", "boxes", "recording", "pose", "traffic", "range_sigma_m"), "[world]")
     if "recording" in t:
@@ -308,6 +326,7 @@ def _world(c: _Checker, t: Any, base_dir: Path | None = None) -> WorldSpec:
     for key in ("pose", "traffic", "range_sigma_m"):
         if key in t:
             raise c.fail(f"[world] {key}", "applies only to a recording world (give [world] recording)")
+    c.count((t.get("walls"), t.get("boxes")), "[world] walls + boxes", "max_scenario_walls")
     walls = c.vectors(t.get("walls", []), 4, "[world] walls", allow_empty=True)
     for i, (x1, y1, x2, y2) in enumerate(walls):
         if x1 == x2 and y1 == y2:
@@ -419,9 +438,10 @@ def bundled_scenarios() -> list[str]:
     return sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
 
 
-def load_scenario(path_or_toml_text: str | Path) -> Scenario:
+def load_scenario(path_or_toml_text: str | Path, limits: Any = None) -> Scenario:
     """Parse and validate a scenario from a file path, a bundled name or TOML text (a string containing a
-    newline or ``=``). Raises :class:`ScenarioError` on anything wrong."""
+    newline or ``=``), within the parameter tree's ``limits`` (default: its defaults). Raises
+    :class:`ScenarioError` on anything wrong."""
     src = path_or_toml_text
     default_name = "scenario"
     base_dir: Path | None = None
@@ -438,6 +458,9 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
                 raise ScenarioError(f"{src}: no such scenario file")
         source, default_name, base_dir = str(p), p.stem, p.parent
         try:
+            cap = int(_limits(limits).max_scenario_bytes)
+            if p.stat().st_size > cap:
+                raise ScenarioError(f"{p}: {p.stat().st_size} bytes, over the bound limits.max_scenario_bytes = {cap}")
             text = p.read_text(encoding="utf-8")
         except UnicodeDecodeError as exc:
             raise ScenarioError(f"{p}: not UTF-8 text: {exc}") from None
@@ -445,14 +468,15 @@ def load_scenario(path_or_toml_text: str | Path) -> Scenario:
             raise ScenarioError(f"{p}: cannot read: {exc}") from None
     else:
         source, text = "<scenario text>", src
-    return parse_scenario(text, source=source, default_name=default_name, base_dir=base_dir)
+    return parse_scenario(text, source=source, default_name=default_name, base_dir=base_dir, limits=limits)
 
 
 def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: str = "scenario",
-                   base_dir: Path | None = None) -> Scenario:
-    """Parse and validate scenario text; ``base_dir`` is where a relative ``[world] recording`` is looked
-    up first (the scenario file's folder), then the current directory."""
-    c = _Checker(source)
+                   base_dir: Path | None = None, limits: Any = None) -> Scenario:
+    """Parse and validate scenario text within the parameter tree's ``limits`` (default: its defaults);
+    ``base_dir`` is where a relative ``[world] recording`` is looked up first (the scenario file's folder),
+    then the current directory."""
+    c = _Checker(source, limits)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -461,6 +485,9 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
     name = c.string(doc.get("name", default_name), "name")
     duration = c.number(doc.get("duration_s", 60.0), "duration_s", lo=0.0, lo_open=True, hi=MAX_DURATION_S,
                         what="duration")
+    if duration > c.limits.max_duration_s:
+        raise c.fail("duration_s", f"{duration:g} s, over the bound limits.max_duration_s = "
+                                   f"{c.limits.max_duration_s:g}")
     seed = c.integer(doc.get("seed", 0), "seed")
     scanner = _scanner(c, doc.get("scanner", {}))
     world = _world(c, doc.get("world", {}), base_dir)
@@ -476,8 +503,11 @@ def parse_scenario(text: str, *, source: str = "<scenario text>", default_name: 
     if not isinstance(raw_targets, list):
         raise c.fail("targets", "expected an array of tables ([[targets]]), got a single table"
                      if isinstance(raw_targets, dict) else f"expected [[targets]] tables, got {_tname(raw_targets)}")
+    c.count((raw_targets,), "targets", "max_targets")
     targets = tuple(_target(c, t, i) for i, t in enumerate(raw_targets))
     sc = Scenario(name, duration, seed, scanner, world, observer, targets)
     if sc.n_frames < 1:
         raise c.fail("duration_s", f"{duration:g} s at {scanner.rate_hz:g} Hz gives no frame")
+    if sc.n_frames > c.limits.max_frames and not world.recording:  # a recording world: the reader bounds it
+        raise c.fail("duration_s", f"{sc.n_frames} frames, over the bound limits.max_frames = {c.limits.max_frames}")
     return sc
