@@ -24,6 +24,7 @@ lint: $(STAMP)
 
 # The pure cores (no Zenoh, no I/O) are type-checked; the thin service modules are linted only.
 PURE := common $(wildcard services/driver/s300.py services/driver/beams.py services/driver/recordings.py \
+  services/sim/effects.py \
   services/sim/scenario.py services/sim/world.py services/sim/raycast.py services/sim/simulator.py \
   services/background/attenuation.py services/background/registration.py services/background/pipeline.py \
   services/classifier/clustering.py services/classifier/features.py services/classifier/fuzzy_art.py \

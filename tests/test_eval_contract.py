@@ -142,8 +142,8 @@ def _record_mcap(path: Path, toml: Path, robot: str = "rec") -> None:
             rec.write(keys.key("artrack", robot, *topic), schema.encode(msg), t)
 
         for f in src.frames:
-            assert f.odom is not None and f.truth is not None
-            put(keys.ODOM, f.odom)
+            assert len(f.odom) == 1 and f.truth is not None
+            put(keys.ODOM, f.odom[0])
             put(keys.TRUTH, f.truth)
             put(keys.SCAN, f.scan)
             out = chain.step(f.scan, f.odom)

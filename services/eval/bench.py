@@ -209,7 +209,7 @@ def bench_pipeline(frames: Frames) -> dict[str, Any]:
         t = Timer()
         with t():
             for scan, odom in zip(frames.scans, frames.odoms, strict=True):
-                chain.step(scan, odom)
+                chain.step(scan, [odom])
         cpu, wall = t.rate(len(frames.scans))
         suffix = ("" if wire else "_no_wire") + ("" if icp else "_no_icp")
         out[f"pipeline_fps{suffix}"], out[f"pipeline_fps{suffix}_wall"] = cpu, wall

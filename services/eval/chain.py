@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -39,10 +39,12 @@ class Chain:
         self.classifier = ClassifierStage(robot=robot)
         self.tracker = TrackerStage()
 
-    def step(self, scan: schema.Scan, odom: schema.Odom | None = None) -> StepOutput:
+    def step(self, scan: schema.Scan, odoms: Sequence[schema.Odom] = ()) -> StepOutput:
+        """One scan, after the odometry messages that arrived before it (``odoms``, in order; only when
+        odometry comes separately: sim, robot base)."""
         w = self.wire
-        if odom is not None:
-            self.background.on_odom(w(odom))  # only when odometry comes separately (sim, robot base)
+        for odom in odoms:
+            self.background.on_odom(w(odom))
         moving = w(self.background.on_scan(w(scan)))
         clusters = w(self.classifier.on_moving(moving))
         tracks, verified = self.tracker.on_clusters(clusters)

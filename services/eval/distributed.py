@@ -169,14 +169,15 @@ def collect(src: Source, source: str, robot: str, progress: Callable[[int], None
             if src.n_frames < round(src.scenario.duration_s * src.rate_hz):
                 sim_args += ["--duration", repr(src.n_frames / src.rate_hz)]
             procs.start("sim", artrack("sim", source, *common, *sim_args))
-            deadline = time.monotonic() + 30.0
-            while not pty.exists():
-                procs.check_alive()
-                if time.monotonic() > deadline:
-                    raise TimeoutError("the simulator did not create its pseudo-terminal")
-                time.sleep(0.05)
-            procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan",
-                                          "--rate-hz", repr(src.rate_hz)))
+            if src.scenario.scanner.has_telegram:  # else the sim publishes the scans itself
+                deadline = time.monotonic() + 30.0
+                while not pty.exists():
+                    procs.check_alive()
+                    if time.monotonic() > deadline:
+                        raise TimeoutError("the simulator did not create its pseudo-terminal")
+                    time.sleep(0.05)
+                procs.start("driver", artrack("driver", *common, "--serial", str(pty), "--clock", "scan",
+                                              "--rate-hz", repr(src.rate_hz)))
         elif src.kind == "recording":
             procs.start("driver", artrack("driver", *common, "--recording", source, "--speed", "fast",
                                           "--lockstep"))

@@ -2,8 +2,10 @@
 
 - a scenario (``.toml`` or a bundled name such as ``paper``): the simulator's S300 telegram bytes are
   decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
-  :class:`BeamConfig` from the scenario), each preceded by the odometry message of the same frame;
-  ground truth in the world frame;
+  :class:`BeamConfig` from the scenario); for the other scanner models the simulator's scan is the
+  ``Scan`` message (``Simulator.scan_message``, the same clock). Each scan is preceded by the odometry
+  messages delivered before it (one of the same stamp by default; late or at another rate: 0, 1 or
+  several); ground truth in the world frame;
 - a recording in the format of ``data/README.md`` (``.npz``) or a CARMEN log (``.clf``, ``.log``, gzipped
   or not), through the driver's reader; labels (``gt_*`` person tracks, ``legs_*`` leg centroids) in the
   laser frame of their scan; ``gt_unique_people`` as an extra;
@@ -40,7 +42,8 @@ class SourceFrame:
     frame: int
     stamp: float
     scan: schema.Scan
-    odom: schema.Odom | None = None
+    #: the odometry messages delivered before this scan, in order (as the background receives them)
+    odom: list[schema.Odom] = field(default_factory=list)
     truth: schema.Truth | None = None
     targets: FrameTargets | None = None  # labels in the frame of the ground truth
     true_pose: F64 | None = None  # true laser pose in the world (scenarios)
@@ -99,7 +102,7 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
     from services.driver.beams import BeamConfig, telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
-    from services.sim.simulator import Simulator, odom_message, truth_message
+    from services.sim.simulator import Simulator, odom_messages, truth_message
 
     sc = load_scenario(source)
     rate = float(sc.scanner.rate_hz)
@@ -107,16 +110,20 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
     decoder = TelegramDecoder()
     frames: list[SourceFrame] = []
     seq = 0
-    for f in Simulator(sc).frames():
+    sim = Simulator(sc)
+    for f in sim.frames():
         if max_frames is not None and len(frames) >= max_frames:
             break
-        for tel in decoder.feed(f.telegram):
+        if sim.has_telegram:
             # the driver's scan clock: stamped by the scanner's own scan number
-            scan = telegram_to_scan(tel, cfg, robot=robot, seq=seq, stamp=tel.scan / rate)
-            odom = odom_message(f, robot, seq)
+            scans = [telegram_to_scan(tel, cfg, robot=robot, seq=seq, stamp=tel.scan / rate)
+                     for tel in decoder.feed(f.telegram)]
+        else:
+            scans = [sim.scan_message(f, robot, seq)]
+        for scan in scans:
             truth = truth_message(f, robot, seq)
             frames.append(SourceFrame(
-                frame=int(f.index), stamp=float(scan.stamp), scan=scan, odom=odom, truth=truth,
+                frame=int(f.index), stamp=float(scan.stamp), scan=scan, odom=odom_messages(f, robot), truth=truth,
                 targets=targets_from_truth(int(f.index), truth),
                 true_pose=np.asarray(truth.observer, float), beam_hit=np.asarray(truth.beam_hit, np.int32),
             ))
@@ -171,7 +178,8 @@ def recording_source(source: str, *, robot: str, max_frames: int | None = None) 
         scan = record_to_scan(r, robot=robot, seq=k)
         odom = record_to_odom(r, robot=robot, seq=n_odom)
         n_odom += odom is not None
-        frames.append(SourceFrame(frame=int(r.index), stamp=float(scan.stamp), scan=scan, odom=odom))
+        frames.append(SourceFrame(frame=int(r.index), stamp=float(scan.stamp), scan=scan,
+                                  odom=[] if odom is None else [odom]))
     labels, extra = _npz_labels(path, frames)
     stamps = np.array([f.stamp for f in frames])
     rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
@@ -241,7 +249,8 @@ def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recor
         t = truths.get(st)
         tr = t if isinstance(t, schema.Truth) else None
         frame = int(tr.scan_seq) if tr is not None else k  # a simulated run: the simulator's frame
-        sf = SourceFrame(frame=frame, stamp=st, scan=scan, odom=odoms.get(st), truth=tr,
+        od = odoms.get(st)
+        sf = SourceFrame(frame=frame, stamp=st, scan=scan, odom=[] if od is None else [od], truth=tr,
                          targets=targets_from_truth(frame, tr) if tr is not None else None,
                          true_pose=np.asarray(tr.observer, float) if tr is not None else None,
                          beam_hit=np.asarray(tr.beam_hit, np.int32) if tr is not None else None)

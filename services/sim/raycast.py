@@ -88,3 +88,42 @@ class RayCaster:
 def cast_rays(pose: ArrayLike, angles: ArrayLike, shapes: Shapes) -> tuple[F64, I32]:
     """One-off cast from laser pose (x, y, θ) along laser-frame ``angles``: (ranges, owners)."""
     return RayCaster(angles).cast(pose, shapes)
+
+
+def cast_beams(origins: ArrayLike, headings: ArrayLike, shapes: Shapes) -> tuple[F64, I32]:
+    """Beams that each start at their own point and point their own way, in the world frame: ``origins``
+    (n, 2) and world ``headings`` (n,) rad — a scan whose beams are measured from different poses (time
+    skew) or along jittered directions. Same maths and outputs as :meth:`RayCaster.cast`, with the ray
+    origin per row instead of one laser position."""
+    o = np.asarray(origins, dtype=float).reshape(-1, 2)
+    h = np.asarray(headings, dtype=float).reshape(-1)
+    n = len(h)
+    dx, dy = np.cos(h)[:, None], np.sin(h)[:, None]
+    ox, oy = o[:, 0:1], o[:, 1:2]
+    keys = []
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if len(shapes.segments):
+            sg = shapes.segments
+            ax, ay = sg[:, 0] - ox, sg[:, 1] - oy  # (n, m): segment start relative to each beam's origin
+            ex, ey = sg[:, 2] - sg[:, 0], sg[:, 3] - sg[:, 1]
+            denom = dx * ey - dy * ex
+            parallel = denom == 0.0
+            denom = denom + parallel
+            t = (ax * ey - ay * ex) / denom
+            u = (ax * dy - ay * dx) / denom
+            key = np.abs(t) + _FAR * ((t <= _EPS) | (np.abs(u - 0.5) > 0.5) | parallel)
+            keys.append(key)
+        if len(shapes.circles):
+            qx, qy = shapes.circles[:, 0] - ox, shapes.circles[:, 1] - oy
+            tc = dx * qx + dy * qy
+            disc = tc * tc + (shapes.circles[:, 2] ** 2 - qx * qx - qy * qy)
+            t = tc - np.sqrt(np.abs(disc))
+            keys.append(np.abs(t) + _FAR * ((disc < 0.0) | (t <= _EPS)))
+    if not keys:
+        return np.full(n, np.inf), np.full(n, -1, dtype=np.int32)
+    allkeys = keys[0] if len(keys) == 1 else np.concatenate(keys, axis=1)
+    owners = np.concatenate([shapes.segment_owner, shapes.circle_owner]).astype(np.int32)
+    j = np.argmin(allkeys, axis=1)
+    r = allkeys[np.arange(n), j]
+    hit = r < _FAR
+    return np.where(hit, r, np.inf), np.where(hit, owners[j], -1).astype(np.int32)

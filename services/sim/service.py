@@ -1,15 +1,22 @@
-"""`artrack sim SCENARIO`: the simulated robot on the bus. It opens a pseudo-terminal (raw mode, so bytes
-pass unchanged), points ``--pty-link`` (default ``/tmp/artrack-s300-<robot>``) at its slave side for the
-driver to open like a serial port, then for each frame k in real time at ``rate_hz × --speed``: publishes
-`Odom` on `…/base/odom` and `Truth` on `…/sim/truth` (seq = scan_seq = k, stamp = k / rate_hz) and writes
-the S300 telegram of frame k to the pty. Nothing reading the pty is fine: as on a serial line, a backlog
-that fills the kernel's pty buffer (about 18 kB) is discarded (stats ``pty_flushes``), so a driver that
-starts late or falls behind reads fresh telegrams.
+"""`artrack sim SCENARIO`: the simulated robot on the bus. For an S300 scenario it opens a pseudo-terminal
+(raw mode, so bytes pass unchanged), points ``--pty-link`` (default ``/tmp/artrack-s300-<robot>``) at its
+slave side for the driver to open like a serial port, then for each frame k in real time at
+``rate_hz × --speed``: publishes the `Odom` messages delivered before scan k on `…/base/odom` (by default one,
+stamp k / rate_hz; with ``odom_rate_hz`` / ``odom_latency_s`` 0, 1 or several, the same as ``artrack eval``
+feeds its in-process chain) and `Truth` on `…/sim/truth` (seq = scan_seq = k, stamp = k / rate_hz), and
+writes the S300 telegram of frame k to the pty. Nothing reading the pty is fine: as on a serial line, a
+backlog that fills the kernel's pty buffer (about 18 kB) is discarded (stats ``pty_flushes``), so a driver
+that starts late or falls behind reads fresh telegrams.
 
-``--lockstep``: wait until the `…/driver/alive` and `…/tracker/alive` tokens exist before frame 0, and
-after writing frame k wait (at most ``--lockstep-timeout`` s) for a new `Tracks` on `…/tracker/tracks`
-before frame k+1, so a slow pipeline sees every frame. Exits 0 at the end of the scenario (2 on a bad
-scenario or link path). Stats ``extra``: frame, frames_total, lockstep_timeouts, pty_flushes.
+Scanner models without a telegram (``[scanner] model = "lms1xx"``, ``"urg-04lx"``): no pty and no driver;
+the sim publishes the scan itself on `…/driver/scan` after the odometry and truth of the frame, stamped by
+the scan clock (k / rate_hz) as the driver would.
+
+``--lockstep``: wait until the `…/driver/alive` (S300; else `…/background/alive`) and `…/tracker/alive`
+tokens exist before frame 0, and after sending frame k wait (at most ``--lockstep-timeout`` s) for a new
+`Tracks` on `…/tracker/tracks` before frame k+1, so a slow pipeline sees every frame. Exits 0 at the end of
+the scenario (2 on a bad scenario or link path). Stats ``extra``: frame, frames_total, lockstep_timeouts,
+pty_flushes.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from pathlib import Path
 from common import keys, schema
 from common.runtime import Service, add_common_arguments, service_from_args
 from services.sim.scenario import ScenarioError, load_scenario
-from services.sim.simulator import Simulator, odom_message, truth_message
+from services.sim.simulator import Simulator, odom_messages, truth_message
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -116,10 +123,11 @@ class PtyLink:
 class SimRunner:
     """The frame loop (in its own thread; the main thread dispatches bus messages)."""
 
-    def __init__(self, svc: Service, sim: Simulator, pty: PtyLink, args: argparse.Namespace) -> None:
+    def __init__(self, svc: Service, sim: Simulator, pty: PtyLink | None, args: argparse.Namespace) -> None:
         self.svc, self.sim, self.pty, self.args = svc, sim, pty, args
         self.publish_odom = svc.publisher(keys.ODOM)
         self.publish_truth = svc.publisher(keys.TRUTH)
+        self.publish_scan = None if sim.has_telegram else svc.publisher(keys.SCAN)
         self.done = threading.Event()
         self.error: BaseException | None = None
         self.tracks_seen = 0
@@ -135,14 +143,21 @@ class SimRunner:
             self.tracks_cond.notify_all()
 
     def wait_ready(self) -> bool:
-        """Lockstep: wait for the driver's and tracker's liveliness tokens."""
-        need = [keys.alive_key(self.svc.fleet, self.svc.robot, node) for node in ("driver", "tracker")]
+        """Lockstep: wait for the liveliness tokens of what reads the sim's scans, and of the tracker."""
+        reader = "driver" if self.sim.has_telegram else "background"
+        need = [keys.alive_key(self.svc.fleet, self.svc.robot, node) for node in (reader, "tracker")]
         self.svc.log.info("waiting", extra={"fields": {"for": need}})
         while not self.svc.stop_event.is_set():
             if all(list(self.svc.session.liveliness().get(k, timeout=1.0)) for k in need):
                 return True
-            self.pty.wait(0.2)
+            self.wait(0.2)
         return False
+
+    def wait(self, timeout: float) -> None:
+        if self.pty is not None:
+            self.pty.wait(timeout)
+        elif timeout > 0:
+            self.svc.stop_event.wait(timeout)
 
     def run(self) -> None:
         try:
@@ -161,14 +176,18 @@ class SimRunner:
         for frame in self.sim.frames():
             if stop.is_set():
                 return
-            self.pty.wait(t0 + frame.index * period - time.monotonic())
+            self.wait(t0 + frame.index * period - time.monotonic())
             seen = self.tracks_seen
-            self.publish_odom(odom_message(frame, robot, frame.index))
+            for odom in odom_messages(frame, robot):
+                self.publish_odom(odom)
             self.publish_truth(truth_message(frame, robot, frame.index))
-            self.pty.send(frame.telegram)
+            if self.pty is not None:
+                self.pty.send(frame.telegram)
+            elif self.publish_scan is not None:
+                self.publish_scan(self.sim.scan_message(frame, robot, frame.index))
             extra = self.svc.counters.extra
             extra["frame"] = frame.index
-            extra["pty_flushes"] = self.pty.flushes
+            extra["pty_flushes"] = self.pty.flushes if self.pty is not None else 0
             if self.args.lockstep and not self._wait_tracks(seen):
                 self.lockstep_timeouts += 1
                 extra["lockstep_timeouts"] = self.lockstep_timeouts
@@ -181,7 +200,8 @@ class SimRunner:
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
-            self.pty.flush()
+            if self.pty is not None:
+                self.pty.flush()
             with self.tracks_cond:
                 self.tracks_cond.wait(min(left, 0.02))
         return True
@@ -201,16 +221,23 @@ def run(args: argparse.Namespace) -> int:
         return 2
     sim = Simulator(scenario)
     link = Path(args.pty_link or f"/tmp/artrack-s300-{args.robot}")
-    try:
-        pty = PtyLink(link)
-    except OSError as exc:
-        print(f"artrack sim: cannot create the pty link: {exc}", flush=True)
-        return 2
+    pty: PtyLink | None = None
+    if sim.has_telegram:
+        try:
+            pty = PtyLink(link)
+        except OSError as exc:
+            print(f"artrack sim: cannot create the pty link: {exc}", flush=True)
+            return 2
     stopped = False
     try:
         with service_from_args("sim", args) as svc:
-            svc.log.info("pty", extra={"fields": {"link": str(link), "slave": pty.slave_name,
-                                                  "scenario": scenario.name, "frames": sim.n_frames}})
+            if pty is not None:
+                svc.log.info("pty", extra={"fields": {"link": str(link), "slave": pty.slave_name,
+                                                      "scenario": scenario.name, "frames": sim.n_frames}})
+            else:
+                svc.log.info("scans on the bus", extra={"fields": {"model": scenario.scanner.model,
+                                                                   "scenario": scenario.name,
+                                                                   "frames": sim.n_frames}})
             runner = SimRunner(svc, sim, pty, args)
             worker = threading.Thread(target=runner.run, name="sim-frames", daemon=True)
             worker.start()
@@ -222,5 +249,6 @@ def run(args: argparse.Namespace) -> int:
                 svc.log.error("sim failed", extra={"fields": {"error": repr(runner.error)}})
                 return 1
     finally:
-        pty.close(drain_s=0.0 if stopped else 2.0)
+        if pty is not None:
+            pty.close(drain_s=0.0 if stopped else 2.0)
     return 0

@@ -12,6 +12,16 @@ waypoint where the path turns by Δ they slow to the corner speed ``speed · (1 
 non-looping path they stop, with at most ``TURN_ACCEL_MPS2`` of deceleration and acceleration
 (:class:`SpeedProfile`). A target appears at ``start_s`` already moving at its speed.
 
+A target with ``dwell_s`` slows to a stop at each waypoint with a dwell time (the same deceleration) and
+stands there that long before it accelerates again (stop-and-go, people standing still for a while). A
+follower (``follow``) walks with its leader: at the leader's arc length, displaced by ``offset`` (along,
+left) in the frame of the leader's path heading averaged over ±``FOLLOW_CHORD_M`` of path, so the group
+turns smoothly at corners (and round its leader at a U-turn). Carts are rectangles open at the back
+(front and two sides).
+
+Dark and glass surfaces (``[world] glass``) are segments owned by ``GLASS_OWNER``: a beam that hits one
+first returns nothing.
+
 People are two legs (discs of ``leg_radius``, centres ``leg_separation`` apart across the walking
 direction). The walking gait swings the legs alternately along the heading, in anti-phase:
 ``offset_left = +A sin φ``, ``offset_right = −A sin φ`` with phase ``φ = 2π s / STRIDE_M`` tied to the
@@ -22,8 +32,9 @@ speed, as in human walking.
 The observer follows its waypoints like a differential-drive base: it turns towards the next waypoint at
 up to ``max_turn_dps``, drives at up to ``max_speed_mps`` (slowing with the heading error so that the arc
 it can turn on passes through the waypoint, turning on the spot when the error exceeds 30°, never
-overshooting the waypoint), and stops at the last one.
-Odometry integrates the true motion increments with fractional noise (see ``scenario`` docs).
+overshooting the waypoint), stands ``dwell_s`` at each waypoint that has one, and stops at the last one.
+Odometry integrates the true motion increments with fractional noise and the systematic errors of
+``services.sim.effects.odometry_increment`` (see ``scenario`` docs).
 """
 
 from __future__ import annotations
@@ -35,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from services.sim.effects import odometry_increment
 from services.sim.scenario import ObserverSpec, TargetSpec, WorldSpec
 
 F64 = NDArray[np.float64]
@@ -52,6 +64,12 @@ TURN_ON_SPOT_RAD = math.radians(30.0)
 #: A waypoint counts as reached within this distance (m), or within PASSED_M once it is behind the robot.
 REACH_M = 0.05
 PASSED_M = 0.3
+#: Owner id of dark or glass surfaces: the ray stops there and nothing returns.
+GLASS_OWNER = -2
+#: Half-length (m of path) of the window over which a group's heading is averaged.
+FOLLOW_CHORD_M = 0.5
+#: A follower's gait runs this far (m walked) ahead of its leader's, so their legs do not swing in step.
+FOLLOW_GAIT_PHASE_M = 0.3
 
 
 def _wrap(a: float) -> float:
@@ -107,7 +125,12 @@ def static_shapes(world: WorldSpec) -> Shapes:
     segs = [np.asarray(world.walls, dtype=float).reshape(-1, 4)]
     segs += [rectangle_segments(cx, cy, w, h, math.radians(yaw)) for cx, cy, w, h, yaw in world.boxes]
     seg = np.concatenate(segs)
-    return Shapes(seg, np.zeros(len(seg), np.int32), np.zeros((0, 3)), np.zeros(0, np.int32))
+    owner = np.zeros(len(seg), np.int32)
+    if world.glass:
+        glass = np.asarray(world.glass, dtype=float).reshape(-1, 4)
+        seg = np.concatenate([seg, glass])
+        owner = np.concatenate([owner, np.full(len(glass), GLASS_OWNER, np.int32)])
+    return Shapes(seg, owner, np.zeros((0, 3)), np.zeros(0, np.int32))
 
 
 # --------------------------------------------------------------------------- paths and targets
@@ -120,9 +143,12 @@ class WaypointPath:
         pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
         keep = np.ones(len(pts), bool)
         keep[1:] = np.any(np.diff(pts, axis=0) != 0.0, axis=1)  # drop repeated points
+        #: for each point of the path, the index of its waypoint (the closing point of a loop: 0)
+        self.waypoint_index = np.flatnonzero(keep)
         pts = pts[keep]
         if loop and len(pts) > 1 and np.any(pts[0] != pts[-1]):
             pts = np.vstack([pts, pts[:1]])
+            self.waypoint_index = np.append(self.waypoint_index, 0)
         self.points = pts
         self.loop = loop
         d = np.diff(pts, axis=0)
@@ -150,6 +176,43 @@ class WaypointPath:
         f = (a - self._cum[i]) / (self._cum[i + 1] - self._cum[i])
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0), self._headings[i]
 
+    def smooth_heading(self, s: float, half: float = FOLLOW_CHORD_M) -> float:
+        """The path's heading averaged over arc lengths s − half … s + half, with the heading unwrapped
+        along the path (a corner of Δ turns it by Δ, a U-turn by ±180°): continuous in s, so a group
+        turns around its leader smoothly, also at a U-turn. Beyond the ends of a path that does not loop
+        the heading is that of its first or last segment."""
+        if self.length == 0.0:
+            return self._start[2]
+        return (self._heading_integral(s + half) - self._heading_integral(s - half)) / (2.0 * half)
+
+    def _heading_integral(self, x: float) -> float:
+        """∫_0^x of the unwrapped heading over arc length (see :meth:`smooth_heading`)."""
+        if not hasattr(self, "_unwrapped"):
+            h = self.headings
+            turns = (np.diff(h) + math.pi) % (2.0 * math.pi) - math.pi
+            u = np.concatenate([[h[0]], h[0] + np.cumsum(turns)])
+            seg = np.diff(self.cum)
+            self._unwrapped = u
+            self._prefix = np.concatenate([[0.0], np.cumsum(u * seg)])
+            closing = (h[0] - h[-1] + math.pi) % (2.0 * math.pi) - math.pi
+            self._lap_turn = float(u[-1] + closing - u[0])  # rotation over one lap (loops)
+        u, prefix, length = self._unwrapped, self._prefix, self.length
+
+        def within(r: float) -> float:
+            i = min(max(bisect.bisect_right(self._cum, r) - 1, 0), len(u) - 1)
+            return float(prefix[i] + u[i] * (r - self._cum[i]))
+
+        if not self.loop:
+            if x < 0.0:
+                return float(u[0]) * x
+            if x > length:
+                return float(prefix[-1]) + float(u[-1]) * (x - length)
+            return within(x)
+        lap = math.floor(x / length)
+        r = x - lap * length
+        turn = self._lap_turn
+        return lap * float(prefix[-1]) + turn * length * lap * (lap - 1) / 2.0 + within(r) + lap * turn * r
+
 
 class SpeedProfile:
     """Arc length walked along a :class:`WaypointPath` after t seconds, for a target that cruises at
@@ -159,8 +222,11 @@ class SpeedProfile:
     The motion is a list of phases of constant acceleration (t0, s0, v0, a, duration): one lap, plus the
     first lap separately since the target appears moving at full speed at the first waypoint."""
 
-    def __init__(self, path: WaypointPath, speed: float, accel: float = TURN_ACCEL_MPS2) -> None:
+    def __init__(self, path: WaypointPath, speed: float, accel: float = TURN_ACCEL_MPS2,
+                 dwell_s: tuple[float, ...] = ()) -> None:
         self.speed, self.accel = float(speed), float(accel)
+        #: dwell (s) at the end of each segment (at path point i + 1); None without dwell times
+        self._dwell: F64 | None = None
         self.length = path.length
         self.loop = path.loop
         seg = np.diff(path.cum)
@@ -179,6 +245,12 @@ class SpeedProfile:
             turn = np.append(turn, math.pi)  # the end: stop
         v_end = speed * 0.5 * (1.0 + np.cos(turn))
         v_end[v_end < 1e-12] = 0.0
+        dwell_first = 0.0
+        if dwell_s:
+            at_point = np.asarray(dwell_s, dtype=float)[path.waypoint_index]
+            self._dwell = at_point[1:]
+            dwell_first = float(at_point[0])
+            v_end[self._dwell > 0.0] = 0.0  # come to rest where the target dwells
         # slow down in time: corner i + 1 follows segment i + 1 (cyclic for loops; a path ends at rest)
         for _ in range(n + 1):
             nxt = np.roll(v_end, -1) if self.loop else np.append(v_end[1:], 0.0)
@@ -190,18 +262,24 @@ class SpeedProfile:
                 break
             v_end = np.minimum(v_end, reach)
         v_start_lap = float(v_end[-1]) if self.loop else 0.0
-        self._first, self._first_t = self._phases(seg, speed, v_end)
+        if dwell_first > 0.0:  # appears standing at the first waypoint, and waits there
+            self._first, self._first_t = self._phases(seg, 0.0, v_end, start_dwell=dwell_first)
+        else:
+            self._first, self._first_t = self._phases(seg, speed, v_end)
         self._lap, self._lap_t = self._phases(seg, v_start_lap, v_end) if self.loop else ([], math.inf)
         self._first_starts = [p[0] for p in self._first]
         self._lap_starts = [p[0] for p in self._lap]
 
-    def _phases(self, seg: F64, v0: float, v_end: F64) -> tuple[list[tuple[float, float, float, float, float]],
-                                                             float]:
+    def _phases(self, seg: F64, v0: float, v_end: F64, start_dwell: float = 0.0
+                ) -> tuple[list[tuple[float, float, float, float, float]], float]:
         out: list[tuple[float, float, float, float, float]] = []
         t = s = 0.0
+        if start_dwell > 0.0:
+            out.append((0.0, 0.0, 0.0, 0.0, start_dwell))
+            t = start_dwell
         v_in = v0
         vmax, a = self.speed, self.accel
-        for L, v_out in zip(seg, v_end, strict=True):
+        for i, (L, v_out) in enumerate(zip(seg, v_end, strict=True)):
             L, v_out = float(L), float(v_out)
             v_out = min(v_out, math.sqrt(v_in**2 + 2.0 * a * L))  # what acceleration reaches
             if abs(v_in**2 - v_out**2) >= 2.0 * a * L:  # one ramp fills the segment (a ≥ accel if forced)
@@ -214,6 +292,8 @@ class SpeedProfile:
                 cruise = L - d_up - d_down
                 parts = [(v_in, a, (v_peak - v_in) / a), (v_peak, 0.0, max(cruise, 0.0) / v_peak),
                          (v_peak, -a, (v_peak - v_out) / a)]
+            if self._dwell is not None and self._dwell[i] > 0.0:
+                parts.append((0.0, 0.0, float(self._dwell[i])))
             for pv, pa, pd in parts:
                 if pd > 0.0:
                     out.append((t, s, pv, pa, pd))
@@ -276,7 +356,8 @@ class Targets:
     def __init__(self, specs: tuple[TargetSpec, ...]) -> None:
         self.specs = specs
         self.paths = [WaypointPath(t.waypoints, t.loop) for t in specs]
-        self.profiles = [SpeedProfile(p, t.speed_mps) for p, t in zip(self.paths, specs, strict=True)]
+        self.profiles = [SpeedProfile(p, t.speed_mps, dwell_s=t.dwell_s)
+                         for p, t in zip(self.paths, specs, strict=True)]
 
     def at(self, t: float) -> tuple[TargetTruth, Shapes]:
         ids: list[int] = []
@@ -292,19 +373,34 @@ class Targets:
             if t < spec.start_s:
                 continue
             s = profile.arc_at(t - spec.start_s)
-            x, y, h = path.at(s)
+            walked = path.arc(s)
+            if spec.follow:  # walks with its leader: the leader's arc length, displaced by the offset
+                path = self.paths[spec.follow - 1]
+                s = self.profiles[spec.follow - 1].arc_at(t - spec.start_s)
+                x, y, _ = path.at(s)
+                h = _wrap(path.smooth_heading(s))
+                along, left = spec.offset
+                x += along * math.cos(h) - left * math.sin(h)
+                y += along * math.sin(h) + left * math.cos(h)
+                walked = path.arc(s) + FOLLOW_GAIT_PHASE_M
+            else:
+                x, y, h = path.at(s)
             ids.append(k)
             kinds.append(spec.kind)
             poses.append((x, y, h))
             sizes.append(spec.size)
             if spec.kind == "person":
                 r, sep = spec.size
-                (lx, ly), (rx, ry) = leg_centres(x, y, h, path.arc(s), sep)
+                (lx, ly), (rx, ry) = leg_centres(x, y, h, walked, sep)
                 circ += [(lx, ly, r), (rx, ry, r)]
                 circ_owner += [k, k]
             elif spec.kind == "robot":
                 segs += rectangle_sides(x, y, spec.size[0], spec.size[1], h)
                 seg_owner += [k] * 4
+            elif spec.kind == "cart":  # open at the back: both sides and the front (rectangle_sides 0, 2, 3)
+                sides = rectangle_sides(x, y, spec.size[0], spec.size[1], h)
+                segs += [sides[0], sides[2], sides[3]]
+                seg_owner += [k] * 3
             else:
                 circ.append((x, y, spec.radius))
                 circ_owner.append(k)
@@ -328,6 +424,9 @@ class Observer:
         self.v_max = spec.max_speed_mps
         self.w_max = math.radians(spec.max_turn_dps)
         self.next_waypoint = 0
+        #: steps to stand at each waypoint (dwell_s), and steps still to stand now
+        self.dwell_steps = [round(w / dt) for w in spec.dwell_s] or [0] * len(spec.waypoints)
+        self.wait_steps = 0
 
     @property
     def done(self) -> bool:
@@ -335,6 +434,9 @@ class Observer:
 
     def command(self) -> tuple[float, float]:
         """Speed and turn rate (v, w) for the next step, within the limits."""
+        if self.wait_steps > 0:
+            self.wait_steps -= 1
+            return 0.0, 0.0
         x, y, th = self.pose
         while not self.done:
             gx, gy = self.spec.waypoints[self.next_waypoint]
@@ -343,6 +445,9 @@ class Observer:
             if dist > REACH_M and not (behind and dist < PASSED_M):
                 break
             self.next_waypoint += 1
+            if self.dwell_steps[self.next_waypoint - 1] > 0:  # stand at the waypoint just reached
+                self.wait_steps = self.dwell_steps[self.next_waypoint - 1] - 1
+                return 0.0, 0.0
         if self.done:
             return 0.0, 0.0
         err = _wrap(math.atan2(gy - y, gx - x) - th)
@@ -369,17 +474,20 @@ def integrate(pose: F64, d: float, dth: float) -> F64:
 
 
 class Odometry:
-    """Dead reckoning of the laser pose from noisy increments (fractional noise, see ``scenario``)."""
+    """Dead reckoning of the laser pose from noisy, biased increments (``effects.odometry_increment``):
+    fractional noise, scale bias, heading drift over ``dt`` while moving, wheel slip on turns."""
 
-    def __init__(self, start: F64, noise: tuple[float, float], rng: np.random.Generator) -> None:
+    def __init__(self, start: F64, noise: tuple[float, float], rng: np.random.Generator, *, dt: float = 0.0,
+                 scale: float = 1.0, drift_dps: float = 0.0, slip: float = 0.0) -> None:
         self.pose = np.array(start, dtype=float)
-        self.sigma_t, self.sigma_r = noise
+        self.noise = noise
         self.rng = rng
+        self.dt, self.scale, self.drift_rps, self.slip = dt, scale, math.radians(drift_dps), slip
 
     def update(self, d: float, dth: float) -> tuple[float, float]:
-        """Integrate one true increment with noise; returns the noisy (d, dθ)."""
+        """Integrate one true increment; returns the odometry's (d, dθ). Draws 2 normals."""
         n_t, n_r = self.rng.standard_normal(2)
-        d_noisy = d + self.sigma_t * abs(d) * float(n_t)
-        dth_noisy = dth + self.sigma_r * (abs(dth) + abs(d)) * float(n_r)
-        self.pose = integrate(self.pose, d_noisy, dth_noisy)
-        return d_noisy, dth_noisy
+        d_odom, dth_odom = odometry_increment(d, dth, self.dt, (float(n_t), float(n_r)), self.noise,
+                                              self.scale, self.drift_rps, self.slip)
+        self.pose = integrate(self.pose, d_odom, dth_odom)
+        return d_odom, dth_odom

@@ -193,8 +193,8 @@ class LockstepFeeder:
                 return m
         return None
 
-    def step(self, scan: schema.Scan, odom: schema.Odom | None, timeout: float = 10.0) -> schema.Message:
-        if odom is not None:
+    def step(self, scan: schema.Scan, odoms: list[schema.Odom], timeout: float = 10.0) -> schema.Message:
+        for odom in odoms:
             self.odom.put(schema.encode(odom))
         self.scan.put(schema.encode(scan))
         self.bus.wait(lambda: self.tracks_of(scan.seq) is not None, timeout, f"the tracks of scan {scan.seq}")

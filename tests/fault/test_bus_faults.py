@@ -49,7 +49,7 @@ def samples(frames: list[SourceFrame]) -> dict[tuple[str, str], bytes]:
     out = [ch.step(f.scan, f.odom) for f in frames[:30]]
     o = out[-1]
     model = ch.classifier.model()
-    return {keys.SCAN: schema.encode(frames[29].scan), keys.ODOM: schema.encode(frames[29].odom),  # type: ignore[arg-type]
+    return {keys.SCAN: schema.encode(frames[29].scan), keys.ODOM: schema.encode(frames[29].odom[0]),
             keys.MOVING: schema.encode(o.moving), keys.CLUSTERS: schema.encode(o.clusters),
             keys.TRACKS: schema.encode(o.tracks), keys.VERIFIED: schema.encode(o.verified),
             keys.MODEL: schema.encode(model), keys.TRUTH: schema.encode(frames[29].truth)}  # type: ignore[arg-type]

@@ -48,9 +48,9 @@ class Run:
     out: list[StepOutput]
 
 
-def run_chain(inputs: Sequence[tuple[schema.Scan, schema.Odom | None]]) -> Run:
+def run_chain(inputs: Sequence[tuple[schema.Scan, list[schema.Odom]]]) -> Run:
     ch = Chain(ROBOT)
-    return Run(ch, [ch.step(wire(s), None if o is None else wire(o)) for s, o in inputs])  # type: ignore[arg-type]
+    return Run(ch, [ch.step(wire(s), [wire(o) for o in os]) for s, os in inputs])  # type: ignore[arg-type]
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_duplicated_frame(frames: list[SourceFrame], clean: Run) -> None:
 
 def test_clock_jump_backwards(frames: list[SourceFrame], clean: Run) -> None:
     """From frame 100 on, scans and odometry are stamped 1000 s earlier (a host clock set back)."""
-    seq = [(f.scan, f.odom) if f.frame < JUMP_AT else (shifted(f.scan, -1000.0), shifted(f.odom, -1000.0))
+    seq = [(f.scan, f.odom) if f.frame < JUMP_AT else (shifted(f.scan, -1000.0), [shifted(o, -1000.0) for o in f.odom])
            for f in frames]
     r = run_chain(seq)  # type: ignore[arg-type]
     bg, tr = r.chain.background, r.chain.tracker
@@ -137,7 +137,7 @@ def test_clock_jump_backwards(frames: list[SourceFrame], clean: Run) -> None:
 
 def test_odometry_stops_and_comes_back(frames: list[SourceFrame], clean: Run) -> None:
     """No odometry for frames 100–159 (the base stopped publishing); then it comes back."""
-    seq = [(f.scan, None if JUMP_AT <= f.frame < 160 else f.odom) for f in frames]
+    seq = [(f.scan, [] if JUMP_AT <= f.frame < 160 else f.odom) for f in frames]
     r = run_chain(seq)
     bg = r.chain.background
     # each scan without odometry at its stamp runs on ICP alone from a constant-velocity guess
@@ -162,7 +162,8 @@ def test_non_finite_stamps_crash_nothing(frames: list[SourceFrame], clean: Run) 
         scan = wire(f.scan)
         if k in (20, 21, 40):
             scan.stamp = (math.nan, math.inf, -math.inf)[(k - 20) % 3 if k != 40 else 2]
-        bg.on_odom(f.odom)  # type: ignore[arg-type]
+        for o in f.odom:
+            bg.on_odom(o)
         mv = bg.on_scan(scan)  # type: ignore[arg-type]
         cs = cl.on_moving(wire(mv))  # type: ignore[arg-type]
         tracks, ver = tr.on_clusters(wire(cs))  # type: ignore[arg-type]
