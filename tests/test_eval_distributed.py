@@ -119,3 +119,44 @@ def test_distributed_recording_cli_equals_in_process(tmp_path: Path) -> None:
     mb = json.loads((tmp_path / "dist" / "metrics.json").read_text())
     assert mb["distributed"] is True and ma["distributed"] is False
     assert mb["votes"] == ma["votes"] and mb["tracks_confirmed"] == ma["tracks_confirmed"]
+
+
+# A scanner without telegram (the sim publishes the scans itself: no pty, no driver), with sensor effects and
+# odometry at another rate, late: the in-process chain gets the same Odom messages before each scan as the
+# background service receives.
+SHORT_URG = SHORT.replace('name = "short-mixed"\nduration_s = 12.0', 'name = "short-urg"\nduration_s = 5.0') \
+    .replace("[world]", """[scanner]
+model = "urg-04lx"
+[effects]
+range_sigma_per_m = 0.01
+mixed_pixels = 0.5
+dropouts = 0.01
+angle_jitter_deg = 0.05
+time_skew = true
+[world]""").replace("odom_noise = [0.02, 0.01]",
+                    "odom_noise = [0.02, 0.01]\nodom_rate_hz = 25.0\nodom_latency_s = 0.05")
+
+
+@pytest.mark.timeout(180)
+def test_distributed_scanner_without_telegram_equals_in_process(tmp_path: Path) -> None:
+    from services.eval.distributed import _log_collected, collect
+    from services.eval.run import evaluate, write_outputs
+    from services.eval.scoring import RunLog, ScoringConfig
+    from services.eval.sources import open_source
+
+    toml = tmp_path / "short_urg.toml"
+    toml.write_text(SHORT_URG)
+    evaluate(str(toml), tmp_path / "inproc", figures=False)
+    src = open_source(str(toml), robot="eval")
+    assert src.frames[0].scan.source == "urg-04lx" and len(src.frames) == 50
+    assert [len(f.odom) for f in src.frames[:4]] == [0, 2, 2, 3]  # 25 Hz odometry, 0.05 s late, 10 Hz scans
+    collector = collect(src, str(toml), "eval", timeout=20)
+    log = RunLog()
+    _log_collected(src, collector, log)
+    write_outputs(log, log.metrics(ScoringConfig(), scenario=True), tmp_path / "dist")
+    a = (tmp_path / "inproc" / "tracks.jsonl").read_text().splitlines()
+    b = (tmp_path / "dist" / "tracks.jsonl").read_text().splitlines()
+    assert len(a) == 50 and any(json.loads(line)["tracks"] for line in a)
+    if a != b:
+        pytest.fail(f"tracks.jsonl differ ({len(a)} / {len(b)} lines); {first_difference(src, collector)}")
+    assert (tmp_path / "inproc" / "truth.jsonl").read_text() == (tmp_path / "dist" / "truth.jsonl").read_text()

@@ -177,13 +177,15 @@ class WaypointPath:
         return x0 + f * (x1 - x0), y0 + f * (y1 - y0), self._headings[i]
 
     def smooth_heading(self, s: float, half: float = FOLLOW_CHORD_M) -> float:
-        """The path's heading averaged over arc lengths s − half … s + half, with the heading unwrapped
-        along the path (a corner of Δ turns it by Δ, a U-turn by ±180°): continuous in s, so a group
-        turns around its leader smoothly, also at a U-turn. Beyond the ends of a path that does not loop
-        the heading is that of its first or last segment."""
+        """The path's heading averaged over the arc lengths max(s − half, 0) … s + half (``s`` as walked:
+        it grows lap after lap, and the window does not reach back before the start), with the heading
+        unwrapped along the path (a corner of Δ turns it by Δ, a U-turn by ±180°): continuous in s, so a
+        group turns around its leader smoothly, also at a U-turn. Beyond the end of a path that does not
+        loop the heading is that of its last segment."""
         if self.length == 0.0:
             return self._start[2]
-        return (self._heading_integral(s + half) - self._heading_integral(s - half)) / (2.0 * half)
+        lo, hi = max(s - half, 0.0), s + half
+        return (self._heading_integral(hi) - self._heading_integral(lo)) / (hi - lo)
 
     def _heading_integral(self, x: float) -> float:
         """∫_0^x of the unwrapped heading over arc length (see :meth:`smooth_heading`)."""
