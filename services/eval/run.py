@@ -1,6 +1,9 @@
 """`artrack eval SOURCE --out DIR`: run the whole pipeline on a scenario, a recording or an own recording,
 score it and write DIR/metrics.json, DIR/tracks.jsonl, DIR/truth.jsonl, the figures and report.html
-(DESIGN §4, §6). With --distributed the same input goes through the real Zenoh processes instead."""
+(DESIGN §4, §6). With --distributed the same input goes through the real Zenoh processes instead.
+
+`artrack eval --suite DIR_OR_LIST --out DIR`: every source of a folder or list, each in DIR/<name>/ as
+above, on a pool of processes, plus DIR/suite.json and DIR/suite.md (``services/eval/suite.py``)."""
 
 from __future__ import annotations
 
@@ -22,9 +25,13 @@ PROGRESS_MIN_FRAMES = 200
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("source", help="scenario .toml (or a bundled name: paper, static, crowded_lab, "
-                                  "new_shape), "
-                                  "recording .npz, CARMEN .clf/.log (.gz), or an own recording .mcap")
+    p.add_argument("source", nargs="?", help="scenario .toml (or a bundled name: paper, static, crowded_lab, "
+                                             "new_shape), "
+                                             "recording .npz, CARMEN .clf/.log (.gz), or an own recording .mcap")
+    p.add_argument("--suite", metavar="DIR_OR_LIST", default=None,
+                   help="run many sources instead: a folder of sources, a text file listing them (one per line) "
+                        "or a comma-separated list; writes DIR/<name>/… and DIR/suite.json, DIR/suite.md")
+    p.add_argument("--jobs", type=int, default=2, metavar="N", help="--suite: processes in the pool (2)")
     p.add_argument("--out", required=True, type=Path, help="folder for metrics.json, jsonl files and figures")
     p.add_argument("--distributed", action="store_true",
                    help="run through the Zenoh processes (router, driver/sim, background, classifier, "
@@ -134,7 +141,55 @@ def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float =
     return metrics
 
 
+def run_suite_command(args: argparse.Namespace) -> int:
+    """`artrack eval --suite`: the sources on a pool of processes, with a progress bar over sources."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from services.eval.suite import SuiteError, SuiteOptions, run_suite, suite_sources
+
+    if args.source is not None:
+        print("artrack eval: give either SOURCE or --suite, not both", file=sys.stderr)
+        return 2
+    if args.score_recorded:
+        print("artrack eval: --score-recorded does not apply to --suite", file=sys.stderr)
+        return 2
+    options = SuiteOptions(gate=args.gate, figures=not args.no_figures, distributed=args.distributed,
+                           max_frames=args.max_frames, timeout=args.timeout, robot=args.robot)
+    try:
+        n = len(suite_sources(args.suite))
+    except SuiteError as exc:
+        print(f"artrack eval: {exc}", file=sys.stderr)
+        return 1
+    failed: list[str] = []
+    with Progress(TextColumn("[bold]suite"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.description}"), console=Console(stderr=True)) as prog:
+        task = prog.add_task("", total=n)
+
+        def done(name: str, row: dict[str, Any]) -> None:
+            if not row["ok"]:
+                failed.append(name)
+                prog.console.print(f"[red]{name}: {row['error']}")
+            prog.update(task, advance=1, description=f"{name}" + (f"  ({len(failed)} failed)" if failed else ""))
+
+        try:
+            result = run_suite(args.suite, args.out, options, jobs=args.jobs, progress=done)
+        except SuiteError as exc:
+            print(f"artrack eval: {exc}", file=sys.stderr)
+            return 1
+    s = result["summary"]
+    print(json.dumps(_clean({"out": str(args.out), "sources": s["sources"], "failed": s["failed"],
+                             "mota_visible": s["mota_visible"], "false_tracks_per_min": s["false_tracks_per_min"],
+                             "static_worlds": s["static_worlds"]})))
+    return 0 if not failed else 1
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.suite is not None:
+        return run_suite_command(args)
+    if args.source is None:
+        print("artrack eval: give a SOURCE (or --suite DIR_OR_LIST)", file=sys.stderr)
+        return 2
     try:
         metrics = evaluate(args.source, args.out, distributed=args.distributed, gate=args.gate,
                            robot=args.robot, figures=not args.no_figures, score_recorded=args.score_recorded,

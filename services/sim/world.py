@@ -370,23 +370,10 @@ class Targets:
         seg_owner: list[int] = []
         circ: list[tuple[float, float, float]] = []
         circ_owner: list[int] = []
-        for k, (spec, path, profile) in enumerate(zip(self.specs, self.paths, self.profiles, strict=True),
-                                                   start=1):
+        for k, spec in enumerate(self.specs, start=1):
             if t < spec.start_s:
                 continue
-            s = profile.arc_at(t - spec.start_s)
-            walked = path.arc(s)
-            if spec.follow:  # walks with its leader: the leader's arc length, displaced by the offset
-                path = self.paths[spec.follow - 1]
-                s = self.profiles[spec.follow - 1].arc_at(t - spec.start_s)
-                x, y, _ = path.at(s)
-                h = _wrap(path.smooth_heading(s))
-                along, left = spec.offset
-                x += along * math.cos(h) - left * math.sin(h)
-                y += along * math.sin(h) + left * math.cos(h)
-                walked = path.arc(s) + FOLLOW_GAIT_PHASE_M
-            else:
-                x, y, h = path.at(s)
+            x, y, h, walked = self._body(k, t)
             ids.append(k)
             kinds.append(spec.kind)
             poses.append((x, y, h))
@@ -411,6 +398,31 @@ class Targets:
         shapes = Shapes(np.array(segs, float).reshape(-1, 4), np.array(seg_owner, np.int32),
                         np.array(circ, float).reshape(-1, 3), np.array(circ_owner, np.int32))
         return truth, shapes
+
+    def _body(self, k: int, t: float) -> tuple[float, float, float, float]:
+        """Pose (x, y, heading) of target k at t (present), and the distance its gait has walked."""
+        spec, path = self.specs[k - 1], self.paths[k - 1]
+        if spec.follow:  # walks with its leader: the leader's arc length, displaced by the offset
+            path = self.paths[spec.follow - 1]
+            s = self.profiles[spec.follow - 1].arc_at(t - spec.start_s)
+            x, y, _ = path.at(s)
+            h = _wrap(path.smooth_heading(s))
+            along, left = spec.offset
+            x += along * math.cos(h) - left * math.sin(h)
+            y += along * math.sin(h) + left * math.cos(h)
+            return x, y, h, path.arc(s) + FOLLOW_GAIT_PHASE_M
+        s = self.profiles[k - 1].arc_at(t - spec.start_s)
+        x, y, h = path.at(s)
+        return x, y, h, path.arc(s)
+
+    def positions(self, times: F64) -> F64:
+        """Body positions (times, targets, 2) at each time, NaN before a target appears (no shapes)."""
+        out = np.full((len(times), len(self.specs), 2), np.nan)
+        for k, spec in enumerate(self.specs, start=1):
+            for i, t in enumerate(times):
+                if t >= spec.start_s:
+                    out[i, k - 1] = self._body(k, float(t))[:2]
+        return out
 
 
 # --------------------------------------------------------------------------- the observer
