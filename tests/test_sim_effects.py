@@ -58,7 +58,7 @@ def ranges_of(sim: Simulator, f: SimFrame) -> np.ndarray:
 
 def test_scanner_models_have_their_real_geometry_and_rate() -> None:
     cases = {"s300": (541, 270.0, 12.5, 9.6), "lms1xx": (541, 270.0, 25.0, 20.0),
-             "urg-04lx": (683, 682 * 360.0 / 1024.0, 10.0, 5.6)}
+             "urg-04lx": (682, 681 * 360.0 / 1024.0, 10.0, 5.6)}
     for model, (n, span, rate, max_range) in cases.items():
         sc = load_scenario(room(model=model))
         assert sc.scanner.n_span == n and sc.scanner.span_deg == pytest.approx(span)
@@ -66,10 +66,10 @@ def test_scanner_models_have_their_real_geometry_and_rate() -> None:
         assert Simulator(sc).n_frames == round(2.0 * rate)
     src = scenario_source(room(model="urg-04lx"), robot="r")
     scan = src.frames[3].scan
-    assert scan.ranges.shape == (683,) and scan.stamp == 3 / 10.0 and scan.source == "urg-04lx"
+    assert scan.ranges.shape == (682,) and scan.stamp == 3 / 10.0 and scan.source == "urg-04lx"
     assert scan.angle_increment == pytest.approx(math.radians(360.0 / 1024.0))
-    assert scan.angle_min == pytest.approx(-341 * math.radians(360.0 / 1024.0)) and scan.range_max == 5.6
-    assert src.frames[3].beam_hit.shape == (683,)  # beam_hit over every beam of a model without telegram
+    assert scan.angle_min == pytest.approx(-340.5 * math.radians(360.0 / 1024.0)) and scan.range_max == 5.6
+    assert src.frames[3].beam_hit.shape == (682,)  # beam_hit over every beam of a model without telegram
     # a model's keys still override its defaults
     assert load_scenario('[scanner]\nmodel = "lms1xx"\nrate_hz = 50\n').scanner.rate_hz == 50.0
     with pytest.raises(ScenarioError, match=r"\[scanner\] model: unknown model 'lms200'"):

@@ -114,14 +114,15 @@ def score(log: RunLog, src: Source, cfg: ScoringConfig) -> dict[str, Any]:
 
 def evaluate(source: str, out: Path, *, distributed: bool = False, gate: float = 0.5, robot: str = "eval",
              figures: bool = True, score_recorded: bool = False, max_frames: int | None = None,
-             timeout: float | None = None) -> dict[str, Any]:
+             timeout: float | None = None, show_progress: bool = True) -> dict[str, Any]:
     from services.eval.chain import log_recorded, run_chain
 
     cfg = ScoringConfig(gate_m=gate)
     src = open_source(source, robot=robot, max_frames=max_frames, recorded=score_recorded)
     log = RunLog(funnel_gate_m=gate)
     t0 = time.perf_counter()
-    with progress_bar(src.n_frames, f"eval {src.name}" + (" (distributed)" if distributed else "")) as tick:
+    with progress_bar(src.n_frames if show_progress else 0,
+                      f"eval {src.name}" + (" (distributed)" if distributed else "")) as tick:
         if score_recorded:
             log_recorded(src.frames, log)
             log.processing_s = time.perf_counter() - t0

@@ -13,9 +13,10 @@ Per source (from its metrics.json, by name; "—" where a figure is absent, so o
 both work): ``mota_visible``, ``false_tracks_per_min``, ``static_tracks_per_min``, ``motp_m``,
 ``id_switches``, ``tracks_confirmed``, and from ``time_to_track_s``: the median delay from first seen to
 tracked over the targets that were tracked, the largest such delay over the targets that are not people
-(robots, carts, discs: the new shapes), and how many targets were never tracked. Over the suite: the
-median and the 10th percentile of MOTA (visible), the median, 90th percentile and worst of the per-minute
-figures, and the confirmed tracks of the static worlds (scenarios without targets).
+(robots, carts, discs: the new shapes), and how many targets were never tracked; ``nis.inside_fraction``
+(two-sided band) and ``static_false_moving_rate``. Over the suite: the median and the 10th percentile of
+MOTA (visible) and of the NIS figure, the median, 90th percentile and worst of the per-minute figures and
+rates, and the confirmed tracks of the static worlds (scenarios without targets).
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ def run_one(source: str, out: str, options: SuiteOptions) -> dict[str, Any]:
         source_kind(source)
         metrics = evaluate(source, Path(out), distributed=options.distributed, gate=options.gate,
                            robot=options.robot, figures=options.figures, max_frames=options.max_frames,
-                           timeout=options.timeout)
+                           timeout=options.timeout, show_progress=False)  # the suite has its own bar
     except Exception as exc:  # reported in the suite; the other sources go on
         text = str(exc).strip().splitlines()
         return {"ok": False, "error": f"{type(exc).__name__}: {text[0] if text else ''}",
@@ -157,6 +158,8 @@ def source_row(m: dict[str, Any]) -> dict[str, Any]:
         "false_tracks_per_min": _number(m.get("false_tracks_per_min")),
         "static_tracks_per_min": _number(m.get("static_tracks_per_min")),
         "motp_m": _number(m.get("motp_m")),
+        "nis_inside_fraction": _number((m.get("nis") or {}).get("inside_fraction")),
+        "static_false_moving_rate": _number(m.get("static_false_moving_rate")),
         "id_switches": m.get("id_switches"),
         "false_tracks": m.get("false_tracks"),
         "tracks_confirmed": m.get("tracks_confirmed"),
@@ -193,7 +196,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if r["ok"]]
     static = [r for r in ok if r.get("static_world")]
     col = {k: [r.get(k) for r in ok] for k in ("mota_visible", "mota", "false_tracks_per_min",
-                                               "static_tracks_per_min", "motp_m", "time_to_track_median_s",
+                                               "static_tracks_per_min", "motp_m", "nis_inside_fraction",
+                                               "static_false_moving_rate", "time_to_track_median_s",
                                                "new_shape_time_to_track_max_s")}
     switches = [r["id_switches"] for r in ok if isinstance(r.get("id_switches"), int)]
     new_shape = [r["new_shape_time_to_track_max_s"] for r in ok if r.get("new_shape_time_to_track_max_s") is not None]
@@ -204,6 +208,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "false_tracks_per_min": _spread(col["false_tracks_per_min"], low=False),
         "static_tracks_per_min": _spread(col["static_tracks_per_min"], low=False),
         "motp_m": _spread(col["motp_m"], low=False),
+        "nis_inside_fraction": _spread(col["nis_inside_fraction"], low=True),
+        "static_false_moving_rate": _spread(col["static_false_moving_rate"], low=False),
         "id_switches": {"total": int(sum(switches)), "median": float(np.median(switches)) if switches else None},
         "time_to_track_median_s": _spread(col["time_to_track_median_s"], low=False),
         "new_shape_time_to_track_max_s": _spread(col["new_shape_time_to_track_max_s"], low=False),
@@ -275,7 +281,8 @@ def _f(v: Any, fmt: str = "{:.3f}") -> str:
 
 COLUMNS = (("MOTA vis.", "mota_visible", "{:.3f}"), ("false tr./min", "false_tracks_per_min", "{:.2f}"),
            ("static tr./min", "static_tracks_per_min", "{:.2f}"), ("MOTP m", "motp_m", "{:.3f}"),
-           ("ID sw.", "id_switches", "{}"), ("confirmed", "tracks_confirmed", "{}"),
+           ("ID sw.", "id_switches", "{}"), ("NIS in band", "nis_inside_fraction", "{:.2f}"),
+           ("static fm", "static_false_moving_rate", "{:.4f}"), ("confirmed", "tracks_confirmed", "{}"),
            ("targets", "true_targets", "{}"), ("track delay median s", "time_to_track_median_s", "{:.2f}"),
            ("new shape delay max s", "new_shape_time_to_track_max_s", "{:.2f}"),
            ("never tracked", "never_tracked", "{}"))
@@ -292,6 +299,8 @@ def suite_markdown(result: dict[str, Any]) -> str:
                             ("false tracks / min", "false_tracks_per_min", "{:.2f}"),
                             ("static tracks / min", "static_tracks_per_min", "{:.2f}"),
                             ("MOTP (m)", "motp_m", "{:.3f}"),
+                            ("NIS inside its two-sided 95 % band", "nis_inside_fraction", "{:.3f}"),
+                            ("static false-moving beam rate", "static_false_moving_rate", "{:.4f}"),
                             ("time to track, median per source (s)", "time_to_track_median_s", "{:.2f}"),
                             ("new shape time to track, worst per source (s)", "new_shape_time_to_track_max_s",
                              "{:.2f}")):

@@ -15,8 +15,9 @@ override them.
     ``model`` (``"s300"``, ``"lms1xx"`` or ``"urg-04lx"``, default ``"s300"``) — defaults per model
     (rate_hz, fov_deg, resolution_deg, max_range_m, range_sigma_m): the SICK S300 as set up in the paper
     (12.5, 180, 0.5, 9.6, 0.05; section II-A), a SICK LMS1xx (25, 270, 0.5, 20, 0.012: its 25 Hz mode at
-    0.5°, 12 mm statistical error), a Hokuyo URG-04LX (10, 240, 360/1024 = 0.3515625, 5.6, 0.01: 10 mm
-    below 1 m, 1 % of the range beyond it with ``[effects] range_sigma_per_m = 0.01``). Only the S300 has
+    0.5°, 12 mm statistical error), a Hokuyo URG-04LX (10, 239.4140625, 360/1024 = 0.3515625, 5.6, 0.01:
+    its 682 steps 44–725, "240°"; 10 mm below 1 m, 1 % of the range beyond it with
+    ``[effects] range_sigma_per_m = 0.01``). Only the S300 has
     a telegram (the driver's codec); for the other models the simulator gives the scan itself.
     ``rate_hz`` (float in (0, 100]) — frames per second.
     ``fov_deg`` (float in (0, 270] for the S300, (0, 360] otherwise) — S300: the central span the pipeline
@@ -119,8 +120,8 @@ SCANNER_MODELS: dict[str, dict[str, float]] = {
     "s300": {"rate_hz": 12.5, "fov_deg": 180.0, "resolution_deg": 0.5, "max_range_m": 9.6, "range_sigma_m": 0.05},
     "lms1xx": {"rate_hz": 25.0, "fov_deg": 270.0, "resolution_deg": 0.5, "max_range_m": 20.0,
                "range_sigma_m": 0.012},
-    "urg-04lx": {"rate_hz": 10.0, "fov_deg": 240.0, "resolution_deg": 360.0 / 1024.0, "max_range_m": 5.6,
-                 "range_sigma_m": 0.01},
+    "urg-04lx": {"rate_hz": 10.0, "fov_deg": 681 * 360.0 / 1024.0, "resolution_deg": 360.0 / 1024.0,
+                 "max_range_m": 5.6, "range_sigma_m": 0.01},
 }
 #: Beams a scan of a model other than the S300 may carry.
 MAX_BEAMS = 4096
