@@ -2,10 +2,10 @@
 
 - a scenario (``.toml`` or a bundled name such as ``paper``): the simulator's S300 telegram bytes are
   decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
-  :class:`BeamConfig` from the scenario); for the other scanner models the simulator's scan is the
-  ``Scan`` message (``Simulator.scan_message``, the same clock). Each scan is preceded by the odometry
-  messages delivered before it (one of the same stamp by default; late or at another rate: 0, 1 or
-  several); ground truth in the world frame;
+  the beams of the scenario's scanner); for the other scanner models the simulator's scan is the ``Scan``
+  message (``Simulator.scan_message``, the same clock). Each scan is preceded by the odometry messages
+  delivered before it (one of the same stamp by default; late or at another rate: 0, 1 or several);
+  ground truth in the world frame;
 - a recording in the format of ``data/README.md`` (``.npz``) or a CARMEN log (``.clf``, ``.log``, gzipped
   or not), through the driver's reader; labels (``gt_*`` person tracks, ``legs_*`` leg centroids) in the
   laser frame of their scan; ``gt_unique_people`` as an extra;
@@ -64,6 +64,9 @@ class Source:
     labels: str = ""  # "world", "gt", "legs", "" (none)
     extra: dict[str, Any] = field(default_factory=dict)
     scenario: Any = None
+    #: what the source says of its scanner, over the preset and under the user's parameters (a scenario's
+    #: own [scanner]); see :func:`services.eval.run.evaluate`
+    params_base: dict[str, Any] = field(default_factory=dict)
 
     def frame_of_stamp(self) -> dict[float, int]:
         return {f.stamp: f.frame for f in self.frames}
@@ -98,15 +101,27 @@ def targets_from_truth(frame: int, truth: schema.Truth) -> FrameTargets:
                         np.asarray(truth.poses, float).reshape(-1, 3)[:, :2].copy())
 
 
+def scenario_scanner(sc: Any) -> dict[str, Any]:
+    """The ``scanner`` table of the parameter tree for a scenario's simulated scanner: an S300 (its
+    telegrams span 270°, of which ``fov_deg`` is used), or another model whose scan is all it sees."""
+    s = sc.scanner
+    fov = s.fov_deg if s.has_telegram else s.span_deg
+    return {"scanner": {"model": s.model, "rate_hz": s.rate_hz, "span_deg": s.span_deg, "fov_deg": fov,
+                        "resolution_deg": s.resolution_deg, "max_range_m": s.max_range_m,
+                        "range_sigma_m": s.range_sigma_m}}
+
+
 def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -> Source:
-    from services.driver.beams import BeamConfig, telegram_to_scan
+    from common.config import ScannerParams
+    from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
     from services.sim.simulator import Simulator, odom_messages, truth_message
 
     sc = load_scenario(source)
     rate = float(sc.scanner.rate_hz)
-    cfg = BeamConfig(fov_deg=sc.scanner.fov_deg, max_range_m=sc.scanner.max_range_m)
+    base = scenario_scanner(sc)
+    cfg = ScannerParams(**base["scanner"])
     decoder = TelegramDecoder()
     frames: list[SourceFrame] = []
     seq = 0
@@ -130,7 +145,7 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None) -
             seq += 1
     p = Path(source)
     return Source("scenario", sc.name, p, rate, len(frames), frames, has_static_truth=True, labels="world",
-                  scenario=sc)
+                  scenario=sc, params_base=base)
 
 
 # --------------------------------------------------------------------------- recordings (npz, CARMEN)

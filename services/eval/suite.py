@@ -21,7 +21,6 @@ rates, and the confirmed tracks of the static worlds (scenarios without targets)
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import time
@@ -34,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from common import jsonio
 from services.eval.sources import RECORDING_SUFFIXES, source_kind
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -111,6 +111,11 @@ class SuiteOptions:
     max_frames: int | None = None
     timeout: float | None = None
     robot: str = "eval"
+    #: the parameter tree of every source (``--preset``, ``--params``, ``--set``), over what each source
+    #: says of its own scanner (services/eval/run.py: source_params)
+    preset: str | None = None
+    params_files: tuple[str, ...] = ()
+    sets: tuple[str, ...] = ()
 
 
 def run_one(source: str, out: str, options: SuiteOptions) -> dict[str, Any]:
@@ -122,7 +127,8 @@ def run_one(source: str, out: str, options: SuiteOptions) -> dict[str, Any]:
         source_kind(source)
         metrics = evaluate(source, Path(out), distributed=options.distributed, gate=options.gate,
                            robot=options.robot, figures=options.figures, max_frames=options.max_frames,
-                           timeout=options.timeout, show_progress=False)  # the suite has its own bar
+                           timeout=options.timeout, preset=options.preset, params_files=options.params_files,
+                           sets=options.sets, show_progress=False)  # the suite has its own bar
     except Exception as exc:  # reported in the suite; the other sources go on
         text = str(exc).strip().splitlines()
         return {"ok": False, "error": f"{type(exc).__name__}: {text[0] if text else ''}",
@@ -259,9 +265,7 @@ def run_suite(spec: str, out: Path, options: SuiteOptions = SuiteOptions(), jobs
     result = {"suite": spec, "out": str(out), "commit": git_commit(), "jobs": jobs, "gate_m": options.gate,
               "distributed": options.distributed, "wall_s": time.perf_counter() - t0,
               "summary": summarise(ordered), "sources": ordered}
-    from services.eval.run import _clean
-
-    (out / "suite.json").write_text(json.dumps(_clean(result), indent=2) + "\n", encoding="utf-8")
+    (out / "suite.json").write_text(jsonio.dumps(result, indent=2) + "\n", encoding="utf-8")
     (out / "suite.md").write_text(suite_markdown(result), encoding="utf-8")
     return result
 
