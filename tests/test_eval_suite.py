@@ -92,6 +92,12 @@ def test_summary_numbers_are_the_distribution_of_the_rows(suite: tuple[Path, Pat
         assert got["n"] == len(vals)
         if vals:
             assert got["median"] == pytest.approx(float(np.median(vals))) and got["worst"] == max(vals)
+    counts = [json.loads((out / r["name"] / "metrics.json").read_text()).get("mot_counts_visible") for r in ok]
+    counts = [c for c in counts if c and c["objects"]]
+    pooled = result["summary"]["mota_visible_pooled"]
+    assert pooled["objects"] == sum(c["objects"] for c in counts)
+    errors = sum(c["misses"] + c["false_positives"] + c["switches"] for c in counts)
+    assert pooled["mota"] == pytest.approx(1.0 - errors / pooled["objects"])
     md = (out / "suite.md").read_text()
     med = s["median"]
     assert f"| MOTA (visible) | 3 | {med:.3f} | {s['p10']:.3f} |" in md

@@ -16,7 +16,8 @@ tracked over the targets that were tracked, the largest such delay over the targ
 (robots, carts, discs: the new shapes), and how many targets were never tracked; ``nis.inside_fraction``
 (two-sided band) and ``static_false_moving_rate``. Over the suite: the median and the 10th percentile of
 MOTA (visible) and of the NIS figure, the median, 90th percentile and worst of the per-minute figures and
-rates, and the confirmed tracks of the static worlds (scenarios without targets).
+rates, MOTA (visible) pooled over all the suite's visible target-frames, and the confirmed tracks of the
+static worlds (scenarios without targets).
 """
 
 from __future__ import annotations
@@ -171,6 +172,7 @@ def source_row(m: dict[str, Any]) -> dict[str, Any]:
         "tracks_confirmed": m.get("tracks_confirmed"),
         "true_targets": true_targets,
         "static_world": true_targets == 0,
+        "mot_counts_visible": m.get("mot_counts_visible"),
         "time_to_track_median_s": float(np.median(tracked)) if tracked else None,
         "new_shape_time_to_track_max_s": max(new_shape) if new_shape else None,
         "new_shape_targets": sum(1 for k, _ in delays if k in NEW_SHAPE_KINDS),
@@ -198,6 +200,16 @@ def _spread(values: list[float | None], *, low: bool) -> dict[str, Any]:
     return out
 
 
+def _pooled_mota(counts: list[Any]) -> dict[str, Any]:
+    """MOTA over all the suite's visible target-frames at once, 1 − Σ(misses + false positives + switches) /
+    Σ objects: a scene with few visible target-frames weighs by what it has, where its own MOTA can run to
+    −15 on a few hundred false positives."""
+    c = [x for x in counts if isinstance(x, dict) and x.get("objects")]
+    total = {k: int(sum(x.get(k, 0) for x in c)) for k in ("objects", "misses", "false_positives", "switches")}
+    errors = total["misses"] + total["false_positives"] + total["switches"]
+    return {**total, "mota": 1.0 - errors / total["objects"] if total["objects"] else None}
+
+
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if r["ok"]]
     static = [r for r in ok if r.get("static_world")]
@@ -210,6 +222,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "sources": len(rows), "ok": len(ok), "failed": len(rows) - len(ok),
         "mota_visible": _spread(col["mota_visible"], low=True),
+        "mota_visible_pooled": _pooled_mota([r.get("mot_counts_visible") for r in ok]),
         "mota": _spread(col["mota"], low=True),
         "false_tracks_per_min": _spread(col["false_tracks_per_min"], low=False),
         "static_tracks_per_min": _spread(col["static_tracks_per_min"], low=False),
@@ -312,7 +325,11 @@ def suite_markdown(result: dict[str, Any]) -> str:
         lines.append(f"| {label} | {d['n']} | {_f(d['median'], fmt)} | {_f(d.get('p10'), fmt)} | "
                      f"{_f(d.get('p90'), fmt)} | {_f(d.get('worst'), fmt)} |")
     sw = s["static_worlds"]
-    lines += ["", f"- Static worlds (no targets): {sw['n']}, of them {sw['with_confirmed_tracks']} with confirmed "
+    pooled = s["mota_visible_pooled"]
+    lines += ["", f"- MOTA (visible) pooled over all {pooled['objects']} visible target-frames of the suite: "
+              f"{_f(pooled['mota'])} ({pooled['misses']} misses, {pooled['false_positives']} false positives, "
+              f"{pooled['switches']} switches).",
+              f"- Static worlds (no targets): {sw['n']}, of them {sw['with_confirmed_tracks']} with confirmed "
               f"tracks ({sw['confirmed_tracks']} confirmed tracks in all).",
               f"- ID switches: {s['id_switches']['total']} in all (median {_f(s['id_switches']['median'], '{:.1f}')} "
               "per source).",
