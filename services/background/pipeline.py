@@ -15,7 +15,10 @@ Per scan k (paper section I.B–C):
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
    odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is
-   this pose and ``Moving.points`` are the moving beams in its frame.
+   this pose and ``Moving.points`` are the moving beams in its frame. ``Moving.pose_sigma`` says how well Δ_k
+   is known, by where it came from (ICP, odometry, or the constant-velocity guess;
+   ``background.pose_uncertainty``): the tracker uses it to tell a target's motion from the apparent motion
+   that pose errors give static structure.
 
 Resets (the map starts again from the scan, nothing moving): the first scan, a change of beam count or
 geometry, and a stamp earlier than the previous scan's. ``diagnostics["reset"]`` names the reason.
@@ -31,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
-from common.config import OdometryParams, Params
+from common.config import MotionSigma, OdometryParams, Params
 from common.geometry import compose, relative, wrap_angle
 from services.background.attenuation import (
     BackgroundMap,
@@ -123,6 +126,8 @@ class BackgroundStage:
         #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame) of recent Verifieds
         self._occluded: list[tuple[int, F64]] = []
         self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
+        self._keyframe_pose = np.zeros(3)  # pose of the registration's reference scan
+        self._keyframe_age = 0  # scans since it was taken (0: it is the previous scan)
 
     # ---- inputs
 
@@ -201,6 +206,7 @@ class BackgroundStage:
         diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
                                 "icp_reason": "", "valid": int(valid.sum())}
         icp_used = icp_fallback = False
+        pose_sigma = np.zeros(2)
 
         reason = self._reset_reason(msg, n)
         if reason:
@@ -211,15 +217,28 @@ class BackgroundStage:
             if odom is not None:
                 self.pose = odom.copy()
             self.registration.set_reference(points)
+            self._keyframe_pose, self._keyframe_age = self.pose.copy(), 0
             moving = np.zeros(n, dtype=bool)
             diag["reset"] = reason
         else:
             assert self.map is not None
             from_odom = odom is not None and self._last_odom is not None
-            guess = relative(self._last_odom, odom) if from_odom else self._last_delta  # type: ignore[arg-type]
-            reg = self.registration.register(points, guess, guess_from_odometry=from_odom)
-            delta = reg.delta
+            guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
+                     else c.registration.velocity_guess * self._last_delta)
+            src = points
+            if c.registration.static_only:
+                # the targets verified lately, where the guess puts them, are not registered
+                held = self._frozen_mask(n, float(compose(self.pose, guess)[2]))
+                src = points if held is None else points[~held[valid]]
+            # against a keyframe older than the previous scan, the guess and the result are poses in its frame
+            kf = self._keyframe_pose if self._keyframe_age > 0 else None
+            reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
+                                          guess_from_odometry=from_odom)
+            delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
             icp_used, icp_fallback = reg.icp_used, reg.fallback
+            pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if icp_used
+                                      else c.pose_uncertainty.odometry if from_odom
+                                      else c.pose_uncertainty.constant_velocity)
             self.icp_fallbacks += int(icp_fallback)
             diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                         guess="odom" if from_odom else "constant_velocity")
@@ -230,6 +249,7 @@ class BackgroundStage:
                                        c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
             diag["completed"] = int(moving.sum() - result.moving.sum())
             diag.update(result.counts)
+            self._keep_keyframe(new_pose, reg.inliers, points, valid, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
         self._last_odom = odom
@@ -246,9 +266,32 @@ class BackgroundStage:
             ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
             angle_increment=msg.angle_increment, moving=moving, points=pts, beams=beams,
             pose=self.pose.copy(), icp_used=icp_used, icp_fallback=icp_fallback,
-            diagnostics={k: _plain(v) for k, v in diag.items()},
+            diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma,
         )
 
+
+    def _keep_keyframe(self, pose: F64, inliers: float, points: F64, valid: NDArray[np.bool_],
+                       moving: NDArray[np.bool_], frozen: NDArray[np.bool_] | None) -> None:
+        """Make this scan the registration's reference, unless the keyframe is still close (in pose, time and
+        overlap: ``background.registration.keyframe_*``). The reference holds every return, or with
+        ``static_only`` the beams neither moving nor of a verified target."""
+        rc = self.config.registration
+        if not rc.enabled:
+            return
+        self._keyframe_age += 1
+        if rc.keyframe_distance_m > 0.0:
+            away = relative(self._keyframe_pose, pose)
+            if (math.hypot(away[0], away[1]) < rc.keyframe_distance_m
+                    and abs(away[2]) < math.radians(rc.keyframe_angle_deg)
+                    and self._keyframe_age < rc.keyframe_max_frames
+                    and not inliers < rc.keyframe_min_inliers):  # NaN (no ICP): keep
+                return
+        ref = points
+        if rc.static_only:
+            static = valid & ~moving & (~frozen if frozen is not None else True)
+            ref = points[static[valid]]
+        self.registration.set_reference(ref)
+        self._keyframe_pose, self._keyframe_age = pose.copy(), 0
 
     def _unusable(self, msg: schema.Scan) -> schema.Moving:
         """A scan whose geometry cannot be a scanner's (fewer than 2 beams, zero or non-finite increment, more
@@ -261,6 +304,12 @@ class BackgroundStage:
             beams=np.zeros(0, dtype=np.int32), pose=self.pose.copy(),
             diagnostics={"reset": "", "skipped": "unusable_geometry", "resets": self.resets,
                          "icp_fallbacks": self.icp_fallbacks, "moving": 0})
+
+
+def motion_sigma(delta: F64, model: MotionSigma) -> F64:
+    """One σ of a frame-to-frame motion ``delta`` (x, y, θ) estimated by ``model``'s source: (m, rad)."""
+    return np.array([model.floor_m + model.fraction * math.hypot(float(delta[0]), float(delta[1])),
+                     math.radians(model.floor_deg) + model.fraction_rot * abs(float(delta[2]))])
 
 
 def _plain(v: Any) -> Any:
