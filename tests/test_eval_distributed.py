@@ -53,13 +53,13 @@ def _same(x: Any, y: Any) -> bool:
     return bool(x == y)
 
 
-def first_difference(src: Any, collector: Any) -> str | None:
+def first_difference(src: Any, collector: Any, params: Any = None) -> str | None:
     """Replay the in-process chain beside what the processes published; the first stage output that
     differs (frame, stage, fields), or None."""
     from common import keys
     from services.eval.chain import Chain
 
-    chain = Chain("eval")
+    chain = Chain("eval", params)
     for f in src.frames:
         out = chain.step(f.scan, f.odom)
         for name, topic in (("moving", keys.MOVING), ("clusters", keys.CLUSTERS), ("tracks", keys.TRACKS),
@@ -137,3 +137,46 @@ def test_distributed_recording_cli_equals_in_process_with_a_parameter_file(tmp_p
     assert mb["distributed"] is True and ma["distributed"] is False
     assert mb["votes"] == ma["votes"] and mb["tracks_confirmed"] == ma["tracks_confirmed"]
     assert ma["params"]["classifier"]["fuzzy_art"]["rho"] == 0.9 and ma["params_hash"] == mb["params_hash"]
+
+
+# A scanner without telegram (the sim publishes the scans itself: no pty, no driver), with sensor effects and
+# odometry at another rate, late: the in-process chain gets the same Odom messages before each scan as the
+# background service receives.
+SHORT_URG = SHORT.replace('name = "short-mixed"\nduration_s = 12.0', 'name = "short-urg"\nduration_s = 5.0') \
+    .replace("[world]", """[scanner]
+model = "urg-04lx"
+[effects]
+range_sigma_per_m = 0.01
+mixed_pixels = 0.5
+dropouts = 0.01
+angle_jitter_deg = 0.05
+time_skew = true
+[world]""").replace("odom_noise = [0.02, 0.01]",
+                    "odom_noise = [0.02, 0.01]\nodom_rate_hz = 25.0\nodom_latency_s = 0.05")
+
+
+@pytest.mark.timeout(180)
+def test_distributed_scanner_without_telegram_equals_in_process(tmp_path: Path) -> None:
+    from services.eval.distributed import _log_collected, collect
+    from services.eval.run import evaluate, source_params, write_outputs
+    from services.eval.scoring import RunLog, ScoringConfig
+    from services.eval.sources import open_source
+
+    toml = tmp_path / "short_urg.toml"
+    toml.write_text(SHORT_URG)
+    evaluate(str(toml), tmp_path / "inproc", figures=False)
+    src = open_source(str(toml), robot="eval")
+    assert src.frames[0].scan.source == "urg-04lx" and len(src.frames) == 50
+    assert [len(f.odom) for f in src.frames[:4]] == [0, 2, 2, 3]  # 25 Hz odometry, 0.05 s late, 10 Hz scans
+    params = source_params(src)  # the scanner of the scenario: 682 beams, 5.6 m
+    assert params.scanner.model == "urg-04lx" and params.scanner.max_range_m == 5.6
+    collector = collect(src, str(toml), "eval", params, timeout=20)
+    log = RunLog()
+    _log_collected(src, collector, log)
+    write_outputs(log, log.metrics(ScoringConfig(), scenario=True), tmp_path / "dist")
+    a = (tmp_path / "inproc" / "tracks.jsonl").read_text().splitlines()
+    b = (tmp_path / "dist" / "tracks.jsonl").read_text().splitlines()
+    assert len(a) == 50 and any(json.loads(line)["tracks"] for line in a)
+    if a != b:
+        pytest.fail(f"tracks.jsonl differ ({len(a)} / {len(b)} lines); {first_difference(src, collector, params)}")
+    assert (tmp_path / "inproc" / "truth.jsonl").read_text() == (tmp_path / "dist" / "truth.jsonl").read_text()

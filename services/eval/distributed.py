@@ -2,12 +2,13 @@
 
 A router on a free port; the pipeline services (``artrack background``, ``artrack classifier --state-dir
 TMP``, ``artrack tracker``); then the source: for a scenario ``artrack sim SCENARIO --lockstep --pty-link
-TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan`` reading it like a serial port,
-for a recording ``artrack driver --recording FILE --speed fast --lockstep``, for an augmented scenario the
-same with the augmented scans written as an npz recording (the bytes the in-process run read back). This
-process subscribes to moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their
-scan (every stage stamps its output with the stamp of the scan it came from) and logs them for the same
-scoring as the in-process run. Every process gets the same parameter tree (``--params TMP/params.toml``, the
+TMP/pty`` with ``artrack driver --serial TMP/pty --clock scan`` reading it like a serial port (an S300
+scenario; for other scanner models the sim publishes the scans itself: no pty, no driver), for a recording
+``artrack driver --recording FILE --speed fast --lockstep``, for an augmented scenario the same with the
+augmented scans written as an npz recording (the bytes the in-process run read back). This process
+subscribes to moving, clusters, tracks, verified, truth and model, pairs them by the stamp of their scan
+(every stage stamps its output with the stamp of the scan it came from) and logs them for the same scoring
+as the in-process run. Every process gets the same parameter tree (``--params TMP/params.toml``, the
 effective tree of the in-process run), so both runs give the same tracks under any parameters.
 """
 
@@ -110,8 +111,9 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
             if src.n_frames < round(src.scenario.duration_s * src.rate_hz):
                 sim_args += ["--duration", repr(src.n_frames / src.rate_hz)]
             procs.start("sim", "sim", source, *common, *sim_args)
-            procs.wait_path(pty)
-            procs.start("driver", "driver", *common, "--serial", str(pty), "--clock", "scan")
+            if src.scenario.scanner.has_telegram:  # else the sim publishes the scans itself
+                procs.wait_path(pty)
+                procs.start("driver", "driver", *common, "--serial", str(pty), "--clock", "scan")
         elif src.kind in ("recording", "augment"):
             recording = source
             if src.kind == "augment":  # the augmented scans, as the in-process run read them (sources.py)

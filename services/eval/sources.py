@@ -2,7 +2,9 @@
 
 - a scenario (``.toml`` or a bundled name such as ``paper``): the simulator's S300 telegram bytes are
   decoded and turned into scans exactly as the driver does (scan clock: ``stamp = scan_number / rate_hz``,
-  the beams of the scenario's scanner), each preceded by the odometry message of the same frame;
+  the beams of the scenario's scanner); for the other scanner models the simulator's scan is the ``Scan``
+  message (``Simulator.scan_message``, the same clock). Each scan is preceded by the odometry messages
+  delivered before it (one of the same stamp by default; late or at another rate: 0, 1 or several);
   ground truth in the world frame;
 - an augmented scenario (a scenario whose ``[world] recording`` is a real recording; kind ``"augment"``):
   the recording read by the driver's reader, its offline world (``services/sim/recording_world.py``), the
@@ -50,7 +52,8 @@ class SourceFrame:
     frame: int
     stamp: float
     scan: schema.Scan
-    odom: schema.Odom | None = None
+    #: the odometry messages delivered before this scan, in order (as the background receives them)
+    odom: list[schema.Odom] = field(default_factory=list)
     truth: schema.Truth | None = None
     targets: FrameTargets | None = None  # labels in the frame of the ground truth
     true_pose: F64 | None = None  # true laser pose in the world (scenarios)
@@ -114,11 +117,11 @@ def targets_from_truth(frame: int, truth: schema.Truth) -> FrameTargets:
 
 
 def scenario_scanner(sc: Any) -> dict[str, Any]:
-    """The ``scanner`` table of the parameter tree for a scenario's simulated S300 (its telegrams span 270°)."""
-    from services.sim.scenario import S300_SPAN_DEG
-
+    """The ``scanner`` table of the parameter tree for a scenario's simulated scanner: an S300 (its
+    telegrams span 270°, of which ``fov_deg`` is used), or another model whose scan is all it sees."""
     s = sc.scanner
-    return {"scanner": {"model": "s300", "rate_hz": s.rate_hz, "span_deg": S300_SPAN_DEG, "fov_deg": s.fov_deg,
+    fov = s.fov_deg if s.has_telegram else s.span_deg
+    return {"scanner": {"model": s.model, "rate_hz": s.rate_hz, "span_deg": s.span_deg, "fov_deg": fov,
                         "resolution_deg": s.resolution_deg, "max_range_m": s.max_range_m,
                         "range_sigma_m": s.range_sigma_m}}
 
@@ -128,7 +131,7 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None, l
     from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
-    from services.sim.simulator import Simulator, odom_message, truth_message
+    from services.sim.simulator import Simulator, odom_messages, truth_message
 
     sc = load_scenario(source, limits)
     if sc.world.recording:
@@ -139,16 +142,20 @@ def scenario_source(source: str, *, robot: str, max_frames: int | None = None, l
     decoder = TelegramDecoder()
     frames: list[SourceFrame] = []
     seq = 0
-    for f in Simulator(sc).frames():
+    sim = Simulator(sc)
+    for f in sim.frames():
         if max_frames is not None and len(frames) >= max_frames:
             break
-        for tel in decoder.feed(f.telegram):
+        if sim.has_telegram:
             # the driver's scan clock: stamped by the scanner's own scan number
-            scan = telegram_to_scan(tel, cfg, robot=robot, seq=seq, stamp=tel.scan / rate)
-            odom = odom_message(f, robot, seq)
+            scans = [telegram_to_scan(tel, cfg, robot=robot, seq=seq, stamp=tel.scan / rate)
+                     for tel in decoder.feed(f.telegram)]
+        else:
+            scans = [sim.scan_message(f, robot, seq)]
+        for scan in scans:
             truth = truth_message(f, robot, seq)
             frames.append(SourceFrame(
-                frame=int(f.index), stamp=float(scan.stamp), scan=scan, odom=odom, truth=truth,
+                frame=int(f.index), stamp=float(scan.stamp), scan=scan, odom=odom_messages(f, robot), truth=truth,
                 targets=targets_from_truth(int(f.index), truth),
                 true_pose=np.asarray(truth.observer, float), beam_hit=np.asarray(truth.beam_hit, np.int32),
             ))
@@ -230,7 +237,8 @@ def augment_source(sc: Any, source: str, *, robot: str, max_frames: int | None =
         n_odom += odom is not None
         truth = schema.Truth(robot=robot, seq=k, stamp=float(scan.stamp), scan_seq=k, ids=a.ids.astype(np.int32),
                              kinds=list(a.kinds), poses=a.poses, sizes=a.sizes, observer=a.pose, beam_hit=a.beam_hit)
-        frames.append(SourceFrame(frame=a.index, stamp=float(scan.stamp), scan=scan, odom=odom, truth=truth,
+        frames.append(SourceFrame(frame=a.index, stamp=float(scan.stamp), scan=scan,
+                                  odom=[] if odom is None else [odom], truth=truth,
                                   targets=FrameTargets(a.index, float(scan.stamp), a.ids, list(a.kinds),
                                                        a.poses[:, :2].copy()),
                                   true_pose=a.pose, beam_hit=a.beam_hit))
@@ -283,7 +291,8 @@ def recording_source(source: str, *, robot: str, max_frames: int | None = None, 
         scan = record_to_scan(r, robot=robot, seq=k)
         odom = record_to_odom(r, robot=robot, seq=n_odom)
         n_odom += odom is not None
-        frames.append(SourceFrame(frame=int(r.index), stamp=float(scan.stamp), scan=scan, odom=odom))
+        frames.append(SourceFrame(frame=int(r.index), stamp=float(scan.stamp), scan=scan,
+                                  odom=[] if odom is None else [odom]))
     labels, extra = _npz_labels(path, frames)
     stamps = np.array([f.stamp for f in frames])
     rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 10.0
@@ -363,7 +372,8 @@ def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recor
         t = truths.get(st)
         tr = t if isinstance(t, schema.Truth) else None
         frame = int(tr.scan_seq) if tr is not None else k  # a simulated run: the simulator's frame
-        sf = SourceFrame(frame=frame, stamp=st, scan=scan, odom=odoms.get(st), truth=tr,
+        od = odoms.get(st)
+        sf = SourceFrame(frame=frame, stamp=st, scan=scan, odom=[] if od is None else [od], truth=tr,
                          targets=targets_from_truth(frame, tr) if tr is not None else None,
                          true_pose=np.asarray(tr.observer, float) if tr is not None else None,
                          beam_hit=np.asarray(tr.beam_hit, np.int32) if tr is not None else None)
