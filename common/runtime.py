@@ -10,6 +10,7 @@ the service. All handlers run in one dispatch thread, in arrival order, so pure 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import queue
@@ -149,6 +150,15 @@ class Service:
         self.stop_event = threading.Event()
         self._queue: queue.Queue[tuple[Callable[..., Any], Any]] = queue.Queue(self.QUEUE_LIMIT)
         self._latencies: deque[float] = deque(maxlen=1000)
+        # where a frame's time goes besides its handler (docs/performance.md, "The latency tail"): the wait
+        # in the dispatch queue (sample arrived → its turn, decode included), the periodic tasks, and the
+        # collector's pauses (gc callbacks; any thread of this process)
+        self._queue_waits: deque[float] = deque(maxlen=1000)
+        self._timer_ms: dict[str, deque[float]] = {}
+        self._gc_pauses: deque[float] = deque(maxlen=1000)
+        self._gc_count = [0, 0, 0]
+        self._gc_t0 = 0.0
+        gc.callbacks.append(self._on_gc)
         self._seq: dict[str, int] = {}
         self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
         self._entities: list[Any] = []
@@ -195,7 +205,7 @@ class Service:
         """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes())
+            item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
             try:
                 self._queue.put_nowait((lambda kp: self._deliver(kp, cls, handler, counts_as_frame, with_key),
                                         item))
@@ -205,9 +215,9 @@ class Service:
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
-    def _deliver(self, item: tuple[str, bytes], cls: type[M], handler: Callable[..., None],
+    def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
                  counts_as_frame: bool, with_key: bool) -> None:
-        key_expr, payload = item
+        key_expr, payload, arrived = item
         try:
             msg = schema.decode(payload, cls)
         except schema.SchemaError as exc:
@@ -217,6 +227,7 @@ class Service:
         if counts_as_frame:
             self.counters.frames_in += 1
         t0 = time.perf_counter()
+        self._queue_waits.append((t0 - arrived) * 1e3)
         try:
             handler(key_expr, msg) if with_key else handler(msg)
         except Exception as exc:  # a bad message must never stop the service
@@ -231,8 +242,18 @@ class Service:
         self._queue.put((lambda _: fn(), None))
 
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
-        """Run ``fn`` in the dispatch thread about every ``period_s`` seconds."""
-        self._timers.append((period_s, fn, [time.monotonic() + period_s]))
+        """Run ``fn`` in the dispatch thread about every ``period_s`` seconds (its duration is in stats)."""
+        name = getattr(fn, "__name__", "task")
+        durations = self._timer_ms.setdefault(name, deque(maxlen=1000))
+
+        def timed() -> None:
+            t0 = time.perf_counter()
+            try:
+                fn()
+            finally:
+                durations.append((time.perf_counter() - t0) * 1e3)
+
+        self._timers.append((period_s, timed, [time.monotonic() + period_s]))
 
     def declare(self, entity: Any) -> Any:
         """Keep a Zenoh entity (queryable, liveliness subscriber, …) alive until shutdown."""
@@ -241,6 +262,13 @@ class Service:
 
     # ---- stats
 
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        else:
+            self._gc_pauses.append((time.perf_counter() - self._gc_t0) * 1e3)
+            self._gc_count[info.get("generation", 0)] += 1
+
     def stats(self) -> schema.Stats:
         lat = sorted(self._latencies)
         extra = dict(self.counters.extra)
@@ -248,7 +276,14 @@ class Service:
         extra["params_hash"] = self._params_hash
         extra["params"] = self._params_tree
         if lat:
-            extra["latency_p99_ms"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+            extra["latency_p99_ms"] = _p99(lat)
+        if self._queue_waits:
+            waits = sorted(self._queue_waits)
+            extra.update(queue_wait_p99_ms=_p99(waits), queue_wait_max_ms=waits[-1])
+        extra["timer_max_ms"] = {n: max(d) for n, d in self._timer_ms.items() if d}
+        extra["gc_collections"] = list(self._gc_count)
+        if self._gc_pauses:
+            extra["gc_pause_max_ms"] = max(self._gc_pauses)
         return schema.Stats(
             robot=self.robot, seq=self.next_seq("stats"), stamp=time.time(), node=self.node,
             frames_in=self.counters.frames_in, frames_out=self.counters.frames_out,
@@ -309,6 +344,8 @@ class Service:
         self.stop_event.set()
 
     def close(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
         try:
             self._safe(self._publish_stats)
             for e in reversed(self._entities):
@@ -329,6 +366,10 @@ class Service:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _p99(sorted_values: list[float]) -> float:
+    return sorted_values[min(len(sorted_values) - 1, int(0.99 * len(sorted_values)))]
 
 
 def service_from_args(node: str, args: argparse.Namespace) -> Service:

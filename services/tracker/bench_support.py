@@ -1,7 +1,7 @@
 """Reusable timing of the tracker for `artrack bench` (DESIGN §7): updates/s against the number of targets
-in clutter, and the ratio against Stone Soup's JPDA tracker (Kalman filter, CV model) on the same
-detections. Pure apart from the clock (CPU time of the calling thread, so other load on the machine
-does not count); no assertions.
+in clutter, and the ratio against Stone Soup's JPDA trackers (brute-force ``JPDA`` and ``JPDAwithEHM``;
+Kalman filter, CV model) on the same detections. Pure apart from the clock (CPU time of the calling thread,
+so other load on the machine does not count); no assertions.
 
 Scene: ``n_targets`` targets at 0.5–1.5 m/s in a square of 16 m² per target (so tracks meet and groups
 form), bouncing off its border and turning now and then; each detected with P_D = 0.9 with 0.05 m noise;
@@ -166,11 +166,17 @@ def run_stonesoup(scene: Scene, frames: int, associator: str = "jpda") -> float:
 
 def stonesoup_ratio(n_targets: int = 10, frames: int = 60, seed: int = 0, associator: str = "jpda") -> float:
     """Stone Soup seconds per frame ÷ artrack seconds per frame on the same detections (higher is better)."""
+    return stonesoup_ratios(n_targets, frames, seed, (associator,), repeats=3)[associator]
+
+
+def stonesoup_ratios(n_targets: int, frames: int, seed: int = 0, associators: tuple[str, ...] = ("jpda", "ehm"),
+                     repeats: int = 1) -> dict[str, float]:
+    """:func:`stonesoup_ratio` for several Stone Soup associators (``"jpda"``: brute-force ``JPDA``,
+    ``"ehm"``: ``JPDAwithEHM``) on one scene, artrack timed once (best of ``repeats``) for all of them."""
     scene = make_scene(n_targets, frames, seed)
     msgs = clusters_messages(scene)
-    ours = min(run_artrack(msgs)[0] for _ in range(3)) / frames
-    theirs = run_stonesoup(scene, frames, associator)
-    return theirs / ours
+    ours = min(run_artrack(msgs)[0] for _ in range(max(repeats, 1))) / frames
+    return {a: run_stonesoup(scene, frames, a) / ours for a in associators}
 
 
 def main() -> None:
@@ -178,10 +184,11 @@ def main() -> None:
     import json
 
     out: dict[str, object] = {"tracker_hz": {str(n): round(tracker_updates_per_s(n, 300, 0), 1)
-                                             for n in (1, 10, 50)}}
-    out["stonesoup_jpda_ratio_10"] = round(stonesoup_ratio(10, 40, 0, "jpda"), 1)
-    out["stonesoup_ehm_ratio_10"] = round(stonesoup_ratio(10, 40, 0, "ehm"), 1)
-    out["stonesoup_ehm_ratio_50"] = round(stonesoup_ratio(50, 20, 0, "ehm"), 1)
+                                             for n in (1, 10, 50, 200)}}
+    r10 = stonesoup_ratios(10, 40, 0, ("jpda", "ehm"), repeats=3)
+    out["stonesoup_jpda_ratio_10"] = round(r10["jpda"], 1)
+    out["stonesoup_ehm_ratio_10"] = round(r10["ehm"], 1)
+    out["stonesoup_ehm_ratio_50"] = round(stonesoup_ratios(50, 20, 0, ("ehm",), repeats=3)["ehm"], 1)
     print(json.dumps(out))
 
 
