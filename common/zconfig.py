@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -48,6 +49,12 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if settings.listen or not settings.config_file:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    if not (settings.config_file and "shared_memory" in Path(settings.config_file).read_text(errors="replace")):
+        # No implicit shared-memory pool: Zenoh would give every session a 16 MiB pool for payloads over
+        # 3 kB (scans, moving points), mapped by every process that receives from it (+16–80 MB resident
+        # memory each), for no measurable latency gain on loopback at these sizes (docs/performance.md).
+        # A config file that says anything of shared_memory keeps its own choice.
+        conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
     if not settings.config_file:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")

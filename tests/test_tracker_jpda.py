@@ -191,3 +191,20 @@ def test_gate_threshold_equals_the_chi_square_quantile() -> None:
     for p in (0.9, 0.99, 0.999):
         for dim in (1, 2, 3):
             assert abs(gate_threshold(p, dim) - chi2.ppf(p, dim)) < 1e-9 * chi2.ppf(p, dim)
+
+
+def test_gate_threshold_of_two_dimensions_is_the_correctly_rounded_quantile() -> None:
+    """The closed form −2 ln(1 − P_G) of χ²₂ is the quantile of the given P_G rounded once (exact decimal
+    arithmetic says so), within an ulp of scipy's iterative inverse."""
+    from decimal import Decimal, getcontext
+
+    from scipy.special import gammaincinv
+
+    from services.tracker.jpda import gate_threshold
+
+    getcontext().prec = 60
+    rng = np.random.default_rng(5)
+    for p in [0.5, 0.9, 0.95, 0.99, 0.999, 0.9999, *rng.uniform(0.5, 0.999999, 200)]:
+        exact = float(-2 * (Decimal(1) - Decimal(float(p))).ln())
+        assert gate_threshold(float(p)) == exact
+        assert gate_threshold(float(p)) == pytest.approx(2.0 * gammaincinv(1.0, p), rel=4e-16)

@@ -26,13 +26,11 @@ used twice; β are these weights summed per (t, m) and normalised per group.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.special import gammaincinv
 
 from common.config import JPDAParams
 
@@ -55,14 +53,24 @@ class Association:
 
 def gate_threshold(p_gate: float, dim: int = 2) -> float:
     """γ with P(χ²_dim ≤ γ) = P_G."""
+    if dim == 2 and 0.5 <= p_gate < 1.0:
+        # χ²₂ is the exponential law of mean 2: γ = −2 ln(1 − P_G), with 1 − P_G exact for P_G ≥ ½ (Sterbenz),
+        # so γ is the correctly rounded quantile of the given P_G (tests compare it with scipy's)
+        return -2.0 * math.log(1.0 - p_gate)
     # χ²⁻¹_dim(p) = 2 P⁻¹(dim/2, p): scipy.stats.chi2.ppf without importing scipy.stats (2–3 s at start-up,
     # which a restarted tracker cannot afford); tests compare the two.
+    from scipy.special import gammaincinv
+
     return float(2.0 * gammaincinv(0.5 * dim, p_gate))
 
 
 def independent_groups(gated: B1) -> tuple[int, I64, I64]:
     """Connected components of the bipartite track–measurement graph: (number of groups, label of each
     track (T,), label of each measurement (M,)). A measurement gated by no track gets its own label."""
+    # imported here: only groups of more than CLOSURE_MAX_TRACKS sharing tracks need it (8 MB at start-up)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
     T, M = gated.shape
     t_idx, m_idx = np.nonzero(gated)
     n = T + M
