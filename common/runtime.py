@@ -237,6 +237,14 @@ class Service:
         finally:
             self._latencies.append((time.perf_counter() - t0) * 1e3)
 
+    def record_ms(self, name: str, ms: float) -> None:
+        """One duration of ``name`` (e.g. how long a scan waited for feedback): stats carry the p99 and the
+        maximum of the last 1000 as ``<name>_p99_ms`` and ``<name>_max_ms``."""
+        d = self._timer_ms.get(f"@{name}")
+        if d is None:
+            d = self._timer_ms[f"@{name}"] = deque(maxlen=1000)
+        d.append(ms)
+
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` in the dispatch thread (e.g. from a Zenoh callback or another thread)."""
         self._queue.put((lambda _: fn(), None))
@@ -280,7 +288,11 @@ class Service:
         if self._queue_waits:
             waits = sorted(self._queue_waits)
             extra.update(queue_wait_p99_ms=_p99(waits), queue_wait_max_ms=waits[-1])
-        extra["timer_max_ms"] = {n: max(d) for n, d in self._timer_ms.items() if d}
+        extra["timer_max_ms"] = {n: max(d) for n, d in self._timer_ms.items() if d and n[0] != "@"}
+        for n, d in self._timer_ms.items():
+            if d and n[0] == "@":
+                values = sorted(d)
+                extra[f"{n[1:]}_p99_ms"], extra[f"{n[1:]}_max_ms"] = _p99(values), values[-1]
         extra["gc_collections"] = list(self._gc_count)
         if self._gc_pauses:
             extra["gc_pause_max_ms"] = max(self._gc_pauses)

@@ -268,3 +268,33 @@ def test_at_the_cap_a_new_shape_takes_the_place_of_a_forgotten_category() -> Non
     kept = off.art.weights
     off._learn(new)
     np.testing.assert_array_equal(off.art.weights, kept)
+
+
+# --------------------------------------------------------------------------- the classifier's writer thread
+
+
+def test_model_writer_saves_the_newest_model_off_the_dispatch_thread(tmp_path: Path) -> None:
+    """The classifier hands encoded models to a writer thread (docs/performance.md: the fsyncs held scans up
+    in the dispatch thread): every submitted model lands, the newest last; a failing save is counted, logged
+    and flagged for a retry, and the service goes on."""
+    import logging
+
+    from common.runtime import RateLimitedLog
+    from services.classifier.service import ModelWriter
+
+    counters: dict[str, int] = {}
+    store = ModelStore(tmp_path / "r" / "model.msgpack")
+    writer = ModelWriter(store, counters, RateLimitedLog(logging.getLogger("test")))
+    models = [make_model("a", v, 1 + v % 3, v) for v in range(1, 6)]
+    for m in models:
+        writer.submit(m.version, schema.encode(m))
+    writer.close()
+    saved = store.load()
+    assert saved is not None and saved.version == 5 and writer.saved_version == 5 and not writer.failed
+    np.testing.assert_array_equal(saved.weights, models[-1].weights)
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("x")
+    bad = ModelWriter(ModelStore(blocker / "model.msgpack"), counters, RateLimitedLog(logging.getLogger("test")))
+    bad.submit(7, schema.encode(make_model("a", 7, 1, 7)))
+    bad.close()
+    assert bad.failed and bad.saved_version == -1 and counters["save_errors"] == 1

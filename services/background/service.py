@@ -53,6 +53,7 @@ class BackgroundService:
         self.last_odom_wall = -math.inf
         self.latest_odom_stamp = -math.inf
         self._timer_due = math.inf
+        self._held_for = ""  # why the scan next in line was last held: "feedback", "odom", "both"
         self.frames = 0
         self.moving_points = 0
         self.counters = service.counters.extra
@@ -101,6 +102,7 @@ class BackgroundService:
                 wait = FIRST_SCAN_ODOM_WAIT_S if self.last_processed is None else self.odom_wait_s
                 due = min(due, start + wait) if now < start + wait else due
             if math.isfinite(due):
+                self._held_for = "feedback" if feedback and not odom else "odom" if not feedback else "both"
                 self._wake_at(due)
                 return
             if feedback:
@@ -108,6 +110,10 @@ class BackgroundService:
             if odom:
                 self.counters["odom_timeouts"] += 1
             self.pending.popleft()
+            # how long the scan was held once next in line, by the reason it was held for (stats)
+            held, reason, self._held_for = (now - start) * 1e3, self._held_for, ""
+            self.service.record_ms("feedback_wait", held if reason in ("feedback", "both") else 0.0)
+            self.service.record_ms("odom_wait", held if reason in ("odom", "both") else 0.0)
             self._process(scan)
 
     def _wake_at(self, due: float) -> None:

@@ -7,7 +7,9 @@ and its own ``…/classifier/model`` on change (at most 2 Hz), and answers queri
 At start it restores its model file (default ``$ARTRACK_STATE_DIR/<robot>/model.msgpack``, else
 ``~/.local/state/artrack/<robot>/model.msgpack``), then asks the fleet for its models and merges them.
 The file is saved atomically whenever the published model changes and at shutdown; a bad file is refused
-and kept aside, and a failing save is logged while the service keeps running.
+and kept aside, and a failing save is logged while the service keeps running. Saving (two fsyncs) runs in
+a writer thread of its own, so that a slow disk never holds a scan up in the dispatch thread; the writer
+is handed the encoded model, and only the newest one waiting is written.
 
 Determinism with ``artrack eval``: scan k is processed only after the Verified of scan k−1 arrived, waiting
 at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a Verified before
@@ -22,11 +24,12 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from common import keys, schema
-from common.runtime import FeedbackGate, Service, add_common_arguments, service_from_args
+from common.runtime import FeedbackGate, RateLimitedLog, Service, add_common_arguments, service_from_args
 from services.classifier.model import ModelFileError, ModelStore
 from services.classifier.pipeline import ClassifierStage
 
@@ -52,6 +55,53 @@ def model_path(args: argparse.Namespace) -> Path:
     return Path(args.state_dir).expanduser() / args.robot / "model.msgpack"
 
 
+class ModelWriter:
+    """Saves models to a :class:`ModelStore` in a thread of its own. :meth:`submit` hands over the encoded
+    model of ``version`` (bytes: the model's arrays may change meanwhile); a model not yet written when a
+    newer one comes is skipped. :attr:`saved_version` is the last version written; a failed save is counted
+    and logged, and that version is submitted again at the next change (``failed``)."""
+
+    def __init__(self, store: ModelStore, counters: dict[str, Any], rlog: RateLimitedLog) -> None:
+        self.store, self.counters, self.rlog = store, counters, rlog
+        self.saved_version = -1
+        self.failed = False
+        self._slot: tuple[int, bytes] | None = None
+        self._cond = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._loop, name="model-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, version: int, model_bytes: bytes) -> None:
+        with self._cond:
+            self._slot = (version, model_bytes)
+            self._cond.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._slot is None and not self._closing:
+                    self._cond.wait()
+                if self._slot is None:
+                    return
+                version, data = self._slot
+                self._slot = None
+            try:
+                self.store.save(schema.decode(data, schema.Model))
+                self.saved_version = version
+                self.failed = False
+            except (ModelFileError, schema.SchemaError) as exc:
+                self.failed = True
+                self.counters["save_errors"] = self.counters.get("save_errors", 0) + 1
+                self.rlog.warning("save_error", str(exc))
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Write what is waiting, then stop the thread."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout)
+
+
 class ClassifierService:
     """Wires a :class:`ClassifierStage` to the bus (all methods run in the dispatch thread)."""
 
@@ -63,7 +113,8 @@ class ClassifierService:
         self.pending: deque[tuple[schema.Moving, float]] = deque()
         self.feedback = FeedbackGate(service, self.drain)
         self.published_version = -1
-        self.saved_version = -1
+        self.submitted_version = -1  # handed to the writer (saved, or being saved)
+        self.writer = ModelWriter(store, service.counters.extra, service.rlog)
         self.last_model_pub = 0.0
         self.model_bytes = schema.encode(self.stage.model())
         self.counters = service.counters.extra
@@ -89,7 +140,7 @@ class ClassifierService:
                     log.error(f"{self.store.reject(str(exc))}; starting empty")
                 except ModelFileError as err:
                     log.error(str(err))
-        self.saved_version = self.stage.model_version
+        self.submitted_version = self.writer.saved_version = self.stage.model_version
         self.model_bytes = schema.encode(self.stage.model())
 
     def query_fleet(self, timeout_s: float) -> None:
@@ -118,6 +169,7 @@ class ClassifierService:
                     return
                 self.counters["feedback_timeouts"] += 1
             self.pending.popleft()
+            self.service.record_ms("feedback_wait", (time.monotonic() - arrived) * 1e3)  # held for the gate
             self.publish_clusters(self.stage.on_moving(msg))
         self.counters["categories"] = self.stage.art.n_categories
 
@@ -172,7 +224,9 @@ class ClassifierService:
     def model_tick(self, force: bool = False) -> None:
         now = time.monotonic()
         version = self.stage.model_version
-        if version == self.published_version and version == self.saved_version:
+        if self.writer.failed:
+            self.submitted_version = -1  # write it again
+        if version == self.published_version and version == self.submitted_version:
             return
         if not force and now - self.last_model_pub < MODEL_PERIOD_S:
             return
@@ -183,13 +237,14 @@ class ClassifierService:
             self.published_version = version
             self.last_model_pub = now
         self.counters["model_version"] = version
-        if version != self.saved_version:
-            try:
-                self.store.save(model)
-                self.saved_version = version
-            except ModelFileError as exc:
-                self.counters["save_errors"] += 1
-                self.service.rlog.warning("save_error", str(exc))
+        if version != self.submitted_version:
+            self.writer.submit(version, self.model_bytes)  # saved in the writer thread
+            self.submitted_version = version
+
+    def close(self) -> None:
+        """The last model out and on disk (at shutdown)."""
+        self.model_tick(force=True)
+        self.writer.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -209,5 +264,5 @@ def run(args: argparse.Namespace) -> int:
         try:
             service.run()
         finally:
-            node.model_tick(force=True)
+            node.close()
     return 0

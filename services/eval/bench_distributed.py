@@ -272,7 +272,8 @@ def service_internals(stats: dict[str, schema.Stats]) -> dict[str, dict[str, Any
                   "gc_pause_max_ms": float(e.get("gc_pause_max_ms", math.nan)),
                   "feedback_timeouts": int(e.get("feedback_timeouts", 0)),
                   "rss_mb": float(st.rss_mb)}
-        for k in ("feedback_wait_p99_ms", "feedback_wait_max_ms", "feedback_waits"):
+        for k in ("feedback_wait_p99_ms", "feedback_wait_max_ms", "odom_wait_p99_ms", "odom_wait_max_ms",
+                  "odom_timeouts"):
             if k in e:
                 out[n][k] = e[k]
     return out
