@@ -15,6 +15,7 @@ Shapes: x (T, r, 5), P (T, r, 5, 5), μ (T, r), measurements z (M, 2).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,15 +32,29 @@ MU_FLOOR = 1e-300
 
 
 def transition_matrix(cfg: IMMParams) -> F64:
-    """M[i][j] = P(mode j at k | mode i at k−1) as an array (rows CV, CT)."""
-    return np.asarray(cfg.transition, dtype=float)
+    """M[i][j] = P(mode j at k | mode i at k−1) as an array (rows CV, CT). Read-only (cached)."""
+    return _transition_matrix(tuple(tuple(float(v) for v in row) for row in cfg.transition))
+
+
+@lru_cache(maxsize=64)
+def _transition_matrix(rows: tuple[tuple[float, ...], ...]) -> F64:
+    M = np.asarray(rows, dtype=float)
+    M.flags.writeable = False
+    return M
+
+
+@lru_cache(maxsize=64)
+def _constant_noise(sigma_z: float) -> F64:
+    R = sigma_z**2 * np.eye(models.MEAS_DIM)
+    R.flags.writeable = False
+    return R
 
 
 def measurement_noise(cfg: IMMParams, points: F64 | None = None) -> F64:
-    """R of a centre-of-gravity measurement: σ_z² I, or per track for its clusters of ``points`` (T,) points
-    (T, 2, 2) with σ² = σ_z² + σ_point² / n (the mean of n scattered points)."""
+    """R of a centre-of-gravity measurement: σ_z² I (read-only, cached), or per track for its clusters of
+    ``points`` (T,) points (T, 2, 2) with σ² = σ_z² + σ_point² / n (the mean of n scattered points)."""
     if points is None or cfg.sigma_z_point == 0.0:
-        return cfg.sigma_z**2 * np.eye(models.MEAS_DIM)
+        return _constant_noise(float(cfg.sigma_z))
     var = cfg.sigma_z**2 + cfg.sigma_z_point**2 / np.maximum(np.asarray(points, dtype=float), 1.0)
     return var[:, None, None] * np.eye(models.MEAS_DIM)[None]
 
@@ -121,9 +136,24 @@ def innovations(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     dx = z[None, None, :, 0] - pred.zhat[:, :, 0, None]  # contiguous (T, r, M) components
     dy = z[None, None, :, 1] - pred.zhat[:, :, 1, None]
     Si = pred.Sinv
-    d2 = dx * dx * Si[:, :, None, 0, 0] + 2.0 * dx * dy * Si[:, :, None, 0, 1] + dy * dy * Si[:, :, None, 1, 1]
-    lik = np.exp(-0.5 * d2) / (2.0 * np.pi * np.sqrt(pred.S_det))[:, :, None]
-    return np.stack([dx, dy], axis=-1), d2, lik
+    # d² = dx² S⁻¹₀₀ + 2 dx dy S⁻¹₀₁ + dy² S⁻¹₁₁, the same operations in the same order, in place (T·r·M
+    # values each: a few temporaries fewer matter with hundreds of tracks and clusters)
+    d2 = dx * dx
+    d2 *= Si[:, :, None, 0, 0]
+    t = 2.0 * dx
+    t *= dy
+    t *= Si[:, :, None, 0, 1]
+    d2 += t
+    np.multiply(dy, dy, out=t)
+    t *= Si[:, :, None, 1, 1]
+    d2 += t
+    lik = np.multiply(d2, -0.5, out=t)
+    np.exp(lik, out=lik)
+    lik /= (2.0 * np.pi * np.sqrt(pred.S_det))[:, :, None]
+    v = np.empty(dx.shape + (2,))  # np.stack([dx, dy], axis=-1) without its Python overhead
+    v[..., 0] = dx
+    v[..., 1] = dy
+    return v, d2, lik
 
 
 def mode_association_probabilities(beta: F64, cbar: F64, lik: F64) -> tuple[F64, F64]:

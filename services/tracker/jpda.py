@@ -136,10 +136,10 @@ def marginals_enumeration(ell: F64, miss: F64) -> F64:
     s = np.sort(events, axis=1)
     clash = (s[:, 1:] == s[:, :-1]) & (s[:, 1:] > 0)
     events = events[~clash.any(axis=1)]
-    w = W[np.arange(n)[None, :], events].prod(axis=1)
-    beta = np.zeros((n, m + 1))
-    np.add.at(beta, (np.broadcast_to(np.arange(n), events.shape), events), np.broadcast_to(w[:, None],
-                                                                                          events.shape))
+    cells = events + np.arange(0, n * (m + 1), m + 1)  # (track, choice) as one index into β (n, m+1)
+    w = W.ravel()[cells].prod(axis=1)
+    # β_ic = Σ of the weights of the events with track i on choice c: bincount adds them in event order
+    beta = np.bincount(cells.ravel(), np.repeat(w, n), minlength=n * (m + 1)).reshape(n, m + 1)
     return beta / w.sum()
 
 
@@ -232,7 +232,7 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
 
     ``split=False`` treats all tracks as one group (same result, slower: for tests and benchmarks)."""
     T, M = ell.shape
-    miss_t = np.broadcast_to(np.asarray(miss, dtype=float), (T,))
+    miss_t = np.full(T, miss, dtype=float) if np.ndim(miss) == 0 else np.asarray(miss, dtype=float).reshape(T)
     ell = np.where(gated, ell, 0.0)
     if T == 0:
         return Association(np.zeros((0, M + 1)), gated, np.zeros(0, dtype=np.int64), 0, 0)
@@ -242,20 +242,23 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
     beta[:, 1:] = ell
     denom = beta.sum(axis=1, keepdims=True)
     nothing = denom[:, 0] <= 0  # only with P_D P_G = 1 and nothing gated: certainly missed
-    beta /= np.where(nothing[:, None], 1.0, denom)
-    beta[nothing, 0] = 1.0
+    if nothing.any():
+        beta /= np.where(nothing[:, None], 1.0, denom)
+        beta[nothing, 0] = 1.0
+    else:
+        beta /= denom
     track_group = track_groups(gated) if split else np.zeros(T, dtype=np.int64)
     if split and track_group[-1] == T - 1 and np.array_equal(track_group, np.arange(T)):
         return Association(beta, gated, track_group, T, 1)
-    labels, sizes = np.unique(track_group, return_counts=True)
+    sizes = np.bincount(track_group)  # tracks per group label (labels are < 2T), in label order
     approximate = 0
     # groups of several tracks: exact joint marginals
-    for g in labels[sizes > 1]:
+    for g in np.flatnonzero(sizes > 1):
         rows = np.flatnonzero(track_group == g)
         cols = np.flatnonzero(gated[rows].any(axis=0))
-        sub, exact = group_marginals(ell[np.ix_(rows, cols)], miss_t[rows], cfg)
+        sub, exact = group_marginals(ell[rows][:, cols], miss_t[rows], cfg)
         approximate += not exact
         beta[rows] = 0.0
         beta[rows, 0] = sub[:, 0]
-        beta[np.ix_(rows, cols + 1)] = sub[:, 1:]
-    return Association(beta, gated, track_group, int(labels.size), int(sizes.max()), approximate)
+        beta[rows[:, None], cols + 1] = sub[:, 1:]
+    return Association(beta, gated, track_group, int(np.count_nonzero(sizes)), int(sizes.max()), approximate)
