@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import logging
 import os
 import signal
@@ -215,6 +216,15 @@ class Service:
         self._withdrawn = False  # the watchdog took the token back (wedged)
         self._dropped_seen = 0
         self._latencies: deque[float] = deque(maxlen=1000)
+        # where a frame's time goes besides its handler (docs/performance.md, "The latency tail"): the wait
+        # in the dispatch queue (sample arrived → its turn, decode included), the periodic tasks, and the
+        # collector's pauses (gc callbacks; any thread of this process)
+        self._queue_waits: deque[float] = deque(maxlen=1000)
+        self._timer_ms: dict[str, deque[float]] = {}
+        self._gc_pauses: deque[float] = deque(maxlen=1000)
+        self._gc_count = [0, 0, 0]
+        self._gc_t0 = 0.0
+        gc.callbacks.append(self._on_gc)
         self._seq: dict[str, int] = {}
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
         self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
@@ -274,11 +284,11 @@ class Service:
                   counts_as_frame: bool = True, with_key: bool = False) -> None:
         """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
 
-        def deliver(kp: tuple[str, bytes]) -> None:
+        def deliver(kp: tuple[str, bytes, float]) -> None:
             self._deliver(kp, cls, handler, counts_as_frame, with_key)
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
-            item = (str(sample.key_expr), sample.payload.to_bytes())
+            item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
             dropped = self._inbox.put(key_expr, deliver, item, len(item[1]))
             if dropped:
                 self.counters.dropped += dropped
@@ -287,9 +297,9 @@ class Service:
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
-    def _deliver(self, item: tuple[str, bytes], cls: type[M], handler: Callable[..., None],
+    def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
                  counts_as_frame: bool, with_key: bool) -> None:
-        key_expr, payload = item
+        key_expr, payload, arrived = item
         try:
             msg = schema.decode(payload, cls, self.limits)
         except schema.SchemaError as exc:
@@ -301,6 +311,7 @@ class Service:
         if counts_as_frame:
             self.counters.frames_in += 1
         t0 = time.perf_counter()
+        self._queue_waits.append((t0 - arrived) * 1e3)
         try:
             handler(key_expr, msg) if with_key else handler(msg)
         except Exception as exc:  # a bad message must never stop the service
@@ -310,14 +321,32 @@ class Service:
         finally:
             self._latencies.append((time.perf_counter() - t0) * 1e3)
 
+    def record_ms(self, name: str, ms: float) -> None:
+        """One duration of ``name`` (e.g. how long a scan waited for feedback): stats carry the p99 and the
+        maximum of the last 1000 as ``<name>_p99_ms`` and ``<name>_max_ms``."""
+        d = self._timer_ms.get(f"@{name}")
+        if d is None:
+            d = self._timer_ms[f"@{name}"] = deque(maxlen=1000)
+        d.append(ms)
+
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` in the dispatch thread (e.g. from a Zenoh callback or another thread), under the guard.
         The service's own deferred work is never dropped."""
         self._inbox.put(None, lambda _: fn(), None, 0)
 
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
-        """Run ``fn`` in the dispatch thread about every ``period_s`` seconds."""
-        self._timers.append((period_s, fn, [time.monotonic() + period_s]))
+        """Run ``fn`` in the dispatch thread about every ``period_s`` seconds (its duration is in stats)."""
+        name = getattr(fn, "__name__", "task")
+        durations = self._timer_ms.setdefault(name, deque(maxlen=1000))
+
+        def timed() -> None:
+            t0 = time.perf_counter()
+            try:
+                fn()
+            finally:
+                durations.append((time.perf_counter() - t0) * 1e3)
+
+        self._timers.append((period_s, timed, [time.monotonic() + period_s]))
 
     def declare(self, entity: Any) -> Any:
         """Keep a Zenoh entity (queryable, liveliness subscriber, …) alive until shutdown."""
@@ -325,6 +354,13 @@ class Service:
         return entity
 
     # ---- stats
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        else:
+            self._gc_pauses.append((time.perf_counter() - self._gc_t0) * 1e3)
+            self._gc_count[info.get("generation", 0)] += 1
 
     def stats(self) -> schema.Stats:
         lat = sorted(self._latencies)
@@ -340,7 +376,18 @@ class Service:
         extra["params_hash"] = self._params_hash
         extra["params"] = self._params_tree
         if lat:
-            extra["latency_p99_ms"] = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+            extra["latency_p99_ms"] = _p99(lat)
+        if self._queue_waits:
+            waits = sorted(self._queue_waits)
+            extra.update(queue_wait_p99_ms=_p99(waits), queue_wait_max_ms=waits[-1])
+        extra["timer_max_ms"] = {n: max(d) for n, d in self._timer_ms.items() if d and n[0] != "@"}
+        for n, d in self._timer_ms.items():
+            if d and n[0] == "@":
+                values = sorted(d)
+                extra[f"{n[1:]}_p99_ms"], extra[f"{n[1:]}_max_ms"] = _p99(values), values[-1]
+        extra["gc_collections"] = list(self._gc_count)
+        if self._gc_pauses:
+            extra["gc_pause_max_ms"] = max(self._gc_pauses)
         return schema.Stats(
             robot=self.robot, seq=self.next_seq("stats"), stamp=time.time(), node=self.node,
             frames_in=self.counters.frames_in, frames_out=self.counters.frames_out,
@@ -425,6 +472,8 @@ class Service:
         self.stop_event.set()
 
     def close(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
         try:
             self._guarded(self._publish_stats, "stats_error")
             for e in reversed(self._entities):
@@ -445,6 +494,10 @@ class Service:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _p99(sorted_values: list[float]) -> float:
+    return sorted_values[min(len(sorted_values) - 1, int(0.99 * len(sorted_values)))]
 
 
 def service_from_args(node: str, args: argparse.Namespace) -> Service:

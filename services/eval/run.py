@@ -170,7 +170,7 @@ def run_suite_command(args: argparse.Namespace) -> int:
     try:
         load_params(preset=options.preset, files=options.params_files, sets=options.sets)  # fail before starting
         n = len(suite_sources(args.suite))
-    except ParamsError as exc:
+    except InputError as exc:
         print(f"artrack eval: {exc}", file=sys.stderr)
         return 2
     except SuiteError as exc:

@@ -26,13 +26,11 @@ used twice; β are these weights summed per (t, m) and normalised per group.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.special import gammaincinv
 
 from common.config import JPDAParams
 
@@ -55,14 +53,24 @@ class Association:
 
 def gate_threshold(p_gate: float, dim: int = 2) -> float:
     """γ with P(χ²_dim ≤ γ) = P_G."""
+    if dim == 2 and 0.5 <= p_gate < 1.0:
+        # χ²₂ is the exponential law of mean 2: γ = −2 ln(1 − P_G), with 1 − P_G exact for P_G ≥ ½ (Sterbenz),
+        # so γ is the correctly rounded quantile of the given P_G (tests compare it with scipy's)
+        return -2.0 * math.log(1.0 - p_gate)
     # χ²⁻¹_dim(p) = 2 P⁻¹(dim/2, p): scipy.stats.chi2.ppf without importing scipy.stats (2–3 s at start-up,
     # which a restarted tracker cannot afford); tests compare the two.
+    from scipy.special import gammaincinv
+
     return float(2.0 * gammaincinv(0.5 * dim, p_gate))
 
 
 def independent_groups(gated: B1) -> tuple[int, I64, I64]:
     """Connected components of the bipartite track–measurement graph: (number of groups, label of each
     track (T,), label of each measurement (M,)). A measurement gated by no track gets its own label."""
+    # imported here: only groups of more than CLOSURE_MAX_TRACKS sharing tracks need it (8 MB at start-up)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
     T, M = gated.shape
     t_idx, m_idx = np.nonzero(gated)
     n = T + M
@@ -128,10 +136,10 @@ def marginals_enumeration(ell: F64, miss: F64) -> F64:
     s = np.sort(events, axis=1)
     clash = (s[:, 1:] == s[:, :-1]) & (s[:, 1:] > 0)
     events = events[~clash.any(axis=1)]
-    w = W[np.arange(n)[None, :], events].prod(axis=1)
-    beta = np.zeros((n, m + 1))
-    np.add.at(beta, (np.broadcast_to(np.arange(n), events.shape), events), np.broadcast_to(w[:, None],
-                                                                                          events.shape))
+    cells = events + np.arange(0, n * (m + 1), m + 1)  # (track, choice) as one index into β (n, m+1)
+    w = W.ravel()[cells].prod(axis=1)
+    # β_ic = Σ of the weights of the events with track i on choice c: bincount adds them in event order
+    beta = np.bincount(cells.ravel(), np.repeat(w, n), minlength=n * (m + 1)).reshape(n, m + 1)
     return beta / w.sum()
 
 
@@ -224,7 +232,7 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
 
     ``split=False`` treats all tracks as one group (same result, slower: for tests and benchmarks)."""
     T, M = ell.shape
-    miss_t = np.broadcast_to(np.asarray(miss, dtype=float), (T,))
+    miss_t = np.full(T, miss, dtype=float) if np.ndim(miss) == 0 else np.asarray(miss, dtype=float).reshape(T)
     ell = np.where(gated, ell, 0.0)
     if T == 0:
         return Association(np.zeros((0, M + 1)), gated, np.zeros(0, dtype=np.int64), 0, 0)
@@ -234,20 +242,23 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
     beta[:, 1:] = ell
     denom = beta.sum(axis=1, keepdims=True)
     nothing = denom[:, 0] <= 0  # only with P_D P_G = 1 and nothing gated: certainly missed
-    beta /= np.where(nothing[:, None], 1.0, denom)
-    beta[nothing, 0] = 1.0
+    if nothing.any():
+        beta /= np.where(nothing[:, None], 1.0, denom)
+        beta[nothing, 0] = 1.0
+    else:
+        beta /= denom
     track_group = track_groups(gated) if split else np.zeros(T, dtype=np.int64)
     if split and track_group[-1] == T - 1 and np.array_equal(track_group, np.arange(T)):
         return Association(beta, gated, track_group, T, 1)
-    labels, sizes = np.unique(track_group, return_counts=True)
+    sizes = np.bincount(track_group)  # tracks per group label (labels are < 2T), in label order
     approximate = 0
     # groups of several tracks: exact joint marginals
-    for g in labels[sizes > 1]:
+    for g in np.flatnonzero(sizes > 1):
         rows = np.flatnonzero(track_group == g)
         cols = np.flatnonzero(gated[rows].any(axis=0))
-        sub, exact = group_marginals(ell[np.ix_(rows, cols)], miss_t[rows], cfg)
+        sub, exact = group_marginals(ell[rows][:, cols], miss_t[rows], cfg)
         approximate += not exact
         beta[rows] = 0.0
         beta[rows, 0] = sub[:, 0]
-        beta[np.ix_(rows, cols + 1)] = sub[:, 1:]
-    return Association(beta, gated, track_group, int(labels.size), int(sizes.max()), approximate)
+        beta[rows[:, None], cols + 1] = sub[:, 1:]
+    return Association(beta, gated, track_group, int(np.count_nonzero(sizes)), int(sizes.max()), approximate)
