@@ -287,8 +287,9 @@ class FuzzyARTParams(_Table):
     alpha: float = Field(1e-6, ge=0, le=1e3, description="α, choice parameter (the paper's bias)")
     beta: float = Field(1.0, gt=0, le=1, description="β, learning rate (1: fast learning)")
     max_categories: int = Field(10, ge=1, le=1000, description="the category cap (paper: ten)")
-    recycle_forgotten: bool = Field(True, description="at the cap, a new shape takes the place of a category "
-                                                      "whose belief was forgotten to b_min (plasticity)")
+    recycle_forgotten: bool = Field(False, description="at the cap, a new shape takes the place of a category "
+                                                       "whose belief was forgotten to b_min (plasticity; off: "
+                                                       "a category once learned stays, as in the paper)")
 
 
 class VotingParams(_Table):

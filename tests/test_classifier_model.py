@@ -240,7 +240,8 @@ def test_at_the_cap_a_new_shape_takes_the_place_of_a_forgotten_category() -> Non
     it the place of a category whose belief was forgotten to 0, so a new shape is still learned on-line."""
     from services.classifier.fuzzy_art import complement_code
 
-    params = Params().with_overrides({"classifier.fuzzy_art.max_categories": 2})
+    params = Params().with_overrides({"classifier.fuzzy_art.max_categories": 2,
+                                      "classifier.fuzzy_art.recycle_forgotten": True})
     stage = ClassifierStage(params, robot="a")
     rng = np.random.default_rng(5)
     corners = [np.full(14, 0.05), np.full(14, 0.95)]

@@ -198,8 +198,9 @@ def test_background_keeps_odometry_for_queued_scans() -> None:
     frames = scenario_source("paper", robot="r", max_frames=150).frames
     stage = BackgroundStage()
     for f in frames:
-        assert f.odom is not None
-        stage.on_odom(f.odom)
+        assert f.odom, "every paper frame carries its odometry"
+        for o in f.odom:
+            stage.on_odom(o)
     for f in frames:
         stage.on_scan(f.scan)
     assert stage.odom_sources["odom"] == len(frames), dict(stage.odom_sources)
@@ -226,7 +227,8 @@ def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: 
         # would make the publishers "match" at once)
         bus.wait(lambda: bus.last_stats("background") is not None, 30, "the background's first stats")
         for f in frames:
-            odom_pub.put(schema.encode(f.odom))  # type: ignore[arg-type]
+            for o in f.odom:
+                odom_pub.put(schema.encode(o))
         # the odometry is 12 s of stamps ahead of every scan (more than buffer_s); Zenoh calls each
         # subscriber from its own thread, so the scans are held back until the odometry is surely in
         time.sleep(1.0)
