@@ -150,6 +150,23 @@ def test_nan_and_inf_ranges_are_no_return():
         assert np.isnan(m.ranges[10:40]).all()  # the scan is passed on unchanged
 
 
+def test_a_short_range_scanner_no_return_is_free_to_its_own_range_max():
+    """A 5.6 m scanner (URG-04LX, the leigh recording) under the tree's default 9.6 m limit: a no return is free
+    space to the scan's ``range_max``, so walls coming into range as the robot drives are not moving (with the
+    tree's 9.6 m they were nearer than free-to-9.6 m: 13.99 of 15.0 moving beams a scan on gen-00019)."""
+    stage = BackgroundStage(NO_ICP)
+    moving = 0
+    for k in range(40):  # straight at the far wall (x = 10 m) at 0.4 m/s, 10 Hz: it comes into range at frame 11
+        pose = np.array([0.04 * k, 0.0, 0.0])
+        r = cast(pose, [])
+        r = np.where(r < 5.6, r, np.nan).astype(np.float32)
+        m = stage.on_scan(schema.Scan(robot="r", seq=k, stamp=0.1 * k, ranges=r, angle_min=AMIN,
+                                      angle_increment=INC, range_max=5.6, odom=pose))
+        moving += int(m.moving.sum())
+    assert moving == 0, moving
+    assert stage.map is not None and stage.map.max_range_m == 5.6
+
+
 def test_geometry_change_resets_the_map():
     stage = BackgroundStage()
     stage.on_scan(scan_msg(0, cast(np.zeros(3), PILLARS)))

@@ -183,10 +183,10 @@ class BackgroundStage:
             return np.asarray(msg.odom, dtype=float).copy(), "odom"
         return self.odometry.pose_at(msg.stamp)
 
-    def _reset_reason(self, msg: schema.Scan, n: int) -> str:
+    def _reset_reason(self, msg: schema.Scan, n: int, max_range: float) -> str:
         if self.map is None:
             return "first_scan"
-        if not self.map.same_geometry(n, msg.angle_min, msg.angle_increment, self.max_range_m,
+        if not self.map.same_geometry(n, msg.angle_min, msg.angle_increment, max_range,
                                       self.config.geometry_tol):
             return "geometry"
         if msg.stamp < self._last_stamp:
@@ -212,6 +212,8 @@ class BackgroundStage:
         if n < 2 or not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_increment)
                          and msg.angle_increment != 0.0 and abs(msg.angle_increment) * (n - 1) <= 2 * math.pi):
             return self._unusable(msg)
+        # the nearer of the configured limit and the scan's own: a no return of a 5.6 m scanner is free space
+        # to 5.6 m, not to the tree's limit (else every surface coming into its range is nearer than that)
         max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
         valid = returns_mask(ranges, max_range)
         bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
@@ -225,12 +227,12 @@ class BackgroundStage:
         icp_used = icp_fallback = False
         pose_sigma = np.zeros(2)
 
-        reason = self._reset_reason(msg, n)
+        reason = self._reset_reason(msg, n, max_range)
         if reason:
             if reason != "first_scan":
                 self.resets += 1
             self.reset()
-            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, self.max_range_m, c)
+            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, max_range, c)
             if odom is not None:
                 self.pose = odom.copy()
             self.registration.set_reference(points)
