@@ -156,8 +156,8 @@ def test_a_short_range_scanner_no_return_is_free_to_its_own_range_max():
     tree's 9.6 m they were nearer than free-to-9.6 m: 13.99 of 15.0 moving beams a scan on gen-00019)."""
     stage = BackgroundStage(NO_ICP)
     moving = 0
-    for k in range(40):  # straight at the far wall (x = 10 m) at 0.4 m/s, 10 Hz: it comes into range at frame 11
-        pose = np.array([0.04 * k, 0.0, 0.0])
+    for k in range(40):  # straight at the far wall (x = 10 m) at 0.4 m/s, 10 Hz: it comes into range at frame 21
+        pose = np.array([3.6 + 0.04 * k, 0.0, 0.0])
         r = cast(pose, [])
         r = np.where(r < 5.6, r, np.nan).astype(np.float32)
         m = stage.on_scan(schema.Scan(robot="r", seq=k, stamp=0.1 * k, ranges=r, angle_min=AMIN,

@@ -15,6 +15,7 @@ from services.eval.sources import scenario_source
 from services.sim import effects
 from services.sim.scenario import ScenarioError, load_scenario
 from services.sim.simulator import SimFrame, Simulator
+from tests.conftest import need_data
 
 # A closed 8 x 6 m room around the laser, a box 2 m ahead of the back wall (two depth edges), and two thin
 # pillars; no range noise unless a test adds it.
@@ -313,3 +314,13 @@ def test_same_seed_same_scans_with_every_effect() -> None:
     c = [f.ranges.tobytes() for f in Simulator(load_scenario(text.replace("seed = 5", "seed = 6"))).frames()
          if f.ranges is not None]
     assert a == b and a != c
+
+
+def test_the_simulator_refuses_a_recording_world() -> None:
+    """An augmented scenario's scans are the recording's (services/sim/augment.py); simulating it would scan
+    an empty world for the 11.6 days that ``duration_s`` defaults to."""
+    need_data("tamu_example2.npz")
+    sc = load_scenario("augment_tamu_example2")
+    assert sc.world.recording
+    with pytest.raises(ScenarioError, match="its world is the recording"):
+        Simulator(sc)

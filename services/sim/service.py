@@ -224,10 +224,10 @@ def run(args: argparse.Namespace) -> int:
             scenario = dataclasses.replace(scenario, duration_s=float(args.duration))
         if not args.speed > 0:
             raise ScenarioError(f"--speed must be > 0, got {args.speed}")
+        sim = Simulator(scenario)
     except ScenarioError as exc:
         print(f"artrack sim: {exc}", flush=True)
         return 2
-    sim = Simulator(scenario)
     link = Path(args.pty_link or f"/tmp/artrack-s300-{args.robot}")
     pty: PtyLink | None = None
     if sim.has_telegram:

@@ -44,7 +44,7 @@ from services.driver.beams import central_slice
 from services.driver.s300 import encode_telegram
 from services.sim import effects
 from services.sim.raycast import RayCaster, cast_beams
-from services.sim.scenario import S300_SPAN_DEG, Scenario
+from services.sim.scenario import S300_SPAN_DEG, Scenario, ScenarioError
 from services.sim.world import GLASS_OWNER, Observer, Odometry, Shapes, Targets, static_shapes
 
 F64 = NDArray[np.float64]
@@ -86,6 +86,10 @@ class Simulator:
     so two calls give identical streams."""
 
     def __init__(self, scenario: Scenario, *, telegrams: bool = True) -> None:
+        if scenario.world.recording:
+            raise ScenarioError(f"{scenario.name}: its world is the recording {scenario.world.recording}; "
+                                "`artrack eval` casts its targets into the real scans (services/sim/augment.py), "
+                                "the simulator has no world of its own to scan")
         self.scenario = scenario
         sc = scenario.scanner
         self.rate_hz = sc.rate_hz
