@@ -119,6 +119,17 @@ class FreeSpaceParams(_Table):
                                                                "interpolated, not as free space (0 = off)")
 
 
+class VeilParams(_Table):
+    """Veiling points (mixed pixels): at a depth edge the beam's footprint straddles both surfaces and the
+    scanner reports a range between them, a point on no surface (scan_filters.py). Such beams are no return."""
+
+    enabled: bool = Field(True, description="False: every return is taken as it is")
+    min_angle_deg: float = Field(10.0, ge=0, lt=90, description="a point is veiling where the line to a neighbour "
+                                                                "within window makes less than this angle with its "
+                                                                "beam (as ROS laser_filters' ScanShadowsFilter)")
+    window: int = Field(1, ge=1, le=20, description="neighbours on each side")
+
+
 class SlowApproachParams(_Table):
     """eq. 4 case 1: the fraction of the way a consistent nearer reading pulls the background (1 = eq. 4 as
     printed), so a target approaching slower than δ + σ per scan accumulates until it is nearer."""
@@ -227,6 +238,7 @@ class OdometryParams(_Table):
 class BackgroundParams(_Table):
     attenuation: AttenuationParams = AttenuationParams()
     free_space: FreeSpaceParams = FreeSpaceParams()
+    veil: VeilParams = VeilParams()
     slow_approach: SlowApproachParams = SlowApproachParams()
     verified: VerifiedParams = VerifiedParams()
     surface: SurfaceParams = SurfaceParams()

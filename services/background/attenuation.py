@@ -392,11 +392,14 @@ def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_
 
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
-                         config: BackgroundParams, frozen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         config: BackgroundParams, frozen: B | None = None,
+                         unseen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
-    laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. Returns the map of frame
-    k and what the frame found."""
+    laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``unseen`` (n,) marks
+    beams that say nothing this frame (veiling points, scan_filters.py; give them as no return): a bin the
+    background knows keeps its range and weight, and nothing there is moving. Returns the map of frame k
+    and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
@@ -457,6 +460,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         receding = pushed & (recession > config.recession.threshold_m)
         if receding.any():
             clean = np.where(no_return, np.nan, r)
+            if unseen is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
+                clean = np.where(unseen & np.isfinite(r_prior), r_prior, clean)
             segment = scan_segments(clean, bearings, config.surface.gap_m)
             receding &= free_standing(clean, bearings, config.surface.gap_m, config.surface.max_extent_m,
                                       config.surface.jump_m, segment)
@@ -465,6 +470,13 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
             half = np.bincount(segment, recession > 0.5 * config.recession.threshold_m) / np.bincount(segment)
             receding &= half[segment] >= config.recession.min_fraction
         moving = moving | receding
+    if unseen is not None and unseen.any():
+        keep = unseen & np.isfinite(r_prior)
+        r_back = np.where(keep, r_prior, r_back)
+        weight = np.where(keep, w_prior, weight).astype(np.int32)
+        moving = moving & ~unseen
+        receding = receding & ~unseen
+        refreshed = refreshed & ~unseen
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
     is_free |= frozen_mask & ~np.isfinite(r_prior) & ~no_return  # a verified target's hole: free (eq. 4 above)

@@ -48,6 +48,7 @@ from services.background.attenuation import (
     returns_mask,
 )
 from services.background.registration import FrameRegistration
+from services.background.scan_filters import veiling_points
 
 F64 = NDArray[np.float64]
 
@@ -216,6 +217,11 @@ class BackgroundStage:
         # to 5.6 m, not to the tree's limit (else every surface coming into its range is nearer than that)
         max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
         valid = returns_mask(ranges, max_range)
+        veil = None
+        if c.veil.enabled:  # mixed pixels at depth edges say nothing (scan_filters.py)
+            veil = veiling_points(np.where(valid, ranges, np.nan), msg.angle_increment, c.veil.min_angle_deg,
+                                  c.veil.window)
+            valid &= ~veil
         bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
         points = np.stack([ranges[valid] * np.cos(bearings[valid]), ranges[valid] * np.sin(bearings[valid])],
                           axis=-1)
@@ -232,7 +238,10 @@ class BackgroundStage:
             if reason != "first_scan":
                 self.resets += 1
             self.reset()
-            self.map = initialise_background(clean, msg.angle_min, msg.angle_increment, max_range, c)
+            # a veiling point starts its bin (as no return it would read as free space to the range limit,
+            # and the surface seen there next as moving)
+            first = clean if veil is None else np.where(valid | veil, ranges, np.nan)
+            self.map = initialise_background(first, msg.angle_min, msg.angle_increment, max_range, c)
             if odom is not None:
                 self.pose = odom.copy()
             self.registration.set_reference(points)
@@ -266,7 +275,7 @@ class BackgroundStage:
             seen = clean
             if c.free_space.dropout_gap_m > 0.0:
                 seen = fill_dropouts(clean, bearings, c.free_space.dropout_gap_m)
-            self.map, result = attenuate_background(self.map, seen, delta, c, frozen)
+            self.map, result = attenuate_background(self.map, seen, delta, c, frozen, veil)
             result.moving &= valid  # a filled dropout is no return: nothing there can be moving
             moving = complete_verified(result.moving, clean, bearings, frozen, c.surface.gap_m,
                                        c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)

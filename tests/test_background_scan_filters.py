@@ -1,0 +1,74 @@
+"""Veiling points (mixed pixels) before background attenuation: services/background/scan_filters.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common import schema
+from common.config import Params
+from services.background.pipeline import BackgroundStage
+from services.background.scan_filters import veiling_points
+
+INC = math.radians(0.5)
+
+
+def test_a_wall_seen_head_on_has_no_veiling_point() -> None:
+    # a wall 4 m ahead, perpendicular to the middle beam: θ ≈ 90° at the middle, 90° − bearing elsewhere
+    b = (np.arange(121) - 60) * INC
+    assert not veiling_points(4.0 / np.cos(b), INC, 10.0).any()
+
+
+def test_the_point_strung_between_two_surfaces_is_veiling_and_the_edges_are_not() -> None:
+    r = np.array([3.0, 3.0, 3.0, 4.2, 6.0, 6.0, 6.0])  # near surface, a mixed pixel, far surface
+    veil = veiling_points(r, INC, 10.0)
+    # the mixed pixel is the farther of its pair with the near edge; the far surface's first point is the
+    # farther of its pair with the mixed pixel (an edge point behind a depth jump, as ScanShadowsFilter has it)
+    assert veil.tolist() == [False, False, False, True, True, False, False]
+    # the angle: θ at the pair (3.0, 4.2) is atan2(4.2 sin Δφ, 3.0 − 4.2 cos Δφ) ≈ 178.3°, beyond 180° − 10°
+    theta = math.degrees(math.atan2(4.2 * math.sin(INC), 3.0 - 4.2 * math.cos(INC)))
+    assert 170.0 < theta < 180.0
+
+
+def test_no_returns_are_never_veiling_and_do_not_make_their_neighbours_veiling() -> None:
+    r = np.array([3.0, np.nan, 6.0, 6.0, np.nan, np.nan])
+    assert not veiling_points(r, INC, 10.0).any()
+
+
+def test_a_wider_window_finds_a_two_beam_veil() -> None:
+    r = np.array([3.0, 3.0, 3.6, 3.62, 6.0, 6.0])
+    assert not veiling_points(r, INC, 10.0, window=1)[3]  # 3.6 → 3.62 looks like a surface at one beam
+    assert veiling_points(r, INC, 10.0, window=2)[3]  # but not against the near edge two beams away
+
+
+def _edge_scans(n_scans: int, seed: int) -> list[np.ndarray]:
+    """A standing scanner: a near wall at 3 m on one half, a far wall at 6 m on the other; the beam at the
+    depth edge is a mixed pixel in every other scan, 30–95 % of the way from the near to the far wall."""
+    rng = np.random.default_rng(seed)
+    scans = []
+    for _ in range(n_scans):
+        r = np.where(np.arange(361) < 180, 3.0, 6.0)
+        if rng.random() < 0.5:
+            r[180] = 3.0 + rng.uniform(0.3, 0.95) * 3.0
+        scans.append(r.astype(np.float32))
+    return scans
+
+
+def test_mixed_pixels_at_a_depth_edge_are_not_moving() -> None:
+    """Without the filter, the mixed pixel is nearer than the far wall the background holds for its beam and
+    is moving in about every other scan; with it, nothing in the static scene moves."""
+
+    def moving(enabled: bool) -> int:
+        params = Params().with_overrides({"background.registration.enabled": False,
+                                          "background.veil.enabled": enabled})
+        stage = BackgroundStage(params)
+        total = 0
+        for k, r in enumerate(_edge_scans(60, seed=3)):
+            m = stage.on_scan(schema.Scan(robot="r", seq=k, stamp=0.08 * k, ranges=r, angle_min=-math.pi / 2,
+                                          angle_increment=INC, range_max=9.6, odom=np.zeros(3)))
+            total += int(m.moving.sum())
+        return total
+
+    assert moving(False) >= 10
+    assert moving(True) == 0
