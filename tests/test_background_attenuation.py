@@ -19,8 +19,6 @@ from services.background.attenuation import (
     background_sigma,
     beam_bearings,
     clean_ranges,
-    complete_verified,
-    free_standing,
     initialise_background,
     moving_points,
     observed_free,
@@ -29,6 +27,7 @@ from services.background.attenuation import (
     rebin_by_bearing,
     update_background,
 )
+from services.background.surfaces import complete_verified, free_standing
 
 CFG = Params().background
 MAX_RANGE = Params().scanner.max_range_m  # 9.6 m, the paper's range limit

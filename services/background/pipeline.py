@@ -40,15 +40,14 @@ from services.background.attenuation import (
     BackgroundMap,
     attenuate_background,
     beam_bearings,
-    complete_verified,
-    fill_dropouts,
     initialise_background,
     moving_points,
     occlusion_mask,
     returns_mask,
 )
 from services.background.registration import FrameRegistration
-from services.background.scan_filters import veiling_points
+from services.background.scan_filters import fill_dropouts, veiling_points
+from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
 

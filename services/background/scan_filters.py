@@ -1,5 +1,8 @@
 """Filters of the raw scan before background attenuation: added to the paper's method for real scanners.
 
+Dropouts. A run of no-return beams between two close returns is a dark or shiny spot on one surface, not free
+space behind it (:func:`fill_dropouts`, ``background.free_space.dropout_gap_m``).
+
 Veiling points (mixed pixels). Where a beam's footprint falls on a depth edge, the scanner reports a range
 between the near and the far surface: a point on neither, which no background holds and which flickers
 from scan to scan, so eq. 4 finds it nearer than the far surface and calls it moving. The filter is the
@@ -43,3 +46,31 @@ def veiling_points(ranges: F64, angle_increment: float, min_angle_deg: float, wi
         veil[:-k] |= shadow & farther_i
         veil[k:] |= shadow & ~farther_i
     return veil
+
+
+def fill_dropouts(ranges: F64, bearings: F64, gap_m: float) -> F64:
+    """The scan (NaN: no return) with every run of no-return beams that lies between two returns less than
+    ``gap_m`` apart filled by the range interpolated between them (linear in bearing): a dropout on one
+    continuous surface (a dark or shiny spot, a grazing beam) says nothing of free space behind it. Runs at
+    the edges of the scan, and gaps wider than ``gap_m`` (a doorway, open space), stay no return."""
+    r = np.asarray(ranges, dtype=np.float64)
+    ok = np.isfinite(r)
+    if ok.all() or not ok.any() or gap_m <= 0.0:
+        return r
+    idx = np.flatnonzero(ok)
+    gaps = np.flatnonzero(np.diff(idx) > 1)  # returns idx[g] and idx[g + 1] enclose a run of no returns
+    if gaps.size == 0:
+        return r
+    a, b = idx[gaps], idx[gaps + 1]
+    xa, ya = r[a] * np.cos(bearings[a]), r[a] * np.sin(bearings[a])
+    xb, yb = r[b] * np.cos(bearings[b]), r[b] * np.sin(bearings[b])
+    close = np.hypot(xa - xb, ya - yb) < gap_m
+    out = r.copy()
+    if close.any():
+        a, b = a[close], b[close]
+        span = b - a
+        rep = np.repeat(np.arange(a.size), span - 1)
+        k = np.arange(rep.size) - np.repeat(np.cumsum(span - 1) - (span - 1), span - 1) + 1
+        t = k / span[rep]
+        out[a[rep] + k] = r[a[rep]] + t * (r[b[rep]] - r[a[rep]])
+    return out
