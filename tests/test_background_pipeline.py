@@ -230,6 +230,30 @@ def test_odometry_sources_scan_buffer_interpolation_and_icp_only():
     assert stage.odom_sources == {"odom": 2, "interpolated": 1, "icp_only": 1}
 
 
+def test_late_odometry_is_extrapolated_at_constant_velocity():
+    """Odometry at 10 Hz, 50 ms late, for 12.5 Hz scans (gen- scenes: three quarters of the suite ran on ICP
+    alone): with ``extrapolate_s`` a scan past the newest Odom takes the last two Odoms' motion carried on
+    (here a constant twist: 0.5 m/s while turning at 20°/s), without it ICP alone."""
+    from common.config import OdometryParams
+    from services.background.pipeline import OdometryBuffer
+
+    v, w = 0.5, math.radians(20.0)
+
+    def pose(t: float) -> np.ndarray:  # the arc of a constant twist from the origin
+        return np.array([v / w * math.sin(w * t), v / w * (1.0 - math.cos(w * t)), w * t])
+
+    on, off = OdometryBuffer(OdometryParams(extrapolate_s=0.2)), OdometryBuffer(OdometryParams())
+    for k in range(5):
+        on.add(0.1 * k, pose(0.1 * k))
+        off.add(0.1 * k, pose(0.1 * k))
+    got, how = on.pose_at(0.45)
+    assert how == "extrapolated"
+    np.testing.assert_allclose(got, pose(0.45), atol=1e-3)  # first order in the twist: 0.05 s past
+    assert off.pose_at(0.45) == (None, "icp_only")
+    assert on.pose_at(0.65)[1] == "icp_only"  # 0.25 s past the newest: too far to carry on
+    assert on.pose_at(0.25)[1] == "interpolated"  # inside the record nothing changes
+
+
 def test_verified_occlusion_freezes_weights_on_the_next_scan():
     # freeze_hold_frames=1: the freeze of eq. 6 as printed, on the next scan only
     stage = BackgroundStage(NO_ICP.with_overrides({"background.verified.freeze_hold_frames": 1}))  # bins map one to one

@@ -378,8 +378,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
     laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``unseen`` (n,) marks
-    beams that say nothing this frame (veiling points, scan_filters.py; give them as no return): a bin the
-    background knows keeps its range and weight, and nothing there is moving. Returns the map of frame k
+    veiling points (scan_filters.py), never moving: where such a reading is nearer than the background, the
+    bin keeps its range and weight. Returns the map of frame k
     and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
@@ -435,7 +435,9 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                                                 bg.angle_increment, config, unseen)
         moving = moving | receding
     if unseen is not None and unseen.any():
-        keep = unseen & np.isfinite(r_prior)
+        # a veiling point nearer than the background is on no surface; one farther than it still shows that
+        # the space in front is free (a surface revealed behind a depth edge), and is taken as it reads
+        keep = unseen & np.isfinite(r_prior) & (r < r_prior)
         r_back = np.where(keep, r_prior, r_back)
         weight = np.where(keep, w_prior, weight).astype(np.int32)
         moving = moving & ~unseen

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -45,13 +46,13 @@ from services.background.attenuation import (
     occlusion_mask,
     returns_mask,
 )
-from services.background.registration import FrameRegistration
+from services.background.registration import FrameRegistration, RegistrationResult
 from services.background.scan_filters import fill_dropouts, veiling_points
 from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
 
-ODOM_SOURCES = ("odom", "interpolated", "icp_only")
+ODOM_SOURCES = ("odom", "interpolated", "extrapolated", "icp_only")
 
 
 class OdometryBuffer:
@@ -100,7 +101,10 @@ class OdometryBuffer:
             del self._stamps[:drop], self._poses[:drop]
 
     def pose_at(self, stamp: float) -> tuple[F64 | None, str]:
-        """The odometry pose at ``stamp`` and how it was found ("odom", "interpolated" or "icp_only")."""
+        """The odometry pose at ``stamp`` and how it was found ("odom", "interpolated", "extrapolated" or
+        "icp_only"). Past the newest Odom by at most ``extrapolate_s`` (odometry that arrives late, or at a
+        lower rate than the scans), the motion of the last two Odoms is carried on at constant velocity: a
+        guess for ICP to refine, better than none."""
         if math.isfinite(stamp):
             self._paired = stamp
         if not self._stamps:
@@ -116,7 +120,29 @@ class OdometryBuffer:
             dth = float(wrap_angle(b[2] - a[2]))
             return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                              float(wrap_angle(a[2] + f * dth))]), "interpolated"
+        if (i == len(t) and len(t) >= 2 and stamp - t[-1] <= self.config.extrapolate_s
+                and 0.0 < t[-1] - t[-2] <= self.config.max_gap_s):
+            a, b = self._poses[-2], self._poses[-1]
+            f = (stamp - t[-1]) / (t[-1] - t[-2])
+            # the last step, in the frame of the newest pose, repeated f times (a constant twist, to first order)
+            step = relative(a, b)
+            return compose(b, f * step), "extrapolated"
         return None, "icp_only"
+
+
+@dataclass
+class ScanReading:
+    """One scan as the stage reads it (BackgroundStage._read)."""
+
+    ranges: F64  # (n,) as received
+    n: int
+    bearings: F64
+    max_range: float  # the nearer of the tree's limit and the scan's range_max
+    valid: NDArray[np.bool_]  # beams with a return
+    veil: NDArray[np.bool_] | None  # veiling points (None: the filter is off)
+    registered: NDArray[np.bool_]  # the beams ICP registers
+    points: F64  # (m, 2) their points in the laser frame
+    clean: F64  # (n,) ranges, NaN for no return
 
 
 class BackgroundStage:
@@ -204,83 +230,27 @@ class BackgroundStage:
         self._headings = {}
 
     def on_scan(self, msg: schema.Scan) -> schema.Moving:
-        """Attenuate the background of one scan and return its moving points (eq. 5)."""
+        """Attenuate the background of one scan and return its moving points (eq. 5): read the scan, pair
+        it with odometry, register it, attenuate the background (eq. 2–6) and complete the verified
+        targets' surfaces."""
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
-        c = self.config
-        ranges = np.asarray(msg.ranges, dtype=np.float64)
-        n = int(ranges.shape[0])
-        if n < 2 or not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_increment)
-                         and msg.angle_increment != 0.0 and abs(msg.angle_increment) * (n - 1) <= 2 * math.pi):
+        scan = self._read(msg)
+        if scan is None:
             return self._unusable(msg)
-        # the nearer of the configured limit and the scan's own: a no return of a 5.6 m scanner is free space
-        # to 5.6 m, not to the tree's limit (else every surface coming into its range is nearer than that)
-        max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
-        valid = returns_mask(ranges, max_range)
-        veil = None
-        if c.veil.enabled:  # mixed pixels at depth edges say nothing (scan_filters.py)
-            veil = veiling_points(np.where(valid, ranges, np.nan), msg.angle_increment, c.veil.min_angle_deg,
-                                  c.veil.window)
-            valid &= ~veil
-        bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
-        points = np.stack([ranges[valid] * np.cos(bearings[valid]), ranges[valid] * np.sin(bearings[valid])],
-                          axis=-1)
-        clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
         odom, source = self._scan_odometry(msg)
         self.odom_sources[source] += 1
         diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
-                                "icp_reason": "", "valid": int(valid.sum())}
-        icp_used = icp_fallback = False
-        pose_sigma = np.zeros(2)
-
-        reason = self._reset_reason(msg, n, max_range)
+                                "icp_reason": "", "valid": int(scan.valid.sum())}
+        reason = self._reset_reason(msg, scan.n, scan.max_range)
         if reason:
-            if reason != "first_scan":
-                self.resets += 1
-            self.reset()
-            # a veiling point starts its bin (as no return it would read as free space to the range limit,
-            # and the surface seen there next as moving)
-            first = clean if veil is None else np.where(valid | veil, ranges, np.nan)
-            self.map = initialise_background(first, msg.angle_min, msg.angle_increment, max_range, c)
-            if odom is not None:
-                self.pose = odom.copy()
-            self.registration.set_reference(points)
-            self._keyframe_pose, self._keyframe_age = self.pose.copy(), 0
-            moving = np.zeros(n, dtype=bool)
+            moving, reg, pose_sigma = self._start_map(msg, scan, odom, reason), None, np.zeros(2)
             diag["reset"] = reason
         else:
-            assert self.map is not None
-            from_odom = odom is not None and self._last_odom is not None
-            guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
-                     else c.registration.velocity_guess * self._last_delta)
-            src = points
-            if c.registration.static_only:
-                # the targets verified lately, where the guess puts them, are not registered
-                held = self._frozen_mask(n, float(compose(self.pose, guess)[2]))
-                src = points if held is None else points[~held[valid]]
-            # against a keyframe older than the previous scan, the guess and the result are poses in its frame
-            kf = self._keyframe_pose if self._keyframe_age > 0 else None
-            reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
-                                          guess_from_odometry=from_odom)
-            delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
-            icp_used, icp_fallback = reg.icp_used, reg.fallback
-            pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if icp_used
-                                      else c.pose_uncertainty.odometry if from_odom
-                                      else c.pose_uncertainty.constant_velocity)
-            self.icp_fallbacks += int(icp_fallback)
-            diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
-                        guess="odom" if from_odom else "constant_velocity")
+            delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
-            frozen = self._frozen_mask(n, float(new_pose[2]))
-            seen = clean
-            if c.free_space.dropout_gap_m > 0.0:
-                seen = fill_dropouts(clean, bearings, c.free_space.dropout_gap_m)
-            self.map, result = attenuate_background(self.map, seen, delta, c, frozen, veil)
-            result.moving &= valid  # a filled dropout is no return: nothing there can be moving
-            moving = complete_verified(result.moving, clean, bearings, frozen, c.surface.gap_m,
-                                       c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
-            diag["completed"] = int(moving.sum() - result.moving.sum())
-            diag.update(result.counts)
-            self._keep_keyframe(new_pose, reg.inliers, points, valid, moving, frozen)
+            frozen = self._frozen_mask(scan.n, float(new_pose[2]))
+            moving = self._attenuate(scan, delta, frozen, diag)
+            self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
         self._last_odom = odom
@@ -288,18 +258,99 @@ class BackgroundStage:
         self._last_seq = msg.seq
         self._verified = None
         self._headings[int(msg.seq)] = float(self.pose[2])
-        if len(self._headings) > max(c.verified.freeze_hold_frames, 1) + 4:
+        if len(self._headings) > max(self.config.verified.freeze_hold_frames, 1) + 4:
             del self._headings[min(self._headings)]
-        pts, beams = moving_points(ranges, bearings, moving, self.pose)
+        pts, beams = moving_points(scan.ranges, scan.bearings, moving, self.pose)
         diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)
         return schema.Moving(
             robot=msg.robot, seq=msg.seq, stamp=msg.stamp, scan_seq=msg.seq,
             ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
             angle_increment=msg.angle_increment, moving=moving, points=pts, beams=beams,
-            pose=self.pose.copy(), icp_used=icp_used, icp_fallback=icp_fallback,
+            pose=self.pose.copy(), icp_used=bool(reg and reg.icp_used), icp_fallback=bool(reg and reg.fallback),
             diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma,
         )
 
+    def _read(self, msg: schema.Scan) -> ScanReading | None:
+        """The scan's returns, its veiling points and the points to register (None: unusable geometry)."""
+        c = self.config
+        ranges = np.asarray(msg.ranges, dtype=np.float64)
+        n = int(ranges.shape[0])
+        if n < 2 or not (math.isfinite(msg.angle_min) and math.isfinite(msg.angle_increment)
+                         and msg.angle_increment != 0.0 and abs(msg.angle_increment) * (n - 1) <= 2 * math.pi):
+            return None
+        # the nearer of the configured limit and the scan's own: a no return of a 5.6 m scanner is free space
+        # to 5.6 m, not to the tree's limit (else every surface coming into its range is nearer than that)
+        max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
+        valid = returns_mask(ranges, max_range)
+        # mixed pixels at depth edges are never moving, nor learned where nearer than the background
+        # (scan_filters.py, attenuate_background), nor registered
+        veil = (veiling_points(np.where(valid, ranges, np.nan), msg.angle_increment, c.veil.min_angle_deg,
+                               c.veil.window) if c.veil.enabled else None)
+        bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
+        # ICP registers surfaces: a veiling point, strung between two of them, is on neither
+        registered = valid if veil is None else valid & ~veil
+        points = np.stack([ranges[registered] * np.cos(bearings[registered]),
+                           ranges[registered] * np.sin(bearings[registered])], axis=-1)
+        clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
+        return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean)
+
+    def _start_map(self, msg: schema.Scan, scan: ScanReading, odom: F64 | None, reason: str) -> NDArray[np.bool_]:
+        """A new map from this scan (first scan, new geometry, time going back); nothing is moving."""
+        if reason != "first_scan":
+            self.resets += 1
+        self.reset()
+        self.map = initialise_background(scan.clean, msg.angle_min, msg.angle_increment, scan.max_range,
+                                         self.config)
+        if odom is not None:
+            self.pose = odom.copy()
+        self.registration.set_reference(scan.points)
+        self._keyframe_pose, self._keyframe_age = self.pose.copy(), 0
+        return np.zeros(scan.n, dtype=bool)
+
+    def _register(self, scan: ScanReading, odom: F64 | None, diag: dict[str, Any]
+                  ) -> tuple[F64, RegistrationResult, F64]:
+        """Δ_k, the laser's motion since the previous scan: odometry (or the damped last motion) refined by
+        ICP against the previous scan or the keyframe; with its σ (``pose_uncertainty``)."""
+        c = self.config
+        from_odom = odom is not None and self._last_odom is not None
+        guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
+                 else c.registration.velocity_guess * self._last_delta)
+        src = scan.points
+        if c.registration.static_only:
+            # the targets verified lately, where the guess puts them, are not registered
+            held = self._frozen_mask(scan.n, float(compose(self.pose, guess)[2]))
+            src = scan.points if held is None else scan.points[~held[scan.registered]]
+        # against a keyframe older than the previous scan, the guess and the result are poses in its frame
+        kf = self._keyframe_pose if self._keyframe_age > 0 else None
+        reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
+                                      guess_from_odometry=from_odom)
+        delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
+        pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
+                                  else c.pose_uncertainty.odometry if from_odom
+                                  else c.pose_uncertainty.constant_velocity)
+        self.icp_fallbacks += int(reg.fallback)
+        diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
+                    guess="odom" if from_odom else "constant_velocity")
+        return delta, reg, pose_sigma
+
+    def _attenuate(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
+                   diag: dict[str, Any]) -> NDArray[np.bool_]:
+        """eq. 2–6 on the map (attenuation.py), then the verified targets' surfaces completed (surfaces.py):
+        the moving beams."""
+        c = self.config
+        assert self.map is not None
+        seen = scan.clean
+        if c.free_space.dropout_gap_m > 0.0:
+            seen = fill_dropouts(scan.clean, scan.bearings, c.free_space.dropout_gap_m)
+        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, scan.veil)
+        result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
+        moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,
+                                   c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
+        if scan.veil is not None:
+            moving &= ~scan.veil
+        diag["completed"] = int(moving.sum() - result.moving.sum())
+        diag.update(result.counts)
+        return moving
 
     def _keep_keyframe(self, pose: F64, inliers: float, points: F64, valid: NDArray[np.bool_],
                        moving: NDArray[np.bool_], frozen: NDArray[np.bool_] | None) -> None:

@@ -242,7 +242,7 @@ def test_running_background_pairs_odometry_in_a_burst(router: Router, tmp_path: 
 
         bus.wait(lambda: sum(sources().values()) == len(frames), 10, "the stats of every scan")
         last = bus.last_stats("background")
-        assert sources() == {"odom": len(frames), "interpolated": 0, "icp_only": 0}
+        assert sources() == {"odom": len(frames), "interpolated": 0, "extrapolated": 0, "icp_only": 0}
         assert last is not None and last.dropped == 0 and last.extra["odometry_dropped"] == 0
     finally:
         bus.close()
