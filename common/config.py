@@ -233,7 +233,7 @@ class OdometryParams(_Table):
     match_s: float = Field(0.002, ge=0, le=10, description="an Odom this close to a scan stamp is its odometry")
     max_gap_s: float = Field(0.5, ge=0, le=100, description="interpolate only between Odoms at most this far apart")
     buffer_s: float = Field(5.0, gt=0, le=3600, description="odometry history kept")
-    extrapolate_s: float = Field(0.0, ge=0, le=10, description="a scan this far past the newest Odom takes its pose "
+    extrapolate_s: float = Field(0.2, ge=0, le=10, description="a scan this far past the newest Odom takes its pose "
                                                                "from the last two at constant velocity (late "
                                                                "odometry, odometry slower than the scans; 0 = off: "
                                                                "ICP alone)")

@@ -224,7 +224,7 @@ def test_odometry_sources_scan_buffer_interpolation_and_icp_only():
     m = stage.on_scan(scan_msg(2, rs[2], stamp=0.2))
     assert m.diagnostics["odom_source"] == "interpolated" and m.diagnostics["guess"] == "odom"
     assert m.pose[0] == pytest.approx(0.2, abs=0.02)
-    m = stage.on_scan(scan_msg(3, rs[3], stamp=0.3))  # odometry stopped: late -> ICP alone
+    m = stage.on_scan(scan_msg(3, rs[3], stamp=0.5))  # odometry stopped 0.25 s ago (> extrapolate_s): ICP alone
     assert m.diagnostics["odom_source"] == "icp_only" and m.diagnostics["guess"] == "constant_velocity"
     assert m.pose[0] == pytest.approx(0.3, abs=0.03)
     assert stage.odom_sources == {"odom": 2, "interpolated": 1, "icp_only": 1}
@@ -242,7 +242,7 @@ def test_late_odometry_is_extrapolated_at_constant_velocity():
     def pose(t: float) -> np.ndarray:  # the arc of a constant twist from the origin
         return np.array([v / w * math.sin(w * t), v / w * (1.0 - math.cos(w * t)), w * t])
 
-    on, off = OdometryBuffer(OdometryParams(extrapolate_s=0.2)), OdometryBuffer(OdometryParams())
+    on, off = OdometryBuffer(OdometryParams(extrapolate_s=0.2)), OdometryBuffer(OdometryParams(extrapolate_s=0.0))
     for k in range(5):
         on.add(0.1 * k, pose(0.1 * k))
         off.add(0.1 * k, pose(0.1 * k))

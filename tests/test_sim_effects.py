@@ -274,15 +274,16 @@ def test_late_odometry_arrives_with_a_later_scan() -> None:
     for k in range(2, len(late)):
         (o,) = late[k].odoms
         assert o.stamp == on_time[k - 2].stamp and np.array_equal(o.pose, on_time[k - 2].odom)
-    # the in-process chain sees it as the distributed one would: no odometry at the scan stamp
+    # the in-process chain sees it as the distributed one would: no odometry at the scan stamp; from the
+    # fourth scan on (two Odoms in hand, the newest 0.16 s old) the background extrapolates it
     text = "duration_s = 2\nseed = 4\n[world]\nwalls = [[-2, -3, 9, -3], [-2, 3, 9, 3]]\n[observer]\n"
-    for extra, source in (("", "odom"), ("odom_latency_s = 0.1", "icp_only")):
+    for extra, sources in (("", {"odom": 25}), ("odom_latency_s = 0.1", {"icp_only": 3, "extrapolated": 22})):
         src = scenario_source(text + base + extra, robot="r")
         assert [len(f.odom) for f in src.frames[:3]] == ([1, 1, 1] if not extra else [0, 0, 1])
         chain = Chain("r")
         for f in src.frames:
             chain.step(f.scan, f.odom)
-        assert set(chain.background.odom_sources) == {source}
+        assert dict(chain.background.odom_sources) == sources
 
 
 def test_odometry_at_another_rate() -> None:

@@ -53,6 +53,8 @@ from services.background.surfaces import complete_verified
 F64 = NDArray[np.float64]
 
 ODOM_SOURCES = ("odom", "interpolated", "extrapolated", "icp_only")
+#: Odometry is extrapolated with its velocity over at least this long (OdometryBuffer.pose_at).
+EXTRAPOLATION_BASELINE_S = 0.1
 
 
 class OdometryBuffer:
@@ -103,8 +105,8 @@ class OdometryBuffer:
     def pose_at(self, stamp: float) -> tuple[F64 | None, str]:
         """The odometry pose at ``stamp`` and how it was found ("odom", "interpolated", "extrapolated" or
         "icp_only"). Past the newest Odom by at most ``extrapolate_s`` (odometry that arrives late, or at a
-        lower rate than the scans), the motion of the last two Odoms is carried on at constant velocity: a
-        guess for ICP to refine, better than none."""
+        lower rate than the scans), the motion of the last 0.1 s or more of Odoms is carried on at constant
+        velocity: a guess for ICP to refine, better than none."""
         if math.isfinite(stamp):
             self._paired = stamp
         if not self._stamps:
@@ -120,10 +122,13 @@ class OdometryBuffer:
             dth = float(wrap_angle(b[2] - a[2]))
             return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                              float(wrap_angle(a[2] + f * dth))]), "interpolated"
-        if (i == len(t) and len(t) >= 2 and stamp - t[-1] <= self.config.extrapolate_s
-                and 0.0 < t[-1] - t[-2] <= self.config.max_gap_s):
-            a, b = self._poses[-2], self._poses[-1]
-            f = (stamp - t[-1]) / (t[-1] - t[-2])
+        # the velocity over at least EXTRAPOLATION_BASELINE_S: two Odoms of a 50 Hz stream 20 ms apart carry
+        # their noise into the velocity, multiplied by how far past them the scan is
+        j = max(int(np.searchsorted(t, t[-1] - EXTRAPOLATION_BASELINE_S, side="right")) - 1, 0)
+        if (i == len(t) and stamp - t[-1] <= self.config.extrapolate_s
+                and 0.0 < t[-1] - t[j] <= self.config.max_gap_s):
+            a, b = self._poses[j], self._poses[-1]
+            f = (stamp - t[-1]) / (t[-1] - t[j])
             # the last step, in the frame of the newest pose, repeated f times (a constant twist, to first order)
             step = relative(a, b)
             return compose(b, f * step), "extrapolated"

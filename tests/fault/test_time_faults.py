@@ -140,9 +140,11 @@ def test_odometry_stops_and_comes_back(frames: list[SourceFrame], clean: Run) ->
     seq = [(f.scan, [] if JUMP_AT <= f.frame < 160 else f.odom) for f in frames]
     r = run_chain(seq)
     bg = r.chain.background
-    # each scan without odometry at its stamp runs on ICP alone from a constant-velocity guess
-    assert bg.odom_sources == {"odom": N_FRAMES - 60, "icp_only": 60}
-    assert [o.moving.diagnostics["odom_source"] for o in r.out[JUMP_AT - 1: JUMP_AT + 1]] == ["odom", "icp_only"]
+    # the first two scans without odometry at their stamps (within extrapolate_s = 0.2 s of the last Odom)
+    # carry its motion on; the rest run on ICP alone from a constant-velocity guess
+    assert bg.odom_sources == {"odom": N_FRAMES - 60, "extrapolated": 2, "icp_only": 58}
+    assert [o.moving.diagnostics["odom_source"] for o in r.out[JUMP_AT - 1: JUMP_AT + 3]] == \
+        ["odom", "extrapolated", "extrapolated", "icp_only"]
     assert r.out[160].moving.diagnostics["odom_source"] == "odom"
     assert bg.resets == 0
     agree = _agreement(r.out[JUMP_AT:], clean.out[JUMP_AT:])
