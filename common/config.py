@@ -428,10 +428,10 @@ class ManagementParams(_Table):
                                                                     "exceeds this many σ of the apparent motion the "
                                                                     "robot's pose errors give a static object "
                                                                     "(0 = off)")
-    max_mean_d2: float = Field(math.inf, gt=0, description="a track is confirmed only when the mean squared "
-                                                           "Mahalanobis distance of its clusters in the window is "
-                                                           "at most this (χ²₂ has mean 2): a track that hops from "
-                                                           "one object to another is not one target (inf = off)")
+    max_mean_d2: float = Field(2.0, gt=0, description="a track is confirmed only when the mean squared "
+                                                      "Mahalanobis distance of its clusters in the window is at "
+                                                      "most this (χ²₂ has mean 2): a track that hops from one "
+                                                      "object to another is not one target (inf = off)")
     hit_beta: float = Field(0.5, ge=0, le=1, description="a hit when 1 − β_0 ≥ this")
     tentative_max_misses: int = Field(3, ge=1, le=10_000)
     # ≈ 0.8 s at 12.5 Hz: a person passing behind another; longer, a coasting track's gate grows until it

@@ -37,15 +37,17 @@ def test_coalesced_confirmed_tracks_keep_the_older_or_the_one_that_sees_the_targ
 
 
 def _walk(cfg: ManagementParams, evidence: int, frames: int, step_m: float = 0.11,
-          pose_sigma: tuple[float, float] = (0.0, 0.0), laser: tuple[float, float] = (0.0, 0.0)) -> int | None:
+          pose_sigma: tuple[float, float] = (0.0, 0.0), laser: tuple[float, float] = (0.0, 0.0),
+          d2: float | None = None) -> int | None:
     """A tentative track seen in every frame at 12.5 Hz, its cluster ``step_m`` further each frame, with the
-    given evidence; the frame it is confirmed in (None: not within ``frames``)."""
+    given evidence (and squared Mahalanobis distance ``d2``); the frame it is confirmed in (None: not within
+    ``frames``)."""
     t = management.new_tracks(np.array([[3.0, 0.0]]), 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(1, np.int64),
                               np.full(1, evidence, np.int8), cfg)
     for k in range(1, frames):
         z = np.array([[3.0 + step_m * k, 0.0]])
         management.record_frame(t, np.array([True]), np.zeros(1, np.int64), np.full(1, evidence, np.int8), z,
-                                np.asarray(pose_sigma))
+                                np.asarray(pose_sigma), d2=None if d2 is None else np.array([d2]))
         xbar = np.array([[z[0, 0], step_m * 12.5, 0.0, 0.0, 0.0]])
         if management.confirmable(t, xbar, k / 12.5, np.asarray(laser), cfg)[0]:
             return k
@@ -78,3 +80,15 @@ def test_a_static_object_seen_from_a_robot_that_knows_its_pose_poorly_is_not_con
     person = _walk(cfg, FAMILIAR, 60, step_m=0.1, pose_sigma=poor, laser=(1.5, 0.0))
     print('the person is confirmed in frame', person)
     assert person is not None and person > 3
+
+
+def test_a_track_whose_clusters_are_not_where_it_predicts_is_not_confirmed() -> None:
+    """max_mean_d2 (on by default, 2: the mean of χ²₂): a tentative track that takes a cluster 2.5σ from its
+    prediction every frame (d² = 6.25, hopping between pieces of clutter or static structure that jitters
+    under pose errors) is never confirmed; one whose clusters fit (d² = 1.4) is, as it is with the rule off."""
+    on = ManagementParams()
+    assert on.max_mean_d2 == 2.0
+    off = Params().with_overrides({"tracker.management.max_mean_d2": float("inf")}).tracker.management
+    assert _walk(on, UNFAMILIAR, 40, d2=6.25) is None
+    assert _walk(off, UNFAMILIAR, 40, d2=6.25) == 3
+    assert _walk(on, UNFAMILIAR, 40, d2=1.4) == 3
