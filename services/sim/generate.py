@@ -185,6 +185,17 @@ class Layout:
 # --------------------------------------------------------------------------- worlds
 
 
+def _glass_section(rng: np.random.Generator, lay: Layout, a: tuple[float, float], b: tuple[float, float],
+                   g_len: float) -> None:
+    """The wall a–b with a glass section ``g_len`` long somewhere along it (at least 0.5 m from each end)."""
+    length = math.hypot(b[0] - a[0], b[1] - a[1])
+    g0 = rng.uniform(0.5, length - g_len - 0.5)
+    lay.walls += _wall_with_gaps(a, b, [(g0, g0 + g_len)])
+    ux, uy = (b[0] - a[0]) / length, (b[1] - a[1]) / length
+    lay.glass.append((a[0] + ux * g0, a[1] + uy * g0, a[0] + ux * (g0 + g_len), a[1] + uy * (g0 + g_len)))
+    lay.notes.append("glass wall section")
+
+
 def _wall_with_gaps(a: tuple[float, float], b: tuple[float, float], gaps: list[tuple[float, float]]) -> list[Seg]:
     """The wall a→b without the gaps (intervals of distance from a)."""
     ax, ay = a
@@ -315,13 +326,7 @@ def _rooms(rng: np.random.Generator) -> tuple[Layout, F64]:
     glass_wall = int(rng.integers(0, 4)) if rng.random() < 0.4 else -1
     for i, (a, b) in enumerate(outer):
         if i == glass_wall:
-            length = math.hypot(b[0] - a[0], b[1] - a[1])
-            g_len = min(rng.uniform(2.0, 5.0), length - 1.0)
-            g0 = rng.uniform(0.5, length - g_len - 0.5)
-            lay.walls += _wall_with_gaps(a, b, [(g0, g0 + g_len)])
-            ux, uy = (b[0] - a[0]) / length, (b[1] - a[1]) / length
-            lay.glass.append((a[0] + ux * g0, a[1] + uy * g0, a[0] + ux * (g0 + g_len), a[1] + uy * (g0 + g_len)))
-            lay.notes.append("glass wall section")
+            _glass_section(rng, lay, a, b, min(rng.uniform(2.0, 5.0), math.hypot(b[0] - a[0], b[1] - a[1]) - 1.0))
         else:
             lay.walls.append((*a, *b))
     lay.walls += _wall_with_gaps((wa, 0.0), (wa, h), [(yd - door / 2, yd + door / 2)])
@@ -356,13 +361,7 @@ def _hall(rng: np.random.Generator) -> tuple[Layout, F64]:
     outer = [((0.0, 0.0), (w, 0.0)), ((w, h), (0.0, h)), ((0.0, h), (0.0, 0.0))]
     for i, (a, b) in enumerate(outer):
         if i == glass_wall:
-            length = math.hypot(b[0] - a[0], b[1] - a[1])
-            g_len = rng.uniform(2.0, 5.0)
-            g0 = rng.uniform(0.5, length - g_len - 0.5)
-            lay.walls += _wall_with_gaps(a, b, [(g0, g0 + g_len)])
-            ux, uy = (b[0] - a[0]) / length, (b[1] - a[1]) / length
-            lay.glass.append((a[0] + ux * g0, a[1] + uy * g0, a[0] + ux * (g0 + g_len), a[1] + uy * (g0 + g_len)))
-            lay.notes.append("glass wall section")
+            _glass_section(rng, lay, a, b, rng.uniform(2.0, 5.0))
         else:
             lay.walls.append((*a, *b))
     _place_clutter(rng, lay, 0, int(rng.integers(1, 5)), start)
