@@ -50,7 +50,7 @@ import numpy as np
 import zenoh
 
 from common import jsonio, keys, schema
-from common.config import Params, add_params_arguments, params_from_args
+from common.config import Params, ScannerParams, add_params_arguments, params_from_args
 from common.launch import Launcher
 from common.net import free_port
 from common.zconfig import ZenohSettings, open_session
@@ -225,7 +225,8 @@ class FleetWatch:
     """What the laptop sees: every robot's classifier stats and models, sim progress, and (optionally) the
     first confirmed track of each kind per robot."""
 
-    def __init__(self, session: zenoh.Session, fleet: str = keys.DEFAULT_FLEET, rate_hz: float = 12.5,
+    def __init__(self, session: zenoh.Session, fleet: str = keys.DEFAULT_FLEET,
+                 rate_hz: float = ScannerParams().rate_hz,
                  track_robots: tuple[str, ...] = ()) -> None:
         self.session, self.fleet, self.rate_hz = session, fleet, rate_hz
         self.lock = threading.Lock()

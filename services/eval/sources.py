@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import keys, schema
+from common.config import ScannerParams
 from common.errors import InputError
 from common.geometry import transform_points
 from services.eval.scoring import FrameTargets, StaticWorld, chain_ids
@@ -127,7 +128,6 @@ def scenario_scanner(sc: Any) -> dict[str, Any]:
 
 
 def scenario_source(source: str, *, robot: str, max_frames: int | None = None, limits: Any = None) -> Source:
-    from common.config import ScannerParams
     from services.driver.beams import telegram_to_scan
     from services.driver.s300 import TelegramDecoder
     from services.sim.scenario import load_scenario
@@ -384,7 +384,7 @@ def mcap_source(source: str, *, robot: str, max_frames: int | None = None, recor
                     sf.recorded[topic] = m
         frames.append(sf)
     stamps = np.array([f.stamp for f in frames])
-    rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else 12.5
+    rate = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else ScannerParams().rate_hz
     has_truth = any(f.truth is not None for f in frames)
     return Source("mcap", path.stem, path, rate, len(frames), frames, has_static_truth=has_truth,
                   labels="world" if has_truth else "")
