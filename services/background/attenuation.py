@@ -374,13 +374,12 @@ def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
                          config: BackgroundParams, frozen: B | None = None,
-                         unseen: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         veil: B | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
-    laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``unseen`` (n,) marks
+    laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``veil`` (n,) marks
     veiling points (scan_filters.py), never moving: where such a reading is nearer than the background, the
-    bin keeps its range and weight. Returns the map of frame k
-    and what the frame found."""
+    bin keeps its range and weight. Returns the map of frame k and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
@@ -432,17 +431,17 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     if math.isfinite(config.recession.threshold_m):
         prior_rec = np.zeros(n) if bg.recession is None else np.where(source >= 0, bg.recession[source], 0.0)
         receding, recession = receding_surfaces(r, r_prior, no_return, case == CASE_CONSISTENT, prior_rec, bearings,
-                                                bg.angle_increment, config, unseen)
+                                                bg.angle_increment, config, veil)
         moving = moving | receding
-    if unseen is not None and unseen.any():
+    if veil is not None and veil.any():
         # a veiling point nearer than the background is on no surface; one farther than it still shows that
         # the space in front is free (a surface revealed behind a depth edge), and is taken as it reads
-        keep = unseen & np.isfinite(r_prior) & (r < r_prior)
+        keep = veil & np.isfinite(r_prior) & (r < r_prior)
         r_back = np.where(keep, r_prior, r_back)
         weight = np.where(keep, w_prior, weight).astype(np.int32)
-        moving = moving & ~unseen
-        receding = receding & ~unseen
-        refreshed = refreshed & ~unseen
+        moving = moving & ~veil
+        receding = receding & ~veil
+        refreshed = refreshed & ~veil
     held = np.isfinite(r_prior) & (r_back == r_prior) & (r_back != r)
     is_free = np.where(held, False if prior_free is None else prior_free, no_return)
     is_free |= frozen_mask & ~np.isfinite(r_prior) & ~no_return  # a verified target's hole: free (eq. 4 above)

@@ -122,17 +122,17 @@ class OdometryBuffer:
             dth = float(wrap_angle(b[2] - a[2]))
             return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                              float(wrap_angle(a[2] + f * dth))]), "interpolated"
+        if i < len(t) or stamp - t[-1] > self.config.extrapolate_s:
+            return None, "icp_only"
         # the velocity over at least EXTRAPOLATION_BASELINE_S: two Odoms of a 50 Hz stream 20 ms apart carry
         # their noise into the velocity, multiplied by how far past them the scan is
         j = max(int(np.searchsorted(t, t[-1] - EXTRAPOLATION_BASELINE_S, side="right")) - 1, 0)
-        if (i == len(t) and stamp - t[-1] <= self.config.extrapolate_s
-                and 0.0 < t[-1] - t[j] <= self.config.max_gap_s):
-            a, b = self._poses[j], self._poses[-1]
-            f = (stamp - t[-1]) / (t[-1] - t[j])
-            # the last step, in the frame of the newest pose, repeated f times (a constant twist, to first order)
-            step = relative(a, b)
-            return compose(b, f * step), "extrapolated"
-        return None, "icp_only"
+        if not 0.0 < t[-1] - t[j] <= self.config.max_gap_s:
+            return None, "icp_only"
+        f = (stamp - t[-1]) / (t[-1] - t[j])
+        # the step from Odom j to the newest, in the newest's frame, carried on f times (a constant twist, to
+        # first order)
+        return compose(self._poses[-1], f * relative(self._poses[j], self._poses[-1])), "extrapolated"
 
 
 @dataclass
@@ -287,16 +287,16 @@ class BackgroundStage:
         # to 5.6 m, not to the tree's limit (else every surface coming into its range is nearer than that)
         max_range = min(self.max_range_m, msg.range_max) if msg.range_max > 0 else self.max_range_m
         valid = returns_mask(ranges, max_range)
+        clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
         # mixed pixels at depth edges are never moving, nor learned where nearer than the background
         # (scan_filters.py, attenuate_background), nor registered
-        veil = (veiling_points(np.where(valid, ranges, np.nan), msg.angle_increment, c.veil.min_angle_deg,
-                               c.veil.window) if c.veil.enabled else None)
+        veil = (veiling_points(clean, msg.angle_increment, c.veil.min_angle_deg, c.veil.window)
+                if c.veil.enabled else None)
         bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
         # ICP registers surfaces: a veiling point, strung between two of them, is on neither
         registered = valid if veil is None else valid & ~veil
         points = np.stack([ranges[registered] * np.cos(bearings[registered]),
                            ranges[registered] * np.sin(bearings[registered])], axis=-1)
-        clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
         return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean)
 
     def _start_map(self, msg: schema.Scan, scan: ScanReading, odom: F64 | None, reason: str) -> NDArray[np.bool_]:

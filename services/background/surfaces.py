@@ -111,11 +111,11 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
 
 
 def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_recession: F64, bearings: F64,
-                      angle_increment: float, config: BackgroundParams, unseen: B | None = None) -> tuple[B, F64]:
+                      angle_increment: float, config: BackgroundParams, veil: B | None = None) -> tuple[B, F64]:
     """The receding-target cue (module docstring) for one frame: which beams are moving because their surface
     has been pushed back consistently, and each bin's recession carried to the next frame. ``r`` the scan
     (no return = the range limit), ``r_prior`` r*(k|k-1), ``consistent`` the bins of eq. 4 case 1,
-    ``prior_recession`` the recession propagated with the bins' points, ``unseen`` the veiling points."""
+    ``prior_recession`` the recession propagated with the bins' points, ``veil`` the veiling points."""
     rc = config.recession
     n = r.shape[0]
     # the surface's incidence from the neighbouring beams: |dr/dφ| / r = tan(angle to the surface normal)
@@ -128,8 +128,8 @@ def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_r
     receding = pushed & (recession > rc.threshold_m)
     if receding.any():
         clean = np.where(no_return, np.nan, r)
-        if unseen is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
-            clean = np.where(unseen & np.isfinite(r_prior), r_prior, clean)
+        if veil is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
+            clean = np.where(veil & np.isfinite(r_prior), r_prior, clean)
         segment = scan_segments(clean, bearings, config.surface.gap_m)
         receding &= free_standing(clean, bearings, config.surface.gap_m, config.surface.max_extent_m,
                                   config.surface.jump_m, segment)
