@@ -122,7 +122,7 @@ class OdometryBuffer:
             dth = float(wrap_angle(b[2] - a[2]))
             return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                              float(wrap_angle(a[2] + f * dth))]), "interpolated"
-        if i < len(t) or stamp - t[-1] > self.config.extrapolate_s:
+        if i < len(t) or not stamp - t[-1] <= self.config.extrapolate_s:  # NaN stamps too
             return None, "icp_only"
         # the velocity over at least EXTRAPOLATION_BASELINE_S: two Odoms of a 50 Hz stream 20 ms apart carry
         # their noise into the velocity, multiplied by how far past them the scan is
