@@ -295,7 +295,11 @@ class Service:
                 self.rlog.warning("backlog", "cannot keep up; oldest waiting messages dropped", key=key_expr,
                                   dropped=dropped)
 
-        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
+        # indirect=False: in the thread that reads the link, so the inbox holds the samples of all keys in the
+        # order they arrived (with the default, each subscription's callback runs in a thread of its own, and
+        # an Odom published before a Scan could reach the inbox after it). on_sample only copies and queues.
+        self._entities.append(self.session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
                  counts_as_frame: bool, with_key: bool) -> None:

@@ -106,3 +106,31 @@ def test_sigterm_stops_a_service_cleanly(router: Router, zenoh_client: zenoh.Ses
     wait_token(zenoh_client, "artrack/peer/background/alive")
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=10) == 0
+
+
+def test_samples_of_two_keys_reach_the_handlers_in_the_order_they_were_published(router: Router) -> None:
+    """An Odom published just before its Scan must reach the background before it: the dispatch thread
+    serves all subscriptions in arrival order. With Zenoh's default (each subscription's callback in its own
+    thread) the two keys' samples interleave at random."""
+    from common.runtime import Service
+    from common.zconfig import ZenohSettings
+
+    n = 1500
+    seen: list[tuple[str, int]] = []
+    settings = ZenohSettings(mode="client", connect=[router.endpoint])
+    with Service("background", robot="order", settings=settings) as svc:
+        for topic in (keys.ODOM, keys.SCAN):
+            svc.subscribe(svc.key(topic), schema.Stats,
+                          lambda m, t=topic[1]: seen.append((t, m.frames_in)), counts_as_frame=False)
+        worker = threading.Thread(target=svc.run, kwargs={"until": lambda: len(seen) >= 2 * n}, daemon=True)
+        worker.start()
+        with Service("sim", robot="order", settings=settings) as sender:
+            pubs = {t[1]: sender.publisher(t) for t in (keys.ODOM, keys.SCAN)}
+            assert sender.wait_for_subscribers(keys.SCAN, 10) and sender.wait_for_subscribers(keys.ODOM, 10)
+            for i in range(n):
+                for t in ("odom", "scan"):
+                    pubs[t](schema.Stats(robot="order", seq=i, stamp=float(i), node="sim", frames_in=i))
+            worker.join(timeout=30)
+        svc.stop()
+    assert len(seen) == 2 * n
+    assert seen == [(t, i) for i in range(n) for t in ("odom", "scan")]

@@ -128,6 +128,10 @@ class PtyLink:
         os.close(self.slave)
 
 
+#: Lockstep: the longest wait (all topics together) for the sim's publishers to see their subscribers.
+READER_MATCH_TIMEOUT_S = 2.0
+
+
 class SimRunner:
     """The frame loop (in its own thread; the main thread dispatches bus messages)."""
 
@@ -157,9 +161,21 @@ class SimRunner:
         self.svc.log.info("waiting", extra={"fields": {"for": need}})
         while not self.svc.stop_event.is_set():
             if all(list(self.svc.session.liveliness().get(k, timeout=1.0)) for k in need):
-                return True
+                break
             self.wait(0.2)
-        return False
+        else:
+            return False
+        # A liveliness token says the reader is up, not that this session's publishers know its subscriber
+        # yet: a put before that is silently not sent. A lost first Odom made the background of a
+        # distributed run start on ICP alone where the in-process one extrapolated odometry.
+        topics = [keys.ODOM, keys.TRUTH] + ([keys.SCAN] if self.publish_scan is not None else [])
+        deadline = time.monotonic() + READER_MATCH_TIMEOUT_S
+        for topic in topics:
+            if not self.svc.wait_for_subscribers(topic, max(0.0, deadline - time.monotonic())):
+                if self.svc.stop_event.is_set():
+                    return False
+                self.svc.log.warning("no subscriber yet; sending anyway", extra={"fields": {"topic": "/".join(topic)}})
+        return True
 
     def wait(self, timeout: float) -> None:
         if self.pty is not None:
