@@ -503,6 +503,10 @@ class LimitsParams(_Table):
                                                                      "models of further robots are refused")
     max_model_version: int = Field(2**53 - 1, ge=1, le=2**62, description="highest Model.version accepted "
                                                                            "(room to count on in 64 bits)")
+    max_model_epoch: int = Field(2**62, ge=1, le=2**63 - 1,
+                                 description="highest Model.epoch accepted (an epoch is the model's start "
+                                             "in ns since 1970: 2^62 is the year 2116, later is a clock "
+                                             "gone wrong)")
     # one service
     max_queued_messages: int = Field(10_000, ge=1, le=1_000_000,
                                      description="messages of one subscription waiting for the dispatch "

@@ -240,7 +240,9 @@ class Verified(Message):
 @dataclass
 class Model(Message):
     """A learned Fuzzy ART category model. ``weights`` are complement-coded (c, 28); ``origins`` name the
-    robot that created each category; ``version`` grows on every change."""
+    robot that created each category; ``version`` grows on every change; ``epoch`` names the start of the
+    model (a robot that starts without its model file starts a new one; absent: 0, the models before
+    epochs; services/classifier/model.py)."""
 
     TYPE: ClassVar[str] = "model"
     origin: str = scalar("str")
@@ -249,6 +251,7 @@ class Model(Message):
     votes: np.ndarray = array("<f8", ("c",))
     origins: list[str] = scalar("strlist", [], bound="max_categories")
     iteration: int = scalar("int", 0)
+    epoch: int = scalar("int", 0)
 
 
 @dataclass

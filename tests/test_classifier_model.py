@@ -17,12 +17,13 @@ from services.classifier.model import FleetModels, ModelFileError, ModelStore, m
 from services.classifier.pipeline import ClassifierStage
 
 
-def make_model(origin: str, version: int, c: int, seed: int) -> schema.Model:
+def make_model(origin: str, version: int, c: int, seed: int, epoch: int = 0) -> schema.Model:
     rng = np.random.default_rng(seed)
     x = rng.random((c, 14))
     return schema.Model(robot=origin, seq=version, stamp=0.0, origin=origin, version=version,
                         weights=np.concatenate([x, 1 - x], axis=1).reshape(c, 28),
-                        votes=rng.integers(0, 51, c).astype(float), origins=[origin] * c, iteration=3)
+                        votes=rng.integers(0, 51, c).astype(float), origins=[origin] * c, iteration=3,
+                        epoch=epoch)
 
 
 # --------------------------------------------------------------------------- persistence
@@ -91,7 +92,7 @@ def test_unwritable_folder_gives_a_clear_error(tmp_path: Path) -> None:
 
 models_strategy = st.lists(
     st.tuples(st.sampled_from(["own", "r1", "r2", "r3"]), st.integers(0, 4), st.integers(0, 3),
-              st.integers(0, 5)),
+              st.integers(0, 5), st.integers(0, 2)),
     min_size=1, max_size=12,
 )
 
@@ -106,9 +107,9 @@ def view_after(offers: list[schema.Model], own: schema.Model | None) -> tuple[by
 
 @settings(max_examples=150, deadline=None)
 @given(specs=models_strategy, perm_seed=st.integers(0, 2**31 - 1))
-def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, int, int]],
+def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, int, int, int]],
                                                    perm_seed: int) -> None:
-    offers = [make_model(o, v, c, s) for o, v, c, s in specs]
+    offers = [make_model(o, v, c, s, e) for o, v, c, s, e in specs]
     own = make_model("own", 0, 2, 99)
     ref = view_after(offers, own)
     rng = np.random.default_rng(perm_seed)
@@ -120,11 +121,62 @@ def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, i
     for m in offers:
         if m.origin == "own":
             continue
-        k = (m.version, m.weights.tobytes() + b"|" + m.votes.tobytes())
+        k = (m.epoch, m.version, m.weights.tobytes() + b"|" + m.votes.tobytes())
         cur = latest.get(m.origin)
-        if cur is None or k > (cur.version, cur.weights.tobytes() + b"|" + cur.votes.tobytes()):
+        if cur is None or k > (cur.epoch, cur.version, cur.weights.tobytes() + b"|" + cur.votes.tobytes()):
             latest[m.origin] = m
     assert view_after(list(latest.values()), own) == ref
+
+
+def test_a_newer_epoch_is_taken_at_once_whatever_its_version() -> None:
+    """A robot that lost its model file starts a new epoch at version 0: the fleet takes it instead of the
+    older epoch's higher-version model; a late model of the old epoch is not taken back."""
+    fleet = FleetModels("own")
+    old = make_model("r1", 40, 3, 1, epoch=1_700_000_000_000_000_000)
+    assert fleet.offer(old)
+    restarted = make_model("r1", 0, 1, 2, epoch=1_800_000_000_000_000_000)
+    assert fleet.offer(restarted)
+    assert fleet.latest["r1"] is restarted
+    view = fleet.view(None)
+    assert view.count == 1 and np.array_equal(view.weights, restarted.weights)
+    assert not fleet.offer(make_model("r1", 41, 3, 3, epoch=old.epoch))  # the old epoch, later version
+    assert fleet.latest["r1"] is restarted and fleet.older_epoch == 1
+
+
+def test_within_one_epoch_the_higher_version_wins_and_ties_are_ordered_by_content() -> None:
+    e = 5
+    a, b = make_model("r1", 3, 2, 1, epoch=e), make_model("r1", 2, 2, 2, epoch=e)
+    for first, second in ((a, b), (b, a)):
+        fleet = FleetModels("own")
+        fleet.offer(first)
+        fleet.offer(second)
+        assert fleet.latest["r1"] is a
+    x, y = make_model("r1", 3, 2, 7, epoch=e), make_model("r1", 3, 2, 8, epoch=e)
+    big = max(x, y, key=lambda m: m.weights.tobytes() + b"|" + m.votes.tobytes())
+    for first, second in ((x, y), (y, x)):
+        fleet = FleetModels("own")
+        fleet.offer(first)
+        fleet.offer(second)
+        assert fleet.latest["r1"] is big
+
+
+def test_epochs_are_bounded_on_receive_and_old_files_are_epoch_0(tmp_path: Path) -> None:
+    from services.classifier.model import FleetModelRefused, new_epoch
+
+    fleet = FleetModels("own", max_epoch=Params().limits.max_model_epoch)
+    for bad in (-1, 2**62 + 1):
+        with pytest.raises(FleetModelRefused, match="epoch"):
+            fleet.offer(make_model("r1", 1, 1, 1, epoch=bad))
+    assert not fleet.latest
+    # a model message and a model file written before epochs (no epoch key) are epoch 0
+    m = make_model("a", 4, 2, 3)
+    raw = msgpack.unpackb(schema.encode(m), raw=False)
+    del raw["epoch"]
+    assert schema.decode(msgpack.packb(raw, use_bin_type=True), schema.Model).epoch == 0
+    (tmp_path / "model.msgpack").write_bytes(msgpack.packb(raw, use_bin_type=True))  # the bare older form
+    loaded = ModelStore(tmp_path / "model.msgpack", "a").load()
+    assert loaded is not None and loaded.epoch == 0 and loaded.version == 4
+    assert new_epoch(0) == 1 and new_epoch(123) == 123 and new_epoch() > 1_700_000_000 * 10**9
 
 
 def test_merge_rule_own_first_duplicates_once_with_max_vote() -> None:
@@ -194,6 +246,10 @@ def test_model_round_trip_and_fleet_join() -> None:
     restored.load_model(model)
     assert restored.model_version == a.model_version
     assert schema.messages_equal(restored.model(), a.model())
+    a.start_epoch(77)
+    again = ClassifierStage(robot="a")
+    again.load_model(schema.decode(schema.encode(a.model()), schema.Model))
+    assert again.epoch == 77  # the epoch is kept with the model (its file)
     # robot b joins with a's model: the leg is recognised (and dominant) on its first frame
     b = ClassifierStage(robot="b")
     assert b.on_fleet_model(model) is True

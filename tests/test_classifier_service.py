@@ -190,3 +190,39 @@ def test_model_saved_at_shutdown(router: Router, zenoh_client: zenoh.Session, tm
     # every learned step is in the file: 3 verified clusters, at most one count forgotten meanwhile
     assert saved.version >= 3 and saved.votes[0] >= 2.0
     assert bus.wait_model(saved.version).version == saved.version  # the last publish matches the file
+
+
+def test_restarted_classifier_without_its_file_is_taken_by_the_fleet_at_once(router: Router,
+                                                                            zenoh_client: zenoh.Session,
+                                                                            tmp_path: Path) -> None:
+    """r1 runs a model of version 40; it is killed, its file deleted and it starts again: its new epoch (a
+    few versions only) replaces the version-40 model in r2's view at once (before epochs: ignored until its
+    version passed 40)."""
+    from tests.test_classifier_model import make_model
+
+    path = tmp_path / "r1.msgpack"
+    ModelStore(path, "r1").save(make_model("r1", 40, 3, 5, epoch=1))
+    start_classifier(router, "r1", path)
+    try:
+        bus1 = Bus(zenoh_client, "r1")
+        assert bus1.query_model().version == 40
+        start_classifier(router, "r2", tmp_path / "r2.msgpack")
+        bus2 = Bus(zenoh_client, "r2")
+        assert len(bus2.scan(arc_scan(0, (2.5, -0.4))).votes) == 3  # r2's view: r1's three categories
+        router.kill("classifier-r1")
+        path.unlink()
+        while not bus1.models.empty():
+            bus1.models.get()  # the models of the killed process
+        start_classifier(router, "r1", path)
+        learn_legs(bus1, 3)
+        new = bus1.wait_model(3)
+        assert new.epoch > 1 and new.version < 40 and new.weights.shape == (1, 28)
+        deadline, votes = time.monotonic() + 10.0, None
+        for k in range(1, 1000):
+            votes = bus2.scan(arc_scan(k, (2.5, -0.4))).votes
+            if votes.tolist() == new.votes.tolist() or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert votes is not None and votes.tolist() == new.votes.tolist(), "r2 kept r1's older epoch"
+    finally:
+        router.stop_all()

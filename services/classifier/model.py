@@ -2,7 +2,20 @@
 
 **Model** (``common.schema.Model``): complement-coded weights (c, 28), votes (c,), the robot that made the
 model (``origin``), the robot that created each category (``origins``), ``version`` (grows on every
-change) and ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart).
+change), ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart) and
+``epoch`` (below).
+
+**Epoch**: the start of a model's history. A classifier that starts without its model file (first start,
+file lost, file refused as bad) starts a new epoch, :func:`new_epoch`: the wall-clock time of that start in
+nanoseconds since 1970 (UTC, ``time.time_ns``). A restored file keeps its epoch, so the versions of one
+epoch count on from each other; a file or message without an epoch (written before epochs) is epoch 0,
+older than every started one. The wall clock orders the starts of one robot across restarts even when
+nothing of the earlier start survived on the robot. Clock steps: a step *forward* is harmless (the new
+epoch is newer still); a robot whose clock is set *back* (no RTC, not yet synchronised) before it starts
+without its file gets an epoch older than the one the fleet holds, and the fleet keeps the older model of
+that robot until it restarts with a sane clock; the receiving classifiers log the model as not taken
+(stats ``fleet_older_epoch``). A robot that restores its file keeps its epoch, so a clock step then
+changes nothing. Epochs travel and are bounded like versions: ``0 ≤ epoch ≤ limits.max_model_epoch``.
 
 **ModelStore(path, robot)**: the model file is a small msgpack envelope (:func:`encode_model_file`):
 ``format`` ("artrack-model"), ``file_version``, ``writer`` (the robot that wrote it), ``sha256`` (of the
@@ -20,16 +33,17 @@ caller logs it and keeps running; the previous file is untouched).
 **Bounds** (:func:`check_model`): weights finite in [0, 1] of width 2·14, one finite vote per category
 within the voting vector's [b_min, b_max], at most ``max_categories`` categories, ``0 ≤ version ≤
 max_version`` (``limits.max_model_version``: a version that cannot be counted on from would stop every
-later save), the same for ``iteration``.
+later save), the same for ``iteration``, and ``0 ≤ epoch ≤ max_epoch`` (``limits.max_model_epoch``).
 
-**Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: higher
-``version`` wins; equal versions are ordered by the bytes of the encoded weights and votes (larger wins),
-so the choice never depends on arrival order. The merged view is then built from the latest model of each
-origin: the own robot's categories first (in its order, so local category numbers stay stable), then the
-other origins in sorted name order, each in its own category order. A category whose weights are
-bit-identical to one already in the view is not repeated; the kept one takes the larger vote. The view is
-therefore a deterministic function of the set of latest models: offering the same model twice changes
-nothing and the order of arrival does not matter.
+**Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: the newer
+``epoch`` wins at once, whatever the versions (a robot that lost its file is followed from its first model
+on); within one epoch the higher ``version`` wins; equal versions are ordered by the bytes of the encoded
+weights and votes (larger wins), so the choice never depends on arrival order. The merged view is then
+built from the latest model of each origin: the own robot's categories first (in its order, so local
+category numbers stay stable), then the other origins in sorted name order, each in its own category
+order. A category whose weights are bit-identical to one already in the view is not repeated; the kept
+one takes the larger vote. The view is therefore a deterministic function of the set of latest models:
+offering the same model twice changes nothing and the order of arrival does not matter.
 
 **Bound to the sender** (:meth:`FleetModels.offer`): a model is taken only from the robot named in the key
 that carried it (``<fleet>/<robot>/classifier/model``, which the fleet router's access control lets only
@@ -67,12 +81,15 @@ class ModelFileError(RuntimeError):
 
 #: The highest ``Model.version`` (and ``iteration``) accepted by default (``limits.max_model_version``).
 MAX_VERSION = 2**53 - 1
+#: The highest ``Model.epoch`` accepted by default (``limits.max_model_epoch``): ns since 1970, the year 2116.
+MAX_EPOCH = 2**62
 FILE_FORMAT = "artrack-model"
 FILE_VERSION = 1
 
 
 def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None = None,
-                votes_range: tuple[float, float] | None = None, max_version: int = MAX_VERSION) -> None:
+                votes_range: tuple[float, float] | None = None, max_version: int = MAX_VERSION,
+                max_epoch: int = MAX_EPOCH) -> None:
     """Raise ValueError if a model is not a usable complement-coded Fuzzy ART model of ``dim`` features
     within the bounds (module docstring)."""
     w = np.asarray(msg.weights)
@@ -93,6 +110,14 @@ def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None 
         raise ValueError(f"version {msg.version} outside [0, {max_version}]")
     if not 0 <= msg.iteration <= max_version:
         raise ValueError(f"iteration {msg.iteration} outside [0, {max_version}]")
+    if not 0 <= msg.epoch <= max_epoch:
+        raise ValueError(f"epoch {msg.epoch} outside [0, {max_epoch}]")
+
+
+def new_epoch(clock_ns: int | None = None) -> int:
+    """The epoch of a model started now (module docstring): the wall-clock time in ns, at least 1 (so it is
+    newer than the epoch-less models, epoch 0)."""
+    return max(time.time_ns() if clock_ns is None else int(clock_ns), 1)
 
 
 def check_origins(msg: schema.Model, robot: str) -> None:
@@ -224,14 +249,15 @@ class ModelStore:
 # --------------------------------------------------------------------------- fleet merge
 
 
-def _order_key(msg: schema.Model) -> tuple[int, bytes]:
+def _order_key(msg: schema.Model) -> tuple[int, int, bytes]:
     w = np.ascontiguousarray(msg.weights, dtype="<f8").tobytes()
     v = np.ascontiguousarray(msg.votes, dtype="<f8").tobytes()
-    return msg.version, w + b"|" + v
+    return msg.epoch, msg.version, w + b"|" + v
 
 
 def newer(a: schema.Model, b: schema.Model) -> bool:
-    """True if model ``a`` supersedes ``b`` of the same origin (higher version, then larger content)."""
+    """True if model ``a`` supersedes ``b`` of the same origin (newer epoch, then higher version, then larger
+    content)."""
     return _order_key(a) > _order_key(b)
 
 
@@ -296,10 +322,13 @@ class FleetModels:
 
     def __init__(self, own: str, dim: int = 14, *, max_categories: int = 10,
                  votes_range: tuple[float, float] | None = None, max_robots: int = 100,
-                 max_view: int = schema.DEFAULT_LIMITS.max_categories, max_version: int = MAX_VERSION) -> None:
+                 max_view: int = schema.DEFAULT_LIMITS.max_categories, max_version: int = MAX_VERSION,
+                 max_epoch: int = MAX_EPOCH) -> None:
         self.own, self.dim = own, dim
         self.max_categories, self.votes_range = max_categories, votes_range
         self.max_robots, self.max_view, self.max_version = max_robots, max_view, max_version
+        self.max_epoch = max_epoch
+        self.older_epoch = 0  # models not taken because their origin's latest is of a newer epoch
         self.latest: dict[str, schema.Model] = {}
 
     def offer(self, msg: schema.Model, sender: str | None = None) -> bool:
@@ -312,7 +341,7 @@ class FleetModels:
         try:
             check_origins(msg, sender)
             check_model(msg, self.dim, max_categories=self.max_categories, votes_range=self.votes_range,
-                        max_version=self.max_version)
+                        max_version=self.max_version, max_epoch=self.max_epoch)
         except ValueError as exc:
             raise FleetModelRefused(f"model on the key of {sender!r} refused: {exc}") from None
         cur = self.latest.get(sender)
@@ -320,6 +349,7 @@ class FleetModels:
             raise FleetModelRefused(f"model of {sender!r} refused: already following {len(self.latest)} robots "
                                     f"(limits.max_fleet_robots)")
         if cur is not None and not newer(msg, cur):
+            self.older_epoch += int(msg.epoch < cur.epoch)
             return False
         others = sum(len(m.votes) for o, m in self.latest.items() if o != sender)
         if others + len(msg.votes) + self.max_categories > self.max_view:

@@ -70,7 +70,10 @@ class ClassifierStage:
         lim, vote = self.params.limits, self.config.voting
         self.fleet = FleetModels(robot, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                                  votes_range=(vote.b_min, vote.b_max), max_robots=lim.max_fleet_robots,
-                                 max_view=lim.max_categories, max_version=lim.max_model_version)
+                                 max_view=lim.max_categories, max_version=lim.max_model_version,
+                                 max_epoch=lim.max_model_epoch)
+        #: the own model's epoch (model.py): 0 until the service starts one (model.new_epoch) or a file is loaded
+        self.epoch = 0
         self._version = 0
         self._seq = -1
         self._stamp = 0.0
@@ -100,7 +103,7 @@ class ClassifierStage:
         return schema.Model(robot=self.robot, seq=self._version, stamp=self._stamp, origin=self.robot,
                             version=self._version, weights=self.art.weights.reshape(c, 2 * N_FEATURES),
                             votes=self.voting.b[:c].copy(), origins=list(self.category_origins),
-                            iteration=self.voting.iteration)
+                            iteration=self.voting.iteration, epoch=self.epoch)
 
     def load_model(self, msg: schema.Model) -> None:
         """Restore this robot's own model (e.g. from its file); ValueError if it is another robot's or out of
@@ -108,13 +111,19 @@ class ClassifierStage:
         check_origins(msg, self.robot)
         check_model(msg, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                     votes_range=(self.config.voting.b_min, self.config.voting.b_max),
-                    max_version=self.params.limits.max_model_version)
+                    max_version=self.params.limits.max_model_version, max_epoch=self.params.limits.max_model_epoch)
         self.art.set_weights(msg.weights)
         c = self.art.n_categories
         self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
         self.category_origins = list(msg.origins) if msg.origins else [msg.origin] * c
         self._version = int(msg.version)
+        self.epoch = int(msg.epoch)
         self._stamp = float(msg.stamp)
+        self._view = None
+
+    def start_epoch(self, epoch: int) -> None:
+        """Begin a new epoch of the own model (the service, when it starts without a model file)."""
+        self.epoch = int(epoch)
         self._view = None
 
     def on_fleet_model(self, msg: schema.Model, sender: str | None = None) -> bool:

@@ -30,7 +30,7 @@ import zenoh
 
 from common import keys, schema
 from common.runtime import FeedbackGate, RateLimitedLog, Service, add_common_arguments, service_from_args
-from services.classifier.model import ModelFileError, ModelStore
+from services.classifier.model import ModelFileError, ModelStore, new_epoch
 from services.classifier.pipeline import ClassifierStage
 
 MODEL_PERIOD_S = 0.5  # publish and save the model at most at 2 Hz
@@ -121,7 +121,7 @@ class ClassifierService:
         self.model_bytes = schema.encode(self.stage.model())
         self.counters = service.counters.extra
         self.counters.update(feedback_timeouts=0, fleet_models=0, fleet_invalid=0, fleet_refused=0, save_errors=0,
-                             clusters_over_limit=0)
+                             clusters_over_limit=0, fleet_older_epoch=0)
 
     # ---- start
 
@@ -135,18 +135,25 @@ class ClassifierService:
         if msg is not None and self.store.legacy:
             log.warning("model file without checksum (older form); it is rewritten with one on the next save",
                         extra={"fields": {"file": str(self.store.path)}})
+        restored = False
         if msg is not None:
             try:
                 self.stage.load_model(msg)
+                restored = True
                 log.info("model restored", extra={"fields": {"file": str(self.store.path),
                                                              "categories": len(msg.votes),
-                                                             "version": msg.version}})
+                                                             "version": msg.version, "epoch": msg.epoch}})
             except ValueError as exc:  # e.g. more categories than this classifier's cap
                 try:
                     log.error(f"{self.store.reject(str(exc))}; starting empty")
                 except ModelFileError as err:
                     log.error(str(err))
+        if not restored:  # no file, or one refused: a new epoch, which the fleet takes at once (model.py)
+            self.stage.start_epoch(new_epoch())
+            log.info("new model epoch", extra={"fields": {"epoch": self.stage.epoch}})
         self.submitted_version = self.writer.saved_version = self.stage.model_version
+        if not restored:
+            self.submitted_version = -1  # the new epoch is saved at the first model tick, learned or not
         self.model_bytes = schema.encode(self.stage.model())
 
     def query_fleet(self, timeout_s: float) -> None:
@@ -225,6 +232,7 @@ class ClassifierService:
             self.service.rlog.warning("fleet_refused", "fleet model refused", key=key_expr, error=str(exc))
             return
         self.counters["fleet_models"] = len(self.stage.fleet.latest)
+        self.counters["fleet_older_epoch"] = self.stage.fleet.older_epoch
         if changed:
             self.service.log.info("fleet view changed", extra={"fields": {
                 "from": msg.origin, "version": msg.version, "categories": self.stage.view().count}})
