@@ -517,6 +517,11 @@ class LimitsParams(_Table):
     alive_stall_s: float = Field(10.0, gt=0, le=3600, description="a dispatch thread busy in one piece of work "
                                                                   "this long withdraws the liveliness token "
                                                                   "until it comes back")
+    max_late_frames: int = Field(100, ge=0, le=1_000_000,
+                                 description="a frame whose scan seq is at most this many behind the last one "
+                                             "taken (and not later in time) is a duplicate or late frame and is "
+                                             "dropped; further behind, a source that started again "
+                                             "(common/scan_order.py)")
     max_odometry: int = Field(100_000, ge=10, le=10_000_000, description="odometry poses buffered by the "
                                                                          "background (oldest dropped)")
     # files

@@ -182,12 +182,13 @@ def test_geometry_change_resets_the_map():
 def test_unusable_geometry_is_passed_on_without_touching_the_map():
     stage = BackgroundStage()
     stage.on_scan(scan_msg(0, cast(np.zeros(3), PILLARS)))
-    for bad in (scan_msg(1, np.full(1, 3.0, np.float32)), scan_msg(1, cast(np.zeros(3), PILLARS), inc=0.0),
-                scan_msg(1, cast(np.zeros(3), PILLARS), inc=float("nan"))):
+    for bad in (scan_msg(1, np.full(1, 3.0, np.float32)), scan_msg(2, cast(np.zeros(3), PILLARS), inc=0.0),
+                scan_msg(3, cast(np.zeros(3), PILLARS), inc=float("nan"))):
         m = stage.on_scan(bad)
-        assert m.diagnostics["skipped"] == "unusable_geometry" and not m.moving.any()
+        assert m is not None and m.diagnostics["skipped"] == "unusable_geometry" and not m.moving.any()
         schema.decode(schema.encode(m), schema.Moving)
-    m = stage.on_scan(scan_msg(2, cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.2)])))
+    m = stage.on_scan(scan_msg(4, cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.2)])))
+    assert m is not None
     assert m.diagnostics["reset"] == "" and m.moving.sum() >= 3  # the map survived
 
 

@@ -182,16 +182,19 @@ def test_bad_time_steps_reset_prediction_safely() -> None:
         tracks, _ = stage.on_clusters(clusters(k, walker(k)))
     assert tracks.confirmed.tolist() == [True]
     stamp = 29 * DT
-    # the same stamp again (dt = 0), a stamp going back (dt < 0), a NaN stamp: reset, keep the track
-    for s in (stamp, stamp - 0.5, float("nan")):
-        tracks, verified = stage.on_clusters(clusters(30, walker(29), stamp=s))
+    # new scans (seq 30, 31, 32) whose clock fails: the same stamp again (dt = 0), a stamp going back
+    # (dt < 0), a NaN stamp: reset, keep the track. (The same scan again is dropped by its seq instead.)
+    for n, s in enumerate((stamp, stamp - 0.5, float("nan"))):
+        out = stage.on_clusters(clusters(30 + n, walker(29), stamp=s))
+        assert out is not None
+        tracks, verified = out
         check_message(tracks, verified)
         assert tracks.ids.tolist() == [1] and tracks.confirmed.tolist() == [True]
         assert tracks.state[0, 1] == 0.0 or abs(tracks.state[0, 1]) < 0.5  # velocity re-initialised
     assert stage.stats["resets"] == 3
     # a 5 s gap (dt > 1 s): reset again; the target then continues and is tracked on
     for j in range(40):
-        tracks, verified = stage.on_clusters(clusters(31 + j, walker(29 + j), stamp=stamp + 5.0 + j * DT))
+        tracks, verified = stage.on_clusters(clusters(33 + j, walker(29 + j), stamp=stamp + 5.0 + j * DT))
         check_message(tracks, verified)
     assert stage.stats["resets"] == 4
     assert tracks.ids.tolist() == [1] and tracks.confirmed.tolist() == [True]

@@ -20,8 +20,11 @@ Per scan k (paper section I.B–C):
    ``background.pose_uncertainty``): the tracker uses it to tell a target's motion from the apparent motion
    that pose errors give static structure.
 
-Resets (the map starts again from the scan, nothing moving): the first scan, a change of beam count or
-geometry, and a stamp earlier than the previous scan's. ``diagnostics["reset"]`` names the reason.
+A duplicated or late scan (by ``Scan.seq``: common/scan_order.py) is dropped before anything, counted
+(``order.stats``), and gives no output (``on_scan`` returns None): the map, the pose and the odometry
+pairing are untouched. Resets (the map starts again from the scan, nothing moving): the first scan, a change
+of beam count or geometry, and a stamp earlier than the previous scan's in a scan that is not late by its
+seq (a clock set back). ``diagnostics["reset"]`` names the reason.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from numpy.typing import NDArray
 from common import schema
 from common.config import MotionSigma, OdometryParams, Params
 from common.geometry import compose, relative, wrap_angle
+from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.background.attenuation import (
     BackgroundMap,
     attenuate_background,
@@ -166,6 +170,7 @@ class BackgroundStage:
         self.odom_sources: Counter[str] = Counter()
         self._last_stamp = -math.inf
         self._last_seq: int | None = None
+        self.order = ScanOrder(self.params.limits.max_late_frames)
         self._last_odom: F64 | None = None
         self._last_delta = np.zeros(3)
         self._verified: tuple[int, NDArray[np.int32]] | None = None
@@ -234,11 +239,25 @@ class BackgroundStage:
         self._occluded = []
         self._headings = {}
 
-    def on_scan(self, msg: schema.Scan) -> schema.Moving:
+    def _renumber(self, d: int) -> None:
+        """The driver numbers scans anew (restart, wrap): what is kept by scan seq follows (scan_order.py)."""
+        if self._last_seq is not None:
+            self._last_seq += d
+        if self._verified is not None:
+            self._verified = (self._verified[0] + d, self._verified[1])
+        self._occluded = [(k + d, b) for k, b in self._occluded]
+        self._headings = {k + d: th for k, th in self._headings.items()}
+
+    def on_scan(self, msg: schema.Scan) -> schema.Moving | None:
         """Attenuate the background of one scan and return its moving points (eq. 5): read the scan, pair
         it with odometry, register it, attenuate the background (eq. 2–6) and complete the verified
-        targets' surfaces."""
+        targets' surfaces. None for a duplicated or late scan (dropped, counted in ``order``)."""
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        verdict = self.order.admit(msg.seq, msg.stamp)
+        if verdict in DROPPED:
+            return None
+        if verdict == RESTART:
+            self._renumber(self.order.shift)
         scan = self._read(msg)
         if scan is None:
             return self._unusable(msg)

@@ -132,6 +132,9 @@ class BackgroundService:
 
     def _process(self, scan: schema.Scan) -> None:
         moving = self.stage.on_scan(scan)
+        self.counters.update(self.stage.order.stats)
+        if moving is None:  # a duplicated or late scan, dropped (common/scan_order.py)
+            return
         self.publish_moving(moving)
         self.last_processed = scan.seq
         self.last_done = time.monotonic()

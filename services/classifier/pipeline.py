@@ -7,6 +7,8 @@
                                           learned by Fuzzy ART and voted for; per-track histograms
     on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
 
+A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing.
+
 Learning changes only this robot's own model (at most 10 categories). Classification uses the fleet view:
 the own categories first (so their numbers are the own model's), then the other robots' categories
 (``model.merge_models``). Without other robots the view is the own model.
@@ -22,6 +24,7 @@ from numpy.typing import NDArray
 from common import schema
 from common.blocks import row_blocks
 from common.config import FuzzyARTParams, Params
+from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.classifier.clustering import cluster_moving_points, select_clusters
 from services.classifier.features import (
     N_FEATURES,
@@ -86,6 +89,7 @@ class ClassifierStage:
         self.duplicate_verified = 0
         self.clusters_over_limit = 0  # clusters beyond limits.max_clusters in one scan, not published
         self._learned: set[int] = set()  # scans of the feature history already learned (a Verified counts once)
+        self.order = ScanOrder(self.params.limits.max_late_frames)
 
     # ---- model
 
@@ -144,8 +148,15 @@ class ClassifierStage:
 
     # ---- one iteration
 
-    def on_moving(self, msg: schema.Moving) -> schema.Clusters:
+    def on_moving(self, msg: schema.Moving) -> schema.Clusters | None:
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        verdict = self.order.admit(msg.scan_seq, msg.stamp)
+        if verdict in DROPPED:
+            return None  # a duplicated or late scan: its features and the forgetting tick are not done again
+        if verdict == RESTART:  # the driver numbers scans anew: the feature history follows (scan_order.py)
+            d = self.order.shift
+            self._history = OrderedDict((k + d, x) for k, x in self._history.items())
+            self._learned = {k + d for k in self._learned}
         cfg = self.config
         self._stamp = float(msg.stamp)
         if self.voting.tick():  # forgetting: one count every 10 iterations

@@ -197,7 +197,10 @@ class ClassifierService:
                 self.counters["feedback_timeouts"] += 1
             self.pending.popleft()
             self.service.record_ms("feedback_wait", (time.monotonic() - arrived) * 1e3)  # held for the gate
-            self.publish_clusters(self.stage.on_moving(msg))
+            clusters = self.stage.on_moving(msg)
+            if clusters is not None:  # None: a duplicated or late scan, dropped
+                self.publish_clusters(clusters)
+        self.counters.update(self.stage.order.stats)
         self.counters["categories"] = self.stage.art.n_categories
         self.counters["clusters_over_limit"] = self.stage.clusters_over_limit
 

@@ -330,10 +330,14 @@ def bench_stages(frames: Frames, params: Params) -> StageRun:
         with tb():
             background.on_odom(odom)
             moving = background.on_scan(scan)
+        assert moving is not None  # the bench's frames are in order: none is dropped
         with tc():
             clusters = classifier.on_moving(moving)
+        assert clusters is not None
         with tt():
-            _tracks, verified = tracker.on_clusters(clusters)
+            out = tracker.on_clusters(clusters)
+        assert out is not None
+        verified = out[1]
         with tc():
             classifier.on_verified(verified)
         with tb():

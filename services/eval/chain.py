@@ -41,16 +41,25 @@ class Chain:
         self.classifier = ClassifierStage(self.params, robot=robot)
         self.tracker = TrackerStage(self.params)
 
-    def step(self, scan: schema.Scan, odoms: Sequence[schema.Odom] = ()) -> StepOutput:
+    def step(self, scan: schema.Scan, odoms: Sequence[schema.Odom] = ()) -> StepOutput | None:
         """One scan, after the odometry messages that arrived before it (``odoms``, in order; only when
-        odometry comes separately: sim, robot base)."""
+        odometry comes separately: sim, robot base). None for a duplicated or late scan, which every stage
+        drops by its sequence number (common/scan_order.py)."""
         w = self.wire
         for odom in odoms:
             self.background.on_odom(w(odom))
-        moving = w(self.background.on_scan(w(scan)))
-        clusters = w(self.classifier.on_moving(moving))
-        tracks, verified = self.tracker.on_clusters(clusters)
-        tracks, verified = w(tracks), w(verified)
+        moving = self.background.on_scan(w(scan))
+        if moving is None:
+            return None
+        moving = w(moving)
+        clusters = self.classifier.on_moving(moving)
+        if clusters is None:
+            return None
+        clusters = w(clusters)
+        out = self.tracker.on_clusters(clusters)
+        if out is None:
+            return None
+        tracks, verified = w(out[0]), w(out[1])
         self.classifier.on_verified(verified)  # learning happens on verified clusters only
         self.background.on_verified(verified)  # occluded bins keep their weights on scan k+1
         return StepOutput(moving, clusters, tracks, verified)
@@ -70,6 +79,8 @@ def run_chain(frames: Iterable[SourceFrame], robot: str, log: RunLog, params: Pa
         t0 = time.perf_counter()
         out = chain.step(f.scan, f.odom)
         busy += time.perf_counter() - t0
+        if out is None:  # a duplicated or late scan of the source, dropped
+            continue
         log.add(f.frame, f.stamp, tracks=out.tracks, moving=out.moving, clusters=out.clusters,
                 verified=out.verified, targets=f.targets, true_pose=f.true_pose, beam_hit=f.beam_hit)
         if progress is not None:

@@ -97,10 +97,13 @@ def run_artrack(msgs: list[schema.Clusters]) -> tuple[float, int]:
 
     stage = TrackerStage(tracker_params())
     t0 = _clock()
+    confirmed = 0
     for m in msgs:
-        tracks, _ = stage.on_clusters(m)
+        out = stage.on_clusters(m)
+        if out is not None:  # the bench's frames are in order: none is dropped
+            confirmed = int(out[0].confirmed.sum())
     elapsed = _clock() - t0
-    return elapsed, int(tracks.confirmed.sum())
+    return elapsed, confirmed
 
 
 def tracker_updates_per_s(n_targets: int, frames: int = 300, seed: int = 0, repeats: int = 3) -> float:

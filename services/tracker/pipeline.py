@@ -1,6 +1,8 @@
 """The tracker stage (paper section IV): clusters of one scan in, tracks and verified clusters out.
 
-One frame, in the order of the paper:
+One frame, in the order of the paper, once the frame is taken: a duplicated or late frame (by its
+``scan_seq``: common/scan_order.py) is dropped before anything, counted in ``dropped_duplicate`` /
+``dropped_late``, and gives no output (``on_clusters`` returns None), so the tracks are untouched:
 
 1. drop clusters whose centre of gravity is not finite, or absurdly far (counted);
 2. IMM mixing and mode-matched prediction to this scan's stamp (dt from stamp differences; a dt ≤ 0 or
@@ -29,6 +31,7 @@ from numpy.typing import NDArray
 
 from common import schema
 from common.config import Params
+from common.scan_order import DROPPED, ScanOrder
 from services.tracker import imm, jpda, management, metrics, models
 
 F64 = NDArray[np.float64]
@@ -77,6 +80,7 @@ class TrackerStage:
         self._next_id = 1
         self._last_stamp: float | None = None
         self._seq = 0
+        self.order = ScanOrder(self.params.limits.max_late_frames)
         self._nis = metrics.NisWindow(self.config.nis_window, self.config.nis_confidence)
         self._gamma = jpda.gate_threshold(self.config.jpda.p_gate)
         self._mu0 = np.asarray(self.config.imm.mu0, dtype=float) / np.sum(self.config.imm.mu0)
@@ -86,13 +90,16 @@ class TrackerStage:
 
     @property
     def stats(self) -> dict[str, Any]:
-        return dict(self._stats)
+        return self._stats | self.order.stats
 
     # ------------------------------------------------------------------ one frame
 
-    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified]:
-        """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate."""
+    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified] | None:
+        """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate; None for a
+        duplicated or late frame (dropped, counted)."""
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        if self.order.admit(msg.scan_seq, msg.stamp) in DROPPED:
+            return None
         meas = self.measurements(msg)
         stamp, dt = self.time_step(float(msg.stamp))
         pred = self.predict(dt)

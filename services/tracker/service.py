@@ -2,7 +2,9 @@
 
 Subscribes ``…/classifier/clusters``; for each clusters message publishes ``…/tracker/verified`` first
 (the classifier and background wait for it before the next scan) and then ``…/tracker/tracks``.
-Extra stats: dropped NaN clusters, prediction resets, JPDA groups and the largest group, tracks.
+A duplicated or late Clusters (by ``scan_seq``, common/scan_order.py) gives no output.
+Extra stats: dropped NaN clusters, prediction resets, JPDA groups and the largest group, tracks, and the
+frames dropped by scan order (``dropped_duplicate``, ``dropped_late``, ``sequence_restarts``).
 """
 
 from __future__ import annotations
@@ -28,9 +30,11 @@ class TrackerService:
         self.publish_tracks = service.publisher(keys.TRACKS)
 
     def on_clusters(self, msg: schema.Clusters) -> None:
-        tracks, verified = self.stage.on_clusters(msg)
-        self.publish_verified(verified)
-        self.publish_tracks(tracks)
+        out = self.stage.on_clusters(msg)
+        if out is not None:  # None: a duplicated or late frame, dropped (counted in the stats)
+            tracks, verified = out
+            self.publish_verified(verified)
+            self.publish_tracks(tracks)
         self.service.counters.extra.update(self.stage.stats)
 
 

@@ -45,12 +45,39 @@ def shifted(msg: schema.Message, dt: float) -> schema.Message:
 @dataclass
 class Run:
     chain: Chain
-    out: list[StepOutput]
+    out: list[StepOutput]  # the frames taken (a dropped frame gives none)
+    dropped: list[int]  # the indices of the inputs that gave no output
 
 
 def run_chain(inputs: Sequence[tuple[schema.Scan, list[schema.Odom]]]) -> Run:
     ch = Chain(ROBOT)
-    return Run(ch, [ch.step(wire(s), [wire(o) for o in os]) for s, os in inputs])  # type: ignore[arg-type]
+    out, dropped = [], []
+    for i, (s, os) in enumerate(inputs):
+        o = ch.step(wire(s), [wire(m) for m in os])  # type: ignore[arg-type]
+        if o is None:
+            dropped.append(i)
+        else:
+            out.append(o)
+    return Run(ch, out, dropped)
+
+
+def assert_same_tracks(a: Sequence[StepOutput], b: Sequence[StepOutput]) -> None:
+    """Frame by frame the same tracks, bit for bit (ids, state, covariance, μ, confirmed), and the same
+    moving beams."""
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.tracks.ids, y.tracks.ids)
+        for f in ("state", "cov", "mu", "confirmed"):
+            assert np.asarray(getattr(x.tracks, f)).tobytes() == np.asarray(getattr(y.tracks, f)).tobytes(), f
+        np.testing.assert_array_equal(x.moving.moving, y.moving.moving)
+
+
+def renumbered(msg: schema.Message, seq: int) -> schema.Message:
+    m = wire(msg)
+    m.seq = seq
+    if hasattr(m, "scan_seq"):
+        m.scan_seq = seq  # type: ignore[attr-defined]
+    return m
 
 
 @pytest.fixture(scope="module")
@@ -83,39 +110,49 @@ def test_the_clean_run_tracks_something(clean: Run) -> None:
 
 
 def test_late_frame(frames: list[SourceFrame], clean: Run) -> None:
-    """Frame 50 arrives again after frame 100 (a late or out-of-order frame)."""
+    """The scan of frame 50 arrives again after frame 100 (a late or out-of-order frame): every stage would
+    drop it by its seq; the background does, so nothing downstream sees it, and every other frame is
+    exactly the clean run's. (Before: a map reset, two prediction resets, velocities zeroed.)"""
     late = frames[50]
-    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(late.scan, late.odom)] + \
+    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(late.scan, [])] + \
           [(f.scan, f.odom) for f in frames[JUMP_AT + 1:]]
     r = run_chain(seq)
-    bg, tr = r.chain.background, r.chain.tracker
-    lo = r.out[JUMP_AT + 1]
-    # background: a stamp earlier than the last is a reset; the late scan starts a new map, nothing moves
-    assert lo.moving.diagnostics["reset"] == "time_backwards" and bg.resets == 1
-    assert not lo.moving.moving.any()
-    # tracker: dt < 0 resets prediction, and the frame after it (dt = 4.08 s > max_dt) resets it again
-    assert tr.stats["resets"] == 2
-    assert lo.tracks.scan_seq == late.scan.seq
-    # the chain recovers: the last 50 frames mark the same beams moving as the clean run, tracks confirmed
-    agree = _agreement(r.out[-50:], clean.out[-50:])
-    assert agree.mean() >= 0.97
-    assert sum(bool(_confirmed_ids(o)) for o in r.out[-50:]) >= 40
+    bg, cl, tr = r.chain.background, r.chain.classifier, r.chain.tracker
+    assert r.dropped == [JUMP_AT + 1]
+    assert bg.order.stats == {"dropped_duplicate": 0, "dropped_late": 1, "sequence_restarts": 0}
+    assert bg.resets == 0 and tr.stats["resets"] == 0
+    assert cl.order.dropped_late == tr.stats["dropped_late"] == 0  # dropped once, where it entered
+    assert_same_tracks(r.out, clean.out)
 
 
 def test_duplicated_frame(frames: list[SourceFrame], clean: Run) -> None:
+    """The scan of frame 100 twice: the second is dropped; every other frame is exactly the clean run's.
+    (Before: processed again as a frame without motion, one prediction reset.)"""
     dup = frames[JUMP_AT]
-    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(dup.scan, dup.odom)] + \
+    seq = [(f.scan, f.odom) for f in frames[: JUMP_AT + 1]] + [(dup.scan, [])] + \
           [(f.scan, f.odom) for f in frames[JUMP_AT + 1:]]
     r = run_chain(seq)
     bg, tr = r.chain.background, r.chain.tracker
-    first, again = r.out[JUMP_AT], r.out[JUMP_AT + 1]
-    # background: the same stamp is no reset; it is processed as a frame without motion
-    assert bg.resets == 0 and again.moving.diagnostics["reset"] == ""
-    assert np.allclose(again.moving.pose, first.moving.pose, atol=0.05)
-    # tracker: dt = 0 resets prediction once; the tracks keep their ids
-    assert tr.stats["resets"] == 1
-    assert _confirmed_ids(first) <= set(map(int, again.tracks.ids))
-    assert _agreement(r.out[-50:], clean.out[-50:]).mean() >= 0.97
+    assert r.dropped == [JUMP_AT + 1]
+    assert bg.order.dropped_duplicate == 1 and bg.resets == 0 and tr.stats["resets"] == 0
+    assert_same_tracks(r.out, clean.out)
+
+
+def test_driver_restart_is_followed(frames: list[SourceFrame], clean: Run) -> None:
+    """The driver restarts at frame 100: its scans are numbered from 0 again while the stamps move on.
+    Nothing is dropped and the tracks are exactly the clean run's (only the seq numbers differ)."""
+    seq = [(f.scan if f.frame < JUMP_AT else renumbered(f.scan, f.frame - JUMP_AT), f.odom) for f in frames]
+    r = run_chain(seq)  # type: ignore[arg-type]
+    ch = r.chain
+    assert r.dropped == []
+    assert ch.background.order.sequence_restarts == ch.classifier.order.sequence_restarts == 1
+    assert ch.tracker.stats["sequence_restarts"] == 1 and ch.tracker.stats["resets"] == 0
+    assert [o.tracks.scan_seq for o in r.out[JUMP_AT - 1: JUMP_AT + 2]] == [JUMP_AT - 1, 0, 1]
+    assert_same_tracks(r.out, clean.out)
+    # a source started again from the beginning (seq and stamps back, more than max_late_frames behind) is
+    # taken too: its first scan starts a new map (time going back) rather than being dropped
+    again = run_chain([(f.scan, f.odom) for f in frames[:150]] + [(f.scan, f.odom) for f in frames[:10]])
+    assert again.dropped == [] and again.chain.background.resets == 1
 
 
 def test_clock_jump_backwards(frames: list[SourceFrame], clean: Run) -> None:
@@ -184,7 +221,9 @@ def test_classifier_out_of_order_and_late_feedback(clean: Run) -> None:
     for k in order:
         outs[k] = cl.on_moving(clean.out[k].moving)
         cl.on_verified(clean.out[k].verified)
-    assert all(outs[k].scan_seq == clean.out[k].moving.scan_seq for k in order)
+    # scan 30 comes after 31: late, dropped; every other scan is answered
+    assert outs[30] is None and cl.order.dropped_late == 1
+    assert all(outs[k].scan_seq == clean.out[k].moving.scan_seq for k in order if k != 30)  # type: ignore[union-attr]
     # a Verified older than the feature history is ignored (counted), the model does not change
     version, missing = cl.model_version, cl.missing_verified
     old = next(o.verified for o in clean.out if len(o.verified.clusters))
@@ -204,19 +243,62 @@ def test_classifier_learns_a_duplicated_verified_once(clean: Run) -> None:
 
 
 def test_tracker_out_of_order_stamps(clean: Run) -> None:
-    """A frame stamped earlier than the last one resets prediction (velocities to zero) and keeps ids."""
+    """A new frame (its seq after the last) stamped earlier than the last one (a clock fault) resets
+    prediction (velocities to zero) and keeps ids."""
     tr = TrackerStage()
     for o in clean.out[:JUMP_AT]:
-        last = tr.on_clusters(o.clusters)[0]
+        last = tr.on_clusters(o.clusters)[0]  # type: ignore[index]
     before = {int(i): s for i, s in zip(last.ids, last.state, strict=True)}
     early = wire(clean.out[JUMP_AT].clusters)
     early.stamp = clean.out[JUMP_AT - 5].clusters.stamp  # type: ignore[attr-defined]
-    tracks, _ = tr.on_clusters(early)  # type: ignore[arg-type]
+    tracks, _ = tr.on_clusters(early)  # type: ignore[arg-type,misc]
     assert tr.stats["resets"] == 1
     assert set(before) & set(map(int, tracks.ids))
-    after = tr.on_clusters(clean.out[JUMP_AT + 1].clusters)[0]
+    after = tr.on_clusters(clean.out[JUMP_AT + 1].clusters)[0]  # type: ignore[index]
     assert tr.stats["resets"] == 1  # dt from the early frame to the next is 0.48 s: no second reset
     assert np.isfinite(after.state).all()
+
+
+def _tracker_run(cs: Sequence[schema.Clusters], extra: dict[int, schema.Clusters]) -> tuple[TrackerStage,
+                                                                                               list[schema.Tracks]]:
+    """``cs`` into a fresh tracker, with ``extra[k]`` put in after frame k; the tracks of ``cs``."""
+    tr, out = TrackerStage(), []
+    for k, c in enumerate(cs):
+        got = tr.on_clusters(c)
+        assert got is not None
+        out.append(got[0])
+        if k in extra:
+            assert tr.on_clusters(wire(extra[k])) is None  # type: ignore[arg-type]
+    return tr, out
+
+
+def test_tracker_drops_duplicated_and_late_clusters_and_leaves_the_tracks_untouched(clean: Run) -> None:
+    """Clusters of scan 60 twice and of scan 70 after scan 90: both dropped by scan_seq, counted, and the
+    track estimates of every frame are bit-identical to the run without them. (Before: each was a time
+    fault, dt ≤ 0, and reset the velocities of every track.)"""
+    cs = [o.clusters for o in clean.out[:120]]
+    _, want = _tracker_run(cs, {})
+    moving = [k for k in (60, 90) if any(abs(s[1]) + abs(s[3]) > 0.1 for s in want[k].state)]
+    assert moving == [60, 90], "tracks with a velocity to lose at the injected frames"
+    tr, got = _tracker_run(cs, {60: cs[60], 90: cs[70]})
+    assert tr.stats["dropped_duplicate"] == 1 and tr.stats["dropped_late"] == 1 and tr.stats["resets"] == 0
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.ids, w.ids)
+        for f in ("state", "cov", "mu", "confirmed"):
+            assert np.asarray(getattr(g, f)).tobytes() == np.asarray(getattr(w, f)).tobytes(), f
+
+
+def test_classifier_drops_a_duplicated_moving(clean: Run) -> None:
+    """The same Moving twice: the second gives no clusters and leaves the feature history and the
+    forgetting counter as they were."""
+    cl = ClassifierStage(robot=ROBOT)
+    for o in clean.out[:30]:
+        cl.on_moving(o.moving)
+    iteration, history = cl.voting.iteration, dict(cl._history)
+    assert cl.on_moving(wire(clean.out[29].moving)) is None  # type: ignore[arg-type]
+    assert cl.on_moving(wire(clean.out[25].moving)) is None  # type: ignore[arg-type]
+    assert cl.voting.iteration == iteration and cl._history.keys() == history.keys()
+    assert cl.order.stats == {"dropped_duplicate": 1, "dropped_late": 1, "sequence_restarts": 0}
 
 
 # --------------------------------------------------------------------------- through the tracker process
@@ -232,7 +314,8 @@ def bus(router: Router, zenoh_client: zenoh.Session) -> Iterator[Collector]:
 def test_tracker_process_handles_time_faults_like_the_stage(router: Router, bus: Collector, clean: Run,
                                                            zenoh_client: zenoh.Session) -> None:
     """Duplicated, late and clock-jumped Clusters into the running tracker: it stays up, answers every
-    message, and its tracks are those of the stage fed the same sequence."""
+    message it takes (the duplicate and the late one are dropped), and its tracks are those of the stage
+    fed the same sequence."""
     cs = [o.clusters for o in clean.out[:120]]
     seq: list[schema.Message] = list(cs[:40]) + [cs[39]] + list(cs[40:70]) + [cs[20]] + \
         [shifted(c, -500.0) for c in cs[70:120]]
@@ -240,24 +323,31 @@ def test_tracker_process_handles_time_faults_like_the_stage(router: Router, bus:
     for i, m in enumerate(seq):
         m.seq = i  # the messages as a classifier would number them
     stage = TrackerStage()
-    want = [stage.on_clusters(m)[0] for m in seq]  # type: ignore[arg-type]
-    proc = router.start("tracker", "tracker", "--robot", ROBOT)
+    outs = [stage.on_clusters(m) for m in seq]  # type: ignore[arg-type]
+    want = [o[0] for o in outs if o is not None]
+    assert len(want) == len(seq) - 2
+    proc = router.start("tracker", "tracker", "--robot", ROBOT, "--state-dir", str(router.logdir / "state"))
     pub = zenoh_client.declare_publisher(keys.key("artrack", ROBOT, *keys.CLUSTERS))
     try:
         bus.wait(lambda: bus.last_stats("tracker") is not None, 20, "the tracker")
+        answered = 0
         for i, m in enumerate(seq):
             pub.put(schema.encode(m))
-            bus.wait(lambda i=i: len(bus.of("tracker/tracks")) > i, 10, f"tracks of message {i}")
+            if outs[i] is None:
+                continue
+            answered += 1
+            bus.wait(lambda n=answered: len(bus.of("tracker/tracks")) >= n, 10, f"tracks of message {i}")
         bus.wait(lambda: (bus.last_stats("tracker") or schema.Stats(robot="", seq=0, stamp=0.0, node="")).frames_in
                  == len(seq), 5, "the tracker's stats")
         assert proc.poll() is None
     finally:
         router.stop("tracker")
     got = bus.of("tracker/tracks")
-    assert len(got) == len(seq)
+    assert len(got) == len(want)
     for g, w in zip(got, want, strict=True):
         assert g.scan_seq == w.scan_seq  # type: ignore[attr-defined]
         np.testing.assert_array_equal(g.ids, w.ids)  # type: ignore[attr-defined]
         np.testing.assert_allclose(g.state, w.state, rtol=0, atol=1e-9)  # type: ignore[attr-defined]
     extra = bus.last_stats("tracker").extra  # type: ignore[union-attr]
-    assert extra["resets"] == stage.stats["resets"] >= 3
+    assert extra["resets"] == stage.stats["resets"] == 1  # the clock jump; the duplicate and late frame dropped
+    assert extra["dropped_duplicate"] == extra["dropped_late"] == 1
