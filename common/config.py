@@ -467,6 +467,9 @@ class TrackerParams(_Table):
     split_groups: bool = Field(True, description="split tracks into independent groups before JPDA "
                                                  "(False only for comparisons)")
     max_coordinate: float = Field(1e5, gt=0, description="clusters beyond this (m) are dropped as corrupt")
+    id_block: int = Field(10_000, ge=1, le=2**24, description="track ids the tracker service reserves at a time "
+                                                              "in its state file (services/tracker/track_ids.py); "
+                                                              "a kill -9 skips at most this many")
 
 
 # --------------------------------------------------------------------------- limits (hostile input)

@@ -33,6 +33,7 @@ import traceback
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
 import psutil
@@ -116,6 +117,19 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
     g.add_argument("--log-level", default=os.environ.get("ARTRACK_LOG_LEVEL", "info"))
     add_params_arguments(p)
+
+
+def add_state_dir_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--state-dir``: the folder of per-robot state that outlives a process (``what`` the service keeps
+    there, under ``<state-dir>/<robot>/``); default $ARTRACK_STATE_DIR, else ~/.local/state/artrack."""
+    p.add_argument("--state-dir", default=os.environ.get("ARTRACK_STATE_DIR") or "~/.local/state/artrack",
+                   help=f"folder of per-robot state; {what} (default: $ARTRACK_STATE_DIR or "
+                        "~/.local/state/artrack)")
+
+
+def robot_state_path(args: argparse.Namespace, name: str) -> Path:
+    """``<state-dir>/<robot>/<name>``."""
+    return Path(args.state_dir).expanduser() / args.robot / name
 
 
 def settings_from_args(args: argparse.Namespace, mode: str = "client") -> ZenohSettings:

@@ -20,7 +20,8 @@ ROBOT = "trk-test"
 
 def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_client: zenoh.Session) -> None:
     # a non-default tree: the occluded spans are widened by 3 beams instead of 2
-    proc = router.start("tracker", "tracker", "--robot", ROBOT, "--set", "tracker.occlusion_margin_beams=3",
+    proc = router.start("tracker", "tracker", "--robot", ROBOT, "--state-dir", str(router.logdir / "state"),
+                        "--set", "tracker.occlusion_margin_beams=3",
                         env={"ARTRACK_LOG_FORMAT": "json"})
     received: list[tuple[str, schema.Message]] = []
     stats: list[schema.Stats] = []
@@ -86,3 +87,61 @@ def test_tracker_service_publishes_verified_then_tracks(router: Router, zenoh_cl
     assert last_stats.extra["params"]["tracker"]["occlusion_margin_beams"] == 3
     assert last_stats.invalid == 1 and last_stats.extra["errors"] == 0
     assert last_stats.extra["dropped_nan"] == n and last_stats.extra["resets"] == 1
+
+
+def _scene(k: int) -> np.ndarray:
+    """Two walkers and two clutter points (seeded per frame): tracks are born and die, ids are issued."""
+    clutter = np.random.default_rng(1000 + k).uniform([0.0, -4.0], [8.0, 4.0], (2, 2))
+    return np.concatenate([np.stack([walker(k), walker(k, start=(3.0, 1.0), v=(-0.5, 0.4))]), clutter])
+
+
+def test_tracker_restarted_after_kill_9_issues_no_id_twice(router: Router, zenoh_client: zenoh.Session) -> None:
+    """A fresh tracker issues the ids of the in-process stage; killed with SIGKILL and started again on
+    the same state folder, it issues none of the ids it issued before."""
+    from services.tracker.pipeline import TrackerStage
+    from services.tracker.track_ids import TrackIdStore
+
+    state = router.logdir / "state"
+    msgs = [clusters(k, _scene(k)) for k in range(60)]
+    got: dict[int, schema.Tracks] = {}
+    cond = threading.Condition()
+
+    def on_tracks(sample: zenoh.Sample) -> None:
+        m = schema.decode(sample.payload.to_bytes(), schema.Tracks)
+        with cond:
+            got[m.scan_seq] = m
+            cond.notify_all()
+
+    sub = zenoh_client.declare_subscriber(f"artrack/{ROBOT}/tracker/tracks", on_tracks)
+    pub = zenoh_client.declare_publisher(f"artrack/{ROBOT}/classifier/clusters",
+                                         congestion_control=zenoh.CongestionControl.BLOCK,
+                                         reliability=zenoh.Reliability.RELIABLE)
+
+    def run(frames: range) -> set[int]:
+        router.start("tracker", "tracker", "--robot", ROBOT, "--state-dir", str(state))
+        router.wait_alive(zenoh_client, "artrack", ROBOT, ("tracker",), 20)
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for k in frames:
+            pub.put(schema.encode(msgs[k]))
+            with cond:
+                assert cond.wait_for(lambda k=k: k in got, 10), f"no tracks of scan {k}"
+        return {int(i) for k in frames for i in got[k].ids}
+
+    try:
+        first = run(range(30))
+        stage = TrackerStage()
+        for k in range(30):  # a fresh start: the ids of the in-process stage, frame by frame
+            out = stage.on_clusters(msgs[k])
+            assert out is not None and got[k].ids.tolist() == out[0].ids.tolist()
+        assert len(first) >= 5, "ids issued in the first run"
+        reserved = TrackIdStore(state / ROBOT / "track-ids.json", ROBOT).load()
+        router.kill("tracker")  # SIGKILL: nothing is written at exit
+        second = run(range(30, 60))
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        router.stop("tracker")
+    assert second and not first & second, "an id issued again after the restart"
+    assert reserved is not None and min(second) == reserved > max(first)

@@ -56,11 +56,8 @@ service) and leaves the view as it was.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import os
-import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -71,6 +68,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
+from common.durable import os_reason, write_durably
 
 F64 = NDArray[np.float64]
 
@@ -220,30 +218,10 @@ class ModelStore:
             decode_model_file(data, writer)
         except ValueError as exc:  # schema.SchemaError is a ValueError
             raise ModelFileError(f"refusing to save an invalid model: {exc}") from exc
-        folder = self.path.parent
-        tmp: str | None = None
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=folder)
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-            tmp = None
-            dir_fd = os.open(folder, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
+            write_durably(self.path, data)
         except OSError as exc:
-            why = {errno.ENOSPC: "disk full", errno.EROFS: "read-only file system",
-                   errno.EACCES: "permission denied"}.get(exc.errno or 0, exc.strerror or str(exc))
-            raise ModelFileError(f"cannot save model to {self.path}: {why}") from exc
-        finally:
-            if tmp is not None:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
+            raise ModelFileError(f"cannot save model to {self.path}: {os_reason(exc)}") from exc
 
 
 # --------------------------------------------------------------------------- fleet merge

@@ -19,7 +19,6 @@ at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent
 from __future__ import annotations
 
 import argparse
-import os
 import threading
 import time
 from collections import deque
@@ -29,7 +28,15 @@ from typing import Any
 import zenoh
 
 from common import keys, schema
-from common.runtime import FeedbackGate, RateLimitedLog, Service, add_common_arguments, service_from_args
+from common.runtime import (
+    FeedbackGate,
+    RateLimitedLog,
+    Service,
+    add_common_arguments,
+    add_state_dir_argument,
+    robot_state_path,
+    service_from_args,
+)
 from services.classifier.model import ModelFileError, ModelStore, new_epoch
 from services.classifier.pipeline import ClassifierStage
 
@@ -39,9 +46,7 @@ MAX_PENDING = 100  # scans waiting beyond this are processed without waiting for
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
-    p.add_argument("--state-dir", default=os.environ.get("ARTRACK_STATE_DIR") or "~/.local/state/artrack",
-                   help="folder of per-robot state; the model is <state-dir>/<robot>/model.msgpack "
-                        "(default: $ARTRACK_STATE_DIR or ~/.local/state/artrack)")
+    add_state_dir_argument(p, "the model is <state-dir>/<robot>/model.msgpack")
     p.add_argument("--model-file", default=None, metavar="PATH",
                    help="the model file (overrides --state-dir)")
     p.add_argument("--feedback-wait-ms", type=float, default=50.0,
@@ -53,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def model_path(args: argparse.Namespace) -> Path:
     if args.model_file:
         return Path(args.model_file).expanduser()
-    return Path(args.state_dir).expanduser() / args.robot / "model.msgpack"
+    return robot_state_path(args, "model.msgpack")
 
 
 class ModelWriter:

@@ -189,7 +189,8 @@ def run_distributed(scans: list[schema.Scan], odoms: list[schema.Odom], *, rate_
             services = {"background": procs.start("background", "background", *common),
                         "classifier": procs.start("classifier", "classifier", *common, "--state-dir",
                                                   str(tmp / "classifier"), "--fleet-query-s", "0.5"),
-                        "tracker": procs.start("tracker", "tracker", *common)}
+                        "tracker": procs.start("tracker", "tracker", *common, "--state-dir",
+                                               str(tmp / "tracker"))}
             started = time.monotonic()
             procs.wait_alive(session, FLEET, ROBOT, tuple(services))
             time.sleep(min(1.0, warmup_s))  # the classifier's fleet query at start (0.5 s)

@@ -102,7 +102,7 @@ def collect(src: Source, source: str, robot: str, params: Params, progress: Call
         common = ["--robot", robot, "--fleet", fleet, "--connect", endpoint]
         procs.start("background", "background", *common)
         procs.start("classifier", "classifier", *common, "--state-dir", str(tmp / "classifier"))
-        procs.start("tracker", "tracker", *common)
+        procs.start("tracker", "tracker", *common, "--state-dir", str(tmp / "tracker"))  # ids from 1, as in process
         procs.wait_alive(session, fleet, robot, PIPELINE)
         if src.kind == "scenario":
             pty = tmp / "pty"

@@ -105,7 +105,7 @@ def programs(plan: DemoPlan) -> list[Program]:
     return [
         program("router", 10, "router", "--listen", plan.endpoint, env={}),
         program("recorder", 20, "record", "-o", str(plan.recording), stopwaitsecs=15),
-        program("tracker", 30, "tracker"),
+        program("tracker", 30, "tracker", "--state-dir", str(plan.run_dir / "state")),
         program("classifier", 31, "classifier", "--state-dir", str(plan.run_dir / "state")),
         program("background", 32, "background"),
         program("driver", 40, "driver", "--serial", str(plan.run_dir / "s300"), "--clock", "scan"),

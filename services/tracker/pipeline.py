@@ -78,6 +78,8 @@ class TrackerStage:
         self.config = self.params.tracker
         self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirmation.window)
         self._next_id = 1
+        #: ids below this may be issued (None: any; the service sets it to what its state file reserved)
+        self.id_stop: int | None = None
         self._last_stamp: float | None = None
         self._seq = 0
         self.order = ScanOrder(self.params.limits.max_late_frames)
@@ -86,7 +88,18 @@ class TrackerStage:
         self._mu0 = np.asarray(self.config.imm.mu0, dtype=float) / np.sum(self.config.imm.mu0)
         self._stats: dict[str, int] = dict.fromkeys(
             ("dropped_nan", "dropped_far", "resets", "groups", "largest_group", "tracks", "confirmed", "deleted",
-             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks"), 0)
+             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks", "ids_unreserved"), 0)
+
+    @property
+    def next_id(self) -> int:
+        """The id the next new track gets."""
+        return self._next_id
+
+    def set_ids(self, next_id: int, stop: int | None) -> None:
+        """Issue ids from ``next_id`` on, below ``stop`` (services/tracker/track_ids.py: the ids reserved in
+        the state file); a track that would need an id at or beyond ``stop`` is not initiated (counted in
+        ``ids_unreserved``)."""
+        self._next_id, self.id_stop = int(next_id), stop
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -261,6 +274,10 @@ class TrackerStage:
         if new_idx.size > room:
             self._stats["initiation_refused"] += int(new_idx.size - room)
             new_idx = new_idx[:room]
+        ids_left = new_idx.size if self.id_stop is None else max(self.id_stop - self._next_id, 0)
+        if new_idx.size > ids_left:  # no id is issued before it is reserved (durable)
+            self._stats["ids_unreserved"] += int(new_idx.size - ids_left)
+            new_idx = new_idx[:ids_left]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
                                          meas.category[new_idx], meas.evidence[new_idx], mc, meas.points[new_idx])

@@ -136,6 +136,8 @@ class Pipeline(Launcher):
             args = ["--robot", robot, *extra.get(node, ())]
             if node == "classifier":
                 args += ["--state-dir", str(self.state_dir), "--fleet-query-s", "0.2"]
+            if node == "tracker":
+                args += ["--state-dir", str(self.state_dir)]
             self.start(node, node, *args)
 
     @property

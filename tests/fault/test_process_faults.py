@@ -72,7 +72,7 @@ def supervised(router: Router, tmp_path: Path) -> Iterator[Supervisord]:
         prog("background", "background", "--robot", ROBOT, priority=30),
         prog("classifier", "classifier", "--robot", ROBOT, "--state-dir", str(state), "--fleet-query-s", "0.5",
              priority=40),
-        prog("tracker", "tracker", "--robot", ROBOT, priority=50),
+        prog("tracker", "tracker", "--robot", ROBOT, "--state-dir", str(state), priority=50),
     ]
     logs = tmp_path / "logs"
     logs.mkdir()
