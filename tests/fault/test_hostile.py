@@ -9,6 +9,7 @@ of this test process while the call runs: ``/proc/self/clear_refs`` resets the k
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gzip
 import io
 import json
@@ -284,7 +285,8 @@ def test_spoofed_origin_is_refused_and_the_victims_view_unchanged() -> None:
 
 def test_fleet_model_bounds() -> None:
     """The category cap holds for fleet models (70,000 categories: refused by the decoder; 11: by the cap),
-    votes are within [b_min, b_max] (1e308 refused), versions within limits.max_model_version."""
+    votes are within [b_min, b_max] (1e308 refused), versions within limits.max_model_version, epochs within
+    [0, limits.max_model_epoch]."""
     stage = _stage_with_r2()
     before = stage.view().digest()
     huge = make_model("r1", 1, 70_000)  # 16 MB: over the byte bound; 2,000 categories: under it
@@ -294,7 +296,9 @@ def test_fleet_model_bounds() -> None:
         schema.decode(schema.encode(make_model("r1", 1, 2_000)), schema.Model, LIMITS)
     for bad, why in ((make_model("r1", 1, 11), "over the cap of 10"),
                      (make_model("r1", 1, 3, votes=1e308), "votes outside"),
-                     (make_model("r1", 2**62, 3), "version")):
+                     (make_model("r1", 2**62, 3), "version"),
+                     (dataclasses.replace(make_model("r1", 1, 3), epoch=2**62 + 1), "epoch"),
+                     (dataclasses.replace(make_model("r1", 1, 3), epoch=-1), "epoch")):
         with pytest.raises(FleetModelRefused, match=why):
             stage.on_fleet_model(bad, sender="r1")
     assert stage.view().digest() == before
