@@ -467,6 +467,9 @@ class TrackerParams(_Table):
     split_groups: bool = Field(True, description="split tracks into independent groups before JPDA "
                                                  "(False only for comparisons)")
     max_coordinate: float = Field(1e5, gt=0, description="clusters beyond this (m) are dropped as corrupt")
+    id_block: int = Field(10_000, ge=1, le=2**24, description="track ids the tracker service reserves at a time "
+                                                              "in its state file (services/tracker/track_ids.py); "
+                                                              "a kill -9 skips at most this many")
 
 
 # --------------------------------------------------------------------------- limits (hostile input)
@@ -503,6 +506,10 @@ class LimitsParams(_Table):
                                                                      "models of further robots are refused")
     max_model_version: int = Field(2**53 - 1, ge=1, le=2**62, description="highest Model.version accepted "
                                                                            "(room to count on in 64 bits)")
+    max_model_epoch: int = Field(2**62, ge=1, le=2**63 - 1,
+                                 description="highest Model.epoch accepted (an epoch is the model's start "
+                                             "in ns since 1970: 2^62 is the year 2116, later is a clock "
+                                             "gone wrong)")
     # one service
     max_queued_messages: int = Field(10_000, ge=1, le=1_000_000,
                                      description="messages of one subscription waiting for the dispatch "
@@ -513,6 +520,11 @@ class LimitsParams(_Table):
     alive_stall_s: float = Field(10.0, gt=0, le=3600, description="a dispatch thread busy in one piece of work "
                                                                   "this long withdraws the liveliness token "
                                                                   "until it comes back")
+    max_late_frames: int = Field(100, ge=0, le=1_000_000,
+                                 description="a frame whose scan seq is at most this many behind the last one "
+                                             "taken (and not later in time) is a duplicate or late frame and is "
+                                             "dropped; further behind, a source that started again "
+                                             "(common/scan_order.py)")
     max_odometry: int = Field(100_000, ge=10, le=10_000_000, description="odometry poses buffered by the "
                                                                          "background (oldest dropped)")
     # files

@@ -7,6 +7,8 @@
                                           learned by Fuzzy ART and voted for; per-track histograms
     on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
 
+A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing.
+
 Learning changes only this robot's own model (at most 10 categories). Classification uses the fleet view:
 the own categories first (so their numbers are the own model's), then the other robots' categories
 (``model.merge_models``). Without other robots the view is the own model.
@@ -22,6 +24,7 @@ from numpy.typing import NDArray
 from common import schema
 from common.blocks import row_blocks
 from common.config import FuzzyARTParams, Params
+from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.classifier.clustering import cluster_moving_points, select_clusters
 from services.classifier.features import (
     N_FEATURES,
@@ -70,7 +73,10 @@ class ClassifierStage:
         lim, vote = self.params.limits, self.config.voting
         self.fleet = FleetModels(robot, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                                  votes_range=(vote.b_min, vote.b_max), max_robots=lim.max_fleet_robots,
-                                 max_view=lim.max_categories, max_version=lim.max_model_version)
+                                 max_view=lim.max_categories, max_version=lim.max_model_version,
+                                 max_epoch=lim.max_model_epoch)
+        #: the own model's epoch (model.py): 0 until the service starts one (model.new_epoch) or a file is loaded
+        self.epoch = 0
         self._version = 0
         self._seq = -1
         self._stamp = 0.0
@@ -83,6 +89,7 @@ class ClassifierStage:
         self.duplicate_verified = 0
         self.clusters_over_limit = 0  # clusters beyond limits.max_clusters in one scan, not published
         self._learned: set[int] = set()  # scans of the feature history already learned (a Verified counts once)
+        self.order = ScanOrder(self.params.limits.max_late_frames)
 
     # ---- model
 
@@ -100,7 +107,7 @@ class ClassifierStage:
         return schema.Model(robot=self.robot, seq=self._version, stamp=self._stamp, origin=self.robot,
                             version=self._version, weights=self.art.weights.reshape(c, 2 * N_FEATURES),
                             votes=self.voting.b[:c].copy(), origins=list(self.category_origins),
-                            iteration=self.voting.iteration)
+                            iteration=self.voting.iteration, epoch=self.epoch)
 
     def load_model(self, msg: schema.Model) -> None:
         """Restore this robot's own model (e.g. from its file); ValueError if it is another robot's or out of
@@ -108,13 +115,19 @@ class ClassifierStage:
         check_origins(msg, self.robot)
         check_model(msg, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                     votes_range=(self.config.voting.b_min, self.config.voting.b_max),
-                    max_version=self.params.limits.max_model_version)
+                    max_version=self.params.limits.max_model_version, max_epoch=self.params.limits.max_model_epoch)
         self.art.set_weights(msg.weights)
         c = self.art.n_categories
         self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
         self.category_origins = list(msg.origins) if msg.origins else [msg.origin] * c
         self._version = int(msg.version)
+        self.epoch = int(msg.epoch)
         self._stamp = float(msg.stamp)
+        self._view = None
+
+    def start_epoch(self, epoch: int) -> None:
+        """Begin a new epoch of the own model (the service, when it starts without a model file)."""
+        self.epoch = int(epoch)
         self._view = None
 
     def on_fleet_model(self, msg: schema.Model, sender: str | None = None) -> bool:
@@ -135,8 +148,15 @@ class ClassifierStage:
 
     # ---- one iteration
 
-    def on_moving(self, msg: schema.Moving) -> schema.Clusters:
+    def on_moving(self, msg: schema.Moving) -> schema.Clusters | None:
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        verdict = self.order.admit(msg.scan_seq, msg.stamp)
+        if verdict in DROPPED:
+            return None  # a duplicated or late scan: its features and the forgetting tick are not done again
+        if verdict == RESTART:  # the driver numbers scans anew: the feature history follows (scan_order.py)
+            d = self.order.shift
+            self._history = OrderedDict((k + d, x) for k, x in self._history.items())
+            self._learned = {k + d for k in self._learned}
         cfg = self.config
         self._stamp = float(msg.stamp)
         if self.voting.tick():  # forgetting: one count every 10 iterations

@@ -19,7 +19,6 @@ at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent
 from __future__ import annotations
 
 import argparse
-import os
 import threading
 import time
 from collections import deque
@@ -29,8 +28,16 @@ from typing import Any
 import zenoh
 
 from common import keys, schema
-from common.runtime import FeedbackGate, RateLimitedLog, Service, add_common_arguments, service_from_args
-from services.classifier.model import ModelFileError, ModelStore
+from common.runtime import (
+    FeedbackGate,
+    RateLimitedLog,
+    Service,
+    add_common_arguments,
+    add_state_dir_argument,
+    robot_state_path,
+    service_from_args,
+)
+from services.classifier.model import ModelFileError, ModelStore, new_epoch
 from services.classifier.pipeline import ClassifierStage
 
 MODEL_PERIOD_S = 0.5  # publish and save the model at most at 2 Hz
@@ -39,9 +46,7 @@ MAX_PENDING = 100  # scans waiting beyond this are processed without waiting for
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
-    p.add_argument("--state-dir", default=os.environ.get("ARTRACK_STATE_DIR") or "~/.local/state/artrack",
-                   help="folder of per-robot state; the model is <state-dir>/<robot>/model.msgpack "
-                        "(default: $ARTRACK_STATE_DIR or ~/.local/state/artrack)")
+    add_state_dir_argument(p, "the model is <state-dir>/<robot>/model.msgpack")
     p.add_argument("--model-file", default=None, metavar="PATH",
                    help="the model file (overrides --state-dir)")
     p.add_argument("--feedback-wait-ms", type=float, default=50.0,
@@ -53,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def model_path(args: argparse.Namespace) -> Path:
     if args.model_file:
         return Path(args.model_file).expanduser()
-    return Path(args.state_dir).expanduser() / args.robot / "model.msgpack"
+    return robot_state_path(args, "model.msgpack")
 
 
 class ModelWriter:
@@ -121,7 +126,7 @@ class ClassifierService:
         self.model_bytes = schema.encode(self.stage.model())
         self.counters = service.counters.extra
         self.counters.update(feedback_timeouts=0, fleet_models=0, fleet_invalid=0, fleet_refused=0, save_errors=0,
-                             clusters_over_limit=0)
+                             clusters_over_limit=0, fleet_older_epoch=0)
 
     # ---- start
 
@@ -135,18 +140,25 @@ class ClassifierService:
         if msg is not None and self.store.legacy:
             log.warning("model file without checksum (older form); it is rewritten with one on the next save",
                         extra={"fields": {"file": str(self.store.path)}})
+        restored = False
         if msg is not None:
             try:
                 self.stage.load_model(msg)
+                restored = True
                 log.info("model restored", extra={"fields": {"file": str(self.store.path),
                                                              "categories": len(msg.votes),
-                                                             "version": msg.version}})
+                                                             "version": msg.version, "epoch": msg.epoch}})
             except ValueError as exc:  # e.g. more categories than this classifier's cap
                 try:
                     log.error(f"{self.store.reject(str(exc))}; starting empty")
                 except ModelFileError as err:
                     log.error(str(err))
+        if not restored:  # no file, or one refused: a new epoch, which the fleet takes at once (model.py)
+            self.stage.start_epoch(new_epoch())
+            log.info("new model epoch", extra={"fields": {"epoch": self.stage.epoch}})
         self.submitted_version = self.writer.saved_version = self.stage.model_version
+        if not restored:
+            self.submitted_version = -1  # the new epoch is saved at the first model tick, learned or not
         self.model_bytes = schema.encode(self.stage.model())
 
     def query_fleet(self, timeout_s: float) -> None:
@@ -190,7 +202,10 @@ class ClassifierService:
                 self.counters["feedback_timeouts"] += 1
             self.pending.popleft()
             self.service.record_ms("feedback_wait", (time.monotonic() - arrived) * 1e3)  # held for the gate
-            self.publish_clusters(self.stage.on_moving(msg))
+            clusters = self.stage.on_moving(msg)
+            if clusters is not None:  # None: a duplicated or late scan, dropped
+                self.publish_clusters(clusters)
+        self.counters.update(self.stage.order.stats)
         self.counters["categories"] = self.stage.art.n_categories
         self.counters["clusters_over_limit"] = self.stage.clusters_over_limit
 
@@ -225,6 +240,7 @@ class ClassifierService:
             self.service.rlog.warning("fleet_refused", "fleet model refused", key=key_expr, error=str(exc))
             return
         self.counters["fleet_models"] = len(self.stage.fleet.latest)
+        self.counters["fleet_older_epoch"] = self.stage.fleet.older_epoch
         if changed:
             self.service.log.info("fleet view changed", extra={"fields": {
                 "from": msg.origin, "version": msg.version, "categories": self.stage.view().count}})

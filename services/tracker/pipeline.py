@@ -1,6 +1,8 @@
 """The tracker stage (paper section IV): clusters of one scan in, tracks and verified clusters out.
 
-One frame, in the order of the paper:
+One frame, in the order of the paper, once the frame is taken: a duplicated or late frame (by its
+``scan_seq``: common/scan_order.py) is dropped before anything, counted in ``dropped_duplicate`` /
+``dropped_late``, and gives no output (``on_clusters`` returns None), so the tracks are untouched:
 
 1. drop clusters whose centre of gravity is not finite, or absurdly far (counted);
 2. IMM mixing and mode-matched prediction to this scan's stamp (dt from stamp differences; a dt ≤ 0 or
@@ -29,6 +31,7 @@ from numpy.typing import NDArray
 
 from common import schema
 from common.config import Params
+from common.scan_order import DROPPED, ScanOrder
 from services.tracker import imm, jpda, management, metrics, models
 
 F64 = NDArray[np.float64]
@@ -75,24 +78,41 @@ class TrackerStage:
         self.config = self.params.tracker
         self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirmation.window)
         self._next_id = 1
+        #: ids below this may be issued (None: any; the service sets it to what its state file reserved)
+        self.id_stop: int | None = None
         self._last_stamp: float | None = None
         self._seq = 0
+        self.order = ScanOrder(self.params.limits.max_late_frames)
         self._nis = metrics.NisWindow(self.config.nis_window, self.config.nis_confidence)
         self._gamma = jpda.gate_threshold(self.config.jpda.p_gate)
         self._mu0 = np.asarray(self.config.imm.mu0, dtype=float) / np.sum(self.config.imm.mu0)
         self._stats: dict[str, int] = dict.fromkeys(
             ("dropped_nan", "dropped_far", "resets", "groups", "largest_group", "tracks", "confirmed", "deleted",
-             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks"), 0)
+             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks", "ids_unreserved"), 0)
+
+    @property
+    def next_id(self) -> int:
+        """The id the next new track gets."""
+        return self._next_id
+
+    def set_ids(self, next_id: int, stop: int | None) -> None:
+        """Issue ids from ``next_id`` on, below ``stop`` (services/tracker/track_ids.py: the ids reserved in
+        the state file); a track that would need an id at or beyond ``stop`` is not initiated (counted in
+        ``ids_unreserved``)."""
+        self._next_id, self.id_stop = int(next_id), stop
 
     @property
     def stats(self) -> dict[str, Any]:
-        return dict(self._stats)
+        return self._stats | self.order.stats
 
     # ------------------------------------------------------------------ one frame
 
-    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified]:
-        """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate."""
+    def on_clusters(self, msg: schema.Clusters) -> tuple[schema.Tracks, schema.Verified] | None:
+        """Predict → gate and associate (JPDA) → update (IMM) → verify → confirm, delete, initiate; None for a
+        duplicated or late frame (dropped, counted)."""
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        if self.order.admit(msg.scan_seq, msg.stamp) in DROPPED:
+            return None
         meas = self.measurements(msg)
         stamp, dt = self.time_step(float(msg.stamp))
         pred = self.predict(dt)
@@ -254,6 +274,10 @@ class TrackerStage:
         if new_idx.size > room:
             self._stats["initiation_refused"] += int(new_idx.size - room)
             new_idx = new_idx[:room]
+        ids_left = new_idx.size if self.id_stop is None else max(self.id_stop - self._next_id, 0)
+        if new_idx.size > ids_left:  # no id is issued before it is reserved (durable)
+            self._stats["ids_unreserved"] += int(new_idx.size - ids_left)
+            new_idx = new_idx[:ids_left]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
                                          meas.category[new_idx], meas.evidence[new_idx], mc, meas.points[new_idx])
