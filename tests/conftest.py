@@ -32,6 +32,13 @@ class Router(Launcher):
         return {**self.child_env, **extra}
 
 
+@pytest.fixture(autouse=True)
+def _state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every service a test starts keeps its state (model file, reserved track ids) in the test's own
+    folder, never in the user's ~/.local/state/artrack."""
+    monkeypatch.setenv("ARTRACK_STATE_DIR", str(tmp_path / "artrack-state"))
+
+
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[Router]:
     with Router(tmp_path / "processes") as r:

@@ -132,7 +132,7 @@ class RobotPipeline:
         """Background, classifier and tracker (they wait for data)."""
         self.procs.start(self.name("background"), "background", *self.bus_args())
         self.start_classifier()
-        self.procs.start(self.name("tracker"), "tracker", *self.bus_args())
+        self.procs.start(self.name("tracker"), "tracker", *self.bus_args(), "--state-dir", str(self.state_dir))
 
     def wait_services(self, session: zenoh.Session, timeout: float = 60.0) -> None:
         """Until background, classifier and tracker are on the bus (as ``session`` sees it)."""
