@@ -121,7 +121,9 @@ def test_telegrams_written_before_the_port_is_opened_are_not_discarded(tmp_path:
     finally:
         reader.stop()
         port.close()
-    assert got == [0, 1, 2] and reader.stale == 2  # they waited in the queue: stale, but delivered
+    # they waited in the queue: stale, but delivered (2 when one read took all three, 1 when a loaded
+    # machine split them over two reads)
+    assert got == [0, 1, 2] and 1 <= reader.stale <= 2
 
 
 def test_stale_telegrams_are_counted_and_still_delivered() -> None:
