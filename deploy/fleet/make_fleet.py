@@ -2,7 +2,9 @@
 """Make the certificates and Zenoh configurations of an artrack fleet.
 
     python deploy/fleet/make_fleet.py --out fleet/ --robots r1 r2 --laptops laptop \
-        [--fleet artrack] [--fleet-host 127.0.0.1] [--fleet-port 7448] [--robot-ports 7447 7447]
+        [--fleet artrack] [--fleet-host 127.0.0.1] [--fleet-port 7448] [--robot-ports 7447 7447] \
+        [--fleet-routers fleet-router fleet-router-2 --fleet-ports 7448 7449 \
+         --robot-fleet-routers fleet-router fleet-router-2]
 
 writes, into ``--out``:
 
@@ -16,7 +18,15 @@ writes, into ``--out``:
   everything; a laptop may only read (subscribe, query, liveliness);
 - ``<robot>-router.json5``: a robot's router: listens on ``tcp/127.0.0.1:<port>`` for its own services
   and connects to the fleet router over mutual TLS with the robot's certificate;
-- ``<laptop>-client.json5``: a laptop client connecting to the fleet router with its certificate.
+- ``<laptop>-client.json5``: a laptop client connecting to the (first) fleet router with its certificate.
+
+Several fleet routers, linked (``--fleet-routers``, one port each in ``--fleet-ports``): each gets its own
+certificate (same hosts) and ``<name>.json5``; each router connects to every router listed before it over
+mutual TLS with its own certificate (verifying the other's name), so they form a full mesh. Every router
+applies the same access control to the robots and laptops that connect to it, so a robot's writes are
+checked at the router it connects to; a linked fleet router may in addition write under every robot's prefix
+(it relays the robots that connect to it, already checked there) and, like a laptop, nothing else.
+``--robot-fleet-routers`` says which fleet router each robot connects to (default: the first).
 
 Apply a router config with ``artrack router --zenoh-config FILE``, a client config with
 ``artrack watch --zenoh-config FILE``. The configs are plain Zenoh configuration (zenoh 1.x keys).
@@ -104,8 +114,12 @@ def _tls(out: Path, cn: str, *, listen: bool, connect: bool) -> dict:
     return {"link": {"tls": tls}}
 
 
-def fleet_router_config(out: Path, fleet: str, robots: list[str], laptops: list[str], port: int) -> dict:
-    """The fleet router: mutual TLS and access control by certificate common name."""
+def fleet_router_config(out: Path, fleet: str, robots: list[str], laptops: list[str], port: int, *,
+                        name: str = "fleet-router", peers: list[str] | None = None,
+                        connect: list[str] | None = None) -> dict:
+    """The fleet router ``name``: mutual TLS and access control by certificate common name. ``peers``: the
+    other fleet routers it is linked with (they may relay every robot's writes); ``connect``: the endpoints
+    of those it connects to itself."""
     rules: list[dict] = [
         # Everyone authenticated may read the whole fleet (and the router forwards it to them).
         {"id": "read-fleet", "permission": "allow", "flows": ["ingress", "egress"], "messages": READ_MESSAGES,
@@ -125,12 +139,21 @@ def fleet_router_config(out: Path, fleet: str, robots: list[str], laptops: list[
         subjects.append({"id": f"laptop-{lap}", "cert_common_names": [lap]})
         policies.append({"id": f"policy-{lap}", "rules": ["read-fleet", "deliver-fleet"],
                          "subjects": [f"laptop-{lap}"]})
+    if peers:
+        # a linked fleet router relays the robots connected to it, whose writes it checked itself
+        rules.append({"id": "relay-robots", "permission": "allow", "flows": ["ingress"], "messages": WRITE_MESSAGES,
+                      "key_exprs": [f"{fleet}/{r}/**" for r in robots] + [f"@adv/**/{fleet}/{r}/**" for r in robots]})
+        for peer in peers:
+            subjects.append({"id": f"router-{peer}", "cert_common_names": [peer]})
+            policies.append({"id": f"policy-{peer}", "rules": ["read-fleet", "deliver-fleet", "relay-robots"],
+                             "subjects": [f"router-{peer}"]})
     return {
         "mode": "router",
         "listen": {"endpoints": [f"tls/0.0.0.0:{port}"]},
-        "connect": {"endpoints": []},
+        "connect": ({"endpoints": connect, "timeout_ms": -1, "exit_on_failure": False} if connect
+                    else {"endpoints": []}),
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": _tls(out, "fleet-router", listen=True, connect=False),
+        "transport": _tls(out, name, listen=True, connect=bool(connect)),
         "access_control": {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
                            "policies": policies},
     }
@@ -162,7 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", nargs="+", required=True)
     p.add_argument("--laptops", nargs="*", default=["laptop"])
     p.add_argument("--fleet-host", default="127.0.0.1", help="address robots and laptops use for the fleet router")
-    p.add_argument("--fleet-port", type=int, default=7448)
+    p.add_argument("--fleet-port", type=int, default=7448, help="port of the (first) fleet router")
+    p.add_argument("--fleet-routers", nargs="+", default=["fleet-router"],
+                   help="names of linked fleet routers (default: one, fleet-router)")
+    p.add_argument("--fleet-ports", type=int, nargs="*", default=None,
+                   help="port of each fleet router (default --fleet-port, then the next ones)")
+    p.add_argument("--robot-fleet-routers", nargs="*", default=None,
+                   help="the fleet router each robot connects to, one per robot (default: the first)")
     p.add_argument("--robot-ports", type=int, nargs="*", default=None,
                    help="local router port of each robot (default 7447 for all)")
     p.add_argument("--days", type=int, default=825)
@@ -172,19 +201,31 @@ def main(argv: list[str] | None = None) -> int:
     ports = args.robot_ports or [7447] * len(args.robots)
     if len(ports) != len(args.robots):
         p.error("--robot-ports needs one port per robot")
+    routers: list[str] = args.fleet_routers
+    fleet_ports = args.fleet_ports or [args.fleet_port + i for i in range(len(routers))]
+    if len(fleet_ports) != len(routers) or len(set(routers)) != len(routers):
+        p.error("--fleet-ports needs one port per fleet router, and fleet router names must differ")
+    router_port = dict(zip(routers, fleet_ports, strict=True))
+    attach = args.robot_fleet_routers or [routers[0]] * len(args.robots)
+    if len(attach) != len(args.robots) or not set(attach) <= set(routers):
+        p.error("--robot-fleet-routers needs one of the --fleet-routers per robot")
     ca_key, ca = make_ca(out, args.days)
     router_names = sorted({args.fleet_host, "127.0.0.1", "localhost"})
-    clash = sorted({*args.robots, *args.laptops} & {"fleet-router", *router_names})
+    clash = sorted({*args.robots, *args.laptops} & {*routers, *router_names})
     if clash:  # such a certificate would name the fleet router's host and could pass for it
         p.error(f"robot and laptop names must not be the fleet router's names: {', '.join(clash)}")
-    for name in ["fleet-router", *args.robots, *args.laptops]:
-        make_cert(out, name, ca_key, ca, router_names if name == "fleet-router" else [], args.days)
-    configs = {"fleet-router.json5": fleet_router_config(out, args.fleet, args.robots, args.laptops,
-                                                         args.fleet_port)}
-    for robot, port in zip(args.robots, ports, strict=True):
-        configs[f"{robot}-router.json5"] = robot_router_config(out, robot, args.fleet_host, args.fleet_port, port)
+    for name in [*routers, *args.robots, *args.laptops]:
+        make_cert(out, name, ca_key, ca, router_names if name in routers else [], args.days)
+    configs: dict[str, dict] = {}
+    for i, name in enumerate(routers):
+        configs[f"{name}.json5"] = fleet_router_config(
+            out, args.fleet, args.robots, args.laptops, router_port[name], name=name,
+            peers=[r for r in routers if r != name],
+            connect=[f"tls/{args.fleet_host}:{router_port[r]}" for r in routers[:i]])
+    for robot, port, via in zip(args.robots, ports, attach, strict=True):
+        configs[f"{robot}-router.json5"] = robot_router_config(out, robot, args.fleet_host, router_port[via], port)
     for lap in args.laptops:
-        configs[f"{lap}-client.json5"] = laptop_client_config(out, lap, args.fleet_host, args.fleet_port)
+        configs[f"{lap}-client.json5"] = laptop_client_config(out, lap, args.fleet_host, router_port[routers[0]])
     for name, conf in configs.items():
         (out / name).write_text(json.dumps(conf, indent=2) + "\n")
     print(json.dumps({"out": str(out), "files": sorted(configs)}))

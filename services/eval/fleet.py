@@ -502,7 +502,12 @@ def main(argv: list[str] | None = None) -> int:
                         "of its sight, so that A's votes are at their height)")
     for q in (r, b):
         add_params_arguments(q)
+    from services.eval import fleet_scale  # many robots, linked routers, the merge cost
+
+    fleet_scale.add_commands(sub)
     args = p.parse_args(argv)
+    if args.what in fleet_scale.COMMANDS:
+        return fleet_scale.run(args)
     params = params_from_args(args)
     if args.what == "run":
         scenarios = dict(zip(("r1", "r2"), args.scenarios, strict=True)) if args.scenarios else None
