@@ -299,10 +299,11 @@ def publications(tap: RobotTap) -> list[tuple[float, int, int]]:
 
 
 def new_category_delays(pubs: dict[str, list[tuple[float, int, int]]],
-                        changes: dict[str, list[tuple[float, str, int]]]) -> tuple[list[float], int]:
-    """Seconds from each new category's publication to each other robot's view holding it; and the number
-    of (category, receiver) pairs never held."""
-    delays: list[float] = []
+                        changes: dict[str, list[tuple[float, str, int]]]
+                        ) -> tuple[list[tuple[str, str, float]], int]:
+    """(origin, receiver, seconds) from each new category's publication to each other robot's view holding
+    it; and the number of (category, receiver) pairs never held."""
+    delays: list[tuple[str, str, float]] = []
     missing = 0
     for origin, seq in pubs.items():
         first: dict[int, tuple[float, int]] = {}  # category index -> (published, version)
@@ -315,7 +316,7 @@ def new_category_delays(pubs: dict[str, list[tuple[float, int, int]]],
             for t_pub, version in first.values():
                 held = [t for t, o, v in lines if o == origin and v >= version]
                 if held:
-                    delays.append(min(held) - t_pub)
+                    delays.append((origin, receiver, min(held) - t_pub))
                 else:
                     missing += 1
     return delays, missing
@@ -395,6 +396,12 @@ def fleet_run(out: Path, feeds: dict[str, Feed], routers: int, speed: float, par
         procs.stop_all()
     changes = {r: view_changes(procs.log(f"{r}-classifier")) for r in robots}
     delays, missing = new_category_delays(pubs, changes)
+    (out / "new_category_pairs.json").write_text(jsonio.dumps(delays) + "\n")
+    split = {}
+    if routers > 1:  # pairs whose models crossed the router-to-router link, and the others
+        for name, across in (("across_link", True), ("same_router", False)):
+            split[f"new_category_ms_{name}"] = percentiles(
+                [d for o, r, d in delays if (net.attach[o] != net.attach[r]) == across])
     minutes = (wall + SETTLE_S) / 60.0
     per_min = {k: {"sent": round((bytes1[k][0] - bytes0[k][0]) / minutes),
                    "received": round((bytes1[k][1] - bytes0[k][1]) / minutes)} for k in bytes1}
@@ -405,7 +412,7 @@ def fleet_run(out: Path, feeds: dict[str, Feed], routers: int, speed: float, par
         # fractions of one core over the feed: this run's routers and classifiers, and the whole machine
         "cpu_fleet_cores": round((cpu1[0] - cpu0[0]) / (wall + SETTLE_S), 2),
         "cpu_machine_cores": round((cpu1[1] - cpu0[1]) / (wall + SETTLE_S), 2),
-        "new_category_ms": percentiles(delays), "pairs_never_held": missing,
+        "new_category_ms": percentiles([d for _, _, d in delays]), **split, "pairs_never_held": missing,
         "categories": {r: max((c for _, _, c in pubs[r]), default=0) for r in robots},
         "publications": {r: len(pubs[r]) for r in robots},
         "model_bytes_mean": {r: round(statistics.mean(b)) if b else 0 for r, b in model_bytes.items()},
