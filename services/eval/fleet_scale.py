@@ -528,6 +528,11 @@ def merge_figure(rows: list[dict[str, Any]], path: Path) -> None:
         n = [r["robots"] for r in sel]
         axes[0].plot(n, [r["merge_ms"] for r in sel], "o-", label=f"{c} categories / robot")
         axes[1].plot(n, [r["classify_ms"] for r in sel], "o-", label=f"{c} categories / robot")
+        for r in sel:
+            if r["refused_models"]:  # the view's cap (limits.max_categories) binds: robots left out
+                for ax, k in ((axes[0], "merge_ms"), (axes[1], "classify_ms")):
+                    ax.annotate(f"cap: {r['refused_models']} robots refused", (r["robots"], r[k]), fontsize=7,
+                                xytext=(-120, -12), textcoords="offset points")
     axes[0].set(xscale="log", yscale="log", xlabel="robots", ylabel="ms", title="merge_models: one fleet view")
     axes[1].set(xscale="log", yscale="log", xlabel="robots", ylabel="ms",
                 title="classify 20 clusters against the view")
