@@ -20,7 +20,6 @@ from common import schema
 from common.launch import Launcher
 from services.eval.fleet import FleetWatch, same_views
 from services.eval.fleet_scale import (
-    QUERY_S,
     Feed,
     LinkedFleetNet,
     RobotTap,
@@ -33,6 +32,7 @@ from services.eval.fleet_scale import (
 ROBOTS = ["r1", "r2", "r3"]  # with a classifier each
 ATTACH = {"r1": "fleet-router", "r2": "fleet-router", "r3": "fleet-router-2", "m2": "fleet-router-2"}
 LEARNERS = ("r1", "r3")  # one on each fleet router
+QUERY_S = 0.5  # the classifiers' start-up query of the fleet (nothing to find: the learners start later)
 FRAMES = 40  # enough for the chained stages to learn categories on both scenes (10 each with this tree)
 
 
