@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -262,7 +263,10 @@ def tcp_bytes(pid: int, peer_port: int) -> tuple[int, int]:
 
 
 def link_bytes(net: LinkedFleetNet) -> dict[str, tuple[int, int]]:
-    """Bytes of each robot router's fleet link and, with linked routers, of each router-to-router link."""
+    """Bytes of each robot router's fleet link and, with linked routers, of each router-to-router link
+    (nothing without ``ss``: the run then reports only the encoded model bytes)."""
+    if shutil.which("ss") is None:
+        return {}
     out = {r: tcp_bytes(net.procs.process(f"{r}-router").pid, net.router_ports[net.attach[r]]) for r in net.robots}
     names = list(net.router_ports)
     for i, name in enumerate(names[1:], start=1):
