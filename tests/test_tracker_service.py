@@ -12,6 +12,7 @@ import zenoh
 
 from common import schema
 from common.config import Params
+from common.launch import alive_nodes
 from tests.conftest import Router
 from tests.test_tracker_pipeline import clusters, walker
 
@@ -138,6 +139,8 @@ def test_tracker_restarted_after_kill_9_issues_no_id_twice(router: Router, zenoh
         assert len(first) >= 5, "ids issued in the first run"
         reserved = TrackIdStore(state / ROBOT / "track-ids.json", ROBOT).load()
         router.kill("tracker")  # SIGKILL: nothing is written at exit
+        # the old token gone first, or the next wait_alive may see it and frame 30 reach no subscriber
+        router.wait_for(lambda: "tracker" not in alive_nodes(zenoh_client, "artrack", ROBOT), 10, "old token gone")
         second = run(range(30, 60))
     finally:
         sub.undeclare()
