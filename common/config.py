@@ -282,17 +282,54 @@ FEATURE_BOUNDS: tuple[tuple[float, float], ...] = (
 )
 
 
+#: The names of the 14 features, in their order (features.py).
+FEATURE_NAMES: tuple[str, ...] = (
+    "n_points", "std", "mad_median", "jump_prev", "jump_next", "width", "linearity", "circularity",
+    "radius", "boundary_length", "boundary_regularity", "mean_curvature", "mean_angular_difference",
+    "mean_speed",
+)
+
+
 class FeatureParams(_Table):
-    """The 14 features of Arras et al. (ICRA 2007), normalised to [0, 1] with fixed bounds."""
+    """The 14 features of Arras et al. (ICRA 2007), normalised to [0, 1] with fixed bounds; optionally made
+    free of the viewpoint (features.py, "Features that transfer"), so that a model means the same on another
+    robot, another scanner resolution and at another range."""
 
     bounds: tuple[tuple[float, float], ...] = Field(FEATURE_BOUNDS, description="[lo, hi] of each of the 14 "
                                                                                  "features (features.py)")
+    viewpoint_free: bool = Field(False, description="n_points becomes the arc the cluster subtends, n·|Δθ|·r̄ "
+                                                    "(m), linearity and circularity the mean (not the sum) "
+                                                    "squared residual, boundary regularity is divided by "
+                                                    "the mean point spacing, and the features of "
+                                                    "`viewpoint_neutral` are set to 0 (features.py)")
+    arc_bounds: tuple[float, float] = Field((0.0, 1.5), description="[lo, hi] of n·|Δθ|·r̄ (m) when "
+                                                                    "viewpoint_free")
+    regularity_bounds: tuple[float, float] = Field((0.0, 1.5), description="[lo, hi] of the boundary "
+                                                                           "regularity ÷ mean spacing when "
+                                                                           "viewpoint_free")
+    residual_bounds: tuple[float, float] = Field((0.0, 0.01), description="[lo, hi] of the mean squared "
+                                                                          "residual of linearity and "
+                                                                          "circularity (m²) when "
+                                                                          "viewpoint_free")
+    # the jumps and the speed describe the background and the robot's motion; the curvature and the angular
+    # difference of neighbouring points are dominated by the range noise against the point spacing (|Δθ|·r)
+    viewpoint_neutral: tuple[str, ...] = Field(
+        ("jump_prev", "jump_next", "mean_speed", "mean_curvature", "mean_angular_difference"),
+        description="features that depend on what lies behind the target or on the robot's motion, set to 0 "
+                    "when viewpoint_free (names of features.py)")
 
     @model_validator(mode="after")
     def _fourteen(self) -> FeatureParams:
         if len(self.bounds) != 14 or any(not (math.isfinite(lo) and math.isfinite(hi) and hi > lo)
                                          for lo, hi in self.bounds):
             raise ValueError("bounds must be 14 finite [lo, hi] pairs with hi > lo")
+        for name, (lo, hi) in (("arc_bounds", self.arc_bounds), ("regularity_bounds", self.regularity_bounds),
+                               ("residual_bounds", self.residual_bounds)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+                raise ValueError(f"{name} must be a finite [lo, hi] with hi > lo")
+        unknown = [n for n in self.viewpoint_neutral if n not in FEATURE_NAMES]
+        if unknown:
+            raise ValueError(f"viewpoint_neutral: unknown features {unknown} (known: {', '.join(FEATURE_NAMES)})")
         return self
 
 
@@ -318,6 +355,9 @@ class VotingParams(_Table):
     forget_amount: float = Field(1.0, ge=0, le=1e6, description="counts forgotten each time")
     mature_belief: float = Field(15.0, ge=0, description="highest belief at which the voting vector is mature: "
                                                          "before it, no category is dominant in a meaningful way")
+    familiar_belief: float = Field(0.0, ge=0, description="a cluster of a dominant category is FAMILIAR only "
+                                                          "when that category's belief is at least this "
+                                                          "(0: every dominant category of a mature vector)")
 
     @model_validator(mode="after")
     def _ordered(self) -> VotingParams:
@@ -402,19 +442,23 @@ class ConfirmRule(_Table):
 class ConfirmationParams(_Table):
     """Confirmation graded by what the classifier says of a track's clusters (section III, eq. 8): a track whose
     hits are mostly of dominant categories (``familiar``) confirms on the familiar rule; one mostly of
-    categories that learned from targets but do not dominate (``outlier``) on the outlier rule; any other
-    (clusters no category fits, categories not voted for yet, a voting vector not yet mature) on the
-    ``unfamiliar`` rule."""
+    categories that learned from targets but do not dominate (``outlier``) on the outlier rule; one mostly of
+    clusters that a mature voting vector does not know (no category fits, or one nobody voted for: a shape
+    never seen moving) on the ``novel`` rule; any other (a voting vector not yet mature: nothing is known)
+    on the ``unfamiliar`` rule. With a fleet model the votes are mature from the first frame, so a shape the
+    fleet has seen moving confirms on ``familiar`` and anything else on ``novel`` (docs/fleet.md)."""
 
     familiar: ConfirmRule = ConfirmRule()
     unfamiliar: ConfirmRule = ConfirmRule()
+    novel: ConfirmRule = ConfirmRule()
     outlier: ConfirmRule = ConfirmRule(enabled=False)
-    min_fraction: float = Field(0.5, ge=0, le=1, description="of a track's hits that make it familiar (outlier)")
+    min_fraction: float = Field(0.5, ge=0, le=1, description="of a track's hits that make it familiar (novel, "
+                                                             "outlier)")
 
     @property
     def window(self) -> int:
         """Frames of history a track keeps: the longest N of the rules."""
-        return max(self.familiar.n, self.unfamiliar.n, self.outlier.n)
+        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n)
 
 
 class ManagementParams(_Table):

@@ -180,8 +180,9 @@ class Moving(Message):
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
 
 
-#: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py)
-FAMILIAR, UNFAMILIAR, OUTLIER = 0, 1, 2
+#: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py); a
+#: receiver that does not know NOVEL (added later) takes it as UNFAMILIAR
+FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL = 0, 1, 2, 3
 
 
 @dataclass
@@ -201,7 +202,7 @@ class Clusters(Message):
     dominant: np.ndarray = array("|b1", ("q",))
     beam_span: np.ndarray = array("<i4", ("q", 2))
     votes: np.ndarray = array("<f8", (None,), bound=("max_categories",))
-    #: FAMILIAR, UNFAMILIAR or OUTLIER per cluster (absent: every cluster UNFAMILIAR)
+    #: FAMILIAR, UNFAMILIAR, OUTLIER or NOVEL per cluster (absent: every cluster UNFAMILIAR)
     evidence: np.ndarray | None = array("|i1", ("q",), optional=True)
     #: the scan's ``Moving.pose_sigma`` (absent: no pose uncertainty known)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)

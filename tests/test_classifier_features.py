@@ -213,3 +213,49 @@ def test_alignment_with_the_s300_geometry_and_negative_increment() -> None:
     turned = align_previous_scan(np.linspace(1, 5, n), a0, inc, np.zeros(3), n, a0, inc,
                                  np.array([0.0, 0.0, 10 * inc]))
     np.testing.assert_allclose(turned[:-10], np.linspace(1, 5, n)[10:], atol=1e-9)
+
+
+def _scan_of_person(distance: float, inc_deg: float, behind: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A person's two legs (radius 0.06 m, 0.3 m apart, a wall ``behind`` m behind them) seen straight ahead
+    from ``distance`` with beams every ``inc_deg`` over 180°, range noise 0.01 m: the normalised features of
+    the cluster of both legs, default and viewpoint-free."""
+    from common.config import FeatureParams
+    from services.classifier.features import feature_bounds, neutral_mask, viewpoint_free_features
+
+    inc = np.deg2rad(inc_deg)
+    n = int(round(np.pi / inc)) + 1
+    ang = -np.pi / 2 + inc * np.arange(n)
+    d = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    ranges = np.full(n, distance + behind)  # the wall behind
+    for cy in (-0.15, 0.15):
+        c = np.array([distance, cy])
+        b = d @ c
+        disc = b * b - (c @ c - 0.06**2)
+        hit = disc >= 0
+        ranges = np.where(hit, np.minimum(ranges, b - np.sqrt(np.where(hit, disc, 0.0))), ranges)
+    ranges = ranges + np.random.default_rng(seed).normal(0.0, 0.01, n)
+    beams = np.flatnonzero(ranges < distance + 0.1)  # the legs' beams
+    pts = ranges[beams, None] * d[beams]
+    offsets = np.array([0, len(beams)])
+    raw = compute_features(pts, offsets, beams, ranges, -np.pi / 2, inc)
+    default = normalise_features(raw)
+    cfg = FeatureParams(viewpoint_free=True)
+    free = normalise_features(viewpoint_free_features(raw, offsets, beams, ranges, inc), feature_bounds(cfg))
+    free[:, neutral_mask(cfg)] = 0.0
+    return default[0], free[0]
+
+
+def test_viewpoint_free_features_transfer_between_range_and_resolution() -> None:
+    """A category learned on a person at 1.5 m, a wall 0.4 m behind, by a 0.25° scanner fits the same person at
+    6 m in the open seen by a 0.5° scanner only with the viewpoint-free features (Fuzzy ART, ρ = 0.85: the L1
+    distance of the two feature vectors must be at most 14·(1 − ρ) = 2.1)."""
+    from services.classifier.fuzzy_art import FuzzyART
+
+    near_d, near_f = _scan_of_person(1.5, 0.25, 0.4, 0)
+    far_d, far_f = _scan_of_person(6.0, 0.5, 3.0, 1)
+    l1_default, l1_free = np.abs(near_d - far_d).sum(), np.abs(near_f - far_f).sum()
+    assert l1_default > 2.1 > l1_free
+    for a, b, fits in ((near_d, far_d, False), (near_f, far_f, True)):
+        art = FuzzyART(rho=0.85, alpha=1e-6, beta=1.0, max_categories=10, dim=14)
+        assert art.learn(a) == 0
+        assert (art.classify(b) == 0) is fits

@@ -58,15 +58,19 @@ def test_dominance_follows_votes_and_forgetting() -> None:
     assert v.dominant(np.array([0, 1])).tolist() == [True, True]
 
 
-def test_category_evidence_familiar_unfamiliar_outlier() -> None:
-    from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
+def test_category_evidence_familiar_novel_outlier() -> None:
+    from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
     from services.classifier.voting import category_evidence
 
     votes = np.array([30.0, 12.0, 0.0])
     cats = np.array([0, 1, -1, 2, 5])  # dominant, voted but not dominant, fits none, never voted, unknown index
     dom = dominant_mask(votes, cats)
-    assert category_evidence(votes, cats, dom, 15.0).tolist() == [FAMILIAR, OUTLIER, UNFAMILIAR, UNFAMILIAR,
-                                                                  UNFAMILIAR]
+    # a mature vector knows which shapes move: what fits none of them, or only a category nobody voted for
+    # (never seen moving), is novel
+    assert category_evidence(votes, cats, dom, 15.0).tolist() == [FAMILIAR, OUTLIER, NOVEL, NOVEL, NOVEL]
+    # a dominant category below the belief threshold is not familiar: the votes have not seen it often enough
+    assert category_evidence(votes, cats, dom, 15.0, familiar_belief=31.0).tolist() == [OUTLIER, OUTLIER, NOVEL,
+                                                                                         NOVEL, NOVEL]
     # an immature voting vector (b_higher < 15) says nothing yet: everything is unfamiliar
     assert category_evidence(votes, cats, dom, 31.0).tolist() == [UNFAMILIAR] * 5
     assert category_evidence(np.zeros(0), cats, np.zeros(5, bool), 15.0).tolist() == [UNFAMILIAR] * 5

@@ -44,8 +44,10 @@ def other_values(value: Any) -> list[Any]:
         changed = [list(r) for r in value]
         changed[0] = [changed[0][0], changed[0][1] + 1.0]
         return [changed]
+    if isinstance(value, list) and value and isinstance(value[0], str):  # names: one fewer
+        return [value[:-1]]
     if isinstance(value, list):
-        return [[0.7, 0.3]]
+        return [[0.7, 0.3]] + ([[value[0], value[1] + 1.0]] if len(value) == 2 else [])
     raise AssertionError(f"no candidate for {value!r}")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ManagementParams, Params
-from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
+from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
 from services.tracker import imm, management
 
 
@@ -67,6 +67,25 @@ def test_confirmation_is_graded_by_what_the_classifier_says() -> None:
     assert _walk(cfg, OUTLIER, 40) is None
     on = Params().with_overrides({"tracker.management.confirmation.outlier.enabled": True}).tracker.management
     assert _walk(on, OUTLIER, 20) == 3
+
+
+def test_a_shape_the_fleet_knows_confirms_sooner_one_it_never_saw_moving_needs_more() -> None:
+    """The fleet rule (docs/fleet.md): familiar clusters (a dominant category of the votes, from the first frame
+    with a fleet model) confirm on fewer hits than today's 4 of 6, novel ones (a mature vector does not know
+    them) on more; an immature vector (a lone robot's first targets) keeps today's rule; a new shape is still
+    confirmed within 3 s (37 frames at 12.5 Hz)."""
+    cfg = Params().with_overrides({"tracker.management.confirmation.familiar.m": 3,
+                                   "tracker.management.confirmation.familiar.n": 4,
+                                   "tracker.management.confirmation.familiar.min_displacement_m": 0.2,
+                                   "tracker.management.confirmation.novel.m": 7,
+                                   "tracker.management.confirmation.novel.n": 8,
+                                   "tracker.management.confirmation.novel.min_displacement_m": 0.5}
+                                  ).tracker.management
+    familiar, unfamiliar, novel = _walk(cfg, FAMILIAR, 40), _walk(cfg, UNFAMILIAR, 40), _walk(cfg, NOVEL, 40)
+    assert (familiar, unfamiliar, novel) == (2, 3, 6)  # 3, 4 and 7 hits
+    assert novel is not None and novel < 37
+    # by default the novel rule is the unfamiliar one (a lone robot's confirmation is unchanged)
+    assert _walk(Params().tracker.management, NOVEL, 40) == _walk(Params().tracker.management, UNFAMILIAR, 40) == 3
 
 
 def test_a_static_object_seen_from_a_robot_that_knows_its_pose_poorly_is_not_confirmed() -> None:

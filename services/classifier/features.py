@@ -25,6 +25,21 @@ uses the aligned previous scan (:func:`align_previous_scan`).
 Normalisation: f' = clip((f − lo) / (hi − lo), 0, 1); +inf maps to 1 (e.g. no neighbouring return, a
 straight line's infinite radius).
 
+Features that transfer (``classifier.features.viewpoint_free``, :func:`viewpoint_free_features`): some of the
+14 describe the viewpoint as much as the object, so a category learned by one robot does not fit the same
+object seen by another. The number of points grows with the beam density (1/|Δθ|) and falls with the range;
+it is replaced by the arc the cluster subtends, n·|Δθ|·r̄ (m, r̄ its mean range: about the object's width
+across the beams, whatever the scanner and the range). Linearity and circularity are sums over the points,
+so they grow with n too: they become the mean squared residual (÷ n). The boundary regularity (the spread
+of the point spacing, which is |Δθ|·r) is divided by the mean spacing (a ratio, range-free). The jump
+distances measure what lies behind the target, the mean speed the radial motion seen from this robot (and
+its own motion), and the mean curvature and angular difference of neighbouring points are dominated by the
+range noise against the point spacing: they are set to 0 (``viewpoint_neutral``), so they carry no
+information and every model agrees on them. The other features (standard deviation, median deviation,
+width, radius, boundary length) are metric shape measures of the points and stay. Categories of robots with different
+scanner presets then mean the same, and a fleet mixes presets in one view (docs/fleet.md); a fleet must
+use the same setting on every robot (the model does not say which features it was learned on).
+
 Clusters with fewer than three points (defined treatment): n = 1: every shape feature is 0 (std, median
 deviation, width, linearity, circularity, radius, boundary length, regularity, curvature, angle);
 n = 2: std, median deviation, width and boundary length are computed, linearity and circularity are 0,
@@ -44,19 +59,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import geometry
-from common.config import FEATURE_BOUNDS
+from common.config import FEATURE_BOUNDS, FEATURE_NAMES, FeatureParams
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-N_FEATURES = 14
-FEATURE_NAMES = (
-    "n_points", "std", "mad_median", "jump_prev", "jump_next", "width", "linearity", "circularity",
-    "radius", "boundary_length", "boundary_regularity", "mean_curvature", "mean_angular_difference",
-    "mean_speed",
-)
+N_FEATURES = len(FEATURE_NAMES)
 #: The fixed normalisation bounds of the table above, (14, 2): [lo, hi] per feature (``classifier.features.bounds``).
 DEFAULT_BOUNDS = np.array(FEATURE_BOUNDS)
+N_POINTS, LINEARITY, CIRCULARITY, BOUNDARY_LENGTH, BOUNDARY_REGULARITY = 0, 6, 7, 9, 10
 
 
 def _segments(offsets: I64) -> tuple[I64, I64, I64]:
@@ -264,3 +275,43 @@ def normalise_features(raw: F64, bounds: F64 | None = None) -> F64:
     x = (np.asarray(raw, dtype=float) - lo) / (hi - lo)
     x = np.where(np.isnan(x), 0.0, x)
     return np.clip(x, 0.0, 1.0)
+
+
+def viewpoint_free_features(raw: F64, offsets: I64, beams: I64, ranges: F64, angle_increment: float) -> F64:
+    """The raw features (q, 14) with the viewpoint taken out (module docstring, "Features that transfer"):
+    n → n·|Δθ|·r̄, r̄ the mean range of the cluster's beams; linearity, circularity → ÷ n; regularity →
+    regularity ÷ mean point spacing (0 below three points). Their bounds are :func:`feature_bounds`'s; the
+    neutral features are zeroed after normalisation (:func:`neutral_mask`)."""
+    out = np.array(raw, dtype=float, copy=True)
+    q = out.shape[0]
+    if q == 0:
+        return out
+    counts, seg, _ = _segments(np.asarray(offsets, dtype=np.int64))
+    r = np.asarray(ranges, dtype=float)[np.asarray(beams, dtype=np.int64)]
+    ok = np.isfinite(r)
+    n_ok = np.bincount(seg[ok], minlength=q).astype(float)
+    r_mean = np.divide(_segment_sum(r[ok], seg[ok], q), n_ok, out=np.zeros(q), where=n_ok > 0)
+    out[:, LINEARITY] = out[:, LINEARITY] / counts
+    out[:, CIRCULARITY] = out[:, CIRCULARITY] / counts
+    out[:, N_POINTS] = counts * abs(float(angle_increment)) * r_mean
+    edges = (counts - 1).astype(float)
+    spacing = np.divide(out[:, BOUNDARY_LENGTH], edges, out=np.zeros(q), where=edges > 0)
+    out[:, BOUNDARY_REGULARITY] = np.divide(out[:, BOUNDARY_REGULARITY], spacing, out=np.zeros(q),
+                                            where=(counts >= 3) & (spacing > 0))
+    return out
+
+
+def feature_bounds(cfg: FeatureParams) -> F64:
+    """The normalisation bounds (14, 2) of the tree: ``bounds``, with the viewpoint-free features' own when
+    ``viewpoint_free``."""
+    b = np.asarray(cfg.bounds, dtype=float).copy()
+    if cfg.viewpoint_free:
+        b[N_POINTS] = cfg.arc_bounds
+        b[BOUNDARY_REGULARITY] = cfg.regularity_bounds
+        b[LINEARITY] = b[CIRCULARITY] = cfg.residual_bounds
+    return b
+
+
+def neutral_mask(cfg: FeatureParams) -> NDArray[np.bool_]:
+    """(14,) True for the features set to 0 (``viewpoint_neutral``, only when ``viewpoint_free``)."""
+    return np.array([cfg.viewpoint_free and name in cfg.viewpoint_neutral for name in FEATURE_NAMES])

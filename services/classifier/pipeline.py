@@ -27,7 +27,10 @@ from services.classifier.features import (
     N_FEATURES,
     align_previous_scan,
     compute_features,
+    feature_bounds,
+    neutral_mask,
     normalise_features,
+    viewpoint_free_features,
 )
 from services.classifier.fuzzy_art import (
     FuzzyART,
@@ -62,7 +65,8 @@ class ClassifierStage:
     def __init__(self, params: Params | None = None, robot: str = "robot") -> None:
         self.params = params or Params()
         self.config = self.params.classifier
-        self._bounds = np.asarray(self.config.features.bounds, dtype=float)
+        self._bounds = feature_bounds(self.config.features)
+        self._neutral = neutral_mask(self.config.features)
         self.robot = robot
         self.art = FuzzyART.from_config(self.config.fuzzy_art, N_FEATURES)
         self.voting = VotingVector(self.config.voting)
@@ -159,11 +163,15 @@ class ClassifierStage:
                 dt = float(msg.stamp - p.stamp)
         raw = compute_features(cs.points, cs.offsets, cs.beams, ranges, msg.angle_min, msg.angle_increment,
                                prev_aligned, dt)
+        if cfg.features.viewpoint_free:
+            raw = viewpoint_free_features(raw, cs.offsets, cs.beams, ranges, msg.angle_increment)
         x = normalise_features(raw, self._bounds)
+        x[:, self._neutral] = 0.0
         view = self.view()
         category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
-        evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief)
+        evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
+                                     cfg.voting.familiar_belief)
         self._prev = msg
         self._history[int(msg.scan_seq)] = x
         while len(self._history) > cfg.feature_history:

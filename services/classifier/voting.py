@@ -8,10 +8,14 @@ A cluster without a category (-1) is never dominant. With no votes at all (b_hig
 written makes every existing category dominant; that is kept (nothing has been ruled out yet).
 
 What the votes say of a cluster, for the tracker's confirmation (:func:`category_evidence`): once the voting
-vector is mature (b_higher ≥ ``mature_belief``), a cluster of a dominant category is ``FAMILIAR`` (a shape that
-verified targets keep having) and one of a category that verified targets have voted for but that does not
-dominate is an ``OUTLIER`` (the paper's outlier clusters). A cluster that fits no category, one of a category
-nobody has voted for yet, and every cluster while the voting vector is immature are ``UNFAMILIAR``.
+vector is mature (b_higher ≥ ``mature_belief``), a cluster of a dominant category whose belief is at least
+``familiar_belief`` is ``FAMILIAR`` (a shape that verified targets keep having), one of a category that
+verified targets have voted for but that does not dominate (or dominates below ``familiar_belief``) is an
+``OUTLIER`` (the paper's outlier clusters), and one that fits no category or is of a category nobody has
+voted for is ``NOVEL`` (a shape never seen moving: the votes know shapes, and this is none of them). While
+the voting vector is immature every cluster is ``UNFAMILIAR`` (nothing is known yet). A fleet view's votes
+are those of the robots that learned them, so a robot that joins a fleet knows from its first frame which
+shapes move.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import VotingParams
-from common.schema import FAMILIAR, OUTLIER, UNFAMILIAR
+from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
 
 F64 = NDArray[np.float64]
 
@@ -38,18 +42,20 @@ def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 1
 
 
 def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDArray[np.bool_],
-                      mature_belief: float) -> NDArray[np.int8]:
-    """FAMILIAR, UNFAMILIAR or OUTLIER for each cluster (module docstring)."""
+                      mature_belief: float, familiar_belief: float = 0.0) -> NDArray[np.int8]:
+    """FAMILIAR, UNFAMILIAR, OUTLIER or NOVEL for each cluster (module docstring)."""
     b = np.asarray(votes, dtype=float)
     c = np.asarray(categories, dtype=np.int64)
     out = np.full(c.shape, UNFAMILIAR, dtype=np.int8)
-    if b.size == 0:
+    if b.size == 0 or b.max() < mature_belief:
         return out
     known = (c >= 0) & (c < b.size)
-    voted = known & (b[np.where(known, c, 0)] > 0)
-    if b.max() >= mature_belief:
-        out[np.asarray(dominant, dtype=bool) & known] = FAMILIAR
-        out[voted & ~np.asarray(dominant, dtype=bool)] = OUTLIER
+    bc = np.where(known, b[np.where(known, c, 0)], 0.0)
+    voted = known & (bc > 0)
+    familiar = np.asarray(dominant, dtype=bool) & known & (bc >= familiar_belief)
+    out[~voted] = NOVEL
+    out[voted & ~familiar] = OUTLIER
+    out[familiar] = FAMILIAR
     return out
 
 

@@ -479,6 +479,174 @@ def benefit(out: Path, seeds: list[int], duration_s: float, a_duration_s: float 
     return {"runs": runs, "summary": summary}
 
 
+# --------------------------------------------------------------------------- the fleet benefit, in process
+
+#: Dev pairs of the in-process benefit (A learns on the first, B runs the second; B's scene never seen by A):
+#: augmented real recordings and procedural suite scenes of development seeds (`artrack scenarios generate`).
+DEFAULT_PAIRS = (
+    "augment_corridor_keep:augment_mir_legs_front",
+    "augment_mir_legs_front:augment_tamu_example2",
+    "augment_tamu_example2:augment_leigh_negative_2",
+    "augment_leigh_negative_2:augment_mit_csail",
+    "augment_mit_csail:augment_corridor_keep",
+    "gen:0:gen:1", "gen:2:gen:3", "gen:4:gen:5", "gen:6:gen:7", "gen:8:gen:9",
+)
+DEV_SEEDS = range(100)  # development seeds of the procedural suite: never tune on the reporting ones
+
+
+def split_pair(pair: str, scenes: Path) -> tuple[str, str]:
+    """"A:B" into two sources; "gen:N" is procedural scene N (development seeds only), written to ``scenes``."""
+    from services.sim.generate import generate_scenario, scenario_file_name
+
+    parts = pair.split(":")
+    out: list[str] = []
+    while parts:
+        head = parts.pop(0)
+        if head == "gen" and parts:
+            seed = int(parts.pop(0))
+            if seed not in DEV_SEEDS:
+                raise ValueError(f"gen:{seed}: only development seeds 0–99")
+            scenes.mkdir(parents=True, exist_ok=True)
+            path = scenes / scenario_file_name(seed)
+            path.write_text(generate_scenario(seed))
+            out.append(str(path))
+        else:
+            out.append(head)
+    if len(out) != 2:
+        raise ValueError(f"pair {pair!r}: expected A:B")
+    return out[0], out[1]
+FIRST_S = 60.0  # B's first minute
+
+
+def _chain(robot: str, src: Any, params: Params) -> Any:
+    from services.eval.chain import Chain
+
+    return Chain(robot, params)
+
+
+def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tuple[str, ...] = ()) -> tuple[
+        schema.Model, dict[str, Any]]:
+    """Robot A: the whole of ``source`` through the in-process chain; its final model (as it would publish
+    it) and what it saw (kinds of its targets)."""
+    from services.eval.run import source_params
+    from services.eval.sources import open_source
+
+    src = open_source(source, robot=robot)
+    params = source_params(src, files=params_files, sets=sets)
+    chain = _chain(robot, src, params)
+    kinds: set[str] = set()
+    # until the targets are out of sight, as the distributed harness (targets_gone_frame): after it nothing
+    # is learned, and forgetting would only lower the votes that A publishes
+    hit = [i for i, f in enumerate(src.frames) if f.beam_hit is not None and np.any(f.beam_hit > 0)]
+    frames = src.frames[:hit[-1] + 1] if hit else src.frames
+    for f in frames:
+        chain.step(f.scan, f.odom)
+        if f.targets is not None:
+            kinds.update(k for k in f.targets.kinds if k != "unknown")
+    model = chain.classifier.model()
+    return model, {"source": src.name, "frames": len(frames), "kinds": sorted(kinds),
+                   "categories": int(len(model.votes)), "max_vote": float(max(model.votes, default=0.0))}
+
+
+def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, sender: str, sets: tuple[str, ...],
+                     params_files: tuple[str, ...] = (), first_s: float = FIRST_S) -> dict[str, Any]:
+    """Robot B: the first ``first_s`` of ``source`` through the in-process chain, its classifier started from
+    ``fleet_model`` (encoded and decoded, merged by ``on_fleet_model`` as the classifier service does with a
+    model of robot ``sender``) or alone. Its metrics, the first confirmed track of each kind, and the fraction
+    of its clusters on each kind of true target that fall into the fleet's categories."""
+    from services.classifier.pipeline import classify_with
+    from services.classifier.fuzzy_art import l1_rows
+    from services.eval.run import score, source_params
+    from services.eval.scoring import RunLog, ScoringConfig
+    from services.eval.sources import open_source
+
+    probe = open_source(source, robot=robot, max_frames=1)
+    src = open_source(source, robot=robot, max_frames=int(round(first_s * probe.rate_hz)))
+    params = source_params(src, files=params_files, sets=sets)
+    chain = _chain(robot, src, params)
+    if fleet_model is not None:
+        msg = schema.decode(schema.encode(fleet_model), schema.Model, params.limits)
+        chain.classifier.on_fleet_model(msg, sender=sender)
+    fleet_w = np.zeros((0, 28)) if fleet_model is None else np.asarray(fleet_model.weights, dtype=float)
+    fleet_norm = l1_rows(fleet_w) if len(fleet_w) else np.zeros(0)
+    in_fleet: dict[str, list[int]] = {}
+    log = RunLog(funnel_gate_m=GATE_M)
+    first_frame = FirstConfirmed()  # the distributed harness's measure, on the same messages
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        if f.truth is not None:
+            first_frame.on_truth(f.truth)
+            first_frame.on_tracks(out.tracks, src.rate_hz)
+        log.add(f.frame, f.stamp, tracks=out.tracks, moving=out.moving, clusters=out.clusters,
+                verified=out.verified, targets=f.targets, true_pose=f.true_pose, beam_hit=f.beam_hit)
+        cl, tg = out.clusters, f.targets
+        if fleet_model is None or tg is None or len(tg.ids) == 0 or len(cl.cog) == 0:
+            continue
+        state = np.zeros((len(cl.cog), 5))
+        state[:, 0], state[:, 2] = cl.cog[:, 0], cl.cog[:, 1]
+        cog, _ = to_truth_frame(state, np.asarray(cl.pose), f.true_pose)
+        d = np.sqrt(((cog[:, None, :] - tg.xy[None, :, :]) ** 2).sum(axis=-1))
+        near = d.min(axis=1) <= GATE_M
+        cats = classify_with(fleet_w, fleet_norm, np.asarray(cl.features), params.classifier.fuzzy_art)
+        for i in np.flatnonzero(near):
+            kind = tg.kinds[int(d[i].argmin())]
+            in_fleet.setdefault(kind, [0, 0])
+            in_fleet[kind][0] += int(cats[i] >= 0)
+            in_fleet[kind][1] += 1
+    metrics = score(log, src, ScoringConfig(gate_m=GATE_M))
+    t0 = src.frames[0].stamp if src.frames else 0.0
+    first: dict[str, float | None] = {}
+    for t in metrics.get("time_to_track_s", {}).values():
+        k, seen, tracked = t["kind"], t["first_seen_s"], t["tracked_s"]
+        if k == "unknown":
+            continue
+        first.setdefault(k, None)
+        if np.isfinite(tracked):
+            delay = float(tracked - seen)
+            first[k] = delay if first[k] is None else min(first[k], delay)  # type: ignore[type-var]
+    return {
+        "source": src.name, "fleet": fleet_model is not None, "frames": src.n_frames,
+        "duration_s": round(src.n_frames / src.rate_hz, 2), "t0": t0,
+        "false_tracks": metrics.get("false_tracks"), "tracks_confirmed": metrics.get("tracks_confirmed"),
+        "static_tracks": metrics.get("static_tracks"), "mota_visible": metrics.get("mota_visible"),
+        "first_tracked_delay_s": {k: None if v is None else round(v, 3) for k, v in sorted(first.items())},
+        "first_confirmed_frame": dict(first_frame.tracked),
+        "clusters_in_fleet_categories": {k: v for k, v in sorted(in_fleet.items())},
+    }
+
+
+def benefit_in_process(out: Path, pairs: list[str], sets: tuple[str, ...], params_files: tuple[str, ...] = (),
+                       first_s: float = FIRST_S) -> dict[str, Any]:
+    """For each pair "A:B": A learns on its scene until its targets are out of sight; B's first minute with
+    A's model and alone."""
+    runs: list[dict[str, Any]] = []
+    for pair in pairs:
+        a_src, b_src = split_pair(pair, out / "scenes")
+        model, a_info = learn_model(a_src, "r1", sets, params_files)
+        fleet = run_b_in_process(b_src, "r2", model, "r1", sets, params_files, first_s)
+        alone = run_b_in_process(b_src, "r2", None, "r1", sets, params_files, first_s)
+        kinds = [k for k in a_info["kinds"] if k in fleet["first_tracked_delay_s"]]
+        row = {"pair": pair, "a": a_info, "fleet": fleet, "alone": alone, "kinds_a_has_seen": kinds}
+        runs.append(row)
+        print(jsonio.dumps({"pair": pair, "false_tracks": [fleet["false_tracks"], alone["false_tracks"]],
+                            "first": {k: [fleet["first_tracked_delay_s"][k], alone["first_tracked_delay_s"][k]]
+                                      for k in kinds},
+                            "in_fleet": fleet["clusters_in_fleet_categories"]}), file=sys.stderr, flush=True)
+    ft_f = sum(r["fleet"]["false_tracks"] or 0 for r in runs)
+    ft_a = sum(r["alone"]["false_tracks"] or 0 for r in runs)
+    ratios = []
+    for r in runs:
+        for k in r["kinds_a_has_seen"]:
+            f, a = r["fleet"]["first_tracked_delay_s"][k], r["alone"]["first_tracked_delay_s"][k]
+            if f is not None and a is not None and a > 0:
+                ratios.append(f / a)
+    summary = {"false_tracks_fleet": ft_f, "false_tracks_alone": ft_a,
+               "false_tracks_change": round(ft_f / ft_a - 1.0, 3) if ft_a else None,
+               "first_track_ratio_median": round(statistics.median(ratios), 3) if ratios else None,
+               "first_track_ratios": [round(x, 3) for x in ratios]}
+    return {"pairs": pairs, "sets": list(sets), "first_s": first_s, "runs": runs, "summary": summary}
+
+
 # --------------------------------------------------------------------------- command
 
 
@@ -495,6 +663,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="scenario files of r1 and r2 (default fleet_robot_a.toml, fleet_robot_b.toml)")
     b = sub.add_parser("benefit", help="robot B's first confirmed tracks with and without robot A's model")
     b.add_argument("--out", type=Path, required=True)
+    b.add_argument("--in-process", action="store_true",
+                   help="the in-process chain on pairs of scenes (--pairs), B's classifier started from A's final "
+                        "model as the classifier service merges it; false tracks in B's first minute, first "
+                        "confirmed track of each kind A has seen, clusters in A's categories")
+    b.add_argument("--pairs", nargs="+", default=list(DEFAULT_PAIRS), metavar="A:B",
+                   help="with --in-process: scenario (or recording) of A and of B, by name or path")
+    b.add_argument("--first", type=float, default=FIRST_S, help="with --in-process: B's seconds (default 60)")
     b.add_argument("--seeds", type=int, nargs="+", default=[10, 11, 12])
     b.add_argument("--duration", type=float, default=40.0, help="simulated seconds of robot B (default 40)")
     b.add_argument("--a-duration", type=float, default=None,
@@ -509,7 +684,11 @@ def main(argv: list[str] | None = None) -> int:
         print(jsonio.dumps(two_robot_run(args.out, args.duration, args.speed, params, scenarios), indent=2))
         return 0
     out: Path = args.out.resolve()
-    result = benefit(out, args.seeds, args.duration, args.a_duration, params)
+    if args.in_process:
+        out.mkdir(parents=True, exist_ok=True)
+        result = benefit_in_process(out, args.pairs, tuple(args.set_params or ()), tuple(args.params or ()), args.first)
+    else:
+        result = benefit(out, args.seeds, args.duration, args.a_duration, params)
     (out / "benefit.json").write_text(jsonio.dumps(result, indent=2) + "\n")
     print(jsonio.dumps(result, indent=2))
     return 0
