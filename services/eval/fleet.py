@@ -554,8 +554,8 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
     ``fleet_model`` (encoded and decoded, merged by ``on_fleet_model`` as the classifier service does with a
     model of robot ``sender``) or alone. Its metrics, the first confirmed track of each kind, and the fraction
     of its clusters on each kind of true target that fall into the fleet's categories."""
-    from services.classifier.pipeline import classify_with
     from services.classifier.fuzzy_art import l1_rows
+    from services.classifier.pipeline import classify_with
     from services.eval.run import score, source_params
     from services.eval.scoring import RunLog, ScoringConfig
     from services.eval.sources import open_source
