@@ -489,7 +489,9 @@ DEFAULT_PAIRS = (
     "augment_tamu_example2:augment_leigh_negative_2",
     "augment_leigh_negative_2:augment_mit_csail",
     "augment_mit_csail:augment_corridor_keep",
-    "gen:0:gen:1", "gen:2:gen:3", "gen:4:gen:5", "gen:6:gen:7", "gen:8:gen:9",
+    "gen:0:gen:3", "gen:3:gen:10", "gen:4:gen:15", "gen:15:gen:17", "gen:17:gen:16", "gen:10:gen:1",
+    "gen:11:gen:18", "gen:13:gen:19",
+    "paper:new_shape",  # B's cart (0.9 m × 0.6 m, from 30 s) is a shape A never saw
 )
 DEV_SEEDS = range(100)  # development seeds of the procedural suite: never tune on the reporting ones
 
@@ -537,8 +539,14 @@ def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tu
     kinds: set[str] = set()
     # until the targets are out of sight, as the distributed harness (targets_gone_frame): after it nothing
     # is learned, and forgetting would only lower the votes that A publishes
-    hit = [i for i, f in enumerate(src.frames) if f.beam_hit is not None and np.any(f.beam_hit > 0)]
-    frames = src.frames[:hit[-1] + 1] if hit else src.frames
+    if src.kind == "scenario":  # the simulator's own beams (all the telegram's, not only the field of view)
+        from services.sim.simulator import Simulator
+
+        hit = [f.index for f in Simulator(src.scenario, telegrams=False).frames() if np.any(f.beam_hit > 0)]
+        frames = src.frames[:hit[-1] + 1] if hit else src.frames
+    else:
+        hit = [i for i, f in enumerate(src.frames) if f.beam_hit is not None and np.any(f.beam_hit > 0)]
+        frames = src.frames[:hit[-1] + 1] if hit else src.frames
     for f in frames:
         chain.step(f.scan, f.odom)
         if f.targets is not None:
@@ -611,6 +619,9 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
         "static_tracks": metrics.get("static_tracks"), "mota_visible": metrics.get("mota_visible"),
         "first_tracked_delay_s": {k: None if v is None else round(v, 3) for k, v in sorted(first.items())},
         "first_confirmed_frame": dict(first_frame.tracked),
+        "targets": {i: {"kind": t["kind"], "first_seen_s": round(t["first_seen_s"], 3),
+                        "delay_s": round(t["delay_s"], 3) if np.isfinite(t["delay_s"]) else None}
+                    for i, t in metrics.get("time_to_track_s", {}).items() if t["kind"] != "unknown"},
         "clusters_in_fleet_categories": {k: v for k, v in sorted(in_fleet.items())},
     }
 
