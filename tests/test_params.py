@@ -216,3 +216,18 @@ def test_the_stages_use_what_the_tree_says() -> None:
                 confirmed_at[m] = k
                 break
     assert confirmed_at[2] < confirmed_at[4]
+
+
+def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
+    """deploy/fleet/fleet-rule.toml (docs/fleet.md): viewpoint-free features, familiar clusters on fewer hits
+    than today's 4 of 6, novel ones on more."""
+    from pathlib import Path
+
+    from common.config import load_params
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "fleet" / "fleet-rule.toml"
+    p = load_params(files=[path])
+    conf = p.tracker.management.confirmation
+    assert p.classifier.features.viewpoint_free
+    assert (conf.familiar.m, conf.familiar.n) == (3, 4) and (conf.novel.m, conf.novel.n) == (6, 8)
+    assert (conf.unfamiliar.m, conf.unfamiliar.n) == (4, 6)  # a lone robot's first targets: as before
