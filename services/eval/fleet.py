@@ -3,6 +3,7 @@ real processes on loopback (:class:`common.launch.Launcher`), watched from the l
 
     python -m services.eval.fleet run --out /tmp/artrack-fleet [--duration 60] [--speed 1000]
     python -m services.eval.fleet benefit --out /tmp/artrack-benefit [--seeds 10 11 12] [--duration 40]
+    python -m services.eval.fleet benefit --in-process --out DIR [--pairs A:B ...] [--params FILE]
 
 Both make the certificates and configurations with ``deploy/fleet/make_fleet.py`` (robots r1 and r2, a
 laptop; the operator's tool for a real fleet), start ``artrack router`` with ``fleet-router.json5``
@@ -26,6 +27,12 @@ seed) seen by two observers.
   both, the laptop-side watcher pairs B's ``Tracks`` with the simulator's ``Truth`` of the same scan and
   records the first frame at which a confirmed track lies within 0.5 m of a target of each kind (person,
   robot), in the world frame. Prints one JSON object (also written to ``--out/benefit.json``).
+- ``benefit --in-process``: the same question on pairs of scenes "A:B" (scenarios, augmented recordings,
+  ``gen:N`` procedural development scenes) with the in-process chain (:func:`benefit_in_process`): A learns,
+  B's classifier starts from A's final model merged as the classifier service merges it; B's false tracks in
+  its first minute, its first confirmed track of each kind A has seen, and how many of its clusters on true
+  targets fall into A's categories, fleet and alone. On the two-robot scenario it gives the distributed
+  harness's first confirmed frames (docs/fleet.md).
 
 Everything is watched from the laptop: a client with ``laptop-client.json5`` on the fleet router, which may
 read the whole fleet and publish nothing. The pieces (:class:`FleetNet`, :class:`RobotPipeline`,
@@ -520,22 +527,17 @@ def split_pair(pair: str, scenes: Path) -> tuple[str, str]:
 FIRST_S = 60.0  # B's first minute
 
 
-def _chain(robot: str, src: Any, params: Params) -> Any:
-    from services.eval.chain import Chain
-
-    return Chain(robot, params)
-
-
 def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tuple[str, ...] = ()) -> tuple[
         schema.Model, dict[str, Any]]:
     """Robot A: the whole of ``source`` through the in-process chain; its final model (as it would publish
     it) and what it saw (kinds of its targets)."""
+    from services.eval.chain import Chain
     from services.eval.run import source_params
     from services.eval.sources import open_source
 
     src = open_source(source, robot=robot)
     params = source_params(src, files=params_files, sets=sets)
-    chain = _chain(robot, src, params)
+    chain = Chain(robot, params)
     kinds: set[str] = set()
     # until the targets are out of sight, as the distributed harness (targets_gone_frame): after it nothing
     # is learned, and forgetting would only lower the votes that A publishes
@@ -564,6 +566,7 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
     of its clusters on each kind of true target that fall into the fleet's categories."""
     from services.classifier.fuzzy_art import l1_rows
     from services.classifier.pipeline import classify_with
+    from services.eval.chain import Chain
     from services.eval.run import score, source_params
     from services.eval.scoring import RunLog, ScoringConfig
     from services.eval.sources import open_source
@@ -571,7 +574,7 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
     probe = open_source(source, robot=robot, max_frames=1)
     src = open_source(source, robot=robot, max_frames=int(round(first_s * probe.rate_hz)))
     params = source_params(src, files=params_files, sets=sets)
-    chain = _chain(robot, src, params)
+    chain = Chain(robot, params)
     if fleet_model is not None:
         msg = schema.decode(schema.encode(fleet_model), schema.Model, params.limits)
         chain.classifier.on_fleet_model(msg, sender=sender)
