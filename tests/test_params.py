@@ -44,8 +44,10 @@ def other_values(value: Any) -> list[Any]:
         changed = [list(r) for r in value]
         changed[0] = [changed[0][0], changed[0][1] + 1.0]
         return [changed]
+    if isinstance(value, list) and value and isinstance(value[0], str):  # names: one fewer
+        return [value[:-1]]
     if isinstance(value, list):
-        return [[0.7, 0.3]]
+        return [[0.7, 0.3]] + ([[value[0], value[1] + 1.0]] if len(value) == 2 else [])
     raise AssertionError(f"no candidate for {value!r}")
 
 
@@ -214,3 +216,18 @@ def test_the_stages_use_what_the_tree_says() -> None:
                 confirmed_at[m] = k
                 break
     assert confirmed_at[2] < confirmed_at[4]
+
+
+def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
+    """deploy/fleet/fleet-rule.toml (docs/fleet.md): viewpoint-free features, familiar clusters on fewer hits
+    than today's 4 of 6, novel ones on more."""
+    from pathlib import Path
+
+    from common.config import load_params
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "fleet" / "fleet-rule.toml"
+    p = load_params(files=[path])
+    conf = p.tracker.management.confirmation
+    assert p.classifier.features.viewpoint_free
+    assert (conf.familiar.m, conf.familiar.n) == (3, 4) and (conf.novel.m, conf.novel.n) == (6, 8)
+    assert (conf.unfamiliar.m, conf.unfamiliar.n) == (4, 6)  # a lone robot's first targets: as before
