@@ -14,13 +14,14 @@ confirmation rules):
   1. the classifier's word on its clusters (paper section III, eq. 8; ``Clusters.evidence``): a track is
      FAMILIAR when at least ``confirmation.min_fraction`` of its hits in the window were clusters of a
      dominant category of a mature voting vector, else an OUTLIER when that many were of categories that
-     verified targets voted for but that do not dominate (or fit no category when none can be learned), else
+     verified targets voted for but that do not dominate, else
      NOVEL when that many were clusters a mature voting vector does not know (no category fits, or one nobody
      voted for: a shape never seen moving), else UNFAMILIAR (nothing is known yet: the first targets teach
      the classifier). Each kind has its own rule (``confirmation.familiar``, ``.unfamiliar``, ``.novel``,
      ``.outlier``), so that a shape the votes know (the robot's own, or the fleet's from the first frame)
      confirms quickly, an unknown one on more evidence (a new shape is still learned on-line), and an
-     outlier on much more or never;
+     outlier on much more or never. By default familiar, unfamiliar and novel are the same rule (graded ones
+     cost a lone robot; ``deploy/fleet/fleet-rule.toml`` grades them for a fleet) and outlier is off;
   2. M-of-N of that rule: at least ``m`` hits in its last ``n`` frames;
   3. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
      was born on and its cluster of this frame (measured positions, not predictions) is at least the rule's
