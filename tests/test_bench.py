@@ -87,6 +87,15 @@ def test_distributed_run_answered_every_scan(bench: dict) -> None:
     assert bench["rss_mb_max"] == max(bench["rss_mb"].values()) and bench["rss_after_s"] > 0
 
 
+def test_the_procedural_suite_median_is_of_every_scene_with_its_own_scanner(bench: dict) -> None:
+    suite = bench["pipeline_fps_suite"]
+    assert set(suite["by_seed"]) == {"0", "1"}  # the quick run's seeds
+    assert all(positive(v) for v in suite["by_seed"].values())
+    runs = bench["spread"]["pipeline_fps_suite.median"]["runs"]  # each run's median over the scenes
+    assert len(runs) == 3 and suite["median"] == pytest.approx(sorted(runs)[1])
+    assert bench["goals"]["pipeline_fps_suite.median"]["goal"] == ">= 250"
+
+
 @pytest.mark.timeout(300)
 def test_the_1081_beam_scanner_runs_in_process_and_distributed(bench: dict) -> None:
     assert positive(bench["pipeline_fps_1081"]) and positive(bench["stage_fps_1081"]["background"])

@@ -72,6 +72,7 @@ RATE_HZ = 12.5
 GOALS: tuple[tuple[str, str, float], ...] = (
     ("pipeline_fps", ">=", 300.0),
     ("pipeline_fps_1081", ">=", 150.0),
+    ("pipeline_fps_suite.median", ">=", 250.0),
     ("latency_ms.p99", "<=", 10.0),
     ("latency_ms_busy_core.p99", "<=", 10.0),
     ("cpu_share", "<=", 0.10),
@@ -108,6 +109,9 @@ class BenchConfig:
     imm_steps: int = 1000
     art_samples: int = 3000
     geometry_frames: int = 600  # frames of the 541- and 1081-beam pipelines
+    #: development seeds of the procedural suite (`artrack scenarios generate`), and the frames of each
+    suite_seeds: tuple[int, ...] = tuple(range(10))
+    suite_frames: int = 300
     latency_s: float = 30.0  # one latency window
     latency_warmup_s: float = 2.0
     wide_latency_s: float = 20.0  # the 1081-beam stream at 25 Hz
@@ -123,6 +127,7 @@ class BenchConfig:
     def quick_config(cls) -> BenchConfig:
         return cls(pipeline_frames=80, runs=3, tracker_frames=12, tracker_targets=(1, 10, 50, 200),
                    stonesoup_frames=3, stonesoup_frames_50=2, imm_steps=100, art_samples=300, geometry_frames=30,
+                   suite_seeds=(0, 1), suite_frames=10,
                    latency_s=1.0, latency_warmup_s=0.5, wide_latency_s=1.0, quick=True)
 
 
@@ -283,6 +288,50 @@ def bench_pipeline(frames: Frames, params: Params, variants: bool = True) -> dic
         cpu, wall = t.rate(len(frames.scans))
         suffix = ("" if wire else "_no_wire") + ("" if icp else "_no_icp")
         out[f"pipeline_fps{suffix}"], out[f"pipeline_fps{suffix}_wall"] = cpu, wall
+    return out
+
+
+@dataclass
+class SuiteScene:
+    """One procedural scene's frames and its parameter tree (its own scanner)."""
+
+    seed: int
+    params: Params
+    scans: list[schema.Scan]
+    odoms: list[list[schema.Odom]]
+
+
+def suite_scenes(cfg: BenchConfig) -> list[SuiteScene]:
+    """The first ``suite_frames`` frames of each procedural scene of ``suite_seeds`` (generated, then read as
+    `artrack eval` reads a scenario file), each with its own scanner in the tree (services/eval/run.py)."""
+    import tempfile
+
+    from services.eval.sources import open_source
+    from services.sim.generate import generate_scenario, scenario_file_name
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="artrack-bench-suite-") as tmp:
+        for seed in cfg.suite_seeds:
+            path = Path(tmp) / scenario_file_name(seed)
+            path.write_text(generate_scenario(seed))
+            src = open_source(str(path), robot=ROBOT, max_frames=cfg.suite_frames)
+            params = cfg.params.with_overrides({f"scanner.{k}": v for k, v in src.params_base["scanner"].items()})
+            out.append(SuiteScene(seed, params, [f.scan for f in src.frames], [list(f.odom) for f in src.frames]))
+    return out
+
+
+def bench_suite(scenes: list[SuiteScene]) -> dict[str, float]:
+    """The whole chain (with encoding, as ``pipeline_fps``) on each suite scene: CPU frames/s by seed."""
+    from services.eval.chain import Chain
+
+    out: dict[str, float] = {}
+    for sc in scenes:
+        chain = Chain(ROBOT, sc.params)
+        t = Timer()
+        with t():
+            for scan, odoms in zip(sc.scans, sc.odoms, strict=True):
+                chain.step(scan, odoms)
+        out[str(sc.seed)] = t.rate(len(sc.scans))[0]
     return out
 
 
@@ -521,6 +570,7 @@ class Inputs:
 
     main: Simulated
     geometries: dict[int, Simulated]
+    suite: list[SuiteScene] = field(default_factory=list)
 
 
 def inprocess_run(cfg: BenchConfig, inputs: Inputs, log: Callable[[str], None]) -> tuple[dict[str, float],
@@ -556,6 +606,12 @@ def inprocess_run(cfg: BenchConfig, inputs: Inputs, log: Callable[[str], None]) 
         flat[f"stage_fps_{beams}.decode"] = g_dec
         for s in g_stages.fps:
             flat[f"stage_fps_{beams}.{s}"] = g_stages.fps[s]
+    if inputs.suite:
+        log(f"  pipeline on {len(inputs.suite)} procedural suite scenes")
+        by_seed = bench_suite(inputs.suite)
+        for seed, fps in by_seed.items():
+            flat[f"pipeline_fps_suite.by_seed.{seed}"] = fps
+        flat["pipeline_fps_suite.median"] = float(np.median(list(by_seed.values())))
     log(f"  tracker: {', '.join(map(str, cfg.tracker_targets))} targets in clutter")
     for n in cfg.tracker_targets:
         hz = float(tracker_updates_per_s(n, cfg.tracker_frames, cfg.seed, repeats=1))
@@ -647,7 +703,8 @@ def run_suite(cfg: BenchConfig, log: Callable[[str], None]) -> dict[str, Any]:
             continue
         n = max(cfg.geometry_frames, wide_needed if (b == WIDE and cfg.distributed) else 0)
         geometries[b] = simulate(scenario_geometry(cfg.scenario, b), n)
-    inputs = Inputs(main, geometries)
+    log(f"simulating: procedural suite seeds {', '.join(map(str, cfg.suite_seeds))} ({cfg.suite_frames} frames each)")
+    inputs = Inputs(main, geometries, suite_scenes(cfg))
     flats, details, loads = [], [], [load_average()]
     for r in range(cfg.runs):
         log(f"in-process run {r + 1} of {cfg.runs} (load {loads[-1]})")
@@ -854,6 +911,9 @@ def print_table(out: dict[str, Any]) -> None:
             t.add_row("  stage background / classifier / tracker",
                       " / ".join(fmt(lookup(out, f"stage_fps_{b}.{s}")) for s in ("background", "classifier",
                                                                                   "tracker")), "", "", "")
+    if "pipeline_fps_suite" in out:
+        row(f"pipeline, procedural suite (median of {len(out['pipeline_fps_suite']['by_seed'])} scenes)",
+            "pipeline_fps_suite.median", " fps")
     t.add_row("simulator", fmt(out["sim_fps"], " fps"), "", fmt(out["sim_fps_wall"], " fps"), "")
     row("decode alone (541 readings), telegrams/s", "decode_telegrams_per_s")
     for key, label in (("latency_ms", "distributed"), ("latency_ms_busy_core", "distributed, a core busy")):
