@@ -14,6 +14,7 @@ Shapes: x (T, r, 5), P (T, r, 5, 5), μ (T, r), measurements z (M, 2).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -33,7 +34,7 @@ MU_FLOOR = 1e-300
 
 def transition_matrix(cfg: IMMParams) -> F64:
     """M[i][j] = P(mode j at k | mode i at k−1) as an array (rows CV, CT). Read-only (cached)."""
-    return _transition_matrix(tuple(tuple(float(v) for v in row) for row in cfg.transition))
+    return _transition_matrix(cfg.transition)  # pydantic has made them floats: the tuple is the cache key
 
 
 @lru_cache(maxsize=64)
@@ -82,11 +83,11 @@ def mixing_probabilities(mu: F64, M: F64) -> tuple[F64, F64]:
 def mixed_initial_conditions(x: F64, P: F64, omega: F64) -> tuple[F64, F64]:
     """x0 (T, r, 5), P0 (T, r, 5, 5) (step 2)."""
     T, r, d = x.shape
-    wT = np.swapaxes(omega, 1, 2)  # (T, j, i)
+    wT = omega.swapaxes(1, 2)  # (T, j, i)
     x0 = wT @ x
     P0 = (wT @ P.reshape(T, r, d * d)).reshape(T, r, d, d)
     dx = x[:, None, :, :] - x0[:, :, None, :]  # (T, j, i, 5)
-    P0 += np.swapaxes(dx * wT[..., None], -1, -2) @ dx  # Σ_i ω_ij dx dxᵀ
+    P0 += (dx * wT[..., None]).swapaxes(-1, -2) @ dx  # Σ_i ω_ij dx dxᵀ
     return x0, P0
 
 
@@ -112,22 +113,110 @@ def predict_measurement(x: F64, P: F64, R: F64) -> tuple[F64, F64]:
 
 def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, points: F64 | None = None) -> Prediction:
     """Steps 1–3 of the IMM cycle for all tracks at once (``points``: see :func:`measurement_noise`)."""
-    cbar, omega = mixing_probabilities(mu, transition_matrix(cfg))
+    M = transition_matrix(cfg)
+    if x.shape[0] == 1:
+        try:
+            return _predict_one(x, P, mu, dt, cfg, M, points)
+        except ArithmeticError:  # a zero c̄_j or S: the batched code gives its inf/NaN (and warnings)
+            pass
+    cbar, omega = mixing_probabilities(mu, M)
+    return _predict_mixed(x, P, cbar, omega, dt, cfg, points)
+
+
+def _predict_mixed(x: F64, P: F64, cbar: F64, omega: F64, dt: float, cfg: IMMParams, points: F64 | None,
+                   *, scalar: bool = False) -> Prediction:
+    """Steps 2–3 from c̄ and ω, and the measurement prediction."""
     x0, P0 = mixed_initial_conditions(x, P, omega)
     xp = np.empty_like(x0)
     Pp = np.empty_like(P0)
     xp[:, CV], Pp[:, CV] = models.cv_predict(x0[:, CV], P0[:, CV], dt, models.cv_process_noise(dt, cfg.q_cv))
     xp[:, CT], Pp[:, CT] = models.ct_predict(x0[:, CT], P0[:, CT], dt,
                                              models.ct_process_noise(dt, cfg.q_ct, cfg.q_omega))
-    return with_measurement_prediction(xp, Pp, cbar, cfg, points)
+    return with_measurement_prediction(xp, Pp, cbar, cfg, points, scalar=scalar)
 
 
-def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, points: F64 | None = None
-                                ) -> Prediction:
+def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, points: F64 | None = None,
+                                *, scalar: bool = False) -> Prediction:
+    """The :class:`Prediction` of mode-matched x, P (``scalar``: S⁻¹ of one track by :func:`_inv2_one`)."""
     R = measurement_noise(cfg, points)
     zhat, S = predict_measurement(x, P, R if R.ndim == 2 else R[:, None])
-    Sinv, det = inv2(S)
+    Sinv, det = _inv2_one(S) if scalar else inv2(S)
     return Prediction(x=x, P=P, cbar=cbar, zhat=zhat, S=S, Sinv=Sinv, S_det=det)
+
+
+# ---------------------------------------------------------------------------------------- one track
+# The IMM cycle of a single track (T = 1, as in a scene with one target and in `artrack bench`'s filterpy
+# comparison) is a fixed number of small numpy calls, most of them on a handful of numbers. The functions
+# below run the elementwise steps of the batched code on Python floats instead, as the same IEEE-754
+# double operations in the same order: an elementwise numpy op on one element is one such operation, and
+# sums of two terms have one order. Every matrix product (gemm, gemv, dot and einsum, whose summation
+# order and FMA use are the library's) stays the same numpy call on arrays of the same shapes and
+# strides. ``math.exp`` and ``math.sqrt`` are the libm functions numpy's float64 exp and sqrt call on a
+# build without AVX-512 (numpy then has no SIMD exp of its own; sqrt is exact anyway). So the results are
+# bit-identical to the batched code (tests/test_tracker_imm.py compares the two bit for bit). Python
+# raises where numpy returns inf or NaN (a zero divisor, exp overflow, the root of a negative
+# determinant): the callers catch it and run the batched code, so a degenerate track gets what it got.
+
+
+def _predict_one(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, M: F64, points: F64 | None) -> Prediction:
+    """:func:`predict` of one track: the mixing probabilities of :func:`mixing_probabilities` (step 1) and
+    the S⁻¹ of :func:`inv2` on floats, the rest as batched."""
+    cbar = mu @ M  # c̄_j = Σ_i M_ij μ_i, the same gemv
+    (m0, m1), = mu.tolist()
+    (c0, c1), = cbar.tolist()
+    (M00, M01), (M10, M11) = M.tolist()
+    omega = np.array([[[M00 * m0 / c0, M01 * m0 / c1], [M10 * m1 / c0, M11 * m1 / c1]]])  # ω_ij = M_ij μ_i / c̄_j
+    return _predict_mixed(x, P, cbar, omega, dt, cfg, points, scalar=True)
+
+
+def _inv2_one(S: F64) -> tuple[F64, F64]:
+    """:func:`inv2` of the r = 2 innovation covariances of one track (S (1, 2, 2, 2))."""
+    ((a0, b0), (_, d0)), ((a1, b1), (_, d1)) = S[0].tolist()
+    det0, det1 = a0 * d0 - b0 * b0, a1 * d1 - b1 * b1
+    Sinv = np.array([[[[d0 / det0, -b0 / det0], [-b0 / det0, a0 / det0]],
+                      [[d1 / det1, -b1 / det1], [-b1 / det1, a1 / det1]]]])
+    return Sinv, np.array([[det0, det1]])
+
+
+def _update_single_one(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
+    """:func:`update_single` of one track: innovations, likelihoods (eq. of :func:`innovations`), the
+    IMM-JPDA coupling with β = [0, 1] (:func:`mode_association_probabilities`) and the PDA sums of
+    :func:`update_pda` on floats; L = Σ_j c̄_j N_j and the Kalman gain algebra as batched."""
+    (zx, zy), = z.tolist()
+    (h0, h1), = pred.zhat.tolist()
+    (S0, S1), = pred.Sinv.tolist()
+    (det0, det1), = pred.S_det.tolist()
+    beta0, beta1 = 0.0, 1.0
+    vs, liks = [], []
+    for (hx, hy), ((i00, i01), (_, i11)), det in ((h0, S0, det0), (h1, S1, det1)):
+        dx, dy = zx - hx, zy - hy
+        d2 = dx * dx * i00 + 2.0 * dx * dy * i01 + dy * dy * i11
+        vs.append((dx, dy))
+        liks.append(math.exp(-0.5 * d2) / (2.0 * np.pi * math.sqrt(det)))
+    lik = np.array([[[liks[0]], [liks[1]]]])  # (T, r, M)
+    L = float((pred.cbar[:, None, :] @ lik)[0, 0, 0])  # the same dot
+    ratio = beta1 / L if L > 0 else 0.0
+    cbar = pred.cbar[0].tolist()
+    joint = [(beta0 * c, c * lk * ratio) for c, lk in zip(cbar, liks, strict=True)]
+    mass = [max_floor(j0 + j1) for j0, j1 in joint]
+    total = mass[0] + mass[1]
+    mu = np.array([[mass[0] / total, mass[1] / total]])
+    beta_mode = [(j0 / m, j1 / m) for (j0, j1), m in zip(joint, mass, strict=True)]
+    vbar, spread, miss = [], [], []
+    for (dx, dy), (b0, b1) in zip(vs, beta_mode, strict=True):
+        vx, vy = 0.0 + b1 * dx, 0.0 + b1 * dy  # v̄ = Σ_m β_m v_m, a one-term matmul (0 + product)
+        wx, wy = b1 * dx, b1 * dy
+        vbar.append((vx, vy))
+        spread.append(((0.0 + dx * wx - vx * vx, 0.0 + dx * wy - vx * vy),
+                       (0.0 + dy * wx - vy * vx, 0.0 + dy * wy - vy * vy)))
+        miss.append([[1.0 - b0]])
+    x, P = _pda_gain_update(pred, np.array([vbar]), np.array([spread]), np.array([miss]))
+    return x, P, mu
+
+
+def max_floor(m: float) -> float:
+    """np.maximum(m, MU_FLOOR) of one float (NaN stays NaN, as numpy's maximum)."""
+    return MU_FLOOR if m < MU_FLOOR else m
 
 
 def innovations(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
@@ -188,14 +277,20 @@ def update_pda(pred: Prediction, v: F64, beta_mode: F64) -> tuple[F64, F64]:
     """
     b = beta_mode[..., None, 1:]  # (T, r, 1, M): sums over m as batched matrix products
     vbar = (b @ v)[..., 0, :]
-    spread = np.swapaxes(v, -1, -2) @ (beta_mode[..., 1:, None] * v) - vbar[..., :, None] * vbar[..., None, :]
+    spread = v.swapaxes(-1, -2) @ (beta_mode[..., 1:, None] * v) - vbar[..., :, None] * vbar[..., None, :]
+    return _pda_gain_update(pred, vbar, spread, (1.0 - beta_mode[..., 0])[..., None, None])
+
+
+def _pda_gain_update(pred: Prediction, vbar: F64, spread: F64, detected: F64) -> tuple[F64, F64]:
+    """x⁺, P⁺ of :func:`update_pda` from v̄ (T, r, 2), the spread of the innovations (T, r, 2, 2) and
+    1 − β_0 (T, r, 1, 1)."""
     PHt = pred.P[..., :, models.IX:models.IY + 1:models.IY - models.IX]  # P Hᵀ (T, r, 5, 2)
     K = PHt @ pred.Sinv
     x = pred.x + np.einsum("tjab,tjb->tja", K, vbar)
-    KSKt = K @ np.swapaxes(PHt, -1, -2)  # K S Kᵀ = P Hᵀ S⁻¹ H P
-    Kt = np.swapaxes(K, -1, -2)
-    P = pred.P - (1.0 - beta_mode[..., 0])[..., None, None] * KSKt + K @ spread @ Kt
-    P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    KSKt = K @ PHt.swapaxes(-1, -2)  # K S Kᵀ = P Hᵀ S⁻¹ H P
+    Kt = K.swapaxes(-1, -2)
+    P = pred.P - detected * KSKt + K @ spread @ Kt
+    P = 0.5 * (P + P.swapaxes(-1, -2))
     return x, P
 
 
@@ -205,13 +300,22 @@ def combine(x: F64, P: F64, mu: F64) -> tuple[F64, F64]:
     m = mu[:, None, :]  # (T, 1, r)
     xbar = (m @ x)[:, 0, :]
     dx = x - xbar[:, None, :]
-    Pbar = (m @ P.reshape(T, r, d * d)).reshape(T, d, d) + np.swapaxes(dx * mu[..., None], -1, -2) @ dx
+    Pbar = (m @ P.reshape(T, r, d * d)).reshape(T, d, d) + (dx * mu[..., None]).swapaxes(-1, -2) @ dx
     return xbar, Pbar
 
 
 def update_single(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     """IMM update of each track t with its own certain measurement z[t] (T, 2): no clutter, P_D = 1.
     The PDA update with β = [0, 1]; returns mode-matched x, P and μ."""
+    if z.shape[0] == 1:
+        try:
+            return _update_single_one(pred, z)
+        except (ArithmeticError, ValueError):  # see the single-track section: the batched code decides
+            pass
+    return _update_single_batched(pred, z)
+
+
+def _update_single_batched(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     T = z.shape[0]
     v = (z[:, None, :] - pred.zhat)[:, :, None, :]  # (T, r, 1, 2)
     Si = pred.Sinv

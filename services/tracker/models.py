@@ -184,7 +184,7 @@ def ct_predict(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
         return _ct_predict_one(x, P, dt, Q)
     coef = ct_coefficients(x[:, IW], dt)
     J = _ct_jacobian(x, dt, coef)
-    return _ct_transition(x, coef), J @ P @ np.swapaxes(J, -1, -2) + Q
+    return _ct_transition(x, coef), J @ P @ J.swapaxes(-1, -2) + Q
 
 
 def _ct_predict_one(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
@@ -192,7 +192,7 @@ def _ct_predict_one(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
     same order as the batched code (elementwise numpy ops on one element are plain double operations, and
     ``math.sin``/``math.cos`` are the libm functions numpy calls), so the results are identical; the series
     polynomial and J P Jᵀ keep the batched numpy calls. Some 30 small numpy calls fewer per cycle."""
-    x0, vx, y0, vy, w = (float(v) for v in x[0])
+    x0, vx, y0, vy, w = x[0].tolist()
     u = w * dt
     s, c = math.sin(u), math.cos(u)
     if abs(u) < CT_SERIES_LIMIT:  # ct_coefficients' series branch (eq. in its docstring)
@@ -212,4 +212,4 @@ def _ct_predict_one(x: F64, P: F64, dt: float, Q: F64) -> tuple[F64, F64]:
                    [0.0, s, 0.0, c, dt * (c * vx - s * vy)],
                    [0.0, 0.0, 0.0, 0.0, 1.0]]])
     xp = np.array([[x0 + a * vx - b * vy, c * vx - s * vy, y0 + b * vx + a * vy, s * vx + c * vy, w]])
-    return xp, J @ P @ np.swapaxes(J, -1, -2) + Q
+    return xp, J @ P @ J.swapaxes(-1, -2) + Q
