@@ -98,8 +98,7 @@ def inv2(S: F64) -> tuple[F64, F64]:
     inv = np.empty_like(S)
     inv[..., 0, 0] = d / det
     inv[..., 1, 1] = a / det
-    inv[..., 0, 1] = -b / det
-    inv[..., 1, 0] = -b / det
+    inv[..., 0, 1] = inv[..., 1, 0] = -b / det
     return inv, det
 
 
@@ -194,7 +193,7 @@ def _update_single_one(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
         vs.append((dx, dy))
         liks.append(math.exp(-0.5 * d2) / (2.0 * np.pi * math.sqrt(det)))
     lik = np.array([[[liks[0]], [liks[1]]]])  # (T, r, M)
-    L = float((pred.cbar[:, None, :] @ lik)[0, 0, 0])  # the same dot
+    L = float(combined_likelihood(pred.cbar, lik)[0, 0])  # the same dot
     ratio = beta1 / L if L > 0 else 0.0
     cbar = pred.cbar[0].tolist()
     joint = [(beta0 * c, c * lk * ratio) for c, lk in zip(cbar, liks, strict=True)]
@@ -245,7 +244,12 @@ def innovations(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     return v, d2, lik
 
 
-def mode_association_probabilities(beta: F64, cbar: F64, lik: F64) -> tuple[F64, F64]:
+def combined_likelihood(cbar: F64, lik: F64) -> F64:
+    """The mode-combined likelihood L_tm = Σ_j c̄_tj N_tjm (T, M) of the likelihoods ``lik`` (T, r, M)."""
+    return (cbar[:, None, :] @ lik)[:, 0, :]
+
+
+def mode_association_probabilities(beta: F64, cbar: F64, lik: F64, L: F64 | None = None) -> tuple[F64, F64]:
     """The IMM-JPDA coupling for mode probabilities and mode-conditioned association probabilities.
 
     ``beta`` (T, M+1) are the JPDA marginals of a track (column 0: no measurement of this track), computed
@@ -257,15 +261,16 @@ def mode_association_probabilities(beta: F64, cbar: F64, lik: F64) -> tuple[F64,
         β_m^j = P(θ_m, j) / μ_j        (the mode-conditioned marginals β_m^i of eq. 9 and 11)
 
     With one certain measurement (β_1 = 1) this is the IMM update μ_j ∝ c̄_j N_j. Returns μ (T, r) and
-    β^j (T, r, M+1)."""
-    L = (cbar[:, None, :] @ lik)[:, 0, :]
+    β^j (T, r, M+1); ``L``: :func:`combined_likelihood`, when the caller has it."""
+    if L is None:
+        L = combined_likelihood(cbar, lik)
     ratio = np.divide(beta[:, None, 1:], L[:, None, :], out=np.zeros_like(lik), where=L[:, None, :] > 0)
     joint = np.empty((lik.shape[0], lik.shape[1], lik.shape[2] + 1))
     joint[:, :, 0] = beta[:, None, 0] * cbar
     joint[:, :, 1:] = cbar[:, :, None] * lik * ratio
-    mu = np.maximum(joint.sum(axis=2), MU_FLOOR)
-    mu = mu / mu.sum(axis=1, keepdims=True)
-    beta_mode = joint / np.maximum(joint.sum(axis=2, keepdims=True), MU_FLOOR)
+    mass = np.maximum(joint.sum(axis=2), MU_FLOOR)
+    mu = mass / mass.sum(axis=1, keepdims=True)
+    beta_mode = joint / mass[:, :, None]
     return mu, beta_mode
 
 

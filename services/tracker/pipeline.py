@@ -189,7 +189,7 @@ class TrackerStage:
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
-        L = (pred.cbar[:, None, :] @ lik)[:, 0, :]  # Σ_j c̄_tj N_tjm
+        L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
         ell = jc.p_detect * L / jc.clutter_density
         result = jpda.associate(ell, gated_pairs, 1.0 - jc.p_detect * jc.p_gate, jc, split=cfg.split_groups)
@@ -197,7 +197,7 @@ class TrackerStage:
         self._stats["groups"] = result.n_groups
         self._stats["largest_group"] = result.largest_group
         self._stats["approximate_groups"] += result.approximate_groups
-        mu, beta_mode = imm.mode_association_probabilities(beta, pred.cbar, lik)
+        mu, beta_mode = imm.mode_association_probabilities(beta, pred.cbar, lik, L)
         x, P = imm.update_pda(pred, v, beta_mode)
         table.x, table.P, table.mu = x, P, mu
         xbar, Pbar = imm.combine(x, P, mu)
