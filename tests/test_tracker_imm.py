@@ -79,3 +79,53 @@ def test_imm_equals_filterpy_over_200_steps() -> None:
         worst = max(worst, float(np.abs(xbar[0] - ref.x.ravel()).max()))
     # the run must have exercised both modes
     assert worst < 1e-9
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
+
+
+def _random_track(rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One track (x (1, 2, 5), P, μ, z (1, 2)) with ω on both sides of the CT series limit; every few
+    cases degenerate: a certain mode (μ = [1, 0]), S = R exactly, a non-positive-definite S."""
+    x = rng.normal(size=(1, 2, 5))
+    x[..., models.IW] *= [0.01, 0.3, 3.0][k % 3]
+    A = rng.normal(size=(1, 2, 5, 5)) * [0.01, 1.0, 10.0][k % 3]
+    P = A @ A.swapaxes(-1, -2) + 1e-3 * np.eye(5)
+    mu = rng.dirichlet([1.0, 1.0])[None]
+    if k % 17 == 0:
+        mu = np.array([[1.0, 0.0]])
+    if k % 19 == 0:
+        P[0, 0], x[0, 0] = 0.0, 0.0
+    if k % 23 == 0:
+        P[0, 1, models.IX, models.IX] = -5.0
+    z = x[:, 0, [models.IX, models.IY]] + rng.normal(size=(1, 2)) * [0.01, 0.3, 30.0][k % 3]
+    return x, P, mu, z
+
+
+def test_single_track_path_is_bit_identical_to_the_batched_code() -> None:
+    """predict and update_single of one track (the float path) give the batched code's bits, over 600
+    random tracks with both CT branches, and the degenerate ones (which fall back to the batched code)."""
+    cfg = IMMParams()
+    rng = np.random.default_rng(11)
+    fields = ("x", "P", "cbar", "zhat", "S", "Sinv", "S_det")
+    with np.errstate(all="ignore"):
+        for k in range(600):
+            x, P, mu, z = _random_track(rng, k)
+            cbar, omega = imm.mixing_probabilities(mu, imm.transition_matrix(cfg))
+            batched = imm._predict_mixed(x, P, cbar, omega, DT, cfg, None)
+            single = imm.predict(x, P, mu, DT, cfg)
+            for f in fields:
+                assert np.array_equal(_bits(getattr(single, f)), _bits(getattr(batched, f))), (k, f)
+            for a, b in zip(imm.update_single(single, z), imm._update_single_batched(batched, z), strict=True):
+                assert np.array_equal(_bits(a), _bits(b)), k
+
+
+def test_single_track_float_path_runs_on_ordinary_tracks() -> None:
+    """The float path is what runs for one ordinary track (it is not silently falling back)."""
+    cfg = IMMParams()
+    x, P, mu, z = _random_track(np.random.default_rng(2), 1)
+    pred = imm._predict_one(x, P, mu, DT, cfg, imm.transition_matrix(cfg), None)
+    x1, P1, mu1 = imm._update_single_one(pred, z)
+    assert np.isfinite(x1).all() and np.isfinite(P1).all()
+    np.testing.assert_allclose(mu1.sum(), 1.0, rtol=0, atol=1e-15)
