@@ -208,3 +208,32 @@ def test_gate_threshold_of_two_dimensions_is_the_correctly_rounded_quantile() ->
         exact = float(-2 * (Decimal(1) - Decimal(float(p))).ln())
         assert gate_threshold(float(p)) == exact
         assert gate_threshold(float(p)) == pytest.approx(2.0 * gammaincinv(1.0, p), rel=4e-16)
+
+
+def _enumeration_vectorised(ell: np.ndarray, miss: np.ndarray) -> np.ndarray:
+    """The vectorised enumeration (every event of itertools.product as an array row) the float walk of
+    ``marginals_enumeration`` replaced: the reference for its bits."""
+    import itertools
+
+    n, m = ell.shape
+    W = jpda._normalised_weights(ell, miss)
+    options = [[0] + [int(k) + 1 for k in np.flatnonzero(ell[i] > 0)] for i in range(n)]
+    events = np.array(list(itertools.product(*options)), dtype=np.int64).reshape(-1, n)
+    s = np.sort(events, axis=1)
+    events = events[~((s[:, 1:] == s[:, :-1]) & (s[:, 1:] > 0)).any(axis=1)]
+    cells = events + np.arange(0, n * (m + 1), m + 1)
+    w = W.ravel()[cells].prod(axis=1)
+    beta = np.bincount(cells.ravel(), np.repeat(w, n), minlength=n * (m + 1)).reshape(n, m + 1)
+    return beta / w.sum()
+
+
+def test_enumeration_walk_is_bit_identical_to_the_vectorised_form() -> None:
+    """1500 random groups of 2–6 tracks, weights over 16 decades; and an empty group gives an empty β."""
+    rng = np.random.default_rng(8)
+    for _ in range(1500):
+        n, m = int(rng.integers(2, 7)), int(rng.integers(1, 6))
+        ell = rng.exponential(size=(n, m)) * 10.0 ** rng.integers(-8, 8, (n, m)) * (rng.random((n, m)) < 0.5)
+        miss = rng.random(n) * 0.3
+        ours, ref = jpda.marginals_enumeration(ell, miss), _enumeration_vectorised(ell, miss)
+        assert np.array_equal(ours.view(np.int64), ref.view(np.int64))
+    assert jpda.marginals_enumeration(np.zeros((0, 3)), np.zeros(0)).shape == (0, 4)

@@ -25,7 +25,6 @@ used twice; β are these weights summed per (t, m) and normalised per group.
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -128,19 +127,41 @@ def _normalised_weights(ell: F64, miss: F64) -> F64:
 
 def marginals_enumeration(ell: F64, miss: F64) -> F64:
     """Exact marginals by enumerating every feasible joint event of one group: ell (n, m), miss (n,) →
-    β (n, m+1)."""
+    β (n, m+1).
+
+    A group holds a few tracks and at most ``enumeration_max_events`` candidate events, so the events are
+    walked depth first on Python floats (the numpy calls of a vectorised walk cost more than the
+    arithmetic): events in ``itertools.product`` order (those using a measurement twice skipped), an
+    event's weight the product of its tracks' weights in track order, and
+    each β cell the sum of its events' weights in event order from 0 — the operations and order of the
+    vectorised form (a product along the event's row, ``np.bincount``), so the marginals are the same to
+    the bit (tests/test_tracker_jpda.py keeps the vectorised form and compares)."""
     n, m = ell.shape
-    W = _normalised_weights(ell, miss)
-    options = [[0] + [int(k) + 1 for k in np.flatnonzero(ell[i] > 0)] for i in range(n)]
-    events = np.array(list(itertools.product(*options)), dtype=np.int64).reshape(-1, n)
-    s = np.sort(events, axis=1)
-    clash = (s[:, 1:] == s[:, :-1]) & (s[:, 1:] > 0)
-    events = events[~clash.any(axis=1)]
-    cells = events + np.arange(0, n * (m + 1), m + 1)  # (track, choice) as one index into β (n, m+1)
-    w = W.ravel()[cells].prod(axis=1)
-    # β_ic = Σ of the weights of the events with track i on choice c: bincount adds them in event order
-    beta = np.bincount(cells.ravel(), np.repeat(w, n), minlength=n * (m + 1)).reshape(n, m + 1)
-    return beta / w.sum()
+    if n == 0:
+        return np.zeros((0, m + 1))
+    W = _normalised_weights(ell, miss).tolist()
+    options = [[0] + [k + 1 for k, g in enumerate(row) if g] for row in (ell > 0).tolist()]
+    beta = [[0.0] * (m + 1) for _ in range(n)]
+    weights: list[float] = []
+    event = [0] * n
+
+    def walk(i: int, w: float, used: int) -> None:  # depth first, in itertools.product's order
+        Wi, last = W[i], i == n - 1
+        for c in options[i]:
+            bit = 1 << c
+            if c and used & bit:  # a measurement used twice
+                continue
+            wc = Wi[c] if i == 0 else w * Wi[c]  # Π over the tracks so far, in track order
+            event[i] = c
+            if last:
+                weights.append(wc)
+                for t in range(n):
+                    beta[t][event[t]] += wc
+            else:
+                walk(i + 1, wc, used | bit if c else used)
+
+    walk(0, 1.0, 0)
+    return np.array(beta) / np.array(weights).sum()
 
 
 class GroupTooLarge(Exception):
