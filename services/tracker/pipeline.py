@@ -244,8 +244,10 @@ class TrackerStage:
         if verifying.any():
             tracks = np.flatnonzero(verifying)
             order = tracks[np.argsort(-assoc.best_beta[tracks], kind="stable")]
-            _, first = np.unique(assoc.best[order], return_index=True)
-            chosen = np.sort(order[first])
+            first: dict[int, int] = {}  # cluster → its most probable track (the first in that order)
+            for t, c in zip(order.tolist(), assoc.best[order].tolist(), strict=True):
+                first.setdefault(c, t)
+            chosen = np.array(sorted(first.values()), dtype=np.int64)
             clusters = meas.index[assoc.best[chosen]].astype(np.int32)
             ids = table.ids[chosen].astype(np.int32)
             if span.shape[0] == meas.n_message:
