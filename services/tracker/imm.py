@@ -197,7 +197,7 @@ def _update_single_one(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     ratio = beta1 / L if L > 0 else 0.0
     cbar = pred.cbar[0].tolist()
     joint = [(beta0 * c, c * lk * ratio) for c, lk in zip(cbar, liks, strict=True)]
-    mass = [max_floor(j0 + j1) for j0, j1 in joint]
+    mass = [_floored(j0 + j1) for j0, j1 in joint]
     total = mass[0] + mass[1]
     mu = np.array([[mass[0] / total, mass[1] / total]])
     beta_mode = [(j0 / m, j1 / m) for (j0, j1), m in zip(joint, mass, strict=True)]
@@ -213,7 +213,7 @@ def _update_single_one(pred: Prediction, z: F64) -> tuple[F64, F64, F64]:
     return x, P, mu
 
 
-def max_floor(m: float) -> float:
+def _floored(m: float) -> float:
     """np.maximum(m, MU_FLOOR) of one float (NaN stays NaN, as numpy's maximum)."""
     return MU_FLOOR if m < MU_FLOOR else m
 
