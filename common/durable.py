@@ -6,6 +6,7 @@ import contextlib
 import errno
 import os
 import tempfile
+import time
 from pathlib import Path
 
 
@@ -32,6 +33,20 @@ def write_durably(path: str | os.PathLike[str], data: bytes) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def move_aside(path: str | os.PathLike[str]) -> Path:
+    """Rename a bad state file to ``<name>.rejected-<UTC time>`` (``-1``, ``-2``, … when that exists already),
+    so that it is kept for inspection and never read again; the new path. Raises OSError."""
+    path = Path(path)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = path.with_name(f"{path.name}.rejected-{stamp}")
+    n = 1
+    while aside.exists():
+        aside = path.with_name(f"{path.name}.rejected-{stamp}-{n}")
+        n += 1
+    os.replace(path, aside)
+    return aside
 
 
 def os_reason(exc: OSError) -> str:

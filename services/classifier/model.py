@@ -68,7 +68,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import schema
-from common.durable import os_reason, write_durably
+from common.durable import move_aside, os_reason, write_durably
 
 F64 = NDArray[np.float64]
 
@@ -198,17 +198,10 @@ class ModelStore:
         return ModelFileError(f"model file {self.path} refused ({reason}); kept aside as {self._move_aside()}")
 
     def _move_aside(self) -> Path:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        aside = self.path.with_name(f"{self.path.name}.rejected-{stamp}")
-        n = 1
-        while aside.exists():
-            aside = self.path.with_name(f"{self.path.name}.rejected-{stamp}-{n}")
-            n += 1
         try:
-            os.replace(self.path, aside)
+            return move_aside(self.path)
         except OSError as exc:
             raise ModelFileError(f"model file {self.path} is bad and cannot be moved aside: {exc}") from exc
-        return aside
 
     def save(self, msg: schema.Model) -> None:
         """Write the model atomically (temp file, fsync, rename, fsync folder)."""

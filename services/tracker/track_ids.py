@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 
-from common.durable import os_reason, write_durably
+from common.durable import move_aside, os_reason, write_durably
 
 FILE_FORMAT = "artrack-track-ids"
 FIRST_ID = 1
@@ -71,10 +70,8 @@ class TrackIdStore:
             raise TrackIdFileError(f"cannot save track ids to {self.path}: {os_reason(exc)}") from exc
 
     def _reject(self, reason: str) -> TrackIdFileError:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        aside = self.path.with_name(f"{self.path.name}.rejected-{stamp}")
         try:
-            os.replace(self.path, aside)
+            aside = move_aside(self.path)
         except OSError as exc:
             return TrackIdFileError(f"track-id file {self.path} refused ({reason}) and cannot be moved aside: {exc}")
         return TrackIdFileError(f"track-id file {self.path} refused ({reason}); kept aside as {aside}")
