@@ -501,6 +501,7 @@ DEFAULT_PAIRS = (
     "paper:new_shape",  # B's cart (0.9 m × 0.6 m, from 30 s) is a shape A never saw
 )
 DEV_SEEDS = range(100)  # development seeds of the procedural suite: never tune on the reporting ones
+FIRST_S = 60.0  # B's first minute
 
 
 def split_pair(pair: str, scenes: Path) -> tuple[str, str]:
@@ -524,7 +525,6 @@ def split_pair(pair: str, scenes: Path) -> tuple[str, str]:
     if len(out) != 2:
         raise ValueError(f"pair {pair!r}: expected A:B")
     return out[0], out[1]
-FIRST_S = 60.0  # B's first minute
 
 
 def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tuple[str, ...] = ()) -> tuple[
@@ -545,10 +545,9 @@ def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tu
         from services.sim.simulator import Simulator
 
         hit = [f.index for f in Simulator(src.scenario, telegrams=False).frames() if np.any(f.beam_hit > 0)]
-        frames = src.frames[:hit[-1] + 1] if hit else src.frames
     else:
         hit = [i for i, f in enumerate(src.frames) if f.beam_hit is not None and np.any(f.beam_hit > 0)]
-        frames = src.frames[:hit[-1] + 1] if hit else src.frames
+    frames = src.frames[:hit[-1] + 1] if hit else src.frames
     for f in frames:
         chain.step(f.scan, f.odom)
         if f.targets is not None:
@@ -585,6 +584,8 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
     first_frame = FirstConfirmed()  # the distributed harness's measure, on the same messages
     for f in src.frames:
         out = chain.step(f.scan, f.odom)
+        if out is None:  # a duplicated or late scan of the source, dropped (as run_chain)
+            continue
         if f.truth is not None:
             first_frame.on_truth(f.truth)
             first_frame.on_tracks(out.tracks, src.rate_hz)

@@ -61,10 +61,10 @@ from common import jsonio, keys, schema
 from common.config import Params, add_params_arguments, params_from_args
 from common.launch import Launcher
 from common.net import accepts, free_port
-from services.eval.fleet import MAKE_FLEET, FleetNet, FleetWatch
+from services.eval.bench_distributed import load_average
+from services.eval.fleet import DEV_SEEDS, MAKE_FLEET, FleetNet, FleetWatch
 
 COMMANDS = ("ten", "merge-cost")
-DEV_SEEDS = range(0, 100)  # tuning seeds of the procedural suite; the reporting seeds are never used here
 SETTLE_S = 3.0  # after the last frame: the last models published (2 Hz) and merged everywhere
 QUERY_S = 2.0  # the classifiers' fleet query at start (``--fleet-query-s``)
 
@@ -188,6 +188,8 @@ def build_feed(scene: Path, robot: str, params: Params, cache: Path | None = Non
     stamps, moving, verified = [], [], []
     for f in src.frames:
         step = chain.step(f.scan, f.odom)
+        if step is None:  # a duplicated or late scan of the source, dropped (as run_chain)
+            continue
         stamps.append(float(f.stamp))
         moving.append(schema.encode(step.moving))
         verified.append(schema.encode(step.verified))
@@ -335,10 +337,6 @@ def percentiles(x: list[float]) -> dict[str, float | None]:
 
 
 # --------------------------------------------------------------------------- one run
-
-
-def load_average() -> list[float]:
-    return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
 
 
 def cpu_seconds(pids: list[int]) -> tuple[float, float]:
