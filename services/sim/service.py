@@ -166,8 +166,8 @@ class SimRunner:
         else:
             return False
         # A liveliness token says the reader is up, not that this session's publishers know its subscriber
-        # yet: a put before that is silently not sent. A lost first Odom made the background of a
-        # distributed run start on ICP alone where the in-process one extrapolated odometry.
+        # yet, and a put before that may not be sent (the driver waits the same way for its first scan,
+        # Service.wait_for_subscribers); in lockstep a lost first Odom or Scan would change the run.
         topics = [keys.ODOM, keys.TRUTH] + ([keys.SCAN] if self.publish_scan is not None else [])
         deadline = time.monotonic() + READER_MATCH_TIMEOUT_S
         for topic in topics:
