@@ -67,7 +67,8 @@ I64 = NDArray[np.int64]
 N_FEATURES = len(FEATURE_NAMES)
 #: The fixed normalisation bounds of the table above, (14, 2): [lo, hi] per feature (``classifier.features.bounds``).
 DEFAULT_BOUNDS = np.array(FEATURE_BOUNDS)
-N_POINTS, LINEARITY, CIRCULARITY, BOUNDARY_LENGTH, BOUNDARY_REGULARITY = 0, 6, 7, 9, 10
+N_POINTS, LINEARITY, CIRCULARITY, BOUNDARY_LENGTH, BOUNDARY_REGULARITY = (
+    FEATURE_NAMES.index(n) for n in ("n_points", "linearity", "circularity", "boundary_length", "boundary_regularity"))
 
 
 def _segments(offsets: I64) -> tuple[I64, I64, I64]:
