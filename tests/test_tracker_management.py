@@ -111,3 +111,41 @@ def test_a_track_whose_clusters_are_not_where_it_predicts_is_not_confirmed() -> 
     assert _walk(on, UNFAMILIAR, 40, d2=6.25) is None
     assert _walk(off, UNFAMILIAR, 40, d2=6.25) == 3
     assert _walk(on, UNFAMILIAR, 40, d2=1.4) == 3
+
+
+def _kd_tree_pairs(z: np.ndarray, r: float) -> np.ndarray:
+    """The close pairs as initiation found them before: a k-d tree a hair wider, then the strict test."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(z).query_pairs(r * (1.0 + 1e-9), output_type="ndarray")
+    if pairs.size:
+        d = np.sqrt(((z[pairs[:, 0]] - z[pairs[:, 1]]) ** 2).sum(axis=-1))
+        pairs = pairs[d < r]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))].reshape(-1, 2) if pairs.size else pairs.reshape(0, 2)
+
+
+def test_close_pairs_are_the_k_d_tree_pairs_on_both_sides_of_the_matrix_size() -> None:
+    rng = np.random.default_rng(7)
+    r = ManagementParams().init_min_separation
+    compared = 0
+    for n in (2, 3, 10, management.PAIRS_MATRIX_MAX, management.PAIRS_MATRIX_MAX + 1, 300):
+        for quantised in (False, True):
+            z = rng.uniform(0.0, np.sqrt(n) * 1.5 * r, size=(n, 2))
+            if quantised:  # on a grid of r/4: many pairs exactly r apart, which the strict test excludes
+                z = np.round(z / (0.25 * r)) * (0.25 * r)
+            got, want = management.close_pairs(z, r), _kd_tree_pairs(z, r)
+            assert got.dtype == np.int64 and got.shape == want.shape
+            assert np.array_equal(got, want)
+            compared += want.shape[0]
+    assert compared > 300  # the sets are not trivially empty
+
+
+def test_the_tracker_service_starts_without_scipy_spatial() -> None:
+    # scipy.spatial and what it imports are ~16 MB of resident memory; the tracker only needs a k-d tree for
+    # a flood of initiation candidates, and imports it then
+    import subprocess
+    import sys
+
+    code = "import sys, services.tracker.service; print('scipy.spatial' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -53,7 +53,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from common.config import ManagementParams
 from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
@@ -232,6 +231,31 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     return delete
 
 
+#: up to this many points :func:`close_pairs` tests every pair (a few numpy calls); beyond, it asks a k-d tree,
+#: so that a flood of clusters stays linear. scipy.spatial is imported only then: it and what it pulls in
+#: (scipy.special, scipy.sparse, scipy.linalg) are ~16 MB of the tracker's resident memory
+PAIRS_MATRIX_MAX = 64
+
+
+def close_pairs(zc: F64, r: float) -> I64:
+    """The pairs (i, j), i < j, of points (n, 2) closer than ``r`` (``sqrt(dx² + dy²) < r``), sorted by i
+    then j: from the all-pairs upper triangle for small n, else from a k-d tree whose radius is a hair wider,
+    followed by the same strict test, so both give exactly the pairs of the matrix."""
+    n = zc.shape[0]
+    if n <= PAIRS_MATRIX_MAX:
+        pairs = np.stack(np.triu_indices(n, 1), axis=1)  # already in (i, j) order
+    else:
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(zc).query_pairs(r * (1.0 + 1e-9), output_type="ndarray").astype(np.int64)
+    if pairs.size:
+        d = np.sqrt(((zc[pairs[:, 0]] - zc[pairs[:, 1]]) ** 2).sum(axis=-1))
+        pairs = pairs[d < r]
+    if n > PAIRS_MATRIX_MAX and pairs.size:
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return pairs.reshape(-1, 2)
+
+
 def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: ManagementParams) -> I64:
     """Indices of measurements that start tentative tracks: Σ_t β_tm < init_beta_max (``assigned`` (M,)),
     at least init_min_separation from every track position (T, 2) and from each other (greedy)."""
@@ -243,17 +267,9 @@ def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: Management
         cand = cand[d >= cfg.init_min_separation]
     if cand.size <= 1:
         return cand
-    zc = z[cand]
-    # the close pairs i < j from a k-d tree (not the all-pairs matrix: a flood of clusters stays linear), the
-    # tree's radius a hair wider and then the strict test, so the pairs are exactly those of the matrix
-    r = cfg.init_min_separation
-    pairs = cKDTree(zc).query_pairs(r * (1.0 + 1e-9), output_type="ndarray")
-    if pairs.size:
-        d = np.sqrt(((zc[pairs[:, 0]] - zc[pairs[:, 1]]) ** 2).sum(axis=-1))
-        pairs = pairs[d < r]
+    pairs = close_pairs(z[cand], cfg.init_min_separation)
     keep = np.ones(cand.size, bool)
     if pairs.size:
-        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
         starts = np.searchsorted(pairs[:, 0], np.arange(cand.size + 1))
         for i in np.unique(pairs[:, 0]):  # greedy in cluster order: a kept cluster removes the later close ones
             if keep[i]:
