@@ -433,6 +433,79 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M], limits: Any = 
     array is copied. Raises SchemaError (LimitError for a bound) only."""
     limits = DEFAULT_LIMITS if limits is None else limits
     obj = _unpack(payload, limits)
+    msg = _decode_valid(obj, cls, limits)
+    return msg if msg is not None else _decode_checked(obj, cls, limits)
+
+
+def _decode_valid(obj: dict[str, Any], cls: type[M], limits: Any) -> M | None:
+    """The message of a well-formed map within ``limits``, or None when any check of :func:`_decode_checked`
+    could fail (which then says which). The same checks as there, inlined for the common case (this version,
+    exact scalar types, every array header right), and the same arrays built the same way."""
+    if obj.get("v") != SCHEMA_VERSION or obj.get("type") != cls.TYPE:
+        return None
+    dims: dict[str, int] = {}
+    arrays: list[tuple[str, Any, Any]] = []
+    kwargs: dict[str, Any] = {}
+    for name, optional, is_array, dtype, np_dtype, itemsize, ndim, checks, bounds, exact, kind in _fast_plan(cls):
+        value = obj.get(name)
+        if value is None:
+            if not optional:
+                return None
+        elif is_array:  # every shape and bound first, as _decode_checked: nothing is copied before all pass
+            if type(value) is not dict or value.get("dtype") != dtype:
+                return None
+            shape, data = value.get("shape"), value.get("data")
+            if type(shape) is not list or len(shape) != ndim or type(data) is not bytes:
+                return None
+            size = itemsize
+            for w in shape:
+                if type(w) is not int or w < 0:
+                    return None
+                size *= w
+            if len(data) != size:
+                return None
+            for i, fixed, shared in checks:
+                if (fixed is not None and shape[i] != fixed) or (
+                        shared is not None and dims.setdefault(shared, shape[i]) != shape[i]):
+                    return None
+            for i, attr, extra in bounds:
+                if shape[i] > int(getattr(limits, attr)) + extra:
+                    return None
+            arrays.append((name, np_dtype, value))
+        elif bounds:  # a bounded list (strlist)
+            if type(value) is not list or len(value) > int(getattr(limits, bounds[0][1])) + bounds[0][2]:
+                return None
+            try:
+                kwargs[name] = _check_scalar(name, value, kind)
+            except SchemaError:
+                return None
+        elif type(value) is exact or (kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX):
+            kwargs[name] = value  # what _check_scalar returns for it
+        else:
+            try:
+                kwargs[name] = _check_scalar(name, value, kind)
+            except SchemaError:
+                return None
+    for name, np_dtype, value in arrays:
+        kwargs[name] = np.frombuffer(value["data"], dtype=np_dtype).reshape(value["shape"]).copy()
+    return cls(**kwargs)
+
+
+_FAST_PLANS: dict[type, tuple[tuple[Any, ...], ...]] = {}
+
+
+def _fast_plan(cls: type[Message]) -> tuple[tuple[Any, ...], ...]:
+    """:func:`_plan` as plain tuples, for :func:`_decode_valid`'s loop."""
+    plan = _FAST_PLANS.get(cls)
+    if plan is None:
+        plan = _FAST_PLANS[cls] = tuple(
+            (f.name, f.spec.optional, f.is_array, f.spec.dtype, f.np_dtype, f.itemsize, f.ndim, f.checks, f.bounds,
+             f.exact, f.spec.kind) for f in _plan(cls))
+    return plan
+
+
+def _decode_checked(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
+    """Every check in order, raising SchemaError (LimitError for a bound) on the first that fails."""
     v = obj.get("v")
     if not isinstance(v, str):
         raise SchemaError(f"v: expected a version string, got {type(v).__name__}")
