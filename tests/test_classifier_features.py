@@ -259,3 +259,25 @@ def test_viewpoint_free_features_transfer_between_range_and_resolution() -> None
         art = FuzzyART(rho=0.85, alpha=1e-6, beta=1.0, max_categories=10, dim=14)
         assert art.learn(a) == 0
         assert (art.classify(b) == 0) is fits
+
+
+def test_smoothing_and_distance_breaks_are_the_numpy_reference_bit_for_bit() -> None:
+    # smooth_scan pads by concatenation and caches the kernel; distance_clusters runs np.linalg.norm's own
+    # operations: both must give exactly what np.pad + np.convolve and np.linalg.norm(np.diff(...)) give
+    from services.classifier.clustering import binomial_kernel, distance_clusters
+
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = int(rng.integers(1, 700))
+        width = int(rng.choice([1, 3, 5, 7, 9]))
+        r = rng.uniform(0.1, 12.0, n)
+        r[rng.random(n) < 0.1] = np.nan
+        filled = np.where(np.isfinite(r), r, 9.6)
+        want = np.convolve(np.pad(filled, width // 2, mode="edge"), binomial_kernel(width), mode="valid")
+        assert smooth_scan(r, 9.6, width).tobytes() == want.tobytes()
+        pts = rng.normal(size=(n, 2)) * 2.0
+        jumps = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 0.3
+        want_offsets = np.concatenate([np.flatnonzero(np.concatenate([[True], jumps])), [n]])
+        assert np.array_equal(distance_clusters(pts, np.arange(n), 0.3), want_offsets)
+    with pytest.raises(ValueError, match="odd"):
+        smooth_scan(np.ones(10), 9.6, 4)

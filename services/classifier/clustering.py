@@ -32,6 +32,7 @@ Each kept cluster gets its centre of gravity (the mean of its points).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,14 +76,24 @@ def binomial_kernel(width: int) -> F64:
     return k / k.sum()
 
 
+@lru_cache(maxsize=8)
+def _smoothing_kernel(width: int) -> F64:
+    """:func:`binomial_kernel`, computed once per width (read-only)."""
+    k = binomial_kernel(width)
+    k.flags.writeable = False
+    return k
+
+
 def smooth_scan(ranges: F64, range_max: float, width: int = 5) -> F64:
     """The convolution-smoothed scan of eq. 7 (NaN read as ``range_max``; edges padded by repetition)."""
     r = np.where(np.isfinite(ranges), ranges, range_max).astype(float)
     if r.size == 0:
         return r
+    kernel = _smoothing_kernel(width)  # checks the width
     half = width // 2
-    padded = np.pad(r, half, mode="edge")
-    return np.convolve(padded, binomial_kernel(width), mode="valid")
+    # np.pad(r, half, mode="edge"), without its argument handling
+    padded = np.concatenate([np.full(half, r[0]), r, np.full(half, r[-1])])
+    return np.convolve(padded, kernel, mode="valid")
 
 
 def local_minima(smoothed: F64) -> B:
@@ -102,7 +113,9 @@ def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
     p = len(points)
     if p == 0:
         return np.zeros(1, dtype=np.int64)
-    jumps = np.linalg.norm(np.diff(points, axis=0), axis=1) > break_distance_m
+    step = points[1:] - points[:-1]
+    # np.linalg.norm(np.diff(points, axis=0), axis=1): the operations it runs, without its overheads
+    jumps = np.sqrt(np.add.reduce(step * step, axis=1)) > break_distance_m
     starts = np.flatnonzero(np.concatenate([[True], jumps]))
     return np.concatenate([starts, [p]]).astype(np.int64)
 
