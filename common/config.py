@@ -391,9 +391,17 @@ class IMMParams(_Table):
     # ω can change by ~0.55 rad/s within a second
     q_omega: float = Field(0.3, ge=0, le=1e3, description="CT turn-rate random-walk PSD (rad²/s³)")
     sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m) ...")
-    sigma_z_point: float = Field(0.0, ge=0, le=10, description="... is √(sigma_z² + sigma_z_point² / n) for a "
-                                                               "cluster of n points (m): the mean of few points "
-                                                               "scatters more")
+    # The centre-of-gravity noise of a cluster (services/tracker/measurement.py): σ² = sigma_z² +
+    # sigma_z_point² / n + (sigma_z_extent · extent)² + (sigma_z_range · range)².
+    sigma_z_point: float = Field(0.0, ge=0, le=10, description="... plus sigma_z_point² / n for a cluster of n "
+                                                               "points (m): the mean of few points scatters more")
+    sigma_z_extent: float = Field(0.0, ge=0, le=10, description="... plus (sigma_z_extent · extent)², extent the "
+                                                                "distance between a cluster's first and last point")
+    sigma_z_range: float = Field(0.0, ge=0, le=1, description="... plus (sigma_z_range · range)², range the "
+                                                              "cluster's distance from the laser (m per m)")
+    noise_from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that "
+                                                     "fits it best (smallest d², inside the gate); false: the R of "
+                                                     "its latest hit's cluster")
 
     @model_validator(mode="after")
     def _stochastic(self) -> IMMParams:

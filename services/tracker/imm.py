@@ -51,13 +51,12 @@ def _constant_noise(sigma_z: float) -> F64:
     return R
 
 
-def measurement_noise(cfg: IMMParams, points: F64 | None = None) -> F64:
-    """R of a centre-of-gravity measurement: σ_z² I (read-only, cached), or per track for its clusters of
-    ``points`` (T,) points (T, 2, 2) with σ² = σ_z² + σ_point² / n (the mean of n scattered points)."""
-    if points is None or cfg.sigma_z_point == 0.0:
+def measurement_noise(cfg: IMMParams, var: F64 | None = None) -> F64:
+    """R of a centre-of-gravity measurement: σ_z² I (read-only, cached), or per track (T, 2, 2) from each
+    track's σ² per axis ``var`` (T,) (:func:`services.tracker.measurement.cog_variance`)."""
+    if var is None:
         return _constant_noise(float(cfg.sigma_z))
-    var = cfg.sigma_z**2 + cfg.sigma_z_point**2 / np.maximum(np.asarray(points, dtype=float), 1.0)
-    return var[:, None, None] * np.eye(models.MEAS_DIM)[None]
+    return np.asarray(var, dtype=float)[:, None, None] * np.eye(models.MEAS_DIM)[None]
 
 
 @dataclass
@@ -110,19 +109,19 @@ def predict_measurement(x: F64, P: F64, R: F64) -> tuple[F64, F64]:
     return zhat, S
 
 
-def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, points: F64 | None = None) -> Prediction:
-    """Steps 1–3 of the IMM cycle for all tracks at once (``points``: see :func:`measurement_noise`)."""
+def predict(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, var: F64 | None = None) -> Prediction:
+    """Steps 1–3 of the IMM cycle for all tracks at once (``var``: see :func:`measurement_noise`)."""
     M = transition_matrix(cfg)
     if x.shape[0] == 1:
         try:
-            return _predict_one(x, P, mu, dt, cfg, M, points)
+            return _predict_one(x, P, mu, dt, cfg, M, var)
         except ArithmeticError:  # a zero c̄_j or S: the batched code gives its inf/NaN (and warnings)
             pass
     cbar, omega = mixing_probabilities(mu, M)
-    return _predict_mixed(x, P, cbar, omega, dt, cfg, points)
+    return _predict_mixed(x, P, cbar, omega, dt, cfg, var)
 
 
-def _predict_mixed(x: F64, P: F64, cbar: F64, omega: F64, dt: float, cfg: IMMParams, points: F64 | None,
+def _predict_mixed(x: F64, P: F64, cbar: F64, omega: F64, dt: float, cfg: IMMParams, var: F64 | None,
                    *, scalar: bool = False) -> Prediction:
     """Steps 2–3 from c̄ and ω, and the measurement prediction."""
     x0, P0 = mixed_initial_conditions(x, P, omega)
@@ -131,13 +130,13 @@ def _predict_mixed(x: F64, P: F64, cbar: F64, omega: F64, dt: float, cfg: IMMPar
     xp[:, CV], Pp[:, CV] = models.cv_predict(x0[:, CV], P0[:, CV], dt, models.cv_process_noise(dt, cfg.q_cv))
     xp[:, CT], Pp[:, CT] = models.ct_predict(x0[:, CT], P0[:, CT], dt,
                                              models.ct_process_noise(dt, cfg.q_ct, cfg.q_omega))
-    return with_measurement_prediction(xp, Pp, cbar, cfg, points, scalar=scalar)
+    return with_measurement_prediction(xp, Pp, cbar, cfg, var, scalar=scalar)
 
 
-def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, points: F64 | None = None,
+def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, var: F64 | None = None,
                                 *, scalar: bool = False) -> Prediction:
     """The :class:`Prediction` of mode-matched x, P (``scalar``: S⁻¹ of one track by :func:`_inv2_one`)."""
-    R = measurement_noise(cfg, points)
+    R = measurement_noise(cfg, var)
     zhat, S = predict_measurement(x, P, R if R.ndim == 2 else R[:, None])
     Sinv, det = _inv2_one(S) if scalar else inv2(S)
     return Prediction(x=x, P=P, cbar=cbar, zhat=zhat, S=S, Sinv=Sinv, S_det=det)
@@ -157,7 +156,7 @@ def with_measurement_prediction(x: F64, P: F64, cbar: F64, cfg: IMMParams, point
 # determinant): the callers catch it and run the batched code, so a degenerate track gets what it got.
 
 
-def _predict_one(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, M: F64, points: F64 | None) -> Prediction:
+def _predict_one(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, M: F64, var: F64 | None) -> Prediction:
     """:func:`predict` of one track: the mixing probabilities of :func:`mixing_probabilities` (step 1) and
     the S⁻¹ of :func:`inv2` on floats, the rest as batched."""
     cbar = mu @ M  # c̄_j = Σ_i M_ij μ_i, the same gemv
@@ -165,7 +164,7 @@ def _predict_one(x: F64, P: F64, mu: F64, dt: float, cfg: IMMParams, M: F64, poi
     (c0, c1), = cbar.tolist()
     (M00, M01), (M10, M11) = M.tolist()
     omega = np.array([[[M00 * m0 / c0, M01 * m0 / c1], [M10 * m1 / c0, M11 * m1 / c1]]])  # ω_ij = M_ij μ_i / c̄_j
-    return _predict_mixed(x, P, cbar, omega, dt, cfg, points, scalar=True)
+    return _predict_mixed(x, P, cbar, omega, dt, cfg, var, scalar=True)
 
 
 def _inv2_one(S: F64) -> tuple[F64, F64]:

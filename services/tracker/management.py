@@ -83,7 +83,7 @@ class TrackTable:
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
-    points: F64  # (T,) points of the cluster of its latest hit (its measurement noise, imm.measurement_noise)
+    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.cog_variance)
     d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
 
     @property
@@ -94,7 +94,7 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.points[keep], self.d2[keep])
+                          self.meas_var[keep], self.d2[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -103,7 +103,7 @@ class TrackTable:
                           c([self.categories, other.categories]), c([self.evidence, other.evidence]),
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
-                          c([self.pose_var, other.pose_var]), c([self.points, other.points]),
+                          c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
                           c([self.d2, other.d2]))
 
 
@@ -124,8 +124,9 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               evidence: NDArray[np.int8], cfg: ManagementParams, points: F64 | None = None) -> TrackTable:
-    """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit."""
+               evidence: NDArray[np.int8], cfg: ManagementParams, meas_var: F64 | None = None) -> TrackTable:
+    """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit
+    (``meas_var``: the σ² of each z, default position_std²)."""
     n, r, N = z.shape[0], mu0.size, cfg.confirmation.window
     x = np.zeros((n, models.STATE_DIM))
     x[:, models.IX], x[:, models.IY] = z[:, 0], z[:, 1]
@@ -140,20 +141,20 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
                       np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
-                      np.ones(n) if points is None else np.asarray(points, dtype=float).copy(),
+                      np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
                       np.full((n, N), np.nan))
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
-                 pose_sigma: F64, points: F64 | None = None, d2: F64 | None = None) -> None:
+                 pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None) -> None:
     """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
-    ``points`` and squared Mahalanobis distances ``d2``) and the σ of the robot's motion estimate (2,)
-    (in place)."""
+    measurement variances ``meas_var`` and squared Mahalanobis distances ``d2``) and the σ of the robot's
+    motion estimate (2,) (in place)."""
     d2_now = np.full(table.count, np.nan) if d2 is None else np.where(hit, d2, np.nan)
     table.d2 = np.concatenate([table.d2[:, 1:], d2_now[:, None]], axis=1)
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
-    if points is not None:
-        table.points = np.where(hit, points, table.points)
+    if meas_var is not None:
+        table.meas_var = np.where(hit, meas_var, table.meas_var)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],

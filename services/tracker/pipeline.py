@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from common import schema
 from common.config import Params
 from common.scan_order import DROPPED, ScanOrder
-from services.tracker import imm, jpda, management, metrics, models
+from services.tracker import imm, jpda, management, measurement, metrics, models
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -50,7 +50,7 @@ class Measurements:
     evidence: NDArray[np.int8]
     n_message: int  # clusters in the message, usable or not
     laser: F64  # (3,) the laser pose of the scan (absolute frame)
-    points: F64  # (M,) points of each cluster
+    var: F64  # (M,) σ² per axis of each centre of gravity (measurement.cog_variance)
     pose_sigma: F64  # (2,) σ of the scan's motion estimate (m, rad); zeros when unknown
 
 
@@ -143,9 +143,22 @@ class TrackerStage:
         ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
         sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
         laser = np.asarray(msg.pose, dtype=float).reshape(3)
+        return Measurements(z, keep, cat, ev, n, laser, self.cog_variance(msg, cog, laser)[keep],
+                            np.where(np.isfinite(sigma), sigma, 0.0))
+
+    def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64) -> F64:
+        """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py), (q,); σ_z² for
+        all when the model is constant or the message's offsets do not fit its clusters."""
+        cfg, n = self.config.imm, cog.shape[0]
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
-        counts = np.diff(offsets).astype(float) if offsets.size == n + 1 else np.ones(n)
-        return Measurements(z, keep, cat, ev, n, laser, counts[keep], np.where(np.isfinite(sigma), sigma, 0.0))
+        points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
+        fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
+                                                     and bool((np.diff(offsets) >= 0).all())))
+        if measurement.is_constant(cfg) or not fits:
+            return np.full(n, cfg.sigma_z**2)
+        count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
+        var = measurement.cog_variance(count, extent, rng, cfg)
+        return np.where(np.isfinite(var), var, cfg.sigma_z**2)
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
@@ -164,7 +177,7 @@ class TrackerStage:
         """IMM mixing and mode-matched prediction by dt; a dt ≤ 0 or > ``max_dt`` resets prediction."""
         t = self.tracks
         if dt is not None and 0.0 < dt <= self.config.max_dt:
-            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm, t.points)
+            return imm.predict(t.x, t.P, t.mu, dt, self.config.imm, self._track_var(t.meas_var))
         if dt is not None:  # a time fault, counted whether or not there are tracks to reset
             self._stats["resets"] += 1
         return self._reset_prediction()
@@ -179,7 +192,11 @@ class TrackerStage:
             t.P[:, :, [models.IX, models.IY], [models.IX, models.IY]].max(axis=1))
         P = np.repeat(P[:, None], imm.N_MODES, axis=1)
         cbar = np.broadcast_to(self._mu0, t.mu.shape).copy()
-        return imm.with_measurement_prediction(x, P, cbar, self.config.imm, t.points)
+        return imm.with_measurement_prediction(x, P, cbar, self.config.imm, self._track_var(t.meas_var))
+
+    def _track_var(self, var: F64) -> F64 | None:
+        """The tracks' σ² for :func:`imm.measurement_noise` (None: the constant σ_z², one cached R)."""
+        return None if measurement.is_constant(self.config.imm) else var
 
     def associate_and_update(self, pred: imm.Prediction, meas: Measurements
                              ) -> tuple[FrameAssociation, F64, F64]:
@@ -188,6 +205,8 @@ class TrackerStage:
         cfg, table, z = self.config, self.tracks, meas.z
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
+        if cfg.imm.noise_from_best and M and T and not measurement.is_constant(cfg.imm):
+            pred, (v, d2, lik) = self._noise_of_nearest(pred, z, d2, meas.var)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
@@ -209,6 +228,17 @@ class TrackerStage:
         assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best)
         return assoc, xbar, Pbar
 
+    def _noise_of_nearest(self, pred: imm.Prediction, z: F64, d2: F64, var: F64
+                          ) -> tuple[imm.Prediction, tuple[F64, F64, F64]]:
+        """The prediction with each track's R from this frame's cluster that fits it best (smallest d² over
+        the modes, inside the gate; a track with none keeps the R of its latest hit), and its innovations."""
+        d2_min = d2.min(axis=1)  # (T, M)
+        best = d2_min.argmin(axis=1)
+        inside = d2_min[np.arange(d2_min.shape[0]), best] <= self._gamma
+        track_var = np.where(inside, var[best], self.tracks.meas_var)
+        pred = imm.with_measurement_prediction(pred.x, pred.P, pred.cbar, self.config.imm, track_var)
+        return pred, imm.innovations(pred, z)
+
     def live_metrics(self, assoc: FrameAssociation) -> tuple[float, float, float, float]:
         """RMS prediction error (eq. 9) and time-averaged NIS with its band (eq. 10–11) over the confirmed
         tracks with a gated measurement."""
@@ -227,7 +257,7 @@ class TrackerStage:
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
-                                meas.points[best] if M else None, assoc.d2_best)
+                                meas.var[best] if M else None, assoc.d2_best)
         table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, meas.laser[:2], mc)
         delete = management.to_delete(table, xbar, Pbar, mc)
         if delete.any():
@@ -282,7 +312,7 @@ class TrackerStage:
             new_idx = new_idx[:ids_left]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
-                                         meas.category[new_idx], meas.evidence[new_idx], mc, meas.points[new_idx])
+                                         meas.category[new_idx], meas.evidence[new_idx], mc, meas.var[new_idx])
             self._next_id += int(new_idx.size)
             self._stats["initiated"] += int(new_idx.size)
             self.tracks = self.tracks.extend(born)

@@ -1,0 +1,56 @@
+"""Measurement model of the tracker: the noise of a cluster's centre of gravity (R of the IMM's update).
+
+The centre of gravity of a cluster is not its target's centre: it lies on the visible surface (a disc's
+front arc, a box's near face, the legs the scanner sees) and it moves as the view changes (a leg swings or
+is occluded, the scanner sees another face). docs/evaluation.md "The measurement model" measures that
+error on the generated scenes; what a frame-to-frame filter sees of it (the innovation) grows as the
+cluster has fewer points, and with a small extent (one leg instead of two). R per axis of a cluster:
+
+    σ² = sigma_z² + sigma_z_point² / n + (sigma_z_extent · extent)² + (sigma_z_range · range)²
+
+n its points, extent the distance between its first and last point (the points come in beam order), range
+its distance from the laser. With the defaults of the extra terms at 0 it is the constant σ_z² of the
+paper's filters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.config import IMMParams
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+def cluster_geometry(points: F64, offsets: I64, cog: F64, laser_xy: F64) -> tuple[F64, F64, F64]:
+    """Points n, extent (first to last point) and range (centre of gravity to the laser) of each cluster,
+    (q,) each, of clusters concatenated in ``points`` (p, 2) with ``offsets`` (q + 1)."""
+    n = np.diff(offsets).astype(float)
+    q = n.size
+    extent = np.zeros(q)
+    nonempty = n > 0
+    if q and points.shape[0]:
+        first = points[offsets[:-1][nonempty]]
+        last = points[offsets[1:][nonempty] - 1]
+        extent[nonempty] = np.hypot(*(last - first).T)
+    rng = np.hypot(*(np.asarray(cog, dtype=float).reshape(-1, 2) - laser_xy).T) if q else np.zeros(0)
+    return n, extent, rng
+
+
+def cog_variance(n: F64, extent: F64, rng: F64, cfg: IMMParams) -> F64:
+    """σ² per axis of each cluster's centre of gravity (module docstring), (q,)."""
+    var = np.full(np.shape(n), cfg.sigma_z**2)
+    if cfg.sigma_z_point:
+        var = var + cfg.sigma_z_point**2 / np.maximum(n, 1.0)
+    if cfg.sigma_z_extent:
+        var = var + (cfg.sigma_z_extent * np.asarray(extent, dtype=float)) ** 2
+    if cfg.sigma_z_range:
+        var = var + (cfg.sigma_z_range * np.asarray(rng, dtype=float)) ** 2
+    return var
+
+
+def is_constant(cfg: IMMParams) -> bool:
+    """Whether every cluster gets σ_z² (the extra terms are off): R is then one cached matrix."""
+    return not (cfg.sigma_z_point or cfg.sigma_z_extent or cfg.sigma_z_range)
