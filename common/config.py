@@ -390,18 +390,9 @@ class IMMParams(_Table):
     q_ct: float = Field(0.1, ge=0, le=1e3, description="CT white-noise acceleration PSD (m²/s³)")
     # ω can change by ~0.55 rad/s within a second
     q_omega: float = Field(0.3, ge=0, le=1e3, description="CT turn-rate random-walk PSD (rad²/s³)")
-    sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m) ...")
-    # The centre-of-gravity noise of a cluster (services/tracker/measurement.py): σ² = sigma_z² +
-    # sigma_z_point² / n + (sigma_z_extent · extent)² + (sigma_z_range · range)².
-    sigma_z_point: float = Field(0.0, ge=0, le=10, description="... plus sigma_z_point² / n for a cluster of n "
-                                                               "points (m): the mean of few points scatters more")
-    sigma_z_extent: float = Field(0.0, ge=0, le=10, description="... plus (sigma_z_extent · extent)², extent the "
-                                                                "distance between a cluster's first and last point")
-    sigma_z_range: float = Field(0.0, ge=0, le=1, description="... plus (sigma_z_range · range)², range the "
-                                                              "cluster's distance from the laser (m per m)")
-    noise_from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that "
-                                                     "fits it best (smallest d², inside the gate); false: the R of "
-                                                     "its latest hit's cluster")
+    sigma_z: float = Field(0.06, gt=0, le=10, description="σ of a centre-of-gravity measurement per axis (m): R "
+                                                           "unless tracker.measurement.per_cluster, a new "
+                                                           "track's position σ, the unit of confirmation's d²")
 
     @model_validator(mode="after")
     def _stochastic(self) -> IMMParams:
@@ -411,6 +402,22 @@ class IMMParams(_Table):
         if min(self.mu0) < 0 or sum(self.mu0) <= 0:
             raise ValueError(f"mu0 must be non-negative and not all zero, got {self.mu0}")
         return self
+
+
+class MeasurementParams(_Table):
+    """The centre-of-gravity noise of each cluster (services/tracker/measurement.py), R of the update when
+    ``per_cluster``: σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²."""
+
+    per_cluster: bool = Field(False, description="R from each cluster (below); false: R = imm.sigma_z² I")
+    sigma_floor: float = Field(0.06, gt=0, le=10, description="σ of a cluster of many points (m)")
+    sigma_point: float = Field(0.0, ge=0, le=10, description="plus sigma_point² / n for a cluster of n points (m): "
+                                                             "the mean of few points scatters more")
+    sigma_extent: float = Field(0.0, ge=0, le=10, description="plus (sigma_extent · extent)², extent the distance "
+                                                              "between a cluster's first and last point")
+    sigma_range: float = Field(0.0, ge=0, le=1, description="plus (sigma_range · range)², range the cluster's "
+                                                            "distance from the laser (m per m)")
+    from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that fits it "
+                                               "best (smallest d², inside the gate); false: its latest hit's")
 
 
 class JPDAParams(_Table):
@@ -507,6 +514,7 @@ class ManagementParams(_Table):
 
 class TrackerParams(_Table):
     imm: IMMParams = IMMParams()
+    measurement: MeasurementParams = MeasurementParams()
     jpda: JPDAParams = JPDAParams()
     management: ManagementParams = ManagementParams()
     nis_window: int = Field(20, ge=1, le=10_000, description="K of eq. 10 (frames)")

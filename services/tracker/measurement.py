@@ -6,11 +6,11 @@ is occluded, the scanner sees another face). docs/evaluation.md "The measurement
 error on the generated scenes; what a frame-to-frame filter sees of it (the innovation) grows as the
 cluster has fewer points, and with a small extent (one leg instead of two). R per axis of a cluster:
 
-    σ² = sigma_z² + sigma_z_point² / n + (sigma_z_extent · extent)² + (sigma_z_range · range)²
+    σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²
 
 n its points, extent the distance between its first and last point (the points come in beam order), range
-its distance from the laser. With the defaults of the extra terms at 0 it is the constant σ_z² of the
-paper's filters.
+its distance from the laser (``tracker.measurement``). Off (``per_cluster`` false), R is the constant
+``tracker.imm.sigma_z``² I of the paper's filters.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import IMMParams
+from common.config import MeasurementParams
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -39,18 +39,8 @@ def cluster_geometry(points: F64, offsets: I64, cog: F64, laser_xy: F64) -> tupl
     return n, extent, rng
 
 
-def cog_variance(n: F64, extent: F64, rng: F64, cfg: IMMParams) -> F64:
+def cog_variance(n: F64, extent: F64, rng: F64, cfg: MeasurementParams) -> F64:
     """σ² per axis of each cluster's centre of gravity (module docstring), (q,)."""
-    var = np.full(np.shape(n), cfg.sigma_z**2)
-    if cfg.sigma_z_point:
-        var = var + cfg.sigma_z_point**2 / np.maximum(n, 1.0)
-    if cfg.sigma_z_extent:
-        var = var + (cfg.sigma_z_extent * np.asarray(extent, dtype=float)) ** 2
-    if cfg.sigma_z_range:
-        var = var + (cfg.sigma_z_range * np.asarray(rng, dtype=float)) ** 2
-    return var
-
-
-def is_constant(cfg: IMMParams) -> bool:
-    """Whether every cluster gets σ_z² (the extra terms are off): R is then one cached matrix."""
-    return not (cfg.sigma_z_point or cfg.sigma_z_extent or cfg.sigma_z_range)
+    n, extent, rng = (np.asarray(a, dtype=float) for a in (n, extent, rng))
+    return (cfg.sigma_floor**2 + cfg.sigma_point**2 / np.maximum(n, 1.0) + (cfg.sigma_extent * extent) ** 2
+            + (cfg.sigma_range * rng) ** 2)

@@ -149,16 +149,16 @@ class TrackerStage:
     def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64) -> F64:
         """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py), (q,); σ_z² for
         all when the model is constant or the message's offsets do not fit its clusters."""
-        cfg, n = self.config.imm, cog.shape[0]
+        cfg, n = self.config.measurement, cog.shape[0]
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
         fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
                                                      and bool((np.diff(offsets) >= 0).all())))
-        if measurement.is_constant(cfg) or not fits:
-            return np.full(n, cfg.sigma_z**2)
+        if not cfg.per_cluster or not fits:
+            return np.full(n, self.config.imm.sigma_z**2)
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
         var = measurement.cog_variance(count, extent, rng, cfg)
-        return np.where(np.isfinite(var), var, cfg.sigma_z**2)
+        return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2)
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
@@ -196,7 +196,7 @@ class TrackerStage:
 
     def _track_var(self, var: F64) -> F64 | None:
         """The tracks' σ² for :func:`imm.measurement_noise` (None: the constant σ_z², one cached R)."""
-        return None if measurement.is_constant(self.config.imm) else var
+        return var if self.config.measurement.per_cluster else None
 
     def associate_and_update(self, pred: imm.Prediction, meas: Measurements
                              ) -> tuple[FrameAssociation, F64, F64]:
@@ -205,8 +205,8 @@ class TrackerStage:
         cfg, table, z = self.config, self.tracks, meas.z
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
-        if cfg.imm.noise_from_best and M and T and not measurement.is_constant(cfg.imm):
-            pred, (v, d2, lik) = self._noise_of_nearest(pred, z, d2, meas.var)
+        if cfg.measurement.per_cluster and cfg.measurement.from_best and M and T:
+            pred, (v, d2, lik) = self._noise_of_best(pred, z, d2, meas.var)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
@@ -224,11 +224,23 @@ class TrackerStage:
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
-        d2_best = d2.min(axis=1)[np.arange(T), best] if M else np.full(T, np.nan)
+        d2_best = self._d2_nominal(pred, v, d2, best) if M else np.full(T, np.nan)
         assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best)
         return assoc, xbar, Pbar
 
-    def _noise_of_nearest(self, pred: imm.Prediction, z: F64, d2: F64, var: F64
+    def _d2_nominal(self, pred: imm.Prediction, v: F64, d2: F64, best: I64) -> F64:
+        """d² of each track's best cluster (the mode it fits best) with R = σ_z² I, whatever R the filter
+        used: confirmation's ``max_mean_d2`` asks whether a tentative track's clusters were where it predicted
+        them, and a larger R for sparse clusters must not excuse the jumps of sparse clutter."""
+        T = v.shape[0]
+        if not self.config.measurement.per_cluster:
+            return np.asarray(d2.min(axis=1)[np.arange(T), best])
+        _, S0 = imm.predict_measurement(pred.x, pred.P, imm.measurement_noise(self.config.imm))
+        Sinv, _ = imm.inv2(S0)
+        vb = v[np.arange(T), :, best]  # (T, r, 2)
+        return np.asarray(np.einsum("tja,tjab,tjb->tj", vb, Sinv, vb).min(axis=1))
+
+    def _noise_of_best(self, pred: imm.Prediction, z: F64, d2: F64, var: F64
                           ) -> tuple[imm.Prediction, tuple[F64, F64, F64]]:
         """The prediction with each track's R from this frame's cluster that fits it best (smallest d² over
         the modes, inside the gate; a track with none keeps the R of its latest hit), and its innovations."""
