@@ -114,3 +114,34 @@ def test_nis_is_in_band_with_r_per_cluster_and_not_with_a_constant_r() -> None:
     assert fitted > 0.8 and 1.5 < fitted_mean < 2.5, (fitted, fitted_mean)
     assert constant < 0.5 and constant_mean > 3.0, (constant, constant_mean)
     assert latest < 0.5 and latest_mean > 3.0, (latest, latest_mean)
+
+
+def jittering_clutter(params: Params, frames: int = 600, seed: int = 2) -> int:
+    """Distinct tracks confirmed on six static single-point clusters whose position jitters by σ = 0.12 m
+    per axis every scan (sparse static structure seen through noise)."""
+    rng = np.random.default_rng(seed)
+    stage = TrackerStage(params)
+    spots = rng.uniform(-5.0, 5.0, (6, 2))
+    confirmed: set[int] = set()
+    for k in range(frames):
+        z = spots + rng.normal(0.0, 0.12, spots.shape)
+        q = z.shape[0]
+        msg = schema.Clusters(
+            robot="t", seq=k, stamp=k * DT, scan_seq=k, pose=np.zeros(3), points=z.copy(),
+            offsets=np.arange(q + 1, dtype=np.int32), cog=z, features=np.zeros((q, 14)),
+            category=np.full(q, -1, np.int32), dominant=np.zeros(q, bool),
+            beam_span=np.tile(np.array([[100, 110]], np.int32), (q, 1)), votes=np.zeros(0))
+        tracks, _ = stage.on_clusters(msg)
+        confirmed |= set(tracks.ids[tracks.confirmed].tolist())
+    return len(confirmed)
+
+
+def test_a_large_r_for_sparse_clusters_does_not_excuse_their_jumps_at_confirmation() -> None:
+    """Confirmation's mean d² stays in units of imm.sigma_z: with σ = 0.17 m for a one-point cluster the
+    jittering clutter is confirmed no more often than with the constant R (measured: 1 track against 9;
+    with the filter's own d² it was 6)."""
+    constant = jittering_clutter(Params())
+    fitted = jittering_clutter(Params().with_overrides({
+        "tracker.measurement.per_cluster": True, "tracker.measurement.sigma_floor": 0.02,
+        "tracker.measurement.sigma_point": 0.17}))
+    assert fitted <= 1 and fitted <= constant, (fitted, constant)
