@@ -406,7 +406,8 @@ class IMMParams(_Table):
 
 class MeasurementParams(_Table):
     """The centre-of-gravity noise of each cluster (services/tracker/measurement.py), R of the update when
-    ``per_cluster``: σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²."""
+    ``per_cluster``: σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²
+    (+ the pose term)."""
 
     per_cluster: bool = Field(False, description="R from each cluster (below); false: R = imm.sigma_z² I")
     sigma_floor: float = Field(0.06, gt=0, le=10, description="σ of a cluster of many points (m)")
@@ -418,6 +419,8 @@ class MeasurementParams(_Table):
                                                             "distance from the laser (m per m)")
     from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that fits it "
                                                "best (smallest d², inside the gate); false: its latest hit's")
+    pose: bool = Field(False, description="plus σ_t² + (range · σ_θ)² of the scan's motion estimate "
+                                          "(Clusters.pose_sigma): the robot's own pose error moves every cluster")
 
 
 class JPDAParams(_Table):

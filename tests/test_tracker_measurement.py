@@ -45,6 +45,18 @@ def test_r_of_a_sparse_far_cluster_and_a_dense_near_one() -> None:
     np.testing.assert_allclose(np.sqrt(var), [0.0794, 0.0374], atol=2e-4)
 
 
+def test_the_pose_term_grows_with_range() -> None:
+    """With ``pose``, σ_t² + (range · σ_θ)² of the scan's motion estimate is added: a 0.2° heading error moves
+    a cluster at 8 m by 2.8 cm, one at 2 m by 0.7 cm."""
+    cfg = MeasurementParams(per_cluster=True, sigma_floor=0.02, pose=True)
+    sigma = np.array([0.01, np.radians(0.2)])
+    var = measurement.cog_variance(np.array([10.0, 10.0]), np.zeros(2), np.array([8.0, 2.0]), cfg, sigma)
+    np.testing.assert_allclose(var - 0.02**2, 0.01**2 + (np.array([8.0, 2.0]) * np.radians(0.2)) ** 2, rtol=1e-12)
+    off = measurement.cog_variance(np.array([10.0]), np.zeros(1), np.array([8.0]),
+                                   MeasurementParams(per_cluster=True, sigma_floor=0.02), sigma)
+    np.testing.assert_allclose(off, [0.02**2], rtol=1e-12)
+
+
 def test_imm_with_a_per_track_r_equals_filterpy() -> None:
     """imm.predict / update_single with R = var I of the track (T = 1) equal filterpy's IMM with that R."""
     cfg = IMMParams()

@@ -9,7 +9,8 @@ cluster has fewer points, and with a small extent (one leg instead of two). R pe
     σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²
 
 n its points, extent the distance between its first and last point (the points come in beam order), range
-its distance from the laser (``tracker.measurement``). Off (``per_cluster`` false), R is the constant
+its distance from the laser (``tracker.measurement``); with ``pose``, plus what the robot's own pose
+error of the scan does to a point at that range. Off (``per_cluster`` false), R is the constant
 ``tracker.imm.sigma_z``² I of the paper's filters.
 """
 
@@ -39,8 +40,12 @@ def cluster_geometry(points: F64, offsets: I64, cog: F64, laser_xy: F64) -> tupl
     return n, extent, rng
 
 
-def cog_variance(n: F64, extent: F64, rng: F64, cfg: MeasurementParams) -> F64:
-    """σ² per axis of each cluster's centre of gravity (module docstring), (q,)."""
+def cog_variance(n: F64, extent: F64, rng: F64, cfg: MeasurementParams, pose_sigma: F64 | None = None) -> F64:
+    """σ² per axis of each cluster's centre of gravity (module docstring), (q,); with ``cfg.pose`` plus
+    σ_t² + (range · σ_θ)² of the scan's motion estimate ``pose_sigma`` (σ_t m, σ_θ rad)."""
     n, extent, rng = (np.asarray(a, dtype=float) for a in (n, extent, rng))
-    return (cfg.sigma_floor**2 + cfg.sigma_point**2 / np.maximum(n, 1.0) + (cfg.sigma_extent * extent) ** 2
-            + (cfg.sigma_range * rng) ** 2)
+    var = (cfg.sigma_floor**2 + cfg.sigma_point**2 / np.maximum(n, 1.0) + (cfg.sigma_extent * extent) ** 2
+           + (cfg.sigma_range * rng) ** 2)
+    if cfg.pose and pose_sigma is not None:
+        var = var + pose_sigma[0] ** 2 + (rng * pose_sigma[1]) ** 2
+    return var

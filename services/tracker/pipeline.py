@@ -143,10 +143,10 @@ class TrackerStage:
         ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
         sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
         laser = np.asarray(msg.pose, dtype=float).reshape(3)
-        return Measurements(z, keep, cat, ev, n, laser, self.cog_variance(msg, cog, laser)[keep],
-                            np.where(np.isfinite(sigma), sigma, 0.0))
+        sigma = np.where(np.isfinite(sigma), sigma, 0.0)
+        return Measurements(z, keep, cat, ev, n, laser, self.cog_variance(msg, cog, laser, sigma)[keep], sigma)
 
-    def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64) -> F64:
+    def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64, pose_sigma: F64) -> F64:
         """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py), (q,); σ_z² for
         all when the model is constant or the message's offsets do not fit its clusters."""
         cfg, n = self.config.measurement, cog.shape[0]
@@ -157,7 +157,7 @@ class TrackerStage:
         if not cfg.per_cluster or not fits:
             return np.full(n, self.config.imm.sigma_z**2)
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
-        var = measurement.cog_variance(count, extent, rng, cfg)
+        var = measurement.cog_variance(count, extent, rng, cfg, pose_sigma)
         return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2)
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
