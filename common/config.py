@@ -366,11 +366,38 @@ class VotingParams(_Table):
         return self
 
 
+class MotionParams(_Table):
+    """Where a category was seen (services/classifier/motion.py): each verified cluster is counted, per
+    category, as one of a moving track or of a near-static one, decided from the track's world-frame
+    displacement; the counts travel with the model, and the evidence (voting.py) uses them."""
+
+    moving_displacement_m: float = Field(1.0, gt=0, le=100, description="a verified track whose cluster has "
+                                                                        "come this far (m, world frame) from "
+                                                                        "its first verified cluster is moving")
+    static_after: int = Field(25, ge=1, le=100_000, description="a verified track that has not moved that far "
+                                                                "after this many verified clusters is "
+                                                                "near-static (e.g. a false track on a wall)")
+    count_max: float = Field(1000.0, gt=0, le=1e9, description="a category's two counts are scaled down together "
+                                                               "when their sum would exceed this (the share "
+                                                               "stays)")
+    min_count: float = Field(10.0, ge=0, le=1e9, description="counted clusters a category needs before its "
+                                                             "record says anything")
+    moving_share: float = Field(0.5, ge=0, le=1, description="a category whose share of clusters from moving "
+                                                             "tracks is below this (with min_count counted) was "
+                                                             "seen on static structure: STATIC evidence; at or "
+                                                             "above, it was seen moving")
+    moving_is_familiar: bool = Field(False, description="a category seen moving is FAMILIAR even when eq. 8 does "
+                                                        "not make it dominant (a fleet's view mixes robots' votes, "
+                                                        "and a shape it saw moving is known whatever the others' "
+                                                        "beliefs)")
+
+
 class ClassifierParams(_Table):
     clustering: ClusteringParams = ClusteringParams()
     features: FeatureParams = FeatureParams()
     fuzzy_art: FuzzyARTParams = FuzzyARTParams()
     voting: VotingParams = VotingParams()
+    motion: MotionParams = MotionParams()
     feature_history: int = Field(8, ge=1, le=10_000, description="scans whose features wait for their Verified")
 
 
@@ -444,21 +471,24 @@ class ConfirmationParams(_Table):
     hits are mostly of dominant categories (``familiar``) confirms on the familiar rule; one mostly of
     categories that learned from targets but do not dominate (``outlier``) on the outlier rule; one mostly of
     clusters that a mature voting vector does not know (no category fits, or one nobody voted for: a shape
-    never seen moving) on the ``novel`` rule; any other (a voting vector not yet mature: nothing is known)
-    on the ``unfamiliar`` rule. With a fleet model the votes are mature from the first frame, so a shape the
-    fleet has seen moving confirms on ``familiar`` and anything else on ``novel`` (docs/fleet.md)."""
+    never seen moving) on the ``novel`` rule; one mostly of categories seen on static structure (their
+    verified clusters came mostly from near-static tracks, ``classifier.motion``) on the ``static`` rule; any
+    other (a voting vector not yet mature: nothing is known) on the ``unfamiliar`` rule. With a fleet model
+    the votes are mature from the first frame, so a shape the fleet has seen moving confirms on ``familiar``,
+    one it saw only on static structure on ``static`` and anything else on ``novel`` (docs/fleet.md)."""
 
     familiar: ConfirmRule = ConfirmRule()
     unfamiliar: ConfirmRule = ConfirmRule()
     novel: ConfirmRule = ConfirmRule()
     outlier: ConfirmRule = ConfirmRule(enabled=False)
+    static: ConfirmRule = ConfirmRule()
     min_fraction: float = Field(0.5, ge=0, le=1, description="of a track's hits that make it familiar (novel, "
                                                              "outlier)")
 
     @property
     def window(self) -> int:
         """Frames of history a track keeps: the longest N of the rules."""
-        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n)
+        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n, self.static.n)
 
 
 class ManagementParams(_Table):

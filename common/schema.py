@@ -181,8 +181,8 @@ class Moving(Message):
 
 
 #: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py); a
-#: receiver that does not know NOVEL (added later) takes it as UNFAMILIAR
-FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL = 0, 1, 2, 3
+#: receiver that does not know NOVEL or STATIC (added later) takes it as UNFAMILIAR
+FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL, STATIC = 0, 1, 2, 3, 4
 
 
 @dataclass
@@ -202,7 +202,7 @@ class Clusters(Message):
     dominant: np.ndarray = array("|b1", ("q",))
     beam_span: np.ndarray = array("<i4", ("q", 2))
     votes: np.ndarray = array("<f8", (None,), bound=("max_categories",))
-    #: FAMILIAR, UNFAMILIAR, OUTLIER or NOVEL per cluster (absent: every cluster UNFAMILIAR)
+    #: FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL or STATIC per cluster (absent: every cluster UNFAMILIAR)
     evidence: np.ndarray | None = array("|i1", ("q",), optional=True)
     #: the scan's ``Moving.pose_sigma`` (absent: no pose uncertainty known)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
@@ -253,6 +253,9 @@ class Model(Message):
     origins: list[str] = scalar("strlist", [], bound="max_categories")
     iteration: int = scalar("int", 0)
     epoch: int = scalar("int", 0)
+    #: per category, the verified clusters learned from moving and from near-static tracks (services/classifier/
+    #: motion.py); absent: no record (the models before it), as if none were counted
+    motion: np.ndarray | None = array("<f8", ("c", 2), optional=True)
 
 
 @dataclass

@@ -2,8 +2,9 @@
 
 **Model** (``common.schema.Model``): complement-coded weights (c, 28), votes (c,), the robot that made the
 model (``origin``), the robot that created each category (``origins``), ``version`` (grows on every
-change), ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart) and
-``epoch`` (below).
+change), ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart),
+``epoch`` (below) and ``motion`` (where each category was seen: its verified clusters from moving and from
+near-static tracks, motion.py; absent in models from before it, read as nothing counted).
 
 **Epoch**: the start of a model's history. A classifier that starts without its model file (first start,
 file lost, file refused as bad) starts a new epoch, :func:`new_epoch`: the wall-clock time of that start in
@@ -19,7 +20,9 @@ changes nothing. Epochs travel and are bounded like versions: ``0 ≤ epoch ≤ 
 
 **ModelStore(path, robot)**: the model file is a small msgpack envelope (:func:`encode_model_file`):
 ``format`` ("artrack-model"), ``file_version``, ``writer`` (the robot that wrote it), ``sha256`` (of the
-model bytes) and ``model`` (the msgpack encoding of that message). Saving is atomic: write a temporary
+model bytes) and ``model`` (the msgpack encoding of that message). ``file_version`` 2 is written (its
+models carry ``motion``); files of version 1 (the same envelope, models without ``motion``) are still read.
+Saving is atomic: write a temporary
 file in the same folder, fsync it, rename it over the file, fsync the folder. A model is checked (encoded
 and decoded again) before it is written, so a bad model never replaces a good file. Loading a file that
 is corrupt, whose checksum does not match, that another robot wrote or whose model (or one of whose
@@ -33,16 +36,19 @@ caller logs it and keeps running; the previous file is untouched).
 **Bounds** (:func:`check_model`): weights finite in [0, 1] of width 2·14, one finite vote per category
 within the voting vector's [b_min, b_max], at most ``max_categories`` categories, ``0 ≤ version ≤
 max_version`` (``limits.max_model_version``: a version that cannot be counted on from would stop every
-later save), the same for ``iteration``, and ``0 ≤ epoch ≤ max_epoch`` (``limits.max_model_epoch``).
+later save), the same for ``iteration``, ``0 ≤ epoch ≤ max_epoch`` (``limits.max_model_epoch``), and a
+motion record (if any) of two finite counts in [0, ``max_motion``] per category
+(``classifier.motion.count_max``).
 
 **Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: the newer
 ``epoch`` wins at once, whatever the versions (a robot that lost its file is followed from its first model
 on); within one epoch the higher ``version`` wins; equal versions are ordered by the bytes of the encoded
-weights and votes (larger wins), so the choice never depends on arrival order. The merged view is then
+weights, votes and motion record (larger wins), so the choice never depends on arrival order. The merged view is then
 built from the latest model of each origin: the own robot's categories first (in its order, so local
 category numbers stay stable), then the other origins in sorted name order, each in its own category
 order. A category whose weights are bit-identical to one already in the view is not repeated; the kept
-one takes the larger vote. The view is therefore a deterministic function of the set of latest models:
+one takes the larger vote and, count by count, the larger motion record (a model without a record counts
+0, 0), so the view does not depend on which robot's copy came first. The view is therefore a deterministic function of the set of latest models:
 offering the same model twice changes nothing and the order of arrival does not matter.
 
 **Bound to the sender** (:meth:`FleetModels.offer`): a model is taken only from the robot named in the key
@@ -82,12 +88,13 @@ MAX_VERSION = 2**53 - 1
 #: The highest ``Model.epoch`` accepted by default (``limits.max_model_epoch``): ns since 1970, the year 2116.
 MAX_EPOCH = 2**62
 FILE_FORMAT = "artrack-model"
-FILE_VERSION = 1
+FILE_VERSION = 2  # 2: models carry the motion record
+FILE_VERSIONS = (1, 2)  # read
 
 
 def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None = None,
                 votes_range: tuple[float, float] | None = None, max_version: int = MAX_VERSION,
-                max_epoch: int = MAX_EPOCH) -> None:
+                max_epoch: int = MAX_EPOCH, max_motion: float = float(MAX_VERSION)) -> None:
     """Raise ValueError if a model is not a usable complement-coded Fuzzy ART model of ``dim`` features
     within the bounds (module docstring)."""
     w = np.asarray(msg.weights)
@@ -110,6 +117,12 @@ def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None 
         raise ValueError(f"iteration {msg.iteration} outside [0, {max_version}]")
     if not 0 <= msg.epoch <= max_epoch:
         raise ValueError(f"epoch {msg.epoch} outside [0, {max_epoch}]")
+    if msg.motion is not None:
+        motion = np.asarray(msg.motion)
+        if motion.shape != (w.shape[0], 2) or not np.all(np.isfinite(motion)):
+            raise ValueError(f"motion record of shape {motion.shape}, expected ({w.shape[0]}, 2) finite counts")
+        if motion.size and (motion.min() < 0.0 or motion.max() > max_motion):
+            raise ValueError(f"motion counts outside [0, {max_motion:g}]")
 
 
 def new_epoch(clock_ns: int | None = None) -> int:
@@ -148,8 +161,8 @@ def decode_model_file(data: bytes, robot: str | None = None) -> tuple[schema.Mod
         writer = msg.origin
     else:
         writer, digest, model = env.get("writer"), env.get("sha256"), env.get("model")
-        if env.get("file_version") != FILE_VERSION:
-            raise ValueError(f"file version {env.get('file_version')!r}, expected {FILE_VERSION}")
+        if env.get("file_version") not in FILE_VERSIONS:
+            raise ValueError(f"file version {env.get('file_version')!r}, expected one of {FILE_VERSIONS}")
         if not isinstance(writer, str) or not isinstance(digest, str) or not isinstance(model, bytes):
             raise ValueError("writer, sha256 or model missing")
         if hashlib.sha256(model).hexdigest() != digest:
@@ -220,10 +233,17 @@ class ModelStore:
 # --------------------------------------------------------------------------- fleet merge
 
 
+def motion_of(msg: schema.Model) -> F64:
+    """A model's motion record (c, 2); zeros (nothing counted) for a model without one."""
+    c = len(msg.votes)
+    return np.zeros((c, 2)) if msg.motion is None else np.asarray(msg.motion, dtype=float).reshape(c, 2)
+
+
 def _order_key(msg: schema.Model) -> tuple[int, int, bytes]:
     w = np.ascontiguousarray(msg.weights, dtype="<f8").tobytes()
     v = np.ascontiguousarray(msg.votes, dtype="<f8").tobytes()
-    return msg.epoch, msg.version, w + b"|" + v
+    m = np.ascontiguousarray(motion_of(msg), dtype="<f8").tobytes()
+    return msg.epoch, msg.version, w + b"|" + v + b"|" + m
 
 
 def newer(a: schema.Model, b: schema.Model) -> bool:
@@ -239,6 +259,7 @@ class FleetView:
     weights: F64  # (c, 28)
     votes: F64  # (c,)
     origins: list[str]  # robot that created each category
+    motion: F64  # (c, 2) where each category was seen: verified clusters from moving, near-static tracks
 
     @property
     def count(self) -> int:
@@ -254,7 +275,8 @@ class FleetView:
 
     def same_as(self, other: FleetView | None) -> bool:
         return (other is not None and self.origins == other.origins
-                and np.array_equal(self.weights, other.weights) and np.array_equal(self.votes, other.votes))
+                and np.array_equal(self.weights, other.weights) and np.array_equal(self.votes, other.votes)
+                and np.array_equal(self.motion, other.motion))
 
 
 def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim: int = 14) -> FleetView:
@@ -266,21 +288,26 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
     weights: list[F64] = []
     votes: list[float] = []
     origins: list[str] = []
+    motion: list[F64] = []
     index: dict[bytes, int] = {}
     for name in names:
         m = models[name]
         w = np.asarray(m.weights, dtype=float).reshape(-1, 2 * dim)
+        rec = motion_of(m)
         for j in range(len(w)):
             k = np.ascontiguousarray(w[j], dtype="<f8").tobytes()
             v = float(m.votes[j])
             if k in index:
                 votes[index[k]] = max(votes[index[k]], v)
+                motion[index[k]] = np.maximum(motion[index[k]], rec[j])
                 continue
             index[k] = len(votes)
             weights.append(w[j])
             votes.append(v)
+            motion.append(rec[j].copy())
             origins.append(m.origins[j] if j < len(m.origins) else m.origin)
-    return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins)
+    return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins,
+                     np.array(motion, dtype=float).reshape(-1, 2))
 
 
 class FleetModelRefused(ValueError):
@@ -294,11 +321,11 @@ class FleetModels:
     def __init__(self, own: str, dim: int = 14, *, max_categories: int = 10,
                  votes_range: tuple[float, float] | None = None, max_robots: int = 100,
                  max_view: int = schema.DEFAULT_LIMITS.max_categories, max_version: int = MAX_VERSION,
-                 max_epoch: int = MAX_EPOCH) -> None:
+                 max_epoch: int = MAX_EPOCH, max_motion: float = float(MAX_VERSION)) -> None:
         self.own, self.dim = own, dim
         self.max_categories, self.votes_range = max_categories, votes_range
         self.max_robots, self.max_view, self.max_version = max_robots, max_view, max_version
-        self.max_epoch = max_epoch
+        self.max_epoch, self.max_motion = max_epoch, max_motion
         self.older_epoch = 0  # models not taken because their origin's latest is of a newer epoch
         self.latest: dict[str, schema.Model] = {}
 
@@ -312,7 +339,7 @@ class FleetModels:
         try:
             check_origins(msg, sender)
             check_model(msg, self.dim, max_categories=self.max_categories, votes_range=self.votes_range,
-                        max_version=self.max_version, max_epoch=self.max_epoch)
+                        max_version=self.max_version, max_epoch=self.max_epoch, max_motion=self.max_motion)
         except ValueError as exc:
             raise FleetModelRefused(f"model on the key of {sender!r} refused: {exc}") from None
         cur = self.latest.get(sender)

@@ -4,7 +4,8 @@
                                           Fuzzy ART classification with the current (fleet) model, no
                                           learning; category and dominance (eq. 8) per cluster
     on_verified(Verified) -> None:        the clusters of scan ``scan_seq`` that the tracker verified are
-                                          learned by Fuzzy ART and voted for; per-track histograms
+                                          learned by Fuzzy ART and voted for; per-track histograms; where
+                                          each category was seen (motion.py: moving or near-static tracks)
     on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
 
 A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing.
@@ -41,7 +42,8 @@ from services.classifier.fuzzy_art import (
     complement_code,
     l1_rows,
 )
-from services.classifier.model import FleetModels, FleetView, check_model, check_origins
+from services.classifier.model import FleetModels, FleetView, check_model, check_origins, motion_of
+from services.classifier.motion import MotionRecord
 from services.classifier.voting import VotingVector, category_evidence, dominant_mask
 
 F64 = NDArray[np.float64]
@@ -75,17 +77,18 @@ class ClassifierStage:
         self.voting = VotingVector(self.config.voting)
         self.category_origins: list[str] = []
         lim, vote = self.params.limits, self.config.voting
+        self.motion = self._motion_record()
         self.fleet = FleetModels(robot, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                                  votes_range=(vote.b_min, vote.b_max), max_robots=lim.max_fleet_robots,
                                  max_view=lim.max_categories, max_version=lim.max_model_version,
-                                 max_epoch=lim.max_model_epoch)
+                                 max_epoch=lim.max_model_epoch, max_motion=self.config.motion.count_max)
         #: the own model's epoch (model.py): 0 until the service starts one (model.new_epoch) or a file is loaded
         self.epoch = 0
         self._version = 0
         self._seq = -1
         self._stamp = 0.0
         self._prev: schema.Moving | None = None
-        self._history: OrderedDict[int, F64] = OrderedDict()
+        self._history: OrderedDict[int, tuple[F64, F64]] = OrderedDict()  # scan → (features, centres of gravity)
         self._histograms: dict[int, NDArray[np.float64]] = {}
         self._view: FleetView | None = None
         self._view_norm = np.zeros(0)
@@ -105,13 +108,18 @@ class ClassifierStage:
         self._version += 1
         self._view = None
 
+    def _motion_record(self, counts: F64 | None = None) -> MotionRecord:
+        return MotionRecord(self.config.motion, counts,
+                            max_tracks=HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks)
+
     def model(self) -> schema.Model:
         c = self.art.n_categories
         self.voting.resize(c)
+        self.motion.resize(c)
         return schema.Model(robot=self.robot, seq=self._version, stamp=self._stamp, origin=self.robot,
                             version=self._version, weights=self.art.weights.reshape(c, 2 * N_FEATURES),
                             votes=self.voting.b[:c].copy(), origins=list(self.category_origins),
-                            iteration=self.voting.iteration, epoch=self.epoch)
+                            iteration=self.voting.iteration, epoch=self.epoch, motion=self.motion.counts[:c].copy())
 
     def load_model(self, msg: schema.Model) -> None:
         """Restore this robot's own model (e.g. from its file); ValueError if it is another robot's or out of
@@ -119,10 +127,12 @@ class ClassifierStage:
         check_origins(msg, self.robot)
         check_model(msg, N_FEATURES, max_categories=self.config.fuzzy_art.max_categories,
                     votes_range=(self.config.voting.b_min, self.config.voting.b_max),
-                    max_version=self.params.limits.max_model_version, max_epoch=self.params.limits.max_model_epoch)
+                    max_version=self.params.limits.max_model_version, max_epoch=self.params.limits.max_model_epoch,
+                    max_motion=self.config.motion.count_max)
         self.art.set_weights(msg.weights)
         c = self.art.n_categories
         self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
+        self.motion = self._motion_record(motion_of(msg))
         self.category_origins = list(msg.origins) if msg.origins else [msg.origin] * c
         self._version = int(msg.version)
         self.epoch = int(msg.epoch)
@@ -191,9 +201,9 @@ class ClassifierStage:
         category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
         evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
-                                     cfg.voting.familiar_belief)
+                                     cfg.voting.familiar_belief, view.motion, cfg.motion)
         self._prev = msg
-        self._history[int(msg.scan_seq)] = x
+        self._history[int(msg.scan_seq)] = (x, cs.cog)
         while len(self._history) > cfg.feature_history:
             old, _ = self._history.popitem(last=False)
             self._learned.discard(old)
@@ -213,11 +223,12 @@ class ClassifierStage:
         if seq in self._learned:  # a duplicated Verified (a retransmission, a replay) is learned once
             self.duplicate_verified += 1
             return
-        x = self._history.get(seq)
-        if x is None:
+        scan = self._history.get(seq)
+        if scan is None:
             if len(msg.clusters):
                 self.missing_verified += 1
             return
+        x, cog = scan
         self._learned.add(seq)
         changed = False
         for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
@@ -226,6 +237,7 @@ class ClassifierStage:
             c = self._learn(x[int(idx)])
             self.voting.resize(self.art.n_categories)
             self.voting.vote(c)
+            self.motion.add(int(track), c, cog[int(idx)])
             changed = True
             h = self._histograms.setdefault(int(track), np.zeros(self.config.fuzzy_art.max_categories))
             h[c] += 1.0
@@ -250,6 +262,7 @@ class ClassifierStage:
         if self.art.full and self.art.classify(x) < 0 and (j := self._recyclable()) >= 0:
             self.art.recycle(j, x)
             self.category_origins[j] = self.robot
+            self.motion.reset(j)
             return j
         c = self.art.learn(x)
         if self.art.last_created:

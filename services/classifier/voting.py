@@ -16,6 +16,13 @@ voted for is ``NOVEL`` (a shape never seen moving: the votes know shapes, and th
 the voting vector is immature every cluster is ``UNFAMILIAR`` (nothing is known yet). A fleet view's votes
 are those of the robots that learned them, so a robot that joins a fleet knows from its first frame which
 shapes move.
+
+Where a category was seen (motion.py, ``classifier.motion``) refines this once the vector is mature: a
+cluster of a voted category whose verified clusters came mostly from near-static tracks is ``STATIC``
+(seen on static structure: the robots' own false tracks), whatever its dominance; with
+``moving_is_familiar`` a cluster of a category seen moving is ``FAMILIAR`` even when eq. 8 does not make it
+dominant (its belief at least ``familiar_belief``). A category without a record (too few counted, or a
+model from before the record) is judged by its votes alone, as above.
 """
 
 from __future__ import annotations
@@ -23,8 +30,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import VotingParams
-from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
+from common.config import MotionParams, VotingParams
+from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
+from services.classifier.motion import seen_moving, seen_static
 
 F64 = NDArray[np.float64]
 
@@ -42,20 +50,32 @@ def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 1
 
 
 def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDArray[np.bool_],
-                      mature_belief: float, familiar_belief: float = 0.0) -> NDArray[np.int8]:
-    """FAMILIAR, UNFAMILIAR, OUTLIER or NOVEL for each cluster (module docstring)."""
+                      mature_belief: float, familiar_belief: float = 0.0, motion: F64 | None = None,
+                      motion_cfg: MotionParams | None = None) -> NDArray[np.int8]:
+    """FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL or STATIC for each cluster (module docstring); ``motion``: the
+    (c, 2) record of where each category was seen (motion.py), None: none."""
     b = np.asarray(votes, dtype=float)
     c = np.asarray(categories, dtype=np.int64)
     out = np.full(c.shape, UNFAMILIAR, dtype=np.int8)
     if b.size == 0 or b.max() < mature_belief:
         return out
     known = (c >= 0) & (c < b.size)
-    bc = np.where(known, b[np.where(known, c, 0)], 0.0)
+    at = np.where(known, c, 0)
+    bc = np.where(known, b[at], 0.0)
     voted = known & (bc > 0)
     familiar = np.asarray(dominant, dtype=bool) & known & (bc >= familiar_belief)
+    static = np.zeros(c.shape, dtype=bool)
+    if motion is not None and motion_cfg is not None and b.size:
+        record = np.asarray(motion, dtype=float).reshape(-1, 2)[:b.size]
+        if len(record) < b.size:
+            record = np.concatenate([record, np.zeros((b.size - len(record), 2))])
+        static = voted & seen_static(record, motion_cfg)[at]
+        if motion_cfg.moving_is_familiar:
+            familiar |= voted & seen_moving(record, motion_cfg)[at] & (bc >= familiar_belief)
     out[~voted] = NOVEL
     out[voted & ~familiar] = OUTLIER
     out[familiar] = FAMILIAR
+    out[static] = STATIC
     return out
 
 

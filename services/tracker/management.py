@@ -13,15 +13,17 @@ confirmation rules):
 - **Confirmation** (a tentative track becomes confirmed, once, and stays confirmed), all of:
   1. the classifier's word on its clusters (paper section III, eq. 8; ``Clusters.evidence``): a track is
      FAMILIAR when at least ``confirmation.min_fraction`` of its hits in the window were clusters of a
-     dominant category of a mature voting vector, else an OUTLIER when that many were of categories that
-     verified targets voted for but that do not dominate, else
-     NOVEL when that many were clusters a mature voting vector does not know (no category fits, or one nobody
-     voted for: a shape never seen moving), else UNFAMILIAR (nothing is known yet: the first targets teach
-     the classifier). Each kind has its own rule (``confirmation.familiar``, ``.unfamiliar``, ``.novel``,
-     ``.outlier``), so that a shape the votes know (the robot's own, or the fleet's from the first frame)
-     confirms quickly, an unknown one on more evidence (a new shape is still learned on-line), and an
-     outlier on much more or never. By default familiar, unfamiliar and novel are the same rule (graded ones
-     cost a lone robot; ``deploy/fleet/fleet-rule.toml`` grades them for a fleet) and outlier is off;
+     dominant category of a mature voting vector, else STATIC when that many were of categories seen on
+     static structure (their verified clusters came mostly from near-static tracks, classifier/motion.py),
+     else an OUTLIER when that many were of categories that verified targets voted for but that do not
+     dominate, else NOVEL when that many were clusters a mature voting vector does not know (no category
+     fits, or one nobody voted for: a shape never seen moving), else UNFAMILIAR (nothing is known yet: the
+     first targets teach the classifier). Each kind has its own rule (``confirmation.familiar``,
+     ``.unfamiliar``, ``.novel``, ``.outlier``, ``.static``), so that a shape the votes know (the robot's
+     own, or the fleet's from the first frame) confirms quickly, an unknown one or one seen only on static
+     structure on more evidence (a new shape is still learned on-line), and an outlier on much more or
+     never. By default familiar, unfamiliar, novel and static are the same rule (graded ones cost a lone
+     robot; ``deploy/fleet/fleet-rule.toml`` grades them for a fleet) and outlier is off;
   2. M-of-N of that rule: at least ``m`` hits in its last ``n`` frames;
   3. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
      was born on and its cluster of this frame (measured positions, not predictions) is at least the rule's
@@ -55,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import ManagementParams
-from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
+from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import models
 
 F64 = NDArray[np.float64]
@@ -165,14 +167,13 @@ def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np
 
 def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     """What the classifier says of each track (T,): FAMILIAR when at least ``min_fraction`` of its hits in the
-    window are familiar clusters, else OUTLIER when that many are outliers, else NOVEL when that many are
-    novel, else UNFAMILIAR."""
+    window are familiar clusters, else STATIC, OUTLIER, NOVEL when that many are of that kind (in this
+    order), else UNFAMILIAR."""
     hits = np.maximum(table.hits.sum(axis=1), 1)
-    familiar = (table.evidence == FAMILIAR).sum(axis=1) >= min_fraction * hits
-    outlier = (table.evidence == OUTLIER).sum(axis=1) >= min_fraction * hits
-    novel = (table.evidence == NOVEL).sum(axis=1) >= min_fraction * hits
-    return np.where(familiar, FAMILIAR, np.where(outlier, OUTLIER, np.where(novel, NOVEL, UNFAMILIAR))).astype(
-        np.int8)
+    kind = np.full(table.count, UNFAMILIAR, np.int8)
+    for code in (NOVEL, OUTLIER, STATIC, FAMILIAR):  # the last that holds wins
+        kind[(table.evidence == code).sum(axis=1) >= min_fraction * hits] = code
+    return kind
 
 
 def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
@@ -199,7 +200,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     kind = track_evidence(table, conf.min_fraction)
     passes = np.zeros(table.count, bool)
     for code, rule in ((FAMILIAR, conf.familiar), (UNFAMILIAR, conf.unfamiliar), (NOVEL, conf.novel),
-                       (OUTLIER, conf.outlier)):
+                       (OUTLIER, conf.outlier), (STATIC, conf.static)):
         if rule.enabled:
             hits = table.hits[:, -rule.n:].sum(axis=1)
             passes |= (kind == code) & (hits >= rule.m) & (moved >= rule.min_displacement_m)
