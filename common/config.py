@@ -358,6 +358,10 @@ class VotingParams(_Table):
     familiar_belief: float = Field(0.0, ge=0, description="a cluster of a dominant category is FAMILIAR only "
                                                           "when that category's belief is at least this "
                                                           "(0: every dominant category of a mature vector)")
+    per_origin: bool = Field(False, description="in a fleet view, eq. 8 (dominance) and maturity within each "
+                                                "origin robot's votes, as that robot took them (voting.py); "
+                                                "False: over the whole view. Alone the view is one robot's: "
+                                                "the same")
 
     @model_validator(mode="after")
     def _ordered(self) -> VotingParams:
@@ -374,7 +378,7 @@ class MotionParams(_Table):
     moving_displacement_m: float = Field(1.0, gt=0, le=100, description="a verified track whose cluster has "
                                                                         "come this far (m, world frame) from "
                                                                         "its first verified cluster is moving")
-    static_after: int = Field(25, ge=1, le=100_000, description="a verified track that has not moved that far "
+    static_after: int = Field(50, ge=1, le=100_000, description="a verified track that has not moved that far "
                                                                 "after this many verified clusters is "
                                                                 "near-static (e.g. a false track on a wall)")
     count_max: float = Field(1000.0, gt=0, le=1e9, description="a category's two counts are scaled down together "
@@ -383,9 +387,10 @@ class MotionParams(_Table):
     min_count: float = Field(10.0, ge=0, le=1e9, description="counted clusters a category needs before its "
                                                              "record says anything")
     moving_share: float = Field(0.5, ge=0, le=1, description="a category whose share of clusters from moving "
-                                                             "tracks is below this (with min_count counted) was "
-                                                             "seen on static structure: STATIC evidence; at or "
-                                                             "above, it was seen moving")
+                                                             "tracks is at least this (with min_count counted) "
+                                                             "was seen moving")
+    static_share: float = Field(0.2, ge=0, le=1, description="... below this, it was seen (almost) only on "
+                                                             "static structure: STATIC evidence")
     moving_is_familiar: bool = Field(False, description="a category seen moving is FAMILIAR even when eq. 8 does "
                                                         "not make it dominant (a fleet's view mixes robots' votes, "
                                                         "and a shape it saw moving is known whatever the others' "

@@ -13,17 +13,22 @@ from hypothesis import strategies as st
 
 from common import schema
 from common.config import Params
-from services.classifier.model import FleetModels, ModelFileError, ModelStore, merge_models
+from services.classifier.model import FleetModels, ModelFileError, ModelStore, merge_models, newer
 from services.classifier.pipeline import ClassifierStage
 
 
-def make_model(origin: str, version: int, c: int, seed: int, epoch: int = 0) -> schema.Model:
+def make_model(origin: str, version: int, c: int, seed: int, epoch: int = 0, motion: bool = False) -> schema.Model:
+    """A random model; ``motion``: with a motion record that differs by origin and version (so that two
+    robots' copies of one category, bit-identical weights, have different records)."""
     rng = np.random.default_rng(seed)
     x = rng.random((c, 14))
+    record = None
+    if motion:
+        record = np.random.default_rng([seed, version, sum(map(ord, origin))]).integers(0, 40, (c, 2)).astype(float)
     return schema.Model(robot=origin, seq=version, stamp=0.0, origin=origin, version=version,
                         weights=np.concatenate([x, 1 - x], axis=1).reshape(c, 28),
                         votes=rng.integers(0, 51, c).astype(float), origins=[origin] * c, iteration=3,
-                        epoch=epoch)
+                        epoch=epoch, motion=record)
 
 
 # --------------------------------------------------------------------------- persistence
@@ -92,24 +97,26 @@ def test_unwritable_folder_gives_a_clear_error(tmp_path: Path) -> None:
 
 models_strategy = st.lists(
     st.tuples(st.sampled_from(["own", "r1", "r2", "r3"]), st.integers(0, 4), st.integers(0, 3),
-              st.integers(0, 5), st.integers(0, 2)),
+              st.integers(0, 5), st.integers(0, 2), st.booleans()),
     min_size=1, max_size=12,
 )
 
 
-def view_after(offers: list[schema.Model], own: schema.Model | None) -> tuple[bytes, bytes, list[str]]:
+def view_after(offers: list[schema.Model], own: schema.Model | None) -> tuple[bytes, bytes, list[str], bytes]:
     fleet = FleetModels("own")
     for m in offers:
         fleet.offer(m)
     v = fleet.view(own)
-    return v.weights.tobytes(), v.votes.tobytes(), v.origins
+    return v.weights.tobytes(), v.votes.tobytes(), v.origins, v.motion.tobytes()
 
 
 @settings(max_examples=150, deadline=None)
 @given(specs=models_strategy, perm_seed=st.integers(0, 2**31 - 1))
-def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, int, int, int]],
+def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, int, int, int, bool]],
                                                    perm_seed: int) -> None:
-    offers = [make_model(o, v, c, s, e) for o, v, c, s, e in specs]
+    """Whatever the order of arrival, the view (weights, votes, origins and the motion records, some models
+    with one and some without) is the same, and offering models again changes nothing."""
+    offers = [make_model(o, v, c, s, e, m) for o, v, c, s, e, m in specs]
     own = make_model("own", 0, 2, 99)
     ref = view_after(offers, own)
     rng = np.random.default_rng(perm_seed)
@@ -121,9 +128,8 @@ def test_merge_is_order_independent_and_idempotent(specs: list[tuple[str, int, i
     for m in offers:
         if m.origin == "own":
             continue
-        k = (m.epoch, m.version, m.weights.tobytes() + b"|" + m.votes.tobytes())
         cur = latest.get(m.origin)
-        if cur is None or k > (cur.epoch, cur.version, cur.weights.tobytes() + b"|" + cur.votes.tobytes()):
+        if cur is None or newer(m, cur):
             latest[m.origin] = m
     assert view_after(list(latest.values()), own) == ref
 
@@ -355,3 +361,111 @@ def test_model_writer_saves_the_newest_model_off_the_dispatch_thread(tmp_path: P
     bad.submit(7, schema.encode(make_model("a", 7, 1, 7)))
     bad.close()
     assert bad.failed and bad.saved_version == -1 and counters["save_errors"] == 1
+
+
+# --------------------------------------------------------------------------- where a category was seen
+
+
+def test_merge_of_a_duplicate_category_takes_each_count_at_its_largest() -> None:
+    """Two robots' bit-identical category: one copy in the view, with the larger vote and, count by count, the
+    larger motion record, whichever robot is merged first; a model without a record counts 0, 0."""
+    a = make_model("a", 1, 2, 10, motion=True)
+    b = make_model("b", 1, 1, 11)
+    b.weights = a.weights[1:2].copy()
+    b.motion = np.array([[a.motion[1, 0] + 5.0, 0.0]])
+    for own in ("a", "b", None):
+        v = merge_models({"a": a, "b": b}, own=own)
+        assert v.count == 2
+        j = [k for k in range(v.count) if np.array_equal(v.weights[k], a.weights[1])][0]
+        assert v.motion[j].tolist() == [a.motion[1, 0] + 5.0, a.motion[1, 1]]
+    b.motion = None
+    v = merge_models({"a": a, "b": b})
+    assert v.motion.tolist() == a.motion.tolist()
+    only_b = merge_models({"b": b})
+    assert only_b.motion.tolist() == [[0.0, 0.0]]
+
+
+def test_model_files_of_version_1_without_a_motion_record_still_load(tmp_path: Path) -> None:
+    """A file written before the motion record (file_version 1, a model message without ``motion``) loads
+    with no record; the next save writes file_version 2 with the record; a motion record out of bounds is
+    refused."""
+    import hashlib
+
+    from services.classifier.model import FILE_VERSION, check_model, decode_model_file, encode_model_file
+
+    m = make_model("a", 4, 2, 3)
+    raw = msgpack.unpackb(schema.encode(m), raw=False)
+    assert "motion" not in raw  # a model without a record does not carry one
+    body = msgpack.packb(raw, use_bin_type=True)
+    path = tmp_path / "model.msgpack"
+    path.write_bytes(msgpack.packb({"format": "artrack-model", "file_version": 1, "writer": "a",
+                                    "sha256": hashlib.sha256(body).hexdigest(), "model": body}, use_bin_type=True))
+    store = ModelStore(path, "a")
+    loaded = store.load()
+    assert loaded is not None and loaded.motion is None and loaded.version == 4
+    stage = ClassifierStage(robot="a")
+    stage.load_model(loaded)
+    assert stage.model().motion.tolist() == [[0.0, 0.0], [0.0, 0.0]]  # nothing counted yet
+    store.save(stage.model())
+    assert FILE_VERSION == 2 and msgpack.unpackb(path.read_bytes(), raw=False)["file_version"] == 2
+    assert store.load().motion.tolist() == [[0.0, 0.0], [0.0, 0.0]]
+    for bad in (np.array([[1.0, -1.0], [0.0, 0.0]]), np.array([[np.nan, 0.0], [0.0, 0.0]]), np.zeros((3, 2))):
+        with pytest.raises(ValueError, match="motion"):
+            check_model(schema.Model(**{**m.__dict__, "motion": bad}))
+    over = schema.Model(**{**m.__dict__, "motion": np.full((2, 2), 5.0)})
+    with pytest.raises(ValueError, match="motion"):
+        check_model(over, max_motion=4.0)
+    with pytest.raises(ValueError, match="motion"):  # nor written to a file
+        decode_model_file(encode_model_file(schema.Model(**{**m.__dict__, "motion": np.zeros((3, 2))}), "a"))
+
+
+def walk_scans(stage: ClassifierStage, start: int, frames: int, step_m: float, track: int) -> None:
+    """One leg-like arc verified as ``track`` for ``frames`` scans, ``step_m`` further each scan."""
+    for k in range(frames):
+        seq = start + k
+        stage.on_moving(arc_scan(seq, (2.0, -0.6 + step_m * k)))
+        stage.on_verified(verified(seq, [0], [track]))
+
+
+def test_the_stage_counts_where_each_category_was_seen() -> None:
+    """A track that moves 1 m (moving_displacement_m) from its first verified cluster is moving, one that has
+    not after 50 verified clusters (static_after) near-static; their clusters wait while undecided, are counted
+    at the decision, and the record travels in the model."""
+    cfg = Params().classifier.motion
+    assert (cfg.moving_displacement_m, cfg.static_after) == (1.0, 50)
+    still = ClassifierStage(robot="a")
+    walk_scans(still, 0, 49, 0.0, track=1)
+    assert still.model().motion.sum() == 0.0  # undecided: nothing counted yet
+    walk_scans(still, 49, 11, 0.0, track=1)
+    assert still.model().motion.sum(axis=0).tolist() == [0.0, 60.0]
+    walker = ClassifierStage(robot="a")
+    walk_scans(walker, 0, 40, 0.03, track=5)  # 1 m after 34 scans
+    assert walker.model().motion.sum(axis=0).tolist() == [40.0, 0.0]
+    assert walker.model().motion.shape == (walker.art.n_categories, 2)
+    assert schema.decode(schema.encode(walker.model()), schema.Model).motion.sum() == 40.0
+
+
+def test_a_category_seen_only_on_static_tracks_needs_more_hits_one_seen_moving_confirms_sooner() -> None:
+    """Robot a verifies one leg-like shape on a track that stands still (a false track on static structure)
+    or on one that walks; robot b joins with a's model. Its cluster of that shape is STATIC in the first case
+    and FAMILIAR in the second, and with a static rule stricter than the familiar one a track of it is
+    confirmed later (here 8 of 10 hits and 0.6 m against 3 of 4 and 0.2 m)."""
+    from common.schema import FAMILIAR, STATIC
+    from tests.test_tracker_management import _walk
+
+    params = Params().with_overrides({"tracker.management.confirmation.familiar.m": 3,
+                                      "tracker.management.confirmation.familiar.n": 4,
+                                      "tracker.management.confirmation.familiar.min_displacement_m": 0.2,
+                                      "tracker.management.confirmation.static.m": 8,
+                                      "tracker.management.confirmation.static.n": 10,
+                                      "tracker.management.confirmation.static.min_displacement_m": 0.6})
+    frames = {}
+    for step_m, expected in ((0.0, STATIC), (0.03, FAMILIAR)):
+        a = ClassifierStage(params, robot="a")
+        walk_scans(a, 0, 60, step_m, track=1)
+        b = ClassifierStage(params, robot="b")
+        assert b.on_fleet_model(schema.decode(schema.encode(a.model()), schema.Model), sender="a")
+        clusters = b.on_moving(arc_scan(0, (2.0, -0.55)))
+        assert clusters.evidence.tolist() == [expected]
+        frames[expected] = _walk(params.tracker.management, expected, 40)
+    assert frames[FAMILIAR] == 2 and frames[STATIC] == 7

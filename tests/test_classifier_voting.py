@@ -74,3 +74,58 @@ def test_category_evidence_familiar_novel_outlier() -> None:
     # an immature voting vector (b_higher < 15) says nothing yet: everything is unfamiliar
     assert category_evidence(votes, cats, dom, 31.0).tolist() == [UNFAMILIAR] * 5
     assert category_evidence(np.zeros(0), cats, np.zeros(5, bool), 15.0).tolist() == [UNFAMILIAR] * 5
+
+
+def test_where_a_category_was_seen_makes_its_clusters_static_or_familiar() -> None:
+    """The motion record (motion.py): a voted category whose verified clusters came (almost) only from
+    near-static tracks is STATIC whatever its dominance; with moving_is_familiar one seen moving is FAMILIAR
+    though eq. 8 does not make it dominant; too few counted, or no record: the votes alone decide."""
+    from common.config import MotionParams
+    from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC
+    from services.classifier.voting import category_evidence
+
+    votes = np.array([50.0, 50.0, 20.0, 20.0, 0.0])
+    cats = np.array([0, 1, 2, 3, 4, -1])
+    dom = dominant_mask(votes, cats)
+    assert dom.tolist() == [True, True, False, False, False, False]
+    motion = np.array([[2.0, 60.0],  # dominant, seen only on static structure
+                       [3.0, 4.0],  # dominant, too few counted (min_count 10): no say
+                       [40.0, 5.0],  # not dominant, seen moving
+                       [9.0, 11.0],  # not dominant, neither (a share of 0.45)
+                       [30.0, 0.0]])  # never voted for (forgotten): novel, whatever its record
+    cfg = MotionParams()
+    assert category_evidence(votes, cats, dom, 15.0).tolist() == [FAMILIAR, FAMILIAR, OUTLIER, OUTLIER, NOVEL,
+                                                                  NOVEL]
+    assert category_evidence(votes, cats, dom, 15.0, motion=motion, motion_cfg=cfg).tolist() == [
+        STATIC, FAMILIAR, OUTLIER, OUTLIER, NOVEL, NOVEL]
+    familiar = MotionParams(moving_is_familiar=True)
+    assert category_evidence(votes, cats, dom, 15.0, motion=motion, motion_cfg=familiar).tolist() == [
+        STATIC, FAMILIAR, FAMILIAR, OUTLIER, NOVEL, NOVEL]
+    # the belief threshold still holds for a category seen moving
+    assert category_evidence(votes, cats, dom, 15.0, familiar_belief=30.0, motion=motion,
+                             motion_cfg=familiar)[2] == OUTLIER
+
+
+def test_eq8_and_maturity_per_origin_of_a_fleet_view() -> None:
+    """A fleet view holds the fleet's saturated votes (robot a, 50) beside a joining robot's own first
+    categories (b, 3 and 1 votes): over the whole view b's are outliers (and never confirmed by default);
+    per origin b's vector is immature, so its clusters are UNFAMILIAR as they would be alone, and a's
+    categories keep their own dominance."""
+    from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
+    from services.classifier.voting import category_evidence, higher_belief
+
+    votes = np.array([3.0, 1.0, 50.0, 20.0])  # b's own first, then a's
+    groups = np.array([0, 0, 1, 1])
+    cats = np.array([0, 1, 2, 3, -1])
+    assert higher_belief(votes, groups).tolist() == [3.0, 3.0, 50.0, 50.0]
+    whole = dominant_mask(votes, cats)
+    assert category_evidence(votes, cats, whole, 15.0).tolist() == [OUTLIER, OUTLIER, FAMILIAR, OUTLIER, NOVEL]
+    per = dominant_mask(votes, cats, groups=groups)
+    assert per.tolist() == [True, True, True, False, False]
+    assert category_evidence(votes, cats, per, 15.0, groups=groups).tolist() == [UNFAMILIAR, UNFAMILIAR,
+                                                                                 FAMILIAR, OUTLIER, NOVEL]
+    # once b's own votes are mature its categories are judged within its own vector
+    votes[0] = 20.0
+    per = dominant_mask(votes, cats, groups=groups)
+    assert category_evidence(votes, cats, per, 15.0, groups=groups).tolist() == [FAMILIAR, OUTLIER, FAMILIAR,
+                                                                                 OUTLIER, NOVEL]

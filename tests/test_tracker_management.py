@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ManagementParams, Params
-from common.schema import FAMILIAR, NOVEL, OUTLIER, UNFAMILIAR
+from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import imm, management
 
 
@@ -86,6 +86,32 @@ def test_a_shape_the_fleet_knows_confirms_sooner_one_it_never_saw_moving_needs_m
     assert novel is not None and novel < 37
     # by default the novel rule is the unfamiliar one (a lone robot's confirmation is unchanged)
     assert _walk(Params().tracker.management, NOVEL, 40) == _walk(Params().tracker.management, UNFAMILIAR, 40) == 3
+
+
+def test_clusters_of_a_category_seen_on_static_structure_confirm_on_the_static_rule() -> None:
+    """STATIC evidence (a category whose verified clusters came from near-static tracks, classifier/motion.py)
+    has its own rule: here 7 of 8 hits and 0.6 m, against familiar 3 of 4 and 0.2 m; by default it is the same
+    rule as the others (a lone robot's confirmation is unchanged). A track half familiar, half static is
+    familiar (the familiar side wins a tie)."""
+    cfg = Params().with_overrides({"tracker.management.confirmation.familiar.m": 3,
+                                   "tracker.management.confirmation.familiar.n": 4,
+                                   "tracker.management.confirmation.familiar.min_displacement_m": 0.2,
+                                   "tracker.management.confirmation.static.m": 7,
+                                   "tracker.management.confirmation.static.n": 8,
+                                   "tracker.management.confirmation.static.min_displacement_m": 0.6}
+                                  ).tracker.management
+    assert (_walk(cfg, FAMILIAR, 40), _walk(cfg, STATIC, 40)) == (2, 6)  # 3 hits 0.22 m; 7 hits 0.66 m
+    off = Params().with_overrides({"tracker.management.confirmation.static.enabled": False}).tracker.management
+    assert _walk(off, STATIC, 40) is None
+    default = Params().tracker.management
+    assert _walk(default, STATIC, 40) == _walk(default, FAMILIAR, 40) == 3
+    t = management.new_tracks(np.zeros((1, 2)), 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(1, np.int64),
+                              np.full(1, STATIC, np.int8), default)
+    management.record_frame(t, np.array([True]), np.zeros(1, np.int64), np.full(1, FAMILIAR, np.int8),
+                            np.zeros((1, 2)), np.zeros(2))
+    assert management.track_evidence(t, 0.5).tolist() == [FAMILIAR]
+    t.evidence[0, -1] = STATIC
+    assert management.track_evidence(t, 0.5).tolist() == [STATIC]
 
 
 def test_a_static_object_seen_from_a_robot_that_knows_its_pose_poorly_is_not_confirmed() -> None:

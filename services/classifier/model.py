@@ -43,13 +43,14 @@ motion record (if any) of two finite counts in [0, ``max_motion``] per category
 **Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: the newer
 ``epoch`` wins at once, whatever the versions (a robot that lost its file is followed from its first model
 on); within one epoch the higher ``version`` wins; equal versions are ordered by the bytes of the encoded
-weights, votes and motion record (larger wins), so the choice never depends on arrival order. The merged view is then
-built from the latest model of each origin: the own robot's categories first (in its order, so local
-category numbers stay stable), then the other origins in sorted name order, each in its own category
+weights, votes and motion record (larger wins), so the choice never depends on arrival order. The merged
+view is then built from the latest model of each origin: the own robot's categories first (in its order, so
+local category numbers stay stable), then the other origins in sorted name order, each in its own category
 order. A category whose weights are bit-identical to one already in the view is not repeated; the kept
 one takes the larger vote and, count by count, the larger motion record (a model without a record counts
-0, 0), so the view does not depend on which robot's copy came first. The view is therefore a deterministic function of the set of latest models:
-offering the same model twice changes nothing and the order of arrival does not matter.
+0, 0), so the view does not depend on which robot's copy came first. The view is therefore a
+deterministic function of the set of latest models: offering the same model twice changes nothing and the
+order of arrival does not matter.
 
 **Bound to the sender** (:meth:`FleetModels.offer`): a model is taken only from the robot named in the key
 that carried it (``<fleet>/<robot>/classifier/model``, which the fleet router's access control lets only

@@ -21,7 +21,9 @@ second, a false track on static structure wanders within the structure's extent.
 ``count_max`` both are scaled down together (the share stays, the record stays bounded). A recycled category
 (fuzzy_art.py, the cap) is a new shape: its row starts again at 0. A category's record says something once
 ``min_count`` clusters are counted: it was *seen moving* when the moving share is at least
-``moving_share``, else *seen on static structure* (:func:`seen_moving`, :func:`seen_static`).
+``moving_share``, *seen on static structure* when it is below ``static_share`` (:func:`seen_moving`,
+:func:`seen_static`); in between (people who also stand, say) neither. A person standing for the
+``static_after`` clusters (4 s by default) counts as near-static: the share, not a single track, decides.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def seen_moving(counts: F64, cfg: MotionParams) -> NDArray[np.bool_]:
 
 
 def seen_static(counts: F64, cfg: MotionParams) -> NDArray[np.bool_]:
-    return decided(counts, cfg) & (moving_share(counts) < cfg.moving_share)
+    return decided(counts, cfg) & (moving_share(counts) < cfg.static_share)
 
 
 @dataclass

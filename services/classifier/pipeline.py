@@ -92,6 +92,7 @@ class ClassifierStage:
         self._histograms: dict[int, NDArray[np.float64]] = {}
         self._view: FleetView | None = None
         self._view_norm = np.zeros(0)
+        self._view_groups: NDArray[np.int64] | None = None  # origin of each view category (voting.per_origin)
         self.missing_verified = 0
         self.duplicate_verified = 0
         self.clusters_over_limit = 0  # clusters beyond limits.max_clusters in one scan, not published
@@ -158,6 +159,9 @@ class ClassifierStage:
         if self._view is None:
             self._view = self.fleet.view(self.model())
             self._view_norm = l1_rows(self._view.weights)
+            self._view_groups = (np.unique(np.asarray(self._view.origins, dtype=object), return_inverse=True)[1]
+                                 .astype(np.int64).reshape(-1)
+                                 if self.config.voting.per_origin and self._view.count else None)
         return self._view
 
     # ---- one iteration
@@ -199,9 +203,9 @@ class ClassifierStage:
         x[:, self._neutral] = 0.0
         view = self.view()
         category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
-        dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin)
+        dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin, self._view_groups)
         evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
-                                     cfg.voting.familiar_belief, view.motion, cfg.motion)
+                                     cfg.voting.familiar_belief, view.motion, cfg.motion, self._view_groups)
         self._prev = msg
         self._history[int(msg.scan_seq)] = (x, cs.cog)
         while len(self._history) > cfg.feature_history:

@@ -23,6 +23,15 @@ cluster of a voted category whose verified clusters came mostly from near-static
 ``moving_is_familiar`` a cluster of a category seen moving is ``FAMILIAR`` even when eq. 8 does not make it
 dominant (its belief at least ``familiar_belief``). A category without a record (too few counted, or a
 model from before the record) is judged by its votes alone, as above.
+
+**A fleet view, per origin** (``classifier.voting.per_origin``): the view's votes are several robots'
+voting vectors side by side. Eq. 8 and maturity are then taken within each origin robot's vector
+(``groups``: the origin of each category), as that robot took them: b_higher is its robot's largest belief.
+Over the whole view instead, a joining robot's own first categories (a few votes) are outliers against the
+fleet's saturated beliefs (b_max) for as long as it takes its own votes to come within the margin of them,
+and the outlier rule (off by default) never confirms them; per origin they are what they would be alone
+(UNFAMILIAR while its own votes are immature). A cluster that fits no category is NOVEL once any origin's
+vector is mature.
 """
 
 from __future__ import annotations
@@ -37,23 +46,40 @@ from services.classifier.motion import seen_moving, seen_static
 F64 = NDArray[np.float64]
 
 
-def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 15.0) -> NDArray[np.bool_]:
-    """Eq. 8 for each cluster's category: b_higher − margin ≤ b_c ≤ b_higher; False for c = -1."""
+def higher_belief(votes: F64, groups: NDArray[np.integer] | None = None) -> F64:
+    """b_higher for each category (c,): the largest belief of the whole vector, or (``groups``: a group number
+    per category, e.g. its origin robot) of the category's group."""
+    b = np.asarray(votes, dtype=float)
+    if groups is None or b.size == 0:
+        return np.full(b.shape, b.max() if b.size else 0.0)
+    g = np.asarray(groups, dtype=np.int64)
+    top = np.full(int(g.max()) + 1, -np.inf)
+    np.maximum.at(top, g, b)
+    return np.asarray(top[g])
+
+
+def dominant_mask(votes: F64, categories: NDArray[np.integer], margin: float = 15.0,
+                  groups: NDArray[np.integer] | None = None) -> NDArray[np.bool_]:
+    """Eq. 8 for each cluster's category: b_higher − margin ≤ b_c ≤ b_higher (b_higher of its group when
+    ``groups`` is given, :func:`higher_belief`); False for c = -1."""
     b = np.asarray(votes, dtype=float)
     c = np.asarray(categories, dtype=np.int64)
     if b.size == 0:
         return np.zeros(c.shape, dtype=bool)
-    b_higher = b.max()
     known = (c >= 0) & (c < b.size)
-    bc = b[np.where(known, c, 0)]
+    at = np.where(known, c, 0)
+    b_higher = higher_belief(b, groups)[at]
+    bc = b[at]
     return known & (bc >= b_higher - margin) & (bc <= b_higher)
 
 
 def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDArray[np.bool_],
                       mature_belief: float, familiar_belief: float = 0.0, motion: F64 | None = None,
-                      motion_cfg: MotionParams | None = None) -> NDArray[np.int8]:
+                      motion_cfg: MotionParams | None = None, groups: NDArray[np.integer] | None = None
+                      ) -> NDArray[np.int8]:
     """FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL or STATIC for each cluster (module docstring); ``motion``: the
-    (c, 2) record of where each category was seen (motion.py), None: none."""
+    (c, 2) record of where each category was seen (motion.py), None: none; ``groups``: the origin of each
+    category, for maturity per origin (None: of the whole vector)."""
     b = np.asarray(votes, dtype=float)
     c = np.asarray(categories, dtype=np.int64)
     out = np.full(c.shape, UNFAMILIAR, dtype=np.int8)
@@ -63,6 +89,7 @@ def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDA
     at = np.where(known, c, 0)
     bc = np.where(known, b[at], 0.0)
     voted = known & (bc > 0)
+    immature = known & (higher_belief(b, groups)[at] < mature_belief)  # its origin's votes know nothing yet
     familiar = np.asarray(dominant, dtype=bool) & known & (bc >= familiar_belief)
     static = np.zeros(c.shape, dtype=bool)
     if motion is not None and motion_cfg is not None and b.size:
@@ -76,6 +103,7 @@ def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDA
     out[voted & ~familiar] = OUTLIER
     out[familiar] = FAMILIAR
     out[static] = STATIC
+    out[immature] = UNFAMILIAR
     return out
 
 
