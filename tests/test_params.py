@@ -220,7 +220,9 @@ def test_the_stages_use_what_the_tree_says() -> None:
 
 def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
     """deploy/fleet/fleet-rule.toml (docs/fleet.md): viewpoint-free features, familiar clusters on fewer hits
-    than today's 4 of 6, novel ones on more."""
+    than today's 4 of 6, novel ones and ones of categories seen on static structure on more, eq. 8 per
+    origin and categories seen moving familiar; a new shape (novel) is still confirmed within 3 s (37 frames
+    at 12.5 Hz), and a static-structure track later than a novel one."""
     from pathlib import Path
 
     from common.config import load_params
@@ -231,3 +233,11 @@ def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
     assert p.classifier.features.viewpoint_free
     assert (conf.familiar.m, conf.familiar.n) == (3, 4) and (conf.novel.m, conf.novel.n) == (6, 8)
     assert (conf.unfamiliar.m, conf.unfamiliar.n) == (4, 6)  # a lone robot's first targets: as before
+    assert p.classifier.voting.per_origin and p.classifier.motion.moving_is_familiar
+    from common.schema import FAMILIAR, NOVEL, STATIC
+    from tests.test_tracker_management import _walk
+
+    mc = p.tracker.management
+    familiar, novel, static = _walk(mc, FAMILIAR, 40), _walk(mc, NOVEL, 40), _walk(mc, STATIC, 40)
+    assert familiar is not None and novel is not None and static is not None
+    assert familiar < novel < static < 37

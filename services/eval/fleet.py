@@ -655,10 +655,18 @@ def benefit_in_process(out: Path, pairs: list[str], sets: tuple[str, ...], param
             f, a = r["fleet"]["first_tracked_delay_s"][k], r["alone"]["first_tracked_delay_s"][k]
             if f is not None and a is not None and a > 0:
                 ratios.append(f / a)
+    # what the first-track ratio leaves out: B's targets never confirmed in its first minute, and MOTA
+    tracked = {side: sum(t["delay_s"] is not None for r in runs for t in r[side]["targets"].values())
+               for side in ("fleet", "alone")}
+    mota = {side: [r[side]["mota_visible"] for r in runs if r[side]["targets"]] for side in ("fleet", "alone")}
     summary = {"false_tracks_fleet": ft_f, "false_tracks_alone": ft_a,
                "false_tracks_change": round(ft_f / ft_a - 1.0, 3) if ft_a else None,
                "first_track_ratio_median": round(statistics.median(ratios), 3) if ratios else None,
-               "first_track_ratios": [round(x, 3) for x in ratios]}
+               "first_track_ratios": [round(x, 3) for x in ratios],
+               "targets": sum(len(r["alone"]["targets"]) for r in runs),
+               "targets_tracked_fleet": tracked["fleet"], "targets_tracked_alone": tracked["alone"],
+               "mota_visible_median_fleet": round(statistics.median(mota["fleet"]), 3) if mota["fleet"] else None,
+               "mota_visible_median_alone": round(statistics.median(mota["alone"]), 3) if mota["alone"] else None}
     return {"pairs": pairs, "sets": list(sets), "first_s": first_s, "runs": runs, "summary": summary}
 
 
