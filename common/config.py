@@ -130,6 +130,21 @@ class VeilParams(_Table):
     window: int = Field(1, ge=1, le=20, description="neighbours on each side")
 
 
+class AttachedParams(_Table):
+    """Returns that move with the robot (its own body, a bumper, a cable, a carried object): on a robot that
+    moves, a beam whose range stays the same scan after scan sees something fixed in the laser frame, not in
+    the world; the background propagates it as a world point and finds it moving (scan_filters.py)."""
+
+    enabled: bool = Field(True, description="False: every return may be moving")
+    window: int = Field(10, ge=2, le=1000, description="scans of each beam's range kept")
+    tolerance_m: float = Field(0.03, ge=0, le=1, description="a range this close to the current one is the same")
+    min_fraction: float = Field(0.9, gt=0, le=1, description="... in at least this fraction of the window")
+    max_range_m: float = Field(1.5, ge=0, le=1000, description="only returns nearer than this (the robot's size)")
+    min_motion_m: float = Field(0.3, ge=0, le=100, description="only while the laser moved this far over the "
+                                                               "window ...")
+    min_turn_deg: float = Field(15.0, ge=0, le=360, description="... or turned this much")
+
+
 class SlowApproachParams(_Table):
     """eq. 4 case 1: the fraction of the way a consistent nearer reading pulls the background (1 = eq. 4 as
     printed), so a target approaching slower than δ + σ per scan accumulates until it is nearer."""
@@ -243,6 +258,7 @@ class BackgroundParams(_Table):
     attenuation: AttenuationParams = AttenuationParams()
     free_space: FreeSpaceParams = FreeSpaceParams()
     veil: VeilParams = VeilParams()
+    attached: AttachedParams = AttachedParams()
     slow_approach: SlowApproachParams = SlowApproachParams()
     verified: VerifiedParams = VerifiedParams()
     surface: SurfaceParams = SurfaceParams()

@@ -9,7 +9,7 @@ import numpy as np
 from common import schema
 from common.config import Params
 from services.background.pipeline import BackgroundStage
-from services.background.scan_filters import veiling_points
+from services.background.scan_filters import attached_returns, veiling_points
 
 INC = math.radians(0.5)
 
@@ -72,3 +72,46 @@ def test_mixed_pixels_at_a_depth_edge_are_not_moving() -> None:
 
     assert moving(False) >= 10
     assert moving(True) == 0
+
+
+# --------------------------------------------------------------------------- returns attached to the robot
+
+
+def test_a_beam_whose_range_stays_is_attached_and_one_that_changes_is_not() -> None:
+    recent = np.array([[0.12, 2.0, 0.70, np.nan], [0.12, 2.3, 0.71, np.nan], [0.13, 2.6, 0.70, np.nan]])
+    now = np.array([0.12, 2.9, 0.70, 0.5])
+    # beam 0 (0.12 m, within 3 cm in all three), beam 2 (0.70 m, within 1 cm); beam 1 changes; beam 3 is new
+    assert attached_returns(recent, now, 0.03, 0.9, 1.5).tolist() == [True, False, True, False]
+    assert attached_returns(recent, now, 0.03, 0.9, 0.5).tolist() == [True, False, False, False]  # near only
+    assert not attached_returns(np.zeros((0, 4)), now, 0.03, 0.9, 1.5).any()
+
+
+def _moving_on_the_robot_body(attached: bool) -> tuple[int, int]:
+    """leigh_negative_2_left_scan (a robot driving round a lab, no odometry: ICP alone), its scans 100–199:
+    the moving beams on the robot's own body (beams 0–16, a part of the base 0.12 m from the laser, in
+    every scan), and all moving beams."""
+    from services.driver.recordings import read_recording, record_to_scan
+    from tests.conftest import need_data
+
+    rec = read_recording(need_data("leigh_negative_2_left_scan.npz"))
+    params = Params.model_validate({"scanner": {"max_range_m": 11.0},
+                                    "background": {"attached": {"enabled": attached}}})
+    stage = BackgroundStage(params)
+    body = total = 0
+    for k, s in enumerate(rec.scans[100:200]):
+        out = stage.on_scan(record_to_scan(s, robot="r", seq=k))
+        assert out is not None
+        body += int(out.moving[:17].sum())
+        total += int(out.moving.sum())
+    return body, total
+
+
+def test_the_robot_body_seen_by_a_real_moving_robot_is_not_moving() -> None:
+    """The base's corner 0.12 m from the laser moves with it; the background propagates it as a world point
+    and, without the filter, finds it in front of what the last scan saw free."""
+    body_without, total_without = _moving_on_the_robot_body(False)
+    body_with, total_with = _moving_on_the_robot_body(True)
+    assert body_without >= 500, body_without  # 1025: about 10 a scan
+    # 15 left: the body's edge beam, which flickers between the body and the room behind it
+    assert body_with * 20 < body_without, body_with
+    assert total_with < total_without

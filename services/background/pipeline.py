@@ -43,6 +43,7 @@ from common.geometry import compose, relative, wrap_angle
 from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.background.attenuation import (
     BackgroundMap,
+    FrameResult,
     attenuate_background,
     beam_bearings,
     initialise_background,
@@ -51,7 +52,7 @@ from services.background.attenuation import (
     returns_mask,
 )
 from services.background.registration import FrameRegistration, RegistrationResult
-from services.background.scan_filters import fill_dropouts, veiling_points
+from services.background.scan_filters import attached_returns, fill_dropouts, veiling_points
 from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
@@ -179,6 +180,11 @@ class BackgroundStage:
         self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
         self._keyframe_pose = np.zeros(3)  # pose of the registration's reference scan
         self._keyframe_age = 0  # scans since it was taken (0: it is the previous scan)
+        self.last_frame: FrameResult | None = None  # what eq. 2–6 found in the last scan (diagnostics)
+        #: clean ranges of the last scans and the laser's motion (translation m, |rotation| rad) into each
+        self._recent: list[F64] = []
+        self._recent_motion: list[tuple[float, float]] = []
+        self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
 
     # ---- inputs
 
@@ -238,6 +244,7 @@ class BackgroundStage:
         self._verified = None
         self._occluded = []
         self._headings = {}
+        self._recent, self._recent_motion, self._attached_range = [], [], None
 
     def _renumber(self, d: int) -> None:
         """The driver numbers scans anew (restart, wrap): what is kept by scan seq follows (scan_order.py)."""
@@ -273,10 +280,13 @@ class BackgroundStage:
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
-            moving = self._attenuate(scan, delta, frozen, diag)
+            never = self._never_moving(scan, delta, diag)
+            moving = self._attenuate(scan, delta, frozen, never, diag)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
+        self._recent.append(scan.clean)
+        del self._recent[:-self.config.attached.window]
         self._last_odom = odom
         self._last_stamp = msg.stamp
         self._last_seq = msg.seq
@@ -323,6 +333,7 @@ class BackgroundStage:
         if reason != "first_scan":
             self.resets += 1
         self.reset()
+        self.last_frame = None
         self.map = initialise_background(scan.clean, msg.angle_min, msg.angle_increment, scan.max_range,
                                          self.config)
         if odom is not None:
@@ -357,8 +368,35 @@ class BackgroundStage:
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
 
+    def _never_moving(self, scan: ScanReading, delta: F64, diag: dict[str, Any]) -> NDArray[np.bool_] | None:
+        """The beams that cannot be moving: veiling points, and returns attached to the robot
+        (scan_filters.py; ``background.attached``): found where a beam's range stayed the same over the last
+        scans while the laser moved or turned (``delta``, the motion into this scan, included), and kept as
+        long as the beam's range stays within the tolerance of the range it was found at (so a robot that
+        slows down or stops does not see its own body move)."""
+        a = self.config.attached
+        never = scan.veil
+        diag["attached"] = 0
+        self._recent_motion.append((math.hypot(float(delta[0]), float(delta[1])), abs(float(delta[2]))))
+        del self._recent_motion[:-a.window]
+        if not a.enabled:
+            return never
+        if self._attached_range is None or self._attached_range.shape != scan.clean.shape:
+            self._attached_range = np.full(scan.n, np.nan)
+        if len(self._recent) >= a.window and (sum(m[0] for m in self._recent_motion) >= a.min_motion_m
+                                              or sum(m[1] for m in self._recent_motion)
+                                              >= math.radians(a.min_turn_deg)):
+            found = attached_returns(np.stack(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
+                                     a.max_range_m)
+            self._attached_range = np.where(found, scan.clean, self._attached_range)
+        with np.errstate(invalid="ignore"):
+            attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m  # False for NaN
+        self._attached_range = np.where(attached, self._attached_range, np.nan)
+        diag["attached"] = int(attached.sum())
+        return attached if never is None else never | attached
+
     def _attenuate(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
-                   diag: dict[str, Any]) -> NDArray[np.bool_]:
+                   never: NDArray[np.bool_] | None, diag: dict[str, Any]) -> NDArray[np.bool_]:
         """eq. 2–6 on the map (attenuation.py), then the verified targets' surfaces completed (surfaces.py):
         the moving beams."""
         c = self.config
@@ -366,12 +404,13 @@ class BackgroundStage:
         seen = scan.clean
         if c.free_space.dropout_gap_m > 0.0:
             seen = fill_dropouts(scan.clean, scan.bearings, c.free_space.dropout_gap_m)
-        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, scan.veil)
+        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never)
+        self.last_frame = result
         result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
         moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,
                                    c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
-        if scan.veil is not None:
-            moving &= ~scan.veil
+        if never is not None:
+            moving &= ~never
         diag["completed"] = int(moving.sum() - result.moving.sum())
         diag.update(result.counts)
         return moving

@@ -74,3 +74,16 @@ def fill_dropouts(ranges: F64, bearings: F64, gap_m: float) -> F64:
         t = k / span[rep]
         out[a[rep] + k] = r[a[rep]] + t * (r[b[rep]] - r[a[rep]])
     return out
+
+
+def attached_returns(recent: F64, ranges: F64, tolerance_m: float, min_fraction: float, max_range_m: float) -> B:
+    """Beams (n,) whose return (``ranges``, NaN: none) is nearer than ``max_range_m`` and within
+    ``tolerance_m`` of the same beam's range in at least ``min_fraction`` of the ``recent`` scans ((m, n),
+    NaN: none); with no recent scans, none."""
+    r = np.asarray(ranges, dtype=np.float64)
+    past = np.asarray(recent, dtype=np.float64).reshape(-1, r.shape[0])
+    if past.shape[0] == 0:
+        return np.zeros(r.shape[0], dtype=bool)
+    with np.errstate(invalid="ignore"):
+        same = np.abs(past - r[None, :]) <= tolerance_m  # False where either is NaN
+        return (r < max_range_m) & (same.sum(axis=0) >= math.ceil(min_fraction * past.shape[0] - 1e-9))
