@@ -203,6 +203,9 @@ class RegistrationParams(_Table):
     static_only: bool = Field(False, description="register only what the background holds static: the beams "
                                                  "of verified targets and the moving beams of the previous "
                                                  "frame are left out of both frames")
+    static_only_without_odometry: bool = Field(True, description="... on every scan that has no odometry (ICP "
+                                                                 "alone: nothing else holds the registration "
+                                                                 "to the world when targets drag it)")
     voxel_size_m: float = Field(0.2, gt=0, le=10, description="voxel of the reference map")
     max_correspondence_m: float = Field(0.6, gt=0, le=10, description="ICP correspondence distance")
     kernel_m: float = Field(0.066, gt=0, le=10, description="robust kernel scale")

@@ -184,6 +184,7 @@ class BackgroundStage:
         #: clean ranges of the last scans and the laser's motion (translation m, |rotation| rad) into each
         self._recent: list[F64] = []
         self._recent_motion: list[tuple[float, float]] = []
+        self._register_static = self.config.registration.static_only  # this scan registers static beams only
         self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
 
     # ---- inputs
@@ -351,7 +352,12 @@ class BackgroundStage:
         guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
                  else c.registration.velocity_guess * self._last_delta)
         src = scan.points
-        if c.registration.static_only:
+        # without odometry, ICP alone holds the registration to the world: targets in the points drag it (a
+        # standing robot "turns" with the people walking past), so only what the background holds static
+        # is registered (a scan without odometry decides for its own source and the next reference)
+        self._register_static = c.registration.static_only or (c.registration.static_only_without_odometry
+                                                               and odom is None)
+        if self._register_static:
             # the targets verified lately, where the guess puts them, are not registered
             held = self._frozen_mask(scan.n, float(compose(self.pose, guess)[2]))
             src = scan.points if held is None else scan.points[~held[scan.registered]]
@@ -419,7 +425,8 @@ class BackgroundStage:
                        moving: NDArray[np.bool_], frozen: NDArray[np.bool_] | None) -> None:
         """Make this scan the registration's reference, unless the keyframe is still close (in pose, time and
         overlap: ``background.registration.keyframe_*``). The reference holds every return, or with
-        ``static_only`` the beams neither moving nor of a verified target."""
+        ``static_only`` (or ``static_only_without_odometry`` on a scan without odometry) the beams neither
+        moving nor of a verified target."""
         rc = self.config.registration
         if not rc.enabled:
             return
@@ -432,7 +439,7 @@ class BackgroundStage:
                     and not inliers < rc.keyframe_min_inliers):  # NaN (no ICP): keep
                 return
         ref = points
-        if rc.static_only:
+        if self._register_static:
             static = valid & ~moving & (~frozen if frozen is not None else True)
             ref = points[static[valid]]
         self.registration.set_reference(ref)
