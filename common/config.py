@@ -136,10 +136,13 @@ class AttachedParams(_Table):
     the world; the background propagates it as a world point and finds it moving (scan_filters.py)."""
 
     enabled: bool = Field(True, description="False: every return may be moving")
-    window: int = Field(10, ge=2, le=1000, description="scans of each beam's range kept")
+    window: int = Field(20, ge=2, le=1000, description="scans of each beam's range kept (long: a person walking "
+                                                       "with the robot keeps a range for a while too)")
     tolerance_m: float = Field(0.03, ge=0, le=1, description="a range this close to the current one is the same")
     min_fraction: float = Field(0.9, gt=0, le=1, description="... in at least this fraction of the window")
-    max_range_m: float = Field(1.5, ge=0, le=1000, description="only returns nearer than this (the robot's size)")
+    max_range_m: float = Field(0.8, ge=0, le=1000, description="only returns nearer than this (the robot's size; "
+                                                               "a person followed at 0.9-1.4 m keeps a range "
+                                                               "for seconds)")
     min_motion_m: float = Field(0.3, ge=0, le=100, description="only while the laser moved this far over the "
                                                                "window ...")
     min_turn_deg: float = Field(15.0, ge=0, le=360, description="... or turned this much")
@@ -203,6 +206,9 @@ class RegistrationParams(_Table):
     static_only: bool = Field(False, description="register only what the background holds static: the beams "
                                                  "of verified targets and the moving beams of the previous "
                                                  "frame are left out of both frames")
+    static_only_moving: bool = Field(True, description="static registration leaves the moving beams of the "
+                                                       "previous frame out of the reference too (False: only the "
+                                                       "verified targets)")
     static_only_without_odometry: bool = Field(True, description="... on every scan that has no odometry (ICP "
                                                                  "alone: nothing else holds the registration "
                                                                  "to the world when targets drag it)")

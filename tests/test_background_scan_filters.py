@@ -111,7 +111,8 @@ def test_the_robot_body_seen_by_a_real_moving_robot_is_not_moving() -> None:
     and, without the filter, finds it in front of what the last scan saw free."""
     body_without, total_without = _moving_on_the_robot_body(False)
     body_with, total_with = _moving_on_the_robot_body(True)
-    assert body_without >= 500, body_without  # 1025: about 10 a scan
-    # 15 left: the body's edge beam, which flickers between the body and the room behind it
+    assert body_without >= 500, body_without  # 1005: about 10 a scan
+    # 41 left: the first 20 scans (the filter's window) and the body's edge beam, which flickers between the
+    # body and the room behind it
     assert body_with * 20 < body_without, body_with
     assert total_with < total_without

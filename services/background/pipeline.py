@@ -281,7 +281,7 @@ class BackgroundStage:
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
-            never = self._never_moving(scan, delta, diag)
+            never = self._never_moving(scan, delta, frozen, diag)
             moving = self._attenuate(scan, delta, frozen, never, diag)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
@@ -374,12 +374,15 @@ class BackgroundStage:
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
 
-    def _never_moving(self, scan: ScanReading, delta: F64, diag: dict[str, Any]) -> NDArray[np.bool_] | None:
+    def _never_moving(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
+                      diag: dict[str, Any]) -> NDArray[np.bool_] | None:
         """The beams that cannot be moving: veiling points, and returns attached to the robot
         (scan_filters.py; ``background.attached``): found where a beam's range stayed the same over the last
         scans while the laser moved or turned (``delta``, the motion into this scan, included), and kept as
         long as the beam's range stays within the tolerance of the range it was found at (so a robot that
-        slows down or stops does not see its own body move)."""
+        slows down or stops does not see its own body move). A verified target is never attached: a person
+        followed at a constant distance keeps its range too (``frozen``, the bins of recent verified
+        targets)."""
         a = self.config.attached
         never = scan.veil
         diag["attached"] = 0
@@ -397,6 +400,8 @@ class BackgroundStage:
             self._attached_range = np.where(found, scan.clean, self._attached_range)
         with np.errstate(invalid="ignore"):
             attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m  # False for NaN
+        if frozen is not None:
+            attached &= ~frozen
         self._attached_range = np.where(attached, self._attached_range, np.nan)
         diag["attached"] = int(attached.sum())
         return attached if never is None else never | attached
@@ -440,7 +445,7 @@ class BackgroundStage:
                 return
         ref = points
         if self._register_static:
-            static = valid & ~moving & (~frozen if frozen is not None else True)
+            static = valid & (~moving if rc.static_only_moving else True) & (~frozen if frozen is not None else True)
             ref = points[static[valid]]
         self.registration.set_reference(ref)
         self._keyframe_pose, self._keyframe_age = pose.copy(), 0
