@@ -206,7 +206,7 @@ class RegistrationParams(_Table):
     static_only: bool = Field(False, description="register only what the background holds static: the beams "
                                                  "of verified targets and the moving beams of the previous "
                                                  "frame are left out of both frames")
-    static_only_moving: bool = Field(True, description="static registration leaves the moving beams of the "
+    static_only_moving: bool = Field(False, description="static registration leaves the moving beams of the "
                                                        "previous frame out of the reference too (False: only the "
                                                        "verified targets)")
     static_only_without_odometry: bool = Field(True, description="... on every scan that has no odometry (ICP "

@@ -139,30 +139,32 @@ def test_icp_disabled_passes_the_guess_through(scans):
 
 def _standing_robot_without_odometry(static_only_without_odometry: bool) -> tuple[int, float]:
     """tamu_example2 (a standing robot, 512 beams over 180°, 5.6 m, no odometry: ICP alone; people walk past
-    it): the moving beams on beams 333–425 (a wall at 2.1–2.6 m whose range stays within 2 cm over the whole
-    recording) and the sum of |Δθ| the stage estimates (truly 0)."""
+    it) through the in-process chain (the tracker's verified targets feed back to the background): the
+    moving beams on beams 333–425 (a wall at 2.1–2.6 m whose range stays within 2 cm over the whole
+    recording) and the sum of |Δθ| the background estimates (truly 0)."""
     from common.config import Params
-    from services.background.pipeline import BackgroundStage
     from services.driver.recordings import read_recording, record_to_scan
+    from services.eval.chain import Chain
 
     rec = read_recording(need_data("tamu_example2.npz"))
-    stage = BackgroundStage(Params.model_validate(
-        {"background": {"registration": {"static_only_without_odometry": static_only_without_odometry}}}))
+    chain = Chain("r", Params.model_validate(
+        {"background": {"registration": {"static_only_without_odometry": static_only_without_odometry}}}),
+        through_wire=False)
     on_wall, turned = 0, 0.0
     for k, s in enumerate(rec.scans):
-        out = stage.on_scan(record_to_scan(s, robot="r", seq=k))
+        out = chain.step(record_to_scan(s, robot="r", seq=k))
         assert out is not None
-        on_wall += int(out.moving[333:426].sum())
-        turned += abs(float(stage._last_delta[2]))
+        on_wall += int(out.moving.moving[333:426].sum())
+        turned += abs(float(chain.background._last_delta[2]))
     return on_wall, math.degrees(turned)
 
 
 def test_people_walking_past_a_standing_robot_do_not_drag_its_registration():
     """Without odometry ICP alone holds the registration, and the people in both scans drag it: the
-    standing robot "turns" and its wall moves. With only the beams the background holds static registered,
-    a quarter of the wall's moving beams remain."""
+    standing robot "turns" and its wall moves. With the verified targets left out of the registration,
+    a fourteenth of the wall's moving beams remain."""
     wall_all, turned_all = _standing_robot_without_odometry(False)
     wall_static, turned_static = _standing_robot_without_odometry(True)
-    assert wall_all >= 1500, wall_all  # 2142
-    assert wall_static * 3 < wall_all, (wall_static, wall_all)  # 503
-    assert turned_static < 0.7 * turned_all, (turned_static, turned_all)  # 61° against 117°
+    assert wall_all >= 3000, wall_all  # 6167
+    assert wall_static * 5 < wall_all, (wall_static, wall_all)  # 444
+    assert turned_static < 0.7 * turned_all, (turned_static, turned_all)  # 63° against 117°
