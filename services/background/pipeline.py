@@ -8,9 +8,13 @@ Per scan k (paper section I.B–C):
    a constant-velocity guess (the previous step's motion);
 2. the frame-to-frame motion Δ_k (pose of laser k in laser k-1): the odometry motion
    ``odom_{k-1}⁻¹ ⊕ odom_k`` (eq. 1) as initial guess, refined by kiss-icp (``registration.py``); a poor
-   ICP match falls back to the guess (``icp_fallback``);
-3. attenuation (eq. 2–6) with that Δ_k and the occlusion freeze from the ``Verified`` of scan k-1 (and of
-   the scans before it, up to ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
+   ICP match falls back to the guess (``icp_fallback``). A scan without odometry registers without the
+   recent verified targets (``registration.static_only_without_odometry``): nothing else holds ICP to the
+   world when people drag it;
+3. attenuation (eq. 2–6) with that Δ_k, veiling points and returns attached to the robot (its body, seen
+   at the same range scan after scan while it moves; ``background.attached``) never moving, and the
+   occlusion freeze from the ``Verified`` of scan k-1 (and of the scans before it, up to
+   ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
    frame and put back into beams by the current heading, so the freeze follows a turning observer;
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
