@@ -130,6 +130,24 @@ class VeilParams(_Table):
     window: int = Field(1, ge=1, le=20, description="neighbours on each side")
 
 
+class AttachedParams(_Table):
+    """Returns that move with the robot (its own body, a bumper, a cable, a carried object): on a robot that
+    moves, a beam whose range stays the same scan after scan sees something fixed in the laser frame, not in
+    the world; the background propagates it as a world point and finds it moving (scan_filters.py)."""
+
+    enabled: bool = Field(True, description="False: every return may be moving")
+    window: int = Field(20, ge=2, le=1000, description="scans of each beam's range kept (long: a person walking "
+                                                       "with the robot keeps a range for a while too)")
+    tolerance_m: float = Field(0.03, ge=0, le=1, description="a range this close to the current one is the same")
+    min_fraction: float = Field(0.9, gt=0, le=1, description="... in at least this fraction of the window")
+    max_range_m: float = Field(0.8, ge=0, le=1000, description="only returns nearer than this (the robot's size; "
+                                                               "a person followed at 0.9-1.4 m keeps a range "
+                                                               "for seconds)")
+    min_motion_m: float = Field(0.3, ge=0, le=100, description="only while the laser moved this far over the "
+                                                               "window ...")
+    min_turn_deg: float = Field(15.0, ge=0, le=360, description="... or turned this much")
+
+
 class SlowApproachParams(_Table):
     """eq. 4 case 1: the fraction of the way a consistent nearer reading pulls the background (1 = eq. 4 as
     printed), so a target approaching slower than δ + σ per scan accumulates until it is nearer."""
@@ -188,6 +206,12 @@ class RegistrationParams(_Table):
     static_only: bool = Field(False, description="register only what the background holds static: the beams "
                                                  "of verified targets and the moving beams of the previous "
                                                  "frame are left out of both frames")
+    static_only_moving: bool = Field(False, description="static registration leaves the moving beams of the "
+                                                       "previous frame out of the reference too (False: only the "
+                                                       "verified targets)")
+    static_only_without_odometry: bool = Field(True, description="... on every scan that has no odometry (ICP "
+                                                                 "alone: nothing else holds the registration "
+                                                                 "to the world when targets drag it)")
     voxel_size_m: float = Field(0.2, gt=0, le=10, description="voxel of the reference map")
     max_correspondence_m: float = Field(0.6, gt=0, le=10, description="ICP correspondence distance")
     kernel_m: float = Field(0.066, gt=0, le=10, description="robust kernel scale")
@@ -243,6 +267,7 @@ class BackgroundParams(_Table):
     attenuation: AttenuationParams = AttenuationParams()
     free_space: FreeSpaceParams = FreeSpaceParams()
     veil: VeilParams = VeilParams()
+    attached: AttachedParams = AttachedParams()
     slow_approach: SlowApproachParams = SlowApproachParams()
     verified: VerifiedParams = VerifiedParams()
     surface: SurfaceParams = SurfaceParams()

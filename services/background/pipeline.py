@@ -8,9 +8,13 @@ Per scan k (paper section I.B–C):
    a constant-velocity guess (the previous step's motion);
 2. the frame-to-frame motion Δ_k (pose of laser k in laser k-1): the odometry motion
    ``odom_{k-1}⁻¹ ⊕ odom_k`` (eq. 1) as initial guess, refined by kiss-icp (``registration.py``); a poor
-   ICP match falls back to the guess (``icp_fallback``);
-3. attenuation (eq. 2–6) with that Δ_k and the occlusion freeze from the ``Verified`` of scan k-1 (and of
-   the scans before it, up to ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
+   ICP match falls back to the guess (``icp_fallback``). A scan without odometry registers without the
+   recent verified targets (``registration.static_only_without_odometry``): nothing else holds ICP to the
+   world when people drag it;
+3. attenuation (eq. 2–6) with that Δ_k, veiling points and returns attached to the robot (its body, seen
+   at the same range scan after scan while it moves; ``background.attached``) never moving, and the
+   occlusion freeze from the ``Verified`` of scan k-1 (and of the scans before it, up to
+   ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
    frame and put back into beams by the current heading, so the freeze follows a turning observer;
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
@@ -43,6 +47,7 @@ from common.geometry import compose, relative, wrap_angle
 from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.background.attenuation import (
     BackgroundMap,
+    FrameResult,
     attenuate_background,
     beam_bearings,
     initialise_background,
@@ -51,7 +56,7 @@ from services.background.attenuation import (
     returns_mask,
 )
 from services.background.registration import FrameRegistration, RegistrationResult
-from services.background.scan_filters import fill_dropouts, veiling_points
+from services.background.scan_filters import attached_returns, fill_dropouts, veiling_points
 from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
@@ -179,6 +184,12 @@ class BackgroundStage:
         self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
         self._keyframe_pose = np.zeros(3)  # pose of the registration's reference scan
         self._keyframe_age = 0  # scans since it was taken (0: it is the previous scan)
+        self.last_frame: FrameResult | None = None  # what eq. 2–6 found in the last scan (diagnostics)
+        #: clean ranges of the last scans and the laser's motion (translation m, |rotation| rad) into each
+        self._recent: list[F64] = []
+        self._recent_motion: list[tuple[float, float]] = []
+        self._register_static = self.config.registration.static_only  # this scan registers static beams only
+        self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
 
     # ---- inputs
 
@@ -238,6 +249,7 @@ class BackgroundStage:
         self._verified = None
         self._occluded = []
         self._headings = {}
+        self._recent, self._recent_motion, self._attached_range = [], [], None
 
     def _renumber(self, d: int) -> None:
         """The driver numbers scans anew (restart, wrap): what is kept by scan seq follows (scan_order.py)."""
@@ -273,10 +285,13 @@ class BackgroundStage:
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
-            moving = self._attenuate(scan, delta, frozen, diag)
+            never = self._never_moving(scan, delta, frozen, diag)
+            moving = self._attenuate(scan, delta, frozen, never, diag)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
+        self._recent.append(scan.clean)
+        del self._recent[:-self.config.attached.window]
         self._last_odom = odom
         self._last_stamp = msg.stamp
         self._last_seq = msg.seq
@@ -323,6 +338,7 @@ class BackgroundStage:
         if reason != "first_scan":
             self.resets += 1
         self.reset()
+        self.last_frame = None
         self.map = initialise_background(scan.clean, msg.angle_min, msg.angle_increment, scan.max_range,
                                          self.config)
         if odom is not None:
@@ -340,7 +356,12 @@ class BackgroundStage:
         guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
                  else c.registration.velocity_guess * self._last_delta)
         src = scan.points
-        if c.registration.static_only:
+        # without odometry, ICP alone holds the registration to the world: targets in the points drag it (a
+        # standing robot "turns" with the people walking past), so only what the background holds static
+        # is registered (a scan without odometry decides for its own source and the next reference)
+        self._register_static = c.registration.static_only or (c.registration.static_only_without_odometry
+                                                               and odom is None)
+        if self._register_static:
             # the targets verified lately, where the guess puts them, are not registered
             held = self._frozen_mask(scan.n, float(compose(self.pose, guess)[2]))
             src = scan.points if held is None else scan.points[~held[scan.registered]]
@@ -357,8 +378,40 @@ class BackgroundStage:
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
 
+    def _never_moving(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
+                      diag: dict[str, Any]) -> NDArray[np.bool_] | None:
+        """The beams that cannot be moving: veiling points, and returns attached to the robot
+        (scan_filters.py; ``background.attached``): found where a beam's range stayed the same over the last
+        scans while the laser moved or turned (``delta``, the motion into this scan, included), and kept as
+        long as the beam's range stays within the tolerance of the range it was found at (so a robot that
+        slows down or stops does not see its own body move). A verified target is never attached: a person
+        followed at a constant distance keeps its range too (``frozen``, the bins of recent verified
+        targets)."""
+        a = self.config.attached
+        never = scan.veil
+        diag["attached"] = 0
+        self._recent_motion.append((math.hypot(float(delta[0]), float(delta[1])), abs(float(delta[2]))))
+        del self._recent_motion[:-a.window]
+        if not a.enabled:
+            return never
+        if self._attached_range is None or self._attached_range.shape != scan.clean.shape:
+            self._attached_range = np.full(scan.n, np.nan)
+        if len(self._recent) >= a.window and (sum(m[0] for m in self._recent_motion) >= a.min_motion_m
+                                              or sum(m[1] for m in self._recent_motion)
+                                              >= math.radians(a.min_turn_deg)):
+            found = attached_returns(np.stack(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
+                                     a.max_range_m)
+            self._attached_range = np.where(found, scan.clean, self._attached_range)
+        with np.errstate(invalid="ignore"):
+            attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m  # False for NaN
+        if frozen is not None:
+            attached &= ~frozen
+        self._attached_range = np.where(attached, self._attached_range, np.nan)
+        diag["attached"] = int(attached.sum())
+        return attached if never is None else never | attached
+
     def _attenuate(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
-                   diag: dict[str, Any]) -> NDArray[np.bool_]:
+                   never: NDArray[np.bool_] | None, diag: dict[str, Any]) -> NDArray[np.bool_]:
         """eq. 2–6 on the map (attenuation.py), then the verified targets' surfaces completed (surfaces.py):
         the moving beams."""
         c = self.config
@@ -366,12 +419,13 @@ class BackgroundStage:
         seen = scan.clean
         if c.free_space.dropout_gap_m > 0.0:
             seen = fill_dropouts(scan.clean, scan.bearings, c.free_space.dropout_gap_m)
-        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, scan.veil)
+        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never)
+        self.last_frame = result
         result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
         moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,
                                    c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
-        if scan.veil is not None:
-            moving &= ~scan.veil
+        if never is not None:
+            moving &= ~never
         diag["completed"] = int(moving.sum() - result.moving.sum())
         diag.update(result.counts)
         return moving
@@ -380,7 +434,8 @@ class BackgroundStage:
                        moving: NDArray[np.bool_], frozen: NDArray[np.bool_] | None) -> None:
         """Make this scan the registration's reference, unless the keyframe is still close (in pose, time and
         overlap: ``background.registration.keyframe_*``). The reference holds every return, or with
-        ``static_only`` the beams neither moving nor of a verified target."""
+        ``static_only`` (or ``static_only_without_odometry`` on a scan without odometry) the beams neither
+        moving nor of a verified target."""
         rc = self.config.registration
         if not rc.enabled:
             return
@@ -393,8 +448,8 @@ class BackgroundStage:
                     and not inliers < rc.keyframe_min_inliers):  # NaN (no ICP): keep
                 return
         ref = points
-        if rc.static_only:
-            static = valid & ~moving & (~frozen if frozen is not None else True)
+        if self._register_static:
+            static = valid & (~moving if rc.static_only_moving else True) & (~frozen if frozen is not None else True)
             ref = points[static[valid]]
         self.registration.set_reference(ref)
         self._keyframe_pose, self._keyframe_age = pose.copy(), 0
