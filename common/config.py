@@ -539,10 +539,19 @@ class ConfirmationParams(_Table):
         return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n, self.static.n)
 
 
+class ReacquireParams(_Table):
+    """A tentative track born where a confirmed track was lost resumes it (management.py, "Re-acquisition")."""
+
+    within_s: float = Field(0.0, ge=0, le=3600, description="a confirmed track lost (deleted) less than this long "
+                                                            "ago can be resumed (s; 0 = off)")
+    radius_m: float = Field(0.5, ge=0, le=100, description="by a tentative track born this near its last cluster")
+
+
 class ManagementParams(_Table):
     """Track initiation, confirmation and deletion (management.py documents the rules)."""
 
     confirmation: ConfirmationParams = ConfirmationParams()
+    reacquire: ReacquireParams = ReacquireParams()
     # people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
     min_speed: float = Field(0.1, ge=0, le=100, description="m/s")
     max_speed: float = Field(3.0, gt=0, le=100, description="m/s")
@@ -559,6 +568,18 @@ class ManagementParams(_Table):
     # ≈ 0.8 s at 12.5 Hz: a person passing behind another; longer, a coasting track's gate grows until it
     # takes a far cluster in its last frames
     confirmed_max_misses: int = Field(10, ge=1, le=10_000)
+    # a confirmed target that stands (a person who stops, a parked cart) keeps its track through a longer gap:
+    # its prediction does not drift, and the freeze of its bins (eq. 6) only holds while it is verified, so a
+    # track lost in a short dropout leaves the target to be absorbed, never confirmed again while it stands
+    standing_max_misses: int = Field(10, ge=1, le=10_000, description="a confirmed track slower than "
+                                                                      "standing_speed is deleted after this many "
+                                                                      "consecutive misses")
+    standing_speed: float = Field(0.0, ge=0, le=100, description="m/s; 0 = no standing rule")
+    standing_min_travel_m: float = Field(1.0, ge=0, le=1000, description="the standing rule holds only a track "
+                                                                        "whose latest cluster is at least this "
+                                                                        "far from its first (a target that came "
+                                                                        "and stopped, not static structure that "
+                                                                        "a track hops on)")
     max_position_std: float = Field(1.5, gt=0, le=1000, description="m")
     merge_distance: float = Field(0.3, ge=0, le=100, description="m")
     init_beta_max: float = Field(0.1, ge=0, le=1, description="a cluster with Σ_t β_tm below this starts a track")

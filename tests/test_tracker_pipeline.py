@@ -264,3 +264,51 @@ def test_a_flood_of_clusters_is_capped() -> None:
         check_message(tracks, verified)
         assert tracks.ids.size <= 50
     assert stage.stats["initiation_refused"] > 0
+
+
+def _stop_and_drop_out(params: Params, dropout: int) -> tuple[list[int], list[int]]:
+    """A target walks for 30 frames, stands for 25, is not seen for ``dropout`` frames (a dropout, a person
+    passing in front) and is seen again where it stands: the confirmed ids after the walk and at the end."""
+    stage = TrackerStage(params)
+    k = 0
+    for k in range(30):
+        tracks, _ = stage.on_clusters(clusters(k, walker(k)))
+    walked = tracks.ids[tracks.confirmed].tolist()
+    stand = walker(29)
+    for k in range(30, 55):
+        stage.on_clusters(clusters(k, stand))
+    for k in range(55, 55 + dropout):
+        stage.on_clusters(clusters(k, np.zeros((0, 2))))
+    for k in range(55 + dropout, 60 + dropout):
+        tracks, _ = stage.on_clusters(clusters(k, stand))
+    return walked, tracks.ids[tracks.confirmed].tolist()
+
+
+def test_a_confirmed_target_that_stands_keeps_its_track_through_a_dropout() -> None:
+    standing = Params().with_overrides({"tracker.management.standing_speed": 0.3,
+                                        "tracker.management.standing_max_misses": 25})
+    # 20 frames unseen (1.6 s): a walking target's limit is 10 misses, a standing one's 25
+    assert _stop_and_drop_out(standing, 20) == ([1], [1])
+    off = Params().with_overrides({"tracker.management.standing_speed": 0.0})
+    walked, after = _stop_and_drop_out(off, 20)
+    assert walked == [1] and after == []  # deleted, and standing it is never confirmed again
+    # a moving target still goes after confirmed_max_misses (the rule reads the estimated speed)
+    stage = TrackerStage(standing)
+    for k in range(30):
+        stage.on_clusters(clusters(k, walker(k)))
+    for k in range(30, 42):
+        tracks, _ = stage.on_clusters(clusters(k, np.zeros((0, 2))))
+    assert tracks.ids.size == 0
+
+
+def test_a_target_lost_while_it_stands_is_resumed_with_its_id() -> None:
+    # 30 frames unseen (2.4 s): the confirmed track is deleted after 10 misses either way
+    on = Params().with_overrides({"tracker.management.reacquire.within_s": 5.0})
+    assert _stop_and_drop_out(on, 30) == ([1], [1])  # confirmed again within 5 frames, as track 1
+    off = Params().with_overrides({"tracker.management.reacquire.within_s": 0.0})
+    assert _stop_and_drop_out(off, 30) == ([1], [])  # standing, the new tentative track is never confirmed
+    # static structure where no confirmed track was lost still needs to move to be confirmed
+    stage = TrackerStage(on)
+    for k in range(40):
+        tracks, _ = stage.on_clusters(clusters(k, np.array([3.0, 1.0])))
+    assert not tracks.confirmed.any() and stage.stats["resumed"] == 0

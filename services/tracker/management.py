@@ -38,11 +38,21 @@ confirmation rules):
   5. its clusters were where it predicted them: the mean squared Mahalanobis distance of its hits in the
      window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
      gate (clutter, a low scan rate) gathers motion without being one target.
+- **Re-acquisition** (``reacquire``, off by default): a confirmed track that was deleted (its target lost in
+  a dropout or an occlusion) is remembered for ``reacquire.within_s`` with its last cluster. A tentative track
+  born within ``reacquire.radius_m`` of it is confirmed on the M-of-N of its rule and ``max_mean_d2`` alone,
+  without the motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to
+  move again), and takes the lost track's id (the same target, resumed). Without it a target lost while it
+  stands is never confirmed again, and the background, no longer told that it is a target (eq. 6), absorbs it.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
-  ``confirmed_max_misses``; any track whose position standard deviation (largest eigenvalue of the 2×2
-  position covariance) exceeds ``max_position_std``, whose state is not finite, or (tentative only) that
-  lies within ``merge_distance`` of a confirmed track; of two confirmed tracks within ``merge_distance`` of
-  each other (one target, coalesced tracks), the one with more consecutive misses, on a tie the younger.
+  ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
+  ``standing_speed`` and its latest cluster is at least ``standing_min_travel_m`` from its first (a target
+  that came and stopped: its prediction stays where it stands, and a short dropout must not end its track,
+  since standing it is never confirmed again and the background absorbs it once it is not verified); any
+  track whose position standard deviation (largest eigenvalue of the 2×2 position covariance) exceeds
+  ``max_position_std``, whose state is not finite, or (tentative only) that lies within ``merge_distance`` of
+  a confirmed track; of two confirmed tracks within ``merge_distance`` of each other (one target, coalesced
+  tracks), the one with more consecutive misses, on a tie the younger.
 
 At most ``max_tracks`` tracks exist; initiation beyond it is refused (counted). Track ids increase from 1
 and are never reused. Everything is batched over tracks.
@@ -185,14 +195,56 @@ def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
     return np.asarray(np.sqrt(table.pose_var[:, 0] + r2 * table.pose_var[:, 1]))
 
 
-def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: ManagementParams) -> B1:
-    """Tentative tracks that pass rules 1–4 of the module docstring."""
+@dataclass
+class LostTracks:
+    """Confirmed tracks deleted recently (module docstring, "Re-acquisition"): id, last cluster, when."""
+
+    ids: I64
+    xy: F64
+    stamp: F64
+
+    @staticmethod
+    def empty() -> LostTracks:
+        return LostTracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
+
+
+def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float, cfg: ManagementParams) -> LostTracks:
+    """``lost`` with the confirmed tracks deleted this frame for their misses added, and those older than
+    ``reacquire.within_s`` dropped. A confirmed track deleted without misses (a duplicate of a target that
+    keeps its older track) is not lost."""
+    keep = lost.stamp >= stamp - cfg.reacquire.within_s
+    gone = delete & table.confirmed & (table.misses > 0)
+    return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
+                      np.concatenate([lost.xy[keep], table.last_z[gone]]),
+                      np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]))
+
+
+def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: ManagementParams) -> I64:
+    """For each track (T,), the index in ``lost`` of the nearest lost track within ``reacquire.radius_m`` of
+    its birth that was lost after the track was born or at most ``reacquire.within_s`` before (−1: none)."""
+    out = np.full(table.count, -1, np.int64)
+    fresh = lost.stamp >= stamp - cfg.reacquire.within_s
+    if cfg.reacquire.within_s <= 0.0 or table.count == 0 or not fresh.any():
+        return out
+    d = np.hypot(table.birth[:, None, 0] - lost.xy[None, :, 0], table.birth[:, None, 1] - lost.xy[None, :, 1])
+    d = np.where(fresh[None, :] & (d <= cfg.reacquire.radius_m), d, np.inf)
+    near = np.isfinite(d).any(axis=1)
+    out[near] = d[near].argmin(axis=1)
+    return out
+
+
+def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: ManagementParams,
+                resumes: B1 | None = None) -> B1:
+    """Tentative tracks that pass rules 1–5 of the module docstring; those of ``resumes`` (T,) (a lost
+    confirmed track nearby, "Re-acquisition") need rules 1, 2 and 5 only."""
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
     moved = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
     age = np.maximum(stamp - table.birth_stamp, 1e-9)
-    ok = (table.hits[:, -1] & (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed))
+    motion = (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed)
     if cfg.pose_error_sigmas > 0.0:
-        ok &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
+        motion &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
+    resumes = np.zeros(table.count, bool) if resumes is None else resumes
+    ok = table.hits[:, -1] & (motion | resumes)
     if math.isfinite(cfg.max_mean_d2):
         seen = np.isfinite(table.d2)
         mean_d2 = np.where(seen, table.d2, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
@@ -204,7 +256,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
                        (OUTLIER, conf.outlier), (STATIC, conf.static)):
         if rule.enabled:
             hits = table.hits[:, -rule.n:].sum(axis=1)
-            passes |= (kind == code) & (hits >= rule.m) & (moved >= rule.min_displacement_m)
+            passes |= (kind == code) & (hits >= rule.m) & ((moved >= rule.min_displacement_m) | resumes)
     return ok & passes & ~table.confirmed
 
 
@@ -213,8 +265,11 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     a, b, d = Pbar[:, models.IX, models.IX], Pbar[:, models.IX, models.IY], Pbar[:, models.IY, models.IY]
     largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # largest eigenvalue of the 2×2 block
     finite = np.isfinite(xbar).all(axis=1) & np.isfinite(Pbar).all(axis=(1, 2))
-    misses = np.where(table.confirmed, table.misses > cfg.confirmed_max_misses - 1,
-                      table.misses > cfg.tentative_max_misses - 1)
+    speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
+    travel = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    standing = (speed < cfg.standing_speed) & (travel >= cfg.standing_min_travel_m)
+    confirmed_limit = np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses)
+    misses = np.where(table.confirmed, table.misses > confirmed_limit - 1, table.misses > cfg.tentative_max_misses - 1)
     delete = misses | ~finite | ~(largest <= cfg.max_position_std**2)
     if table.confirmed.any():
         pos = xbar[:, [models.IX, models.IY]]

@@ -78,6 +78,7 @@ class TrackerStage:
         self.config = self.params.tracker
         self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirmation.window)
         self._next_id = 1
+        self._lost = management.LostTracks.empty()  # confirmed tracks deleted recently (re-acquisition)
         #: ids below this may be issued (None: any; the service sets it to what its state file reserved)
         self.id_stop: int | None = None
         self._last_stamp: float | None = None
@@ -88,7 +89,8 @@ class TrackerStage:
         self._mu0 = np.asarray(self.config.imm.mu0, dtype=float) / np.sum(self.config.imm.mu0)
         self._stats: dict[str, int] = dict.fromkeys(
             ("dropped_nan", "dropped_far", "resets", "groups", "largest_group", "tracks", "confirmed", "deleted",
-             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks", "ids_unreserved"), 0)
+             "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks", "ids_unreserved",
+             "resumed"), 0)
 
     @property
     def next_id(self) -> int:
@@ -270,8 +272,22 @@ class TrackerStage:
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
                                 meas.var[best] if M else None, assoc.d2_best)
-        table.confirmed = table.confirmed | management.confirmable(table, xbar, stamp, meas.laser[:2], mc)
+        near = management.lost_track_nearby(table, self._lost, stamp, mc)
+        new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
+        resumed = new & (near >= 0)
+        if resumed.any():  # the same target again: the lost track's id, and it is no longer lost
+            idx = np.flatnonzero(resumed)
+            _, first = np.unique(near[idx], return_index=True)
+            later = np.setdiff1d(idx, idx[first])  # one lost track resumes once: the others wait a frame
+            new[later] = resumed[later] = False
+            table.ids = np.where(resumed, self._lost.ids[np.maximum(near, 0)], table.ids)
+            gone = np.isin(np.arange(self._lost.ids.size), near[resumed])
+            self._lost = management.LostTracks(self._lost.ids[~gone], self._lost.xy[~gone], self._lost.stamp[~gone])
+            self._stats["resumed"] += int(resumed.sum())
+        table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
+        if mc.reacquire.within_s > 0.0:
+            self._lost = management.remember_lost(self._lost, table, delete, stamp, mc)
         if delete.any():
             self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
         return delete
