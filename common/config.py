@@ -545,6 +545,9 @@ class ReacquireParams(_Table):
     within_s: float = Field(0.0, ge=0, le=3600, description="a confirmed track lost (deleted) less than this long "
                                                             "ago can be resumed (s; 0 = off)")
     radius_m: float = Field(0.5, ge=0, le=100, description="by a tentative track born this near its last cluster")
+    min_travel_m: float = Field(1.0, ge=0, le=1000, description="only a lost track whose last cluster was at least "
+                                                                "this far from its first (a target that came, not "
+                                                                "static structure a false track hopped on)")
 
 
 class ManagementParams(_Table):

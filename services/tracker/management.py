@@ -39,7 +39,8 @@ confirmation rules):
      window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
      gate (clutter, a low scan rate) gathers motion without being one target.
 - **Re-acquisition** (``reacquire``, off by default): a confirmed track that was deleted (its target lost in
-  a dropout or an occlusion) is remembered for ``reacquire.within_s`` with its last cluster. A tentative track
+  a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from its birth is remembered for
+  ``reacquire.within_s`` with its last cluster. A tentative track
   born within ``reacquire.radius_m`` of it is confirmed on the M-of-N of its rule and ``max_mean_d2`` alone,
   without the motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to
   move again), and takes the lost track's id (the same target, resumed). Without it a target lost while it
@@ -211,9 +212,11 @@ class LostTracks:
 def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float, cfg: ManagementParams) -> LostTracks:
     """``lost`` with the confirmed tracks deleted this frame for their misses added, and those older than
     ``reacquire.within_s`` dropped. A confirmed track deleted without misses (a duplicate of a target that
-    keeps its older track) is not lost."""
+    keeps its older track), or whose last cluster was less than ``reacquire.min_travel_m`` from its first (a
+    false track on static structure hops within its extent), is not lost."""
     keep = lost.stamp >= stamp - cfg.reacquire.within_s
-    gone = delete & table.confirmed & (table.misses > 0)
+    travel = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    gone = delete & table.confirmed & (table.misses > 0) & (travel >= cfg.reacquire.min_travel_m)
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
                       np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]))
