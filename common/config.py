@@ -542,7 +542,7 @@ class ConfirmationParams(_Table):
 class ReacquireParams(_Table):
     """A tentative track born where a confirmed track was lost resumes it (management.py, "Re-acquisition")."""
 
-    within_s: float = Field(0.0, ge=0, le=3600, description="a confirmed track lost (deleted) less than this long "
+    within_s: float = Field(5.0, ge=0, le=3600, description="a confirmed track lost (deleted) less than this long "
                                                             "ago can be resumed (s; 0 = off)")
     radius_m: float = Field(0.5, ge=0, le=100, description="by a tentative track born this near its last cluster")
     min_travel_m: float = Field(1.0, ge=0, le=1000, description="only a lost track whose last cluster was at least "

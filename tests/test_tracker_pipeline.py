@@ -285,11 +285,14 @@ def _stop_and_drop_out(params: Params, dropout: int) -> tuple[list[int], list[in
 
 
 def test_a_confirmed_target_that_stands_keeps_its_track_through_a_dropout() -> None:
+    # (re-acquisition off: this is the deletion rule alone)
     standing = Params().with_overrides({"tracker.management.standing_speed": 0.3,
-                                        "tracker.management.standing_max_misses": 25})
+                                        "tracker.management.standing_max_misses": 25,
+                                        "tracker.management.reacquire.within_s": 0.0})
     # 20 frames unseen (1.6 s): a walking target's limit is 10 misses, a standing one's 25
     assert _stop_and_drop_out(standing, 20) == ([1], [1])
-    off = Params().with_overrides({"tracker.management.standing_speed": 0.0})
+    off = Params().with_overrides({"tracker.management.standing_speed": 0.0,
+                                   "tracker.management.reacquire.within_s": 0.0})
     walked, after = _stop_and_drop_out(off, 20)
     assert walked == [1] and after == []  # deleted, and standing it is never confirmed again
     # a moving target still goes after confirmed_max_misses (the rule reads the estimated speed)

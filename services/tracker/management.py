@@ -38,13 +38,13 @@ confirmation rules):
   5. its clusters were where it predicted them: the mean squared Mahalanobis distance of its hits in the
      window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
      gate (clutter, a low scan rate) gathers motion without being one target.
-- **Re-acquisition** (``reacquire``, off by default): a confirmed track that was deleted (its target lost in
-  a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from its birth is remembered for
-  ``reacquire.within_s`` with its last cluster. A tentative track
-  born within ``reacquire.radius_m`` of it is confirmed on the M-of-N of its rule and ``max_mean_d2`` alone,
-  without the motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to
-  move again), and takes the lost track's id (the same target, resumed). Without it a target lost while it
-  stands is never confirmed again, and the background, no longer told that it is a target (eq. 6), absorbs it.
+- **Re-acquisition** (``reacquire``; ``reacquire.within_s = 0`` switches it off): a confirmed track that was
+  deleted (its target lost in a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from
+  its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
+  ``reacquire.radius_m`` of it is confirmed on the M-of-N of its rule and ``max_mean_d2`` alone, without the
+  motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to move
+  again), and takes the lost track's id (the same target, resumed). Without it a target lost while it stands
+  is never confirmed again, and the background, no longer told that it is a target (eq. 6), absorbs it.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
   ``standing_speed`` and its latest cluster is at least ``standing_min_travel_m`` from its first (a target
