@@ -52,6 +52,8 @@ SLOW_MPS = 0.2
 #: a target matched within this many seconds was "tracked recently" (``track lost`` rather than ``no track``)
 RECENT_S = 2.0
 SPEED_WINDOW_S = 0.5
+#: the *absorbed, standing/slow* misses by the time since the target was last tracked (s)
+SINCE_BINS = (("< 1 s", 1.0), ("1-5 s", 5.0), ("5-15 s", 15.0), ("> 15 s", np.inf), ("never", np.nan))
 
 CAUSES = ("occluded, track not held", "occluded, not tracked", "veil filter", "absorbed, frozen",
           "absorbed, standing/slow", "within delta of background", "within delta+sigma",
@@ -155,6 +157,7 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
     last_hit_tracked: dict[int, bool] = {}
     ever_matched: set[int] = set()
     by_target: dict[str, Counter[str]] = {}
+    absorbed_since: Counter[str] = Counter()
     for i, ft in enumerate(log.truth):
         pf = per_frame[i]
         bh = pf["beam_hit"]
@@ -178,10 +181,14 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
             by_target.setdefault(str(tid), Counter())[cause] += 1
             if tid in ever_matched:
                 after[cause] += 1
+            if cause == "absorbed, standing/slow":  # how long since the target was last tracked
+                since = ft.stamp - last_match[tid] if tid in last_match else np.nan
+                absorbed_since[next((k for k, hi in SINCE_BINS if since < hi), "never")] += 1
     metrics = log.metrics(cfg, scenario=src.has_static_truth, rate_hz=src.rate_hz)
     return {"source": source, "name": src.name, "mota_visible": metrics.get("mota_visible"),
             "counts": metrics.get("mot_counts_visible"), "causes": {k: dict(v) for k, v in causes.items()},
-            "after_track": dict(after), "by_target": {k: dict(v) for k, v in by_target.items()},
+            "after_track": dict(after), "absorbed_since_tracked": dict(absorbed_since),
+            "by_target": {k: dict(v) for k, v in by_target.items()},
             "false_tracks_per_min": metrics.get("false_tracks_per_min")}
 
 
@@ -242,7 +249,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     by_kind: dict[str, Counter[str]] = {}
     after: Counter[str] = Counter()
     counts: Counter[str] = Counter()
+    since: Counter[str] = Counter()
     for r in rows:
+        since.update(r.get("absorbed_since_tracked", {}))
         for kind, c in r["causes"].items():
             total.update(c)
             by_kind.setdefault(kind, Counter()).update(c)
@@ -254,7 +263,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         stages[STAGE[c]] += v
     return {"misses": misses, "visible_target_frames": counts.get("objects", 0), "mot_misses": counts.get("misses", 0),
             "causes": dict(total.most_common()), "stages": dict(stages.most_common()),
-            "after_track": dict(after.most_common()), "by_kind": {k: dict(v.most_common()) for k, v in by_kind.items()}}
+            "after_track": dict(after.most_common()),
+            "absorbed_since_tracked": {k: since.get(k, 0) for k, _ in SINCE_BINS},
+            "by_kind": {k: dict(v.most_common()) for k, v in by_kind.items()}}
 
 
 def print_table(s: dict[str, Any], file: Any = sys.stdout) -> None:
@@ -272,6 +283,8 @@ def print_table(s: dict[str, Any], file: Any = sys.stdout) -> None:
             continue
         per = " ".join(f"{s['by_kind'][k].get(c, 0):7d}" for k in kinds)
         print(f"  {c:36s} {v:7d} {100 * v / m:5.1f}% {s['after_track'].get(c, 0):14d} {per}", file=file)
+    print("  absorbed, standing/slow, by the time since last tracked: "
+          + ", ".join(f"{k} {v}" for k, v in s["absorbed_since_tracked"].items()), file=file)
 
 
 def main(argv: list[str] | None = None) -> int:
