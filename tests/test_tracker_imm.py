@@ -41,24 +41,28 @@ def turning_truth(steps: int, dt: float, seed: int) -> np.ndarray:
     return np.array(out)
 
 
+def filterpy_imm(cfg: IMMParams, x0: np.ndarray, P0: np.ndarray, R: np.ndarray) -> IMMEstimator:
+    """filterpy's IMM of the paper's two models (CV Kalman filter, CT EKF) with measurement noise R, both
+    modes started at (x0, P0)."""
+    kf = KalmanFilter(dim_x=5, dim_z=2)
+    kf.F = models.cv_transition(DT)
+    kf.Q = models.cv_process_noise(DT, cfg.q_cv)
+    kf.H = models.H.copy()
+    ekf = CTEKF(DT)
+    ekf.Q = models.ct_process_noise(DT, cfg.q_ct, cfg.q_omega)
+    for f in (kf, ekf):
+        f.R = R.copy()
+        f.x = x0.reshape(5, 1).copy()
+        f.P = P0.copy()
+    return IMMEstimator([kf, ekf], np.array(cfg.mu0), imm.transition_matrix(cfg))
+
+
 def test_imm_equals_filterpy_over_200_steps() -> None:
     cfg = IMMParams()
     z_all = turning_truth(200, DT, seed=3)
     x0 = np.array([z_all[0, 0], 0.5, z_all[0, 1], 0.2, 0.1])
     P0 = np.diag([0.1, 1.0, 0.1, 1.0, 0.3])
-
-    kf = KalmanFilter(dim_x=5, dim_z=2)
-    kf.F = models.cv_transition(DT)
-    kf.Q = models.cv_process_noise(DT, cfg.q_cv)
-    kf.H = models.H.copy()
-    kf.R = imm.measurement_noise(cfg)
-    ekf = CTEKF(DT)
-    ekf.Q = models.ct_process_noise(DT, cfg.q_ct, cfg.q_omega)
-    ekf.R = imm.measurement_noise(cfg)
-    for f in (kf, ekf):
-        f.x = x0.reshape(5, 1).copy()
-        f.P = P0.copy()
-    ref = IMMEstimator([kf, ekf], np.array(cfg.mu0), imm.transition_matrix(cfg))
+    ref = filterpy_imm(cfg, x0, P0, imm.measurement_noise(cfg))
 
     x = np.stack([x0, x0])[None]
     P = np.stack([P0, P0])[None]

@@ -5,13 +5,12 @@ inside its band with R per cluster and not with the constant σ_z."""
 from __future__ import annotations
 
 import numpy as np
-from filterpy.kalman import IMMEstimator, KalmanFilter
 
 from common import schema
 from common.config import IMMParams, MeasurementParams, Params
-from services.tracker import imm, measurement, models
+from services.tracker import imm, measurement
 from services.tracker.pipeline import TrackerStage
-from tests.test_tracker_imm import CTEKF, turning_truth
+from tests.test_tracker_imm import filterpy_imm, turning_truth
 
 DT = 0.08
 RATE = 1.0 / DT
@@ -64,17 +63,8 @@ def test_imm_with_a_per_track_r_equals_filterpy() -> None:
     z_all = turning_truth(150, DT, seed=5)
     x0 = np.array([z_all[0, 0], 0.5, z_all[0, 1], 0.2, 0.1])
     P0 = np.diag([0.1, 1.0, 0.1, 1.0, 0.3])
-    kf = KalmanFilter(dim_x=5, dim_z=2)
-    kf.F = models.cv_transition(DT)
-    kf.Q = models.cv_process_noise(DT, cfg.q_cv)
-    kf.H = models.H.copy()
-    ekf = CTEKF(DT)
-    ekf.Q = models.ct_process_noise(DT, cfg.q_ct, cfg.q_omega)
-    for f in (kf, ekf):
-        f.R = var[0] * np.eye(2)
-        f.x = x0.reshape(5, 1).copy()
-        f.P = P0.copy()
-    ref = IMMEstimator([kf, ekf], np.array(cfg.mu0), imm.transition_matrix(cfg))
+    ref = filterpy_imm(cfg, x0, P0, var[0] * np.eye(2))
+    kf = ref.filters[0]
     x, P, mu = np.stack([x0, x0])[None], np.stack([P0, P0])[None], np.array([cfg.mu0])
     for z in z_all[1:]:
         ref.predict()
