@@ -188,6 +188,12 @@ def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     return kind
 
 
+def travelled(table: TrackTable) -> F64:
+    """The distance d (T,) between each track's birth cluster and the cluster of its latest hit (measured
+    positions, not predictions): confirmation rules 3–4, the standing deletion and re-acquisition."""
+    return np.asarray(np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1]))
+
+
 def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
     """σ of the motion that the robot's pose errors since each track's birth would give a static object at
     the track's place (T,): √(Σ σ_t² + r² Σ σ_θ²), r its distance from the laser (a heading error moves what
@@ -215,7 +221,7 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
     keeps its older track), or whose last cluster was less than ``reacquire.min_travel_m`` from its first (a
     false track on static structure hops within its extent), is not lost."""
     keep = lost.stamp >= stamp - cfg.reacquire.within_s
-    travel = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    travel = travelled(table)
     gone = delete & table.confirmed & (table.misses > 0) & (travel >= cfg.reacquire.min_travel_m)
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
@@ -241,7 +247,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     """Tentative tracks that pass rules 1–5 of the module docstring; those of ``resumes`` (T,) (a lost
     confirmed track nearby, "Re-acquisition") need rules 1, 2 and 5 only."""
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
-    moved = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    moved = travelled(table)
     age = np.maximum(stamp - table.birth_stamp, 1e-9)
     motion = (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed)
     if cfg.pose_error_sigmas > 0.0:
@@ -269,7 +275,7 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # largest eigenvalue of the 2×2 block
     finite = np.isfinite(xbar).all(axis=1) & np.isfinite(Pbar).all(axis=(1, 2))
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
-    travel = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+    travel = travelled(table)
     standing = (speed < cfg.standing_speed) & (travel >= cfg.standing_min_travel_m)
     confirmed_limit = np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses)
     misses = np.where(table.confirmed, table.misses > confirmed_limit - 1, table.misses > cfg.tentative_max_misses - 1)
