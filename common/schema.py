@@ -380,10 +380,6 @@ def check_bounds(msg: Message, limits: Any = DEFAULT_LIMITS) -> None:
         _check_bounds(f, np.shape(value) if f.is_array else (len(value),), limits)
 
 
-def _valid_shape(shape: Any) -> bool:
-    return type(shape) is list and all(type(s) is int and s >= 0 for s in shape)
-
-
 def encode(msg: Message) -> bytes:
     """Encode a message to msgpack bytes (checking it on the way, so a bad message fails at the sender)."""
     out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
@@ -435,81 +431,11 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M], limits: Any = 
     :data:`DEFAULT_LIMITS`): the byte bound before msgpack sees the payload, every other bound before any
     array is copied. Raises SchemaError (LimitError for a bound) only."""
     limits = DEFAULT_LIMITS if limits is None else limits
-    obj = _unpack(payload, limits)
-    msg = _decode_valid(obj, cls, limits)
-    return msg if msg is not None else _decode_checked(obj, cls, limits)
+    return _decode_map(_unpack(payload, limits), cls, limits)
 
 
-def _decode_valid(obj: dict[str, Any], cls: type[M], limits: Any) -> M | None:
-    """The message of a well-formed map within ``limits``, or None when any check of :func:`_decode_checked`
-    could fail (which then says which). The same checks as there, inlined for the common case (this version,
-    exact scalar types, every array header right), and the same arrays built the same way."""
-    if obj.get("v") != SCHEMA_VERSION or obj.get("type") != cls.TYPE:
-        return None
-    dims: dict[str, int] = {}
-    arrays: list[tuple[str, Any, Any]] = []
-    kwargs: dict[str, Any] = {}
-    for name, optional, is_array, dtype, np_dtype, itemsize, ndim, checks, bounds, exact, kind in _fast_plan(cls):
-        value = obj.get(name)
-        if value is None:
-            if not optional:
-                return None
-        elif is_array:  # every shape and bound first, as _decode_checked: nothing is copied before all pass
-            if type(value) is not dict or value.get("dtype") != dtype:
-                return None
-            shape, data = value.get("shape"), value.get("data")
-            if type(shape) is not list or len(shape) != ndim or type(data) is not bytes:
-                return None
-            size = itemsize
-            for w in shape:
-                if type(w) is not int or w < 0:
-                    return None
-                size *= w
-            if len(data) != size:
-                return None
-            for i, fixed, shared in checks:
-                if (fixed is not None and shape[i] != fixed) or (
-                        shared is not None and dims.setdefault(shared, shape[i]) != shape[i]):
-                    return None
-            for i, attr, extra in bounds:
-                if shape[i] > int(getattr(limits, attr)) + extra:
-                    return None
-            arrays.append((name, np_dtype, value))
-        elif bounds:  # a bounded list (strlist)
-            if type(value) is not list or len(value) > int(getattr(limits, bounds[0][1])) + bounds[0][2]:
-                return None
-            try:
-                kwargs[name] = _check_scalar(name, value, kind)
-            except SchemaError:
-                return None
-        elif type(value) is exact or (kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX):
-            kwargs[name] = value  # what _check_scalar returns for it
-        else:
-            try:
-                kwargs[name] = _check_scalar(name, value, kind)
-            except SchemaError:
-                return None
-    for name, np_dtype, value in arrays:
-        kwargs[name] = np.frombuffer(value["data"], dtype=np_dtype).reshape(value["shape"]).copy()
-    return cls(**kwargs)
-
-
-_FAST_PLANS: dict[type, tuple[tuple[Any, ...], ...]] = {}
-
-
-def _fast_plan(cls: type[Message]) -> tuple[tuple[Any, ...], ...]:
-    """:func:`_plan` as plain tuples, for :func:`_decode_valid`'s loop."""
-    plan = _FAST_PLANS.get(cls)
-    if plan is None:
-        plan = _FAST_PLANS[cls] = tuple(
-            (f.name, f.spec.optional, f.is_array, f.spec.dtype, f.np_dtype, f.itemsize, f.ndim, f.checks, f.bounds,
-             f.exact, f.spec.kind) for f in _plan(cls))
-    return plan
-
-
-def _decode_checked(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
-    """Every check in order, raising SchemaError (LimitError for a bound) on the first that fails."""
-    v = obj.get("v")
+def _check_version(v: Any) -> None:
+    """A version of another major number (or no version string) is refused; a minor one is read."""
     if not isinstance(v, str):
         raise SchemaError(f"v: expected a version string, got {type(v).__name__}")
     try:
@@ -520,50 +446,74 @@ def _decode_checked(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
         raise SchemaError(f"v: schema version {v} is newer than {SCHEMA_VERSION}")
     if major < SCHEMA_MAJOR:
         raise SchemaError(f"v: schema version {v} is older than {SCHEMA_VERSION}")
+
+
+def _decode_map(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
+    """Every check, raising SchemaError (LimitError for a bound) on the first that fails: the version and
+    the type; then, field by field in wire order, presence, each array's header (dtype, shape, fixed and
+    shared axes, bounds, data length) and each list's bound; then the scalars' types. Nothing is copied
+    before all of them pass. One flat loop over plain tuples, as it runs on every message a service reads."""
+    if obj.get("v") != SCHEMA_VERSION:
+        _check_version(obj.get("v"))
     if obj.get("type") != cls.TYPE:
         raise SchemaError(f"type: {obj.get('type')!r}, expected {cls.TYPE!r}")
-    plan = _plan(cls)
     dims: dict[str, int] = {}
-    for f in plan:  # shapes and bounds of everything first: nothing is copied from a message over a bound
-        value = obj.get(f.name)
-        if value is None:
-            if not f.spec.optional:
-                raise SchemaError(f"{f.name}: missing")
-        elif f.is_array:
-            _check_array_header(f, value, dims, limits)
-        elif f.bounds:
-            _check_bounds(f, (len(value),) if isinstance(value, list) else (0,), limits)
+    arrays: list[tuple[str, Any, Any]] = []
+    scalars: list[tuple[str, Any, str]] = []  # not of the exact type: _check_scalar's, after every bound
     kwargs: dict[str, Any] = {}
-    for f in plan:
-        value = obj.get(f.name)
+    for f, name, optional, is_array, dtype, np_dtype, itemsize, bounds, exact, kind in _decode_plan(cls):
+        value = obj.get(name)
         if value is None:
-            continue
-        if f.is_array:
-            kwargs[f.name] = np.frombuffer(value["data"], dtype=f.np_dtype).reshape(value["shape"]).copy()
-        elif type(value) is f.exact:
-            kwargs[f.name] = value
+            if not optional:
+                raise SchemaError(f"{name}: missing")
+        elif is_array:
+            if type(value) is not dict:
+                raise SchemaError(f"{name}: expected an array map, got {type(value).__name__}")
+            shape: Any = value.get("shape")
+            data = value.get("data")
+            if value.get("dtype") != dtype:
+                raise SchemaError(f"{name}: dtype {value.get('dtype')!r}, expected {dtype!r}")
+            size = itemsize if type(shape) is list else -1  # -1: not a list of non-negative ints
+            for w in shape if size > 0 else ():
+                if type(w) is not int or w < 0:
+                    size = -1
+                    break
+                size *= w
+            if size < 0:
+                raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
+            _check_shape(f, shape, dims)
+            if bounds:
+                _check_bounds(f, shape, limits)
+            if type(data) is not bytes:
+                raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
+            if len(data) != size:
+                raise SchemaError(f"{name}: {len(data)} bytes for shape {shape} of {dtype}")
+            arrays.append((name, np_dtype, value))
+        elif bounds:  # a bounded list (strlist)
+            _check_bounds(f, (len(value),) if type(value) is list else (0,), limits)
+            scalars.append((name, value, kind))
+        elif type(value) is exact or (kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX):
+            kwargs[name] = value  # what _check_scalar returns for it
         else:
-            kwargs[f.name] = _check_scalar(f.name, value, f.spec.kind)
+            scalars.append((name, value, kind))
+    for name, value, kind in scalars:
+        kwargs[name] = _check_scalar(name, value, kind)
+    for name, np_dtype, value in arrays:
+        kwargs[name] = np.frombuffer(value["data"], dtype=np_dtype).reshape(value["shape"]).copy()
     return cls(**kwargs)
 
 
-def _check_array_header(f: _Field, obj: Any, dims: dict[str, int], limits: Any) -> None:
-    """An array map: its dtype, shape (dimensions, fixed and shared axes, bounds) and data length."""
-    name = f.name
-    if not isinstance(obj, dict):
-        raise SchemaError(f"{name}: expected an array map, got {type(obj).__name__}")
-    dtype, data = obj.get("dtype"), obj.get("data")
-    shape: Any = obj.get("shape")
-    if dtype != f.spec.dtype:
-        raise SchemaError(f"{name}: dtype {dtype!r}, expected {f.spec.dtype!r}")
-    if not _valid_shape(shape):
-        raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
-    _check_shape(f, shape, dims)
-    _check_bounds(f, shape, limits)
-    if not isinstance(data, bytes):
-        raise SchemaError(f"{name}: data must be bin, got {type(data).__name__}")
-    if len(data) != math.prod(shape) * f.itemsize:
-        raise SchemaError(f"{name}: {len(data)} bytes for shape {shape} of {dtype}")
+_DECODE_PLANS: dict[type, tuple[tuple[Any, ...], ...]] = {}
+
+
+def _decode_plan(cls: type[Message]) -> tuple[tuple[Any, ...], ...]:
+    """:func:`_plan` as plain tuples, for :func:`_decode_map`'s loop."""
+    plan = _DECODE_PLANS.get(cls)
+    if plan is None:
+        plan = _DECODE_PLANS[cls] = tuple(
+            (f, f.name, f.spec.optional, f.is_array, f.spec.dtype, f.np_dtype, f.itemsize, f.bounds, f.exact,
+             f.spec.kind) for f in _plan(cls))
+    return plan
 
 
 def messages_equal(a: Message, b: Message) -> bool:

@@ -127,6 +127,14 @@ def _tampered(**changes: object) -> bytes:
     ({"ranges": {"dtype": "<f4", "shape": [360], "data": b"\0" * 361 * 4}}, "bytes for shape"),
     ({"ranges": {"dtype": "<f4", "shape": [19, 19], "data": b"\0" * 361 * 4}}, "dimensions"),
     ({"flags": {"dtype": "|u1", "shape": [10], "data": b"\0" * 10}}, "n = 361 elsewhere"),
+    ({"seq": 2**63}, "outside the signed 64-bit range"),
+    ({"seq": True}, "seq: expected an int, got bool"),
+    ({"ranges": {"dtype": "<f4", "shape": [-361], "data": b"\0" * 361 * 4}}, "non-negative ints"),
+    ({"ranges": {"dtype": "<f4", "shape": [361.0], "data": b"\0" * 361 * 4}}, "non-negative ints"),
+    ({"ranges": {"dtype": "<f4", "shape": [True], "data": b"\0" * 4}}, "non-negative ints"),
+    ({"ranges": {"dtype": "<f4", "shape": [361], "data": "text"}}, "data must be bin"),
+    ({"ranges": [1, 2]}, "expected an array map"),
+    ({"odom": {"dtype": "<f8", "shape": [4], "data": b"\0" * 32}}, "odom: dimension 0 is 4, expected 3"),
 ])
 def test_malformed_messages_are_rejected_with_a_reason(changes: dict, message: str) -> None:
     with pytest.raises(SchemaError, match=message):
@@ -150,57 +158,20 @@ def test_oversized_payload_is_refused_before_unpacking() -> None:
         schema.decode(b"\0" * (schema.MAX_PAYLOAD_BYTES + 1), schema.Scan)
 
 
-def _same_message(a: schema.Message, b: schema.Message) -> bool:
-    """Equal field by field, and every array of the same dtype, shape, layout and writeability."""
-    if not schema.messages_equal(a, b):
-        return False
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype
-                    and x.shape == y.shape and x.flags.writeable == y.flags.writeable
-                    and x.flags.c_contiguous == y.flags.c_contiguous and x.flags.owndata == y.flags.owndata):
-                return False
-        elif type(x) is not type(y):
-            return False
-    return True
+def test_decoded_arrays_are_own_writeable_copies_and_scalars_take_their_kind() -> None:
+    # a stage may write into what it decoded; an int sent for a float field is read as a float
+    msg = schema.decode(_tampered(stamp=2, range_max=10), schema.Scan)
+    assert msg.ranges.flags.owndata and msg.ranges.flags.writeable and msg.ranges.flags.c_contiguous
+    assert type(msg.stamp) is float and msg.stamp == 2.0 and type(msg.range_max) is float
 
 
-@pytest.mark.parametrize("cls", list(schema.MESSAGE_TYPES.values()), ids=list(schema.MESSAGE_TYPES))
-@settings(max_examples=60, deadline=None)
-@given(data=st.data())
-def test_the_quick_decoder_gives_what_the_checked_decoder_gives(cls: type[schema.Message],
-                                                                 data: st.DataObject) -> None:
-    # decode() takes _decode_valid's message for a well-formed map and otherwise runs every check in turn
-    obj = msgpack.unpackb(schema.encode(data.draw(messages(cls))), raw=False, strict_map_key=True)
-    quick = schema._decode_valid(obj, cls, schema.DEFAULT_LIMITS)
-    checked = schema._decode_checked(obj, cls, schema.DEFAULT_LIMITS)
-    assert quick is not None and _same_message(quick, checked)
-    int_field = next((f.name for f in dataclasses.fields(cls) if f.metadata["spec"].kind == "int"), None)
-    if int_field is not None:  # an int from msgpack that is a bool, or a float for an int: the full checks
-        assert schema._decode_valid({**obj, int_field: True}, cls, schema.DEFAULT_LIMITS) is None
-
-
-@pytest.mark.parametrize("changes", [
-    {"v": "2.0"}, {"v": "1.1"}, {"v": 1}, {"type": "odom"}, {"seq": "three"}, {"seq": 2**63}, {"stamp": None},
-    {"ranges": {"dtype": "<f8", "shape": [361], "data": b"\0" * 361 * 8}},
-    {"ranges": {"dtype": "<f4", "shape": [360], "data": b"\0" * 361 * 4}},
-    {"ranges": {"dtype": "<f4", "shape": [19, 19], "data": b"\0" * 361 * 4}},
-    {"ranges": {"dtype": "<f4", "shape": [-361], "data": b"\0" * 361 * 4}},
-    {"ranges": {"dtype": "<f4", "shape": [361.0], "data": b"\0" * 361 * 4}},
-    {"ranges": {"dtype": "<f4", "shape": [361], "data": "text"}},
-    {"ranges": [1, 2]},
-    {"flags": {"dtype": "|u1", "shape": [10], "data": b"\0" * 10}},
-    {"odom": {"dtype": "<f8", "shape": [4], "data": b"\0" * 32}},
-])
-def test_the_quick_decoder_leaves_every_doubtful_map_to_the_checked_decoder(changes: dict) -> None:
-    # a map that is not exactly right is decoded by the checked path, so its error is the one that path gives
-    obj = {**msgpack.unpackb(schema.encode(_scan()), raw=False), **changes}
-    assert schema._decode_valid(obj, schema.Scan, schema.DEFAULT_LIMITS) is None
-    limits = dataclasses.replace(schema.DEFAULT_LIMITS, max_beams=360)  # and one over a bound
-    assert schema._decode_valid(msgpack.unpackb(schema.encode(_scan())), schema.Scan, limits) is None
+def test_a_bound_is_reported_before_any_other_fault_of_the_fields() -> None:
+    # every shape and bound is checked before a scalar's type, so an oversized message is a LimitError
+    limits = dataclasses.replace(schema.DEFAULT_LIMITS, max_beams=360)
+    with pytest.raises(schema.LimitError, match="limits.max_beams"):
+        schema.decode(_tampered(seq="three"), schema.Scan, limits)
     model = schema.Model(robot="r", seq=1, stamp=0.0, origin="r", version=1, weights=np.zeros((1, 28)),
                          votes=np.zeros(1), origins=["a", "b", "c"])
-    obj = msgpack.unpackb(schema.encode(model), raw=False)
-    assert schema._decode_valid(obj, schema.Model, schema.DEFAULT_LIMITS) is not None
-    assert schema._decode_valid(obj, schema.Model, dataclasses.replace(schema.DEFAULT_LIMITS, max_categories=2)) is None
+    assert schema.decode(schema.encode(model), schema.Model).origins == ["a", "b", "c"]
+    with pytest.raises(schema.LimitError, match="limits.max_categories"):
+        schema.decode(schema.encode(model), schema.Model, dataclasses.replace(schema.DEFAULT_LIMITS, max_categories=2))
