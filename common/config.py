@@ -667,6 +667,10 @@ class LimitsParams(_Table):
     alive_stall_s: float = Field(10.0, gt=0, le=3600, description="a dispatch thread busy in one piece of work "
                                                                   "this long withdraws the liveliness token "
                                                                   "until it comes back")
+    idle_wait_s: float = Field(0.25, gt=0, le=60, description="longest sleep of a dispatch thread with nothing "
+                                                               "due (it wakes for samples, periodic tasks, stats "
+                                                               "and stop at once): how late a run's end "
+                                                               "condition or a signal is noticed")
     max_late_frames: int = Field(100, ge=0, le=1_000_000,
                                  description="a frame whose scan seq is at most this many behind the last one "
                                              "taken (and not later in time) is a duplicate or late frame and is "

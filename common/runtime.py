@@ -174,8 +174,14 @@ class Inbox:
             self._cond.notify()
             return dropped
 
+    def wake(self) -> None:
+        """End a :meth:`get` that is waiting now (it returns None)."""
+        with self._cond:
+            self._cond.notify_all()
+
     def get(self, timeout: float) -> tuple[Callable[[Any], None], Any] | None:
-        """The oldest waiting entry of all keys, or None after ``timeout`` seconds without one."""
+        """The oldest waiting entry of all keys, or None after ``timeout`` seconds without one (or on
+        :meth:`wake`)."""
         with self._cond:
             heads = [(q[0][0], k) for k, q in self._queues.items() if q]
             if not heads:
@@ -242,6 +248,7 @@ class Service:
         self._seq: dict[str, int] = {}
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
         self._timers: list[tuple[float, Callable[[], None], list[float]]] = []
+        self._before_stats: list[Callable[[], None]] = []
         self._entities: list[Any] = []
         self._started = time.monotonic()
         self._proc = psutil.Process()
@@ -274,8 +281,13 @@ class Service:
         self._entities.append(pub)
         self._publishers[topic] = pub
 
+        name = f"put_{topic[1]}"
+
         def publish(msg: schema.Message) -> None:
-            pub.put(schema.encode(msg))
+            data = schema.encode(msg)
+            t0 = time.perf_counter()
+            pub.put(data)
+            self.record_ms(name, (time.perf_counter() - t0) * 1e3)  # Zenoh's own time in this thread
             self.counters.frames_out += 1
 
         return publish
@@ -298,8 +310,10 @@ class Service:
                   counts_as_frame: bool = True, with_key: bool = False) -> None:
         """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
 
+        timer = f"handle_{cls.__name__.lower()}"  # this input's handler time in stats, apart from the others
+
         def deliver(kp: tuple[str, bytes, float]) -> None:
-            self._deliver(kp, cls, handler, counts_as_frame, with_key)
+            self._deliver(kp, cls, handler, counts_as_frame, with_key, timer)
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
             item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
@@ -316,7 +330,7 @@ class Service:
             key_expr, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
-                 counts_as_frame: bool, with_key: bool) -> None:
+                 counts_as_frame: bool, with_key: bool, timer: str) -> None:
         key_expr, payload, arrived = item
         try:
             msg = schema.decode(payload, cls, self.limits)
@@ -328,7 +342,7 @@ class Service:
             return
         if counts_as_frame:
             self.counters.frames_in += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         self._queue_waits.append((t0 - arrived) * 1e3)
         try:
             handler(key_expr, msg) if with_key else handler(msg)
@@ -337,7 +351,10 @@ class Service:
             self.rlog.warning("handler_error", "handler raised; message dropped", key=key_expr,
                               error=repr(exc), trace=traceback.format_exc(limit=4))
         finally:
-            self._latencies.append((time.perf_counter() - t0) * 1e3)
+            ms = (time.perf_counter() - t0) * 1e3
+            self._latencies.append(ms)
+            self.record_ms(timer, ms)
+            self.record_ms(f"{timer}_cpu", (time.thread_time() - c0) * 1e3)  # less than ms: the core was taken
 
     def record_ms(self, name: str, ms: float) -> None:
         """One duration of ``name`` (e.g. how long a scan waited for feedback): stats carry the p99 and the
@@ -365,6 +382,11 @@ class Service:
                 durations.append((time.perf_counter() - t0) * 1e3)
 
         self._timers.append((period_s, timed, [time.monotonic() + period_s]))
+
+    def before_stats(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in the dispatch thread just before each stats message is built (work whose only use is
+        the stats, e.g. a summary of the service's state, done once per stats rather than on a timer)."""
+        self._before_stats.append(fn)
 
     def declare(self, entity: Any) -> Any:
         """Keep a Zenoh entity (queryable, liveliness subscriber, …) alive until shutdown."""
@@ -402,6 +424,7 @@ class Service:
         for n, d in self._timer_ms.items():
             if d and n[0] == "@":
                 values = sorted(d)
+                extra[f"{n[1:]}_p50_ms"] = values[len(values) // 2]
                 extra[f"{n[1:]}_p99_ms"], extra[f"{n[1:]}_max_ms"] = _p99(values), values[-1]
         extra["gc_collections"] = list(self._gc_count)
         if self._gc_pauses:
@@ -418,12 +441,18 @@ class Service:
     def _publish_stats(self) -> None:
         self._stats_pub.put(schema.encode(self.stats()))
 
+    def _stats_round(self) -> None:
+        """The :meth:`before_stats` work, then the stats message (each under the guard)."""
+        for fn in self._before_stats:
+            self._guarded(fn, "stats_error")
+        self._guarded(self._publish_stats, "stats_error")
+
     # ---- lifecycle
 
     def install_signal_handlers(self) -> None:
         def stop(signum: int, _frame: Any) -> None:
             self.log.info("signal", extra={"fields": {"signal": signal.Signals(signum).name}})
-            self.stop_event.set()
+            self.stop()
 
         signal.signal(signal.SIGTERM, stop)
         signal.signal(signal.SIGINT, stop)
@@ -436,16 +465,20 @@ class Service:
         watchdog = threading.Thread(target=self._watch, name=f"{self.node}-watchdog", daemon=True)
         watchdog.start()
         next_stats = time.monotonic()
+        idle_wait = float(self.limits.idle_wait_s)
         while not self.stop_event.is_set() and not (until and until()):
             now = time.monotonic()
             if now >= next_stats:
-                self._guarded(self._publish_stats, "stats_error")
+                self._stats_round()
                 next_stats = now + self.STATS_PERIOD_S
             for period, fn, due in self._timers:
                 if now >= due[0]:
                     self._guarded(fn, "timer_error")
                     due[0] = now + period
-            work = self._inbox.get(timeout=0.05)
+            # sleep until the next stats or periodic task is due, a sample comes or stop(), but at most
+            # idle_wait (how late an `until` or a signal is noticed): no turn of the loop for nothing
+            due_next = min([next_stats, *(due[0] for _, _, due in self._timers)])
+            work = self._inbox.get(timeout=min(idle_wait, max(0.0, due_next - time.monotonic())))
             if work is not None:
                 self._guarded(functools.partial(work[0], work[1]), "deferred_error")
 
@@ -488,12 +521,13 @@ class Service:
 
     def stop(self) -> None:
         self.stop_event.set()
+        self._inbox.wake()
 
     def close(self) -> None:
         if self._on_gc in gc.callbacks:
             gc.callbacks.remove(self._on_gc)
         try:
-            self._guarded(self._publish_stats, "stats_error")
+            self._stats_round()
             for e in reversed(self._entities):
                 try:
                     e.undeclare()

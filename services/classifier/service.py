@@ -298,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
         node.feedback.subscribe()
         node.query_fleet(args.fleet_query_s)
         service.every(0.1, node.model_tick)
-        service.every(0.25, node.report_view)
+        service.before_stats(node.report_view)  # the view summary is only read in stats
         try:
             service.run()
         finally:

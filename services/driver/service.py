@@ -218,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         driver = Driver(service, args)
         if args.serial:
             reader = SerialReader(args.serial, driver.on_telegram, baud=args.baud)
-            service.every(0.25, lambda: _update_stats(service, driver, reader))
+            service.before_stats(lambda: _update_stats(service, driver, reader))
             _update_stats(service, driver, reader)
             reader.start()
             try:
@@ -244,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
                 service.log.exception("replay failed", extra={"fields": {"error": repr(exc)}})
                 result.append(1)
 
-        service.every(0.25, lambda: _update_stats(service, driver, None))
+        service.before_stats(lambda: _update_stats(service, driver, None))
         _update_stats(service, driver, None)
         thread = threading.Thread(target=worker, name="driver-replay", daemon=True)
         thread.start()

@@ -273,8 +273,10 @@ def service_internals(stats: dict[str, schema.Stats]) -> dict[str, dict[str, Any
                   "gc_pause_max_ms": float(e.get("gc_pause_max_ms", math.nan)),
                   "feedback_timeouts": int(e.get("feedback_timeouts", 0)),
                   "rss_mb": float(st.rss_mb)}
-        for k in ("feedback_wait_p99_ms", "feedback_wait_max_ms", "odom_wait_p99_ms", "odom_wait_max_ms",
-                  "odom_timeouts"):
-            if k in e:
-                out[n][k] = e[k]
+        for k, v in e.items():  # the service's recorded durations (common.runtime.Service.record_ms)
+            if (k.endswith(("_p50_ms", "_p99_ms", "_max_ms")) and k not in out[n]
+                    and not k.startswith(("latency_", "queue_wait_")) and isinstance(v, (int, float))):
+                out[n][k] = float(v)
+        if "odom_timeouts" in e:
+            out[n]["odom_timeouts"] = int(e["odom_timeouts"])
     return out
