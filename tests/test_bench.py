@@ -83,6 +83,14 @@ def test_distributed_run_answered_every_scan(bench: dict) -> None:
     assert set(internals) == {"background", "classifier", "tracker"}
     assert "model_tick" in internals["classifier"]["timer_max_ms"]  # the model's publication and save
     assert all(len(v["gc_collections"]) == 3 and v["rss_mb"] > 0 for v in internals.values())
+    # each input's handler time (wall and CPU apart) and each output's put time, per service
+    for name, parts in {"background": ("handle_scan", "handle_scan_cpu", "handle_odom", "handle_verified",
+                                       "put_moving"),
+                        "classifier": ("handle_moving", "handle_moving_cpu", "handle_verified", "put_clusters"),
+                        "tracker": ("handle_clusters", "handle_clusters_cpu", "put_verified", "put_tracks")}.items():
+        for part in parts:
+            v = internals[name]
+            assert 0 <= v[f"{part}_p50_ms"] <= v[f"{part}_p99_ms"] <= v[f"{part}_max_ms"], (name, part)
     assert set(bench["rss_mb"]) == {"background", "classifier", "tracker", "router"}
     assert bench["rss_mb_max"] == max(bench["rss_mb"].values()) and bench["rss_after_s"] > 0
 
