@@ -671,6 +671,9 @@ class LimitsParams(_Table):
                                                                "due (it wakes for samples, periodic tasks, stats "
                                                                "and stop at once): how late a run's end "
                                                                "condition or a signal is noticed")
+    gc_freeze: bool = Field(True, description="a service collects once before it declares itself alive and "
+                                              "leaves what it allocated at start out of later garbage "
+                                              "collections (gc.freeze): shorter collector pauses")
     max_late_frames: int = Field(100, ge=0, le=1_000_000,
                                  description="a frame whose scan seq is at most this many behind the last one "
                                              "taken (and not later in time) is a duplicate or late frame and is "

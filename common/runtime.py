@@ -419,7 +419,8 @@ class Service:
             extra["latency_p99_ms"] = _p99(lat)
         if self._queue_waits:
             waits = sorted(self._queue_waits)
-            extra.update(queue_wait_p99_ms=_p99(waits), queue_wait_max_ms=waits[-1])
+            extra.update(queue_wait_p50_ms=waits[len(waits) // 2], queue_wait_p99_ms=_p99(waits),
+                         queue_wait_max_ms=waits[-1])
         extra["timer_max_ms"] = {n: max(d) for n, d in self._timer_ms.items() if d and n[0] != "@"}
         for n, d in self._timer_ms.items():
             if d and n[0] == "@":
@@ -461,6 +462,14 @@ class Service:
         """Dispatch samples and timers until SIGTERM/SIGINT, :meth:`stop` or ``until()`` is true."""
         if threading.current_thread() is threading.main_thread():
             self.install_signal_handlers()
+        if self.limits.gc_freeze:
+            # Everything allocated so far (imports, the parameter tree, the stages' tables) lives as long as
+            # the process: collected once now and left out of every later collection, so that a full
+            # collection during the stream only walks what the frames allocate, not the whole heap (a full
+            # collection of a service's start-up heap pauses for tens of ms: docs/performance.md).
+            gc.collect()
+            gc.freeze()
+            self._gc_pauses.clear()  # that collection was before the service took any sample
         self.declare_alive()
         watchdog = threading.Thread(target=self._watch, name=f"{self.node}-watchdog", daemon=True)
         watchdog.start()

@@ -89,3 +89,23 @@ def test_stats_carry_each_inputs_handler_time_and_each_publishers_put_time(route
         for name in ("handle_stats", "handle_stats_cpu", "put_clusters"):
             assert len(svc._timer_ms[f"@{name}"]) == n  # one value per message handled / published
             assert 0.0 <= extra[f"{name}_p50_ms"] <= extra[f"{name}_p99_ms"] <= extra[f"{name}_max_ms"]
+
+
+def test_a_running_service_leaves_its_start_up_heap_out_of_later_collections(router: Router) -> None:
+    import gc
+
+    gc.unfreeze()
+    settings = ZenohSettings(mode="client", connect=[router.endpoint])
+    with Service("tracker", robot=ROBOT, settings=settings) as svc:
+        assert gc.get_freeze_count() == 0
+        worker = threading.Thread(target=svc.run, kwargs={"until": lambda: gc.get_freeze_count() > 0},
+                                  daemon=True)
+        worker.start()
+        worker.join(timeout=10.0)
+        frozen = gc.get_freeze_count()
+    gc.unfreeze()
+    assert frozen > 1000  # the start-up objects (modules, the parameter tree, …) are out of the collector's way
+    with Service("tracker", robot=ROBOT, settings=settings,
+                 params=Params().with_overrides({"limits.gc_freeze": False})) as svc:
+        svc.run(until=lambda: True)
+        assert gc.get_freeze_count() == 0

@@ -266,6 +266,7 @@ def service_internals(stats: dict[str, schema.Stats]) -> dict[str, dict[str, Any
     for n, st in stats.items():
         e = st.extra
         out[n] = {"handler_mean_ms": float(st.latency_ms), "handler_p99_ms": float(e.get("latency_p99_ms", math.nan)),
+                  "queue_wait_p50_ms": float(e.get("queue_wait_p50_ms", math.nan)),
                   "queue_wait_p99_ms": float(e.get("queue_wait_p99_ms", math.nan)),
                   "queue_wait_max_ms": float(e.get("queue_wait_max_ms", math.nan)),
                   "timer_max_ms": dict(e.get("timer_max_ms", {})),
