@@ -41,7 +41,7 @@ import zenoh
 
 from common import jsonio, keys, schema
 from common.config import Params, add_params_arguments, params_from_args
-from common.zconfig import ZenohSettings, open_session
+from common.zconfig import LOWLATENCY_MAX_MESSAGE_BYTES, ZenohSettings, open_session
 
 M = TypeVar("M", bound=schema.Message)
 log = logging.getLogger("artrack")
@@ -256,6 +256,10 @@ class Service:
         self.session: zenoh.Session = open_session(self.settings)
         self._token: zenoh.LivelinessToken | None = None  # declared by run(): alive means subscribed and dispatching
         self._stats_pub = self.session.declare_publisher(keys.stats_key(self.fleet, self.robot, node))
+        if self.settings.lowlatency and self.limits.max_message_bytes > LOWLATENCY_MAX_MESSAGE_BYTES:
+            self.log.warning("Zenoh low-latency transport: messages over "
+                             f"{LOWLATENCY_MAX_MESSAGE_BYTES} bytes are not delivered (limits.max_message_bytes "
+                             f"is {self.limits.max_message_bytes})")
         self.log.info("started", extra={"fields": {"robot": robot, "fleet": fleet, "mode": self.settings.mode,
                                                    "connect": self.settings.connect,
                                                    "params_hash": self.params.hash,

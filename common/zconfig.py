@@ -4,6 +4,13 @@ The embedded default needs no configuration: one router per robot listening on `
 services connect to it as clients; multicast scouting and gossip are off and endpoints are explicit.
 Overrides, weakest first: a JSON5 config file (``--zenoh-config`` or ``ARTRACK_ZENOH_CONFIG``), the
 ``ARTRACK_ZENOH_CONNECT`` / ``ARTRACK_ZENOH_LISTEN`` environment variables, then command-line flags.
+
+``ARTRACK_ZENOH_LOWLATENCY=1`` (off by default) asks for Zenoh's low-latency unicast transport on every link
+of this process: a put is written to the socket by the publishing thread instead of being handed to Zenoh's
+transmit thread (a shorter latency tail on a loaded machine, docs/performance.md). Its costs: no
+fragmentation, so a payload over ``LOWLATENCY_MAX_MESSAGE_BYTES`` (~49 kB) is not delivered at all;
+no QoS priorities. A link is low-latency only when both ends ask for it (set it for the router and the
+services alike); a session without it (a laptop watching) still connects over the ordinary transport.
 """
 
 from __future__ import annotations
@@ -21,6 +28,9 @@ import zenoh
 from common.errors import InputError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: the largest payload the low-latency transport delivers (it does not fragment; zenoh 1.10.2, default
+#: batch size, measured: 49 000 bytes arrive, 50 000 do not)
+LOWLATENCY_MAX_MESSAGE_BYTES = 49_000
 CONNECT_WARN_S = 5.0
 log = logging.getLogger("artrack.zenoh")
 #: The link protocols of Zenoh endpoints (``PROTO/ADDRESS``).
@@ -40,12 +50,22 @@ def check_endpoint(endpoint: str, flag: str = "--connect") -> str:
     return endpoint
 
 
+def lowlatency_from_env() -> bool:
+    """``ARTRACK_ZENOH_LOWLATENCY``: 1 or true asks for the low-latency transport; unset, empty, 0 or false not."""
+    flag = os.environ.get("ARTRACK_ZENOH_LOWLATENCY", "").strip().lower()
+    if flag not in ("", "0", "1", "true", "false"):
+        raise ZenohConfigError(f"ARTRACK_ZENOH_LOWLATENCY={flag!r}: expected 1 or 0")
+    return flag in ("1", "true")
+
+
 @dataclass
 class ZenohSettings:
     mode: str = "client"  # "client" for services, "router" for `artrack router`, "peer" for tools
     connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
+    #: Zenoh's low-latency transport (module docstring); every session of the process follows the variable
+    lowlatency: bool = field(default_factory=lambda: lowlatency_from_env())
 
     @classmethod
     def from_env(cls, mode: str = "client", config_file: str | None = None) -> ZenohSettings:
@@ -89,6 +109,9 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         # memory each), for no measurable latency gain on loopback at these sizes (docs/performance.md).
         # A config file that says anything of shared_memory keeps its own choice.
         conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
+    if settings.lowlatency:
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")  # Zenoh: lowlatency requires QoS off
     if not settings.config_file:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
