@@ -113,5 +113,6 @@ def test_a_lowlatency_router_serves_lowlatency_and_ordinary_clients(tmp_path, mo
         for session in (robot, other, laptop):
             session.close()
     # robot → router is low latency: the 200 kB message never leaves the publisher's link
+    assert 45_000 <= LOWLATENCY_MAX_MESSAGE_BYTES < 200_000
     assert got["laptop"] == [3000, 45_000]
     assert got["robot"] == [3000, 45_000]
