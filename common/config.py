@@ -128,6 +128,11 @@ class VeilParams(_Table):
                                                                 "within window makes less than this angle with its "
                                                                 "beam (as ROS laser_filters' ScanShadowsFilter)")
     window: int = Field(1, ge=1, le=20, description="neighbours on each side")
+    surface_min_points: int = Field(0, ge=0, le=1000, description="a run of at least this many consecutive veiling "
+                                                                "points on one straight line is a grazing surface, "
+                                                                "kept (0: off)")
+    surface_tolerance_m: float = Field(0.03, ge=0, le=1, description="how far from the line through its end points a "
+                                                                     "point of such a run may lie")
 
 
 class AttachedParams(_Table):
@@ -292,6 +297,13 @@ class ClusteringParams(_Table):
     min_points: int = Field(1, ge=1, le=10_000, description="smaller clusters are dropped (1: the paper)")
     minimum_search_m: float = Field(0.3, ge=0, le=10, description="eq. 7 also accepts a minimum of the same raw-scan "
                                                                   "object this close (0: eq. 7 strictly)")
+    compact_object_m: float = Field(0.0, ge=0, le=10, description="eq. 7 also accepts a cluster on a raw-scan object "
+                                                                  "no wider than this that stands out (0: off)")
+    compact_object_min_points: int = Field(3, ge=1, le=10_000, description="a cluster that passes by its compact "
+                                                                         "object holds at least this many points")
+    compact_object_rule: str = Field("minimum", pattern="^(minimum|front)$",
+                                     description="minimum: the object holds a local minimum; front: one end is in "
+                                                 "front of its neighbour")
 
     @model_validator(mode="after")
     def _odd_kernel(self) -> ClusteringParams:

@@ -116,3 +116,56 @@ def test_the_robot_body_seen_by_a_real_moving_robot_is_not_moving() -> None:
     # body and the room behind it
     assert body_with * 20 < body_without, body_with
     assert total_with < total_without
+
+
+# --------------------------------------------------------------------------- grazing surfaces
+
+
+def _grazing_cart_side(inc: float) -> tuple[np.ndarray, np.ndarray]:
+    """A wall 6 m round the scanner and a cart's 0.9 m side from (2, 0), at 8° to the beams that hit it (a
+    cart seen along its side, as on gen-00016's LMS1xx): the scan and the beams that hit the side."""
+    n = 181
+    phi = (np.arange(n) - 60) * inc
+    r = np.full(n, 6.0)
+    p0, d = np.array([2.0, 0.0]), np.array([math.cos(math.radians(8.0)), math.sin(math.radians(8.0))])
+    u = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    # ray s·u = p0 + t·d: solve the 2×2 system per beam
+    det = u[:, 1] * d[0] - u[:, 0] * d[1]
+    with np.errstate(divide="ignore", invalid="ignore"):  # beam 92 is parallel to the side
+        s = (p0[1] * d[0] - p0[0] * d[1]) / det
+        t = (u[:, 0] * p0[1] - u[:, 1] * p0[0]) / det
+    side = (t >= 0.0) & (t <= 0.9) & (s > 0)
+    r[side] = s[side]
+    return r, np.flatnonzero(side)
+
+
+def test_a_cart_side_seen_at_a_grazing_angle_is_kept_as_a_surface() -> None:
+    inc = math.radians(0.25)
+    r, side = _grazing_cart_side(inc)
+    assert side.size == 10, side.size  # 2.0 … 2.78 m
+    plain = veiling_points(r, inc, 10.0)
+    assert plain[side[1:]].all()  # every point but the nearest is "veiling" (θ = 8° < 10°): the side is lost
+    kept = veiling_points(r, inc, 10.0, surface_min_points=4, surface_tolerance_m=0.03)
+    assert not kept[side].any()  # one straight run of 9 points: a surface
+    # the wall's first points beside the side are still the farther points of depth jumps
+    assert kept[side[-1] + 1] and plain[side[-1] + 1] and kept[side[0] - 1]
+
+
+def test_mixed_pixels_stay_veiling_with_the_grazing_surface_rule() -> None:
+    r = np.array([3.0, 3.0, 3.0, 4.2, 6.0, 6.0, 6.0])
+    assert veiling_points(r, INC, 10.0, surface_min_points=4, surface_tolerance_m=0.03).tolist() == \
+        [False, False, False, True, True, False, False]
+    # a run of six veiling points (window 2) that is not straight (mixed pixels at a ragged edge): all stay
+    ragged = np.array([3.0, 3.0, 3.5, 4.6, 4.1, 5.3, 6.0, 6.0])
+    assert veiling_points(ragged, INC, 10.0, window=2, surface_min_points=4, surface_tolerance_m=0.03).tolist() == \
+        [False, False] + [True] * 6
+
+    params = Params().with_overrides({"background.registration.enabled": False,
+                                      "background.veil.surface_min_points": 4})
+    stage = BackgroundStage(params)
+    total = 0
+    for k, scan in enumerate(_edge_scans(60, seed=3)):
+        m = stage.on_scan(schema.Scan(robot="r", seq=k, stamp=0.08 * k, ranges=scan, angle_min=-math.pi / 2,
+                                      angle_increment=INC, range_max=9.6, odom=np.zeros(3)))
+        total += int(m.moving.sum())
+    assert total == 0

@@ -324,7 +324,8 @@ class BackgroundStage:
         clean = np.where(valid, ranges, np.nan)  # the scan's own range_max applies too
         # mixed pixels at depth edges are never moving, nor learned where nearer than the background
         # (scan_filters.py, attenuate_background), nor registered
-        veil = (veiling_points(clean, msg.angle_increment, c.veil.min_angle_deg, c.veil.window)
+        veil = (veiling_points(clean, msg.angle_increment, c.veil.min_angle_deg, c.veil.window,
+                               c.veil.surface_min_points, c.veil.surface_tolerance_m)
                 if c.veil.enabled else None)
         bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
         # ICP registers surfaces: a veiling point, strung between two of them, is on neither

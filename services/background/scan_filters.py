@@ -15,6 +15,14 @@ with the beam of i (0 < θ < π). A surface seen head-on gives θ ≈ 90°; a po
 or in front of its neighbour gives θ near 0 or π. Where θ < θ_min or θ > π − θ_min the farther point of
 the pair is veiling (the nearer one is the edge of the near surface). A surface seen at less than θ_min
 from grazing goes too: it is itself a source of spurious range jumps under motion.
+
+Grazing surfaces. The pairwise test cannot tell a mixed pixel from a surface seen at a grazing angle: both
+are points strung along the beams. But a mixed pixel is one beam (a pair of them with the far edge point, a
+few with a wider window) between two surfaces, at a range anywhere between them, while a surface seen at a
+grazing angle is a long run of consecutive "veiling" points on one straight line (the side of a cart or a
+wall seen edge-on). With ``surface_min_points`` > 0 a run of at least that many consecutive veiling points
+whose points all lie within ``surface_tolerance_m`` of the line through its two end points is a surface and
+is kept (:func:`grazing_surfaces`); shorter runs, and runs that are not straight, stay veiling.
 """
 
 from __future__ import annotations
@@ -28,8 +36,10 @@ F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
 
 
-def veiling_points(ranges: F64, angle_increment: float, min_angle_deg: float, window: int = 1) -> B:
-    """Beams (n,) whose point is veiling (module docstring); ``ranges`` with NaN for no return."""
+def veiling_points(ranges: F64, angle_increment: float, min_angle_deg: float, window: int = 1,
+                   surface_min_points: int = 0, surface_tolerance_m: float = 0.0) -> B:
+    """Beams (n,) whose point is veiling (module docstring); ``ranges`` with NaN for no return. With
+    ``surface_min_points`` > 0 the runs that :func:`grazing_surfaces` finds are not veiling."""
     r = np.asarray(ranges, dtype=np.float64)
     n = r.shape[0]
     veil = np.zeros(n, dtype=bool)
@@ -45,7 +55,45 @@ def veiling_points(ranges: F64, angle_increment: float, min_angle_deg: float, wi
         farther_i = ri > rj
         veil[:-k] |= shadow & farther_i
         veil[k:] |= shadow & ~farther_i
+    if surface_min_points > 0 and veil.any():
+        veil &= ~grazing_surfaces(r, veil, angle_increment, surface_min_points, surface_tolerance_m)
     return veil
+
+
+def grazing_surfaces(ranges: F64, veil: B, angle_increment: float, min_points: int, tolerance_m: float) -> B:
+    """Beams (n,) of the runs of at least ``min_points`` consecutive veiling points (``veil``, all with a
+    return) that lie within ``tolerance_m`` of the straight line through the run's end points: a surface
+    seen at a grazing angle, not mixed pixels (module docstring). A run of veiling points is cut into the
+    longest such straight pieces from its first point on (the farther point of the depth jump at a
+    surface's far end is on no line with it)."""
+    r = np.asarray(ranges, dtype=np.float64)
+    run = np.asarray(veil, dtype=bool) & np.isfinite(r)
+    out = np.zeros(r.shape[0], dtype=bool)
+    need = max(min_points, 3)  # two points are always on a line
+    edges = np.flatnonzero(np.diff(np.r_[0, run.astype(np.int8), 0]))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):  # run a … b − 1
+        if b - a < need:
+            continue
+        phi = np.arange(b - a) * angle_increment
+        x, y = r[a:b] * np.cos(phi), r[a:b] * np.sin(phi)
+        i = 0
+        while i + need <= b - a:
+            j = i + 1  # the piece i … j is straight; try j + 1
+            while j + 1 < b - a and _straight(x[i:j + 2], y[i:j + 2], tolerance_m):
+                j += 1
+            if j - i + 1 >= need:
+                out[a + i:a + j + 1] = True
+            i = j + 1 if j - i + 1 >= need else i + 1
+    return out
+
+
+def _straight(x: F64, y: F64, tolerance_m: float) -> bool:
+    """All points within ``tolerance_m`` of the line through the first and the last."""
+    dx, dy = x[-1] - x[0], y[-1] - y[0]
+    length = math.hypot(dx, dy)
+    if length == 0.0:
+        return False
+    return bool((np.abs(dx * (y - y[0]) - dy * (x - x[0])) <= tolerance_m * length).all())
 
 
 def fill_dropouts(ranges: F64, bearings: F64, gap_m: float) -> F64:

@@ -120,6 +120,16 @@ def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
     return np.concatenate([starts, [p]]).astype(np.int64)
 
 
+def scan_objects(ranges: F64, break_distance_m: float) -> I64:
+    """Object label (n,) of each beam of the raw scan: runs of consecutive returns without a range jump over
+    ``break_distance_m`` (a beam without a return is an object of its own)."""
+    r = np.asarray(ranges, dtype=float)
+    finite = np.isfinite(r)
+    jump = np.ones(r.size, dtype=bool)
+    jump[1:] = ~(finite[1:] & finite[:-1]) | (np.abs(np.diff(np.where(finite, r, 0.0))) > break_distance_m)
+    return np.cumsum(jump) - 1
+
+
 def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_increment: float,
                         break_distance_m: float, search_m: float) -> B:
     """Per cluster (beams ``bm`` in clusters ``offsets``): is there a local minimum of the raw scan on the
@@ -133,9 +143,7 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
         return np.zeros(q, dtype=bool)
     r = np.asarray(ranges, dtype=float)
     finite = np.isfinite(r)
-    jump = np.ones(n, dtype=bool)
-    jump[1:] = ~(finite[1:] & finite[:-1]) | (np.abs(np.diff(np.where(finite, r, 0.0))) > break_distance_m)
-    obj = np.cumsum(jump)  # object label of each beam
+    obj = scan_objects(r, break_distance_m)
     b_all = np.clip(bm, 0, n - 1)
     ok = np.zeros(b_all.size, dtype=bool)
     for rows in row_blocks(b_all.size, m_idx.size):  # (points, minima) in bounded blocks (common.blocks)
@@ -146,6 +154,37 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
         dist = np.hypot(rb * dphi, rb - np.where(finite[m_idx], r[m_idx], np.inf)[None, :])
         ok[rows] = (same & (dist <= search_m)).any(axis=1)
     return np.add.reduceat(ok.astype(np.int64), offsets[:-1]) > 0
+
+
+def on_compact_object(bm: I64, offsets: I64, ranges: F64, minima: B, angle_increment: float,
+                      break_distance_m: float, max_extent_m: float, rule: str) -> B:
+    """Per cluster: does one of its beams lie on a compact object of the raw scan — a run of consecutive
+    returns without a range jump over ``break_distance_m`` (:func:`scan_objects`) whose end points are at
+    most ``max_extent_m`` apart — that stands out of the scan: with ``rule`` "minimum" it holds a local
+    minimum of eq. 7 anywhere on it, with "front" one of its ends is a jump to a farther return (or to no
+    return), i.e. it is in front of what lies beside it (module docstring)."""
+    n = len(ranges)
+    q = len(offsets) - 1
+    if q == 0 or n == 0:
+        return np.zeros(q, dtype=bool)
+    r = np.asarray(ranges, dtype=float)
+    obj = scan_objects(r, break_distance_m)
+    starts = np.flatnonzero(np.r_[True, obj[1:] != obj[:-1]])
+    ends = np.r_[starts[1:], n] - 1
+    ra, rb = r[starts], r[ends]
+    dphi = (ends - starts) * abs(angle_increment)
+    with np.errstate(invalid="ignore"):
+        extent = np.sqrt(np.maximum(ra * ra + rb * rb - 2.0 * ra * rb * np.cos(dphi), 0.0))
+        ok = np.isfinite(extent) & (extent <= max_extent_m)
+        if rule == "minimum":
+            ok &= np.add.reduceat(minima.astype(np.int64), starts) > 0
+        else:
+            far = np.where(np.isfinite(r), r, np.inf)
+            left = np.r_[-np.inf, far[starts[1:] - 1]]  # the scan's edges say nothing of what lies beyond
+            right = np.r_[far[ends[:-1] + 1], -np.inf]
+            ok &= (left > ra) | (right > rb)
+    b = np.clip(bm, 0, n - 1)
+    return np.add.reduceat(ok[obj[b]].astype(np.int64), offsets[:-1]) > 0
 
 
 def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float,
@@ -172,6 +211,9 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
         if angle_increment is not None and cfg.minimum_search_m > 0 and not passes.all():
             passes |= near_object_minimum(bm, offsets, np.asarray(ranges, dtype=float), minima,
                                           float(angle_increment), cfg.break_distance_m, cfg.minimum_search_m)
+        if angle_increment is not None and cfg.compact_object_m > 0 and not passes.all():
+            passes |= (counts >= cfg.compact_object_min_points) & on_compact_object(bm, offsets, np.asarray(ranges, dtype=float), minima, float(angle_increment),
+                                        cfg.break_distance_m, cfg.compact_object_m, cfg.compact_object_rule)
         keep &= passes
     return select_clusters(pts, bm, offsets, keep)
 
