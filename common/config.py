@@ -298,13 +298,11 @@ class ClusteringParams(_Table):
     minimum_search_m: float = Field(0.3, ge=0, le=10, description="eq. 7 also accepts a minimum of the same raw-scan "
                                                                   "object this close (0: eq. 7 strictly)")
     compact_object_m: float = Field(0.0, ge=0, le=10, description="eq. 7 also accepts a cluster on a raw-scan object "
-                                                                  "no wider than this that stands out (0: off)")
-    compact_object_min_points: int = Field(3, ge=1, le=10_000, description="a cluster that passes by its compact "
+                                                                  "no wider than this in front of its neighbour (0: off)")
+    compact_object_min_points: int = Field(2, ge=1, le=10_000, description="a cluster that passes by its compact "
                                                                          "object holds at least this many points")
-    compact_object_rule: str = Field("minimum", pattern="^(minimum|front)$",
-                                     description="minimum: the object holds a local minimum; front: one end is in "
-                                                 "front of its neighbour")
-
+    compact_object_min_beams: int = Field(3, ge=1, le=10_000, description="and its object at least this many beams "
+                                                                        "(two beams: a table leg, a mixed pixel)")
     @model_validator(mode="after")
     def _odd_kernel(self) -> ClusteringParams:
         if self.smoothing_beams % 2 == 0:

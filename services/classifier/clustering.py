@@ -156,18 +156,14 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
     return np.add.reduceat(ok.astype(np.int64), offsets[:-1]) > 0
 
 
-def on_compact_object(bm: I64, offsets: I64, ranges: F64, minima: B, angle_increment: float,
-                      break_distance_m: float, max_extent_m: float, rule: str) -> B:
-    """Per cluster: does one of its beams lie on a compact object of the raw scan — a run of consecutive
-    returns without a range jump over ``break_distance_m`` (:func:`scan_objects`) whose end points are at
-    most ``max_extent_m`` apart — that stands out of the scan: with ``rule`` "minimum" it holds a local
-    minimum of eq. 7 anywhere on it, with "front" one of its ends is a jump to a farther return (or to no
-    return), i.e. it is in front of what lies beside it (module docstring)."""
-    n = len(ranges)
-    q = len(offsets) - 1
-    if q == 0 or n == 0:
-        return np.zeros(q, dtype=bool)
+def compact_objects(ranges: F64, angle_increment: float, break_distance_m: float, max_extent_m: float,
+                    min_beams: int) -> tuple[I64, B]:
+    """The object label of each beam (:func:`scan_objects`) and, per object, whether it is compact and stands
+    out of the scan: its end points at most ``max_extent_m`` apart, at least ``min_beams`` beams, and one of
+    its ends a jump to a farther return (or to no return), i.e. in front of what lies beside it (module
+    docstring)."""
     r = np.asarray(ranges, dtype=float)
+    n = r.size
     obj = scan_objects(r, break_distance_m)
     starts = np.flatnonzero(np.r_[True, obj[1:] != obj[:-1]])
     ends = np.r_[starts[1:], n] - 1
@@ -175,15 +171,19 @@ def on_compact_object(bm: I64, offsets: I64, ranges: F64, minima: B, angle_incre
     dphi = (ends - starts) * abs(angle_increment)
     with np.errstate(invalid="ignore"):
         extent = np.sqrt(np.maximum(ra * ra + rb * rb - 2.0 * ra * rb * np.cos(dphi), 0.0))
-        ok = np.isfinite(extent) & (extent <= max_extent_m)
-        if rule == "minimum":
-            ok &= np.add.reduceat(minima.astype(np.int64), starts) > 0
-        else:
-            far = np.where(np.isfinite(r), r, np.inf)
-            left = np.r_[-np.inf, far[starts[1:] - 1]]  # the scan's edges say nothing of what lies beyond
-            right = np.r_[far[ends[:-1] + 1], -np.inf]
-            ok &= (left > ra) | (right > rb)
-    b = np.clip(bm, 0, n - 1)
+        ok = np.isfinite(extent) & (extent <= max_extent_m) & (ends - starts + 1 >= min_beams)
+    far = np.where(np.isfinite(r), r, np.inf)
+    left = np.r_[-np.inf, far[starts[1:] - 1]]  # the scan's edges say nothing of what lies beyond them
+    right = np.r_[far[ends[:-1] + 1], -np.inf]
+    return obj, ok & ((left > ra) | (right > rb))
+
+
+def on_compact_object(bm: I64, offsets: I64, obj: I64, ok: B) -> B:
+    """Per cluster (beams ``bm`` in clusters ``offsets``): does one of its beams lie on an object that
+    :func:`compact_objects` found compact (labels ``obj``, per object ``ok``)?"""
+    if len(offsets) < 2 or obj.size == 0:
+        return np.zeros(max(len(offsets) - 1, 0), dtype=bool)
+    b = np.clip(bm, 0, obj.size - 1)
     return np.add.reduceat(ok[obj[b]].astype(np.int64), offsets[:-1]) > 0
 
 
@@ -194,7 +194,8 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
 
     ``points`` (m, 2) and ``beams`` (m,) are the moving points and their beam indices; ``ranges`` is the
     whole raw scan Z_laser(k) used for the local minima; ``angle_increment`` (rad) lets eq. 7 look for the
-    minimum on the rest of a partly moving object (module docstring; None: eq. 7 strictly).
+    minimum on the rest of a partly moving object, or accept a cluster on a compact object (module
+    docstring; None: eq. 7 strictly).
     """
     cfg = config or ClusteringParams()
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -212,8 +213,9 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
             passes |= near_object_minimum(bm, offsets, np.asarray(ranges, dtype=float), minima,
                                           float(angle_increment), cfg.break_distance_m, cfg.minimum_search_m)
         if angle_increment is not None and cfg.compact_object_m > 0 and not passes.all():
-            passes |= (counts >= cfg.compact_object_min_points) & on_compact_object(bm, offsets, np.asarray(ranges, dtype=float), minima, float(angle_increment),
-                                        cfg.break_distance_m, cfg.compact_object_m, cfg.compact_object_rule)
+            obj, ok = compact_objects(np.asarray(ranges, dtype=float), float(angle_increment), cfg.break_distance_m,
+                                      cfg.compact_object_m, cfg.compact_object_min_beams)
+            passes |= (counts >= cfg.compact_object_min_points) & on_compact_object(bm, offsets, obj, ok)
         keep &= passes
     return select_clusters(pts, bm, offsets, keep)
 
