@@ -297,12 +297,14 @@ class ClusteringParams(_Table):
     min_points: int = Field(1, ge=1, le=10_000, description="smaller clusters are dropped (1: the paper)")
     minimum_search_m: float = Field(0.3, ge=0, le=10, description="eq. 7 also accepts a minimum of the same raw-scan "
                                                                   "object this close (0: eq. 7 strictly)")
-    compact_object_m: float = Field(0.0, ge=0, le=10, description="eq. 7 also accepts a cluster on a raw-scan object "
-                                                                  "no wider than this in front of its neighbour (0: off)")
+    compact_object_m: float = Field(0.0, ge=0, le=10, description="eq. 7 also accepts a cluster on a raw-scan "
+                                                                  "object no wider than this, in front of a "
+                                                                  "neighbour (0: off)")
     compact_object_min_points: int = Field(2, ge=1, le=10_000, description="a cluster that passes by its compact "
                                                                          "object holds at least this many points")
     compact_object_min_beams: int = Field(3, ge=1, le=10_000, description="and its object at least this many beams "
                                                                         "(two beams: a table leg, a mixed pixel)")
+
     @model_validator(mode="after")
     def _odd_kernel(self) -> ClusteringParams:
         if self.smoothing_beams % 2 == 0:
