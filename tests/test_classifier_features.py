@@ -281,3 +281,32 @@ def test_smoothing_and_distance_breaks_are_the_numpy_reference_bit_for_bit() -> 
         assert np.array_equal(distance_clusters(pts, np.arange(n), 0.3), want_offsets)
     with pytest.raises(ValueError, match="odd"):
         smooth_scan(np.ones(10), 9.6, 4)
+
+
+def test_a_cart_moving_along_its_side_is_kept_by_its_compact_object_and_a_wall_end_is_not() -> None:
+    """classifier.clustering.compact_object_m: a cart's side (0.9 m at 3 m, in front of a wall at 6 m) whose
+    leading edge alone moves, its minimum 0.7 m away on the still part, passes; the moving end of a wall at a
+    doorway (an object 5.5 m long), and a table leg (two beams, beside a nearer chair) that flickers, do not."""
+    n = 361
+    a = -np.pi / 2 + INC * np.arange(n)
+    ranges = np.full(n, 6.0)
+    side = np.arange(100, 135)  # 35 beams: the face from 0.05 m before to 0.85 m past its nearest point
+    ranges[side] = 3.0 / np.cos(a[side] - a[102])  # a flat face, nearest at beam 102
+    wall = np.arange(220, 361)
+    ranges[wall] = 2.0 / np.cos(a[wall] - a[360])  # a wall (5.5 m) to the scan's last beam, from 5.85 m at 70°
+    ranges[217:220] = np.nan  # the doorway beside the wall's end (no return)
+    ranges[56:60] = 3.3  # a chair, and 0.6 m behind its edge a table leg of two beams
+    ranges[60:62] = 3.9
+    moving = np.r_[60:62, 131:135, 220:224]  # the leg, the cart's leading edge, the wall's end
+    pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
+    default = cluster_moving_points(pts, moving, ranges, 9.6, angle_increment=INC)
+    assert default.count == 0  # the edge's own minimum is 29 beams (0.75 m) away: beyond minimum_search_m
+    on = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringParams(compact_object_m=1.2), angle_increment=INC)
+    np.testing.assert_array_equal(on.beam_span, [[131, 134]])  # the cart only
+    # the leg is an object of two beams, below compact_object_min_beams (3); the wall's end is on an object
+    # 5.5 m long, beyond compact_object_m
+    legs = ClusteringParams(compact_object_m=1.2, compact_object_min_beams=2)
+    np.testing.assert_array_equal(cluster_moving_points(pts, moving, ranges, 9.6, legs,
+                                                        angle_increment=INC).beam_span, [[60, 61], [131, 134]])
+    wide = ClusteringParams(compact_object_m=6.0)
+    assert cluster_moving_points(pts, moving, ranges, 9.6, wide, angle_increment=INC).count == 2  # + the wall
