@@ -558,11 +558,12 @@ def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tu
 
 
 def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, sender: str, sets: tuple[str, ...],
-                     params_files: tuple[str, ...] = (), first_s: float = FIRST_S) -> dict[str, Any]:
+                     params_files: tuple[str, ...] = (), first_s: float = FIRST_S, watch: Any = None) -> dict[str, Any]:
     """Robot B: the first ``first_s`` of ``source`` through the in-process chain, its classifier started from
     ``fleet_model`` (encoded and decoded, merged by ``on_fleet_model`` as the classifier service does with a
     model of robot ``sender``) or alone. Its metrics, the first confirmed track of each kind, and the fraction
-    of its clusters on each kind of true target that fall into the fleet's categories."""
+    of its clusters on each kind of true target that fall into the fleet's categories. ``watch``: an object
+    with ``step(chain, out, frame)``, called after every scan, and ``finish(log)`` (fleet_breakdown.py)."""
     from services.classifier.fuzzy_art import l1_rows
     from services.classifier.pipeline import classify_with
     from services.eval.chain import Chain
@@ -586,6 +587,8 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
         out = chain.step(f.scan, f.odom)
         if out is None:  # a duplicated or late scan of the source, dropped (as run_chain)
             continue
+        if watch is not None:
+            watch.step(chain, out, f)
         if f.truth is not None:
             first_frame.on_truth(f.truth)
             first_frame.on_tracks(out.tracks, src.rate_hz)
@@ -606,6 +609,8 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
             in_fleet[kind][0] += int(cats[i] >= 0)
             in_fleet[kind][1] += 1
     metrics = score(log, src, ScoringConfig(gate_m=GATE_M))
+    if watch is not None:
+        watch.finish(log)
     t0 = src.frames[0].stamp if src.frames else 0.0
     first: dict[str, float | None] = {}
     for t in metrics.get("time_to_track_s", {}).values():
@@ -631,22 +636,30 @@ def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, 
 
 
 def benefit_in_process(out: Path, pairs: list[str], sets: tuple[str, ...], params_files: tuple[str, ...] = (),
-                       first_s: float = FIRST_S) -> dict[str, Any]:
+                       first_s: float = FIRST_S, book: Callable[[], Any] | None = None) -> dict[str, Any]:
     """For each pair "A:B": A learns on its scene until its targets are out of sight; B's first minute with
-    A's model and alone."""
+    A's model and alone. ``book``: makes the ``watch`` of each of B's runs (fleet_breakdown.py); its
+    ``report(result, kinds)`` goes into the run's ``breakdown``."""
     runs: list[dict[str, Any]] = []
     for pair in pairs:
         a_src, b_src = split_pair(pair, out / "scenes")
         model, a_info = learn_model(a_src, "r1", sets, params_files)
-        fleet = run_b_in_process(b_src, "r2", model, "r1", sets, params_files, first_s)
-        alone = run_b_in_process(b_src, "r2", None, "r1", sets, params_files, first_s)
+        sides: dict[str, dict[str, Any]] = {}
+        for side, m in (("fleet", model), ("alone", None)):
+            watch = None if book is None else book()
+            sides[side] = run_b_in_process(b_src, "r2", m, "r1", sets, params_files, first_s, watch)
+            if watch is not None:
+                sides[side]["breakdown"] = watch.report(sides[side], a_info["kinds"])
+        fleet, alone = sides["fleet"], sides["alone"]
         kinds = [k for k in a_info["kinds"] if k in fleet["first_tracked_delay_s"]]
         row = {"pair": pair, "a": a_info, "fleet": fleet, "alone": alone, "kinds_a_has_seen": kinds}
         runs.append(row)
         print(jsonio.dumps({"pair": pair, "false_tracks": [fleet["false_tracks"], alone["false_tracks"]],
                             "first": {k: [fleet["first_tracked_delay_s"][k], alone["first_tracked_delay_s"][k]]
                                       for k in kinds},
-                            "in_fleet": fleet["clusters_in_fleet_categories"]}), file=sys.stderr, flush=True)
+                            "in_fleet": fleet["clusters_in_fleet_categories"],
+                            **({"false_by_kind": {s: sides[s]["breakdown"]["false_by_kind"] for s in sides}}
+                               if book is not None else {})}), file=sys.stderr, flush=True)
     ft_f = sum(r["fleet"]["false_tracks"] or 0 for r in runs)
     ft_a = sum(r["alone"]["false_tracks"] or 0 for r in runs)
     ratios = []
