@@ -395,7 +395,7 @@ class VotingParams(_Table):
     familiar_belief: float = Field(0.0, ge=0, description="a cluster of a dominant category is FAMILIAR only "
                                                           "when that category's belief is at least this "
                                                           "(0: every dominant category of a mature vector)")
-    per_origin: bool = Field(False, description="in a fleet view, eq. 8 (dominance) and maturity within each "
+    per_origin: bool = Field(True, description="in a fleet view, eq. 8 (dominance) and maturity within each "
                                                 "origin robot's votes, as that robot took them (voting.py); "
                                                 "False: over the whole view. Alone the view is one robot's: "
                                                 "the same")
@@ -434,12 +434,32 @@ class MotionParams(_Table):
                                                         "beliefs)")
 
 
+class FleetEvidenceParams(_Table):
+    """What other robots' categories say of a cluster (services/classifier/voting.py, "Fleet evidence"): a
+    category another robot saw moving with belief gives FLEET_MOVING, one it saw on static structure
+    FLEET_STATIC, a cluster that fits no category while another robot's votes are mature FLEET_NOVEL; each
+    has its confirmation rule (``tracker.management.confirmation.fleet_*``). The robot's own categories are
+    judged as alone, so a robot without fleet knowledge confirms exactly as without this."""
+
+    enabled: bool = Field(True, description="False: other robots' categories are judged like the own ones")
+    moving_belief: float = Field(15.0, ge=0, le=1e6, description="belief (in its origin robot's votes) a category "
+                                                                 "seen moving needs to give FLEET_MOVING")
+    moving_share: float = Field(0.8, ge=0, le=1, description="share of its counted clusters from moving tracks a "
+                                                             "category needs to give FLEET_MOVING")
+    min_moving: float = Field(30.0, ge=0, le=1e9, description="clusters from moving tracks a category needs to "
+                                                              "give FLEET_MOVING")
+    static_share: float = Field(0.5, ge=0, le=1, description="a category whose share of clusters from moving "
+                                                             "tracks is below this (with classifier.motion.min_count "
+                                                             "counted) gives FLEET_STATIC")
+
+
 class ClassifierParams(_Table):
     clustering: ClusteringParams = ClusteringParams()
     features: FeatureParams = FeatureParams()
     fuzzy_art: FuzzyARTParams = FuzzyARTParams()
     voting: VotingParams = VotingParams()
     motion: MotionParams = MotionParams()
+    fleet: FleetEvidenceParams = FleetEvidenceParams()
     feature_history: int = Field(8, ge=1, le=10_000, description="scans whose features wait for their Verified")
 
 
@@ -542,13 +562,19 @@ class ConfirmationParams(_Table):
     novel: ConfirmRule = ConfirmRule()
     outlier: ConfirmRule = ConfirmRule(enabled=False)
     static: ConfirmRule = ConfirmRule()
+    # fleet knowledge (classifier.fleet): a robot alone never has these; the windows stay within the others'
+    # N (6), which a lone robot's evidence fractions and mean d² are taken over
+    fleet_moving: ConfirmRule = ConfirmRule(m=3, n=4, min_displacement_m=0.2)
+    fleet_static: ConfirmRule = ConfirmRule(m=6, n=6, min_displacement_m=0.6)
+    fleet_novel: ConfirmRule = ConfirmRule()
     min_fraction: float = Field(0.5, ge=0, le=1, description="of a track's hits that make it familiar (novel, "
                                                              "outlier)")
 
     @property
     def window(self) -> int:
         """Frames of history a track keeps: the longest N of the rules."""
-        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n, self.static.n)
+        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n, self.static.n,
+                   self.fleet_moving.n, self.fleet_static.n, self.fleet_novel.n)
 
 
 class ReacquireParams(_Table):

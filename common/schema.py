@@ -181,8 +181,10 @@ class Moving(Message):
 
 
 #: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py); a
-#: receiver that does not know NOVEL or STATIC (added later) takes it as UNFAMILIAR
+#: receiver that does not know NOVEL, STATIC or the FLEET_ kinds (added later) takes it as UNFAMILIAR
 FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL, STATIC = 0, 1, 2, 3, 4
+#: ... of another robot's category seen moving, seen on static structure; no category fits a fleet's view
+FLEET_MOVING, FLEET_STATIC, FLEET_NOVEL = 5, 6, 7
 
 
 @dataclass

@@ -447,25 +447,24 @@ def test_the_stage_counts_where_each_category_was_seen() -> None:
 
 def test_a_category_seen_only_on_static_tracks_needs_more_hits_one_seen_moving_confirms_sooner() -> None:
     """Robot a verifies one leg-like shape on a track that stands still (a false track on static structure)
-    or on one that walks; robot b joins with a's model. Its cluster of that shape is STATIC in the first case
-    and FAMILIAR in the second, and with a static rule stricter than the familiar one a track of it is
-    confirmed later (here 8 of 10 hits and 0.6 m against 3 of 4 and 0.2 m)."""
-    from common.schema import FAMILIAR, STATIC
+    or on one that walks; robot b joins with a's model. By default (classifier.fleet) its cluster of that
+    shape is FLEET_STATIC in the first case and FLEET_MOVING in the second, and a track of it is confirmed
+    on the fleet's rules: later than on b's own rule (4 of 6 at 0.3 m, frame 3) in the first (6 of 6 at
+    0.6 m), sooner in the second (3 of 4 at 0.2 m). With the fleet evidence off, what the votes and the
+    record say over the whole view (STATIC, FAMILIAR), on b's own rules."""
+    from common.schema import FAMILIAR, FLEET_MOVING, FLEET_STATIC, STATIC
     from tests.test_tracker_management import _walk
 
-    params = Params().with_overrides({"tracker.management.confirmation.familiar.m": 3,
-                                      "tracker.management.confirmation.familiar.n": 4,
-                                      "tracker.management.confirmation.familiar.min_displacement_m": 0.2,
-                                      "tracker.management.confirmation.static.m": 8,
-                                      "tracker.management.confirmation.static.n": 10,
-                                      "tracker.management.confirmation.static.min_displacement_m": 0.6})
     frames = {}
-    for step_m, expected in ((0.0, STATIC), (0.03, FAMILIAR)):
-        a = ClassifierStage(params, robot="a")
-        walk_scans(a, 0, 60, step_m, track=1)
-        b = ClassifierStage(params, robot="b")
-        assert b.on_fleet_model(schema.decode(schema.encode(a.model()), schema.Model), sender="a")
-        clusters = b.on_moving(arc_scan(0, (2.0, -0.55)))
-        assert clusters.evidence.tolist() == [expected]
-        frames[expected] = _walk(params.tracker.management, expected, 40)
-    assert frames[FAMILIAR] == 2 and frames[STATIC] == 7
+    for fleet_on in (True, False):
+        params = Params().with_overrides({"classifier.fleet.enabled": fleet_on})
+        for step_m, expected in ((0.0, FLEET_STATIC if fleet_on else STATIC),
+                                 (0.03, FLEET_MOVING if fleet_on else FAMILIAR)):
+            a = ClassifierStage(params, robot="a")
+            walk_scans(a, 0, 60, step_m, track=1)
+            b = ClassifierStage(params, robot="b")
+            assert b.on_fleet_model(schema.decode(schema.encode(a.model()), schema.Model), sender="a")
+            clusters = b.on_moving(arc_scan(0, (2.0, -0.55)))
+            assert clusters.evidence.tolist() == [expected]
+            frames[expected] = _walk(params.tracker.management, expected, 40)
+    assert frames == {FLEET_MOVING: 2, FLEET_STATIC: 6, FAMILIAR: 3, STATIC: 3}

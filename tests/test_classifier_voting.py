@@ -129,3 +129,37 @@ def test_eq8_and_maturity_per_origin_of_a_fleet_view() -> None:
     per = dominant_mask(votes, cats, groups=groups)
     assert category_evidence(votes, cats, per, 15.0, groups=groups).tolist() == [FAMILIAR, OUTLIER, FAMILIAR,
                                                                                  OUTLIER, NOVEL]
+
+
+def test_fleet_evidence_judges_only_other_robots_categories() -> None:
+    """classifier.fleet (voting.py, "Fleet evidence"): in a view of the own robot's categories (0, 1) and
+    another robot's (2–5), a cluster of the other's category seen moving firmly with belief is FLEET_MOVING,
+    one seen on static structure FLEET_STATIC, one whose record or belief says too little UNFAMILIAR, and one
+    that fits no category FLEET_NOVEL (the other robot's votes are mature); the own categories keep what
+    category_evidence said, and with no other robot's category nothing changes."""
+    from common.config import FleetEvidenceParams, MotionParams
+    from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
+    from services.classifier.voting import category_evidence, fleet_evidence
+
+    votes = np.array([50.0, 50.0, 40.0, 40.0, 40.0, 5.0])
+    motion = np.array([[2.0, 60.0], [80.0, 0.0],  # own: seen static, seen moving
+                       [60.0, 5.0],  # theirs: moving firmly (share 0.92, 60 ≥ 30)
+                       [3.0, 40.0],  # theirs: static (share 0.07)
+                       [20.0, 2.0],  # theirs: moving, but only 20 moving clusters counted (< 30)
+                       [60.0, 0.0]])  # theirs: moving, but belief 5 (< 15)
+    others = np.array([False, False, True, True, True, True])
+    groups = others.astype(np.int64)
+    cats = np.array([0, 1, 2, 3, 4, 5, -1])
+    dom = dominant_mask(votes, cats, groups=groups)
+    mcfg, fcfg = MotionParams(), FleetEvidenceParams()
+    base = category_evidence(votes, cats, dom, 15.0, motion=motion, motion_cfg=mcfg, groups=groups)
+    assert base.tolist() == [STATIC, FAMILIAR, FAMILIAR, STATIC, FAMILIAR, OUTLIER, NOVEL]
+    out = fleet_evidence(base, votes, cats, others, motion, mcfg, fcfg)
+    assert out.tolist() == [STATIC, FAMILIAR, FLEET_MOVING, FLEET_STATIC, UNFAMILIAR, UNFAMILIAR, FLEET_NOVEL]
+    # no other robot's category, or the fleet evidence off: what category_evidence said
+    assert fleet_evidence(base, votes, cats, np.zeros(6, bool), motion, mcfg, fcfg).tolist() == base.tolist()
+    off = FleetEvidenceParams(enabled=False)
+    assert fleet_evidence(base, votes, cats, others, motion, mcfg, off).tolist() == base.tolist()
+    # the other robot's votes immature: a cluster that fits nothing is not the fleet's to judge
+    young = np.array([50.0, 50.0, 10.0, 10.0, 10.0, 5.0])
+    assert fleet_evidence(base, young, cats, others, motion, mcfg, fcfg)[-1] == NOVEL

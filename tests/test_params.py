@@ -219,10 +219,10 @@ def test_the_stages_use_what_the_tree_says() -> None:
 
 
 def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
-    """deploy/fleet/fleet-rule.toml (docs/fleet.md): viewpoint-free features, familiar clusters on fewer hits
-    than today's 4 of 6, novel ones and ones of categories seen on static structure on more, eq. 8 per
-    origin and categories seen moving familiar; a new shape (novel) is still confirmed within 3 s (37 frames
-    at 12.5 Hz), and a static-structure track later than a novel one."""
+    """deploy/fleet/fleet-rule.toml (docs/fleet.md): viewpoint-free features, and the default rules; by default
+    a track of another robot's categories seen moving confirms on fewer hits than today's 4 of 6, one of
+    categories it saw on static structure on more motion, and a robot's own categories on its rules of
+    before (4 of 6 at 0.3 m, outlier off), within a window of 6 frames as before."""
     from pathlib import Path
 
     from common.config import load_params
@@ -230,14 +230,13 @@ def test_the_fleet_rule_file_is_a_valid_tree_that_grades_confirmation() -> None:
     path = Path(__file__).resolve().parents[1] / "deploy" / "fleet" / "fleet-rule.toml"
     p = load_params(files=[path])
     conf = p.tracker.management.confirmation
-    assert p.classifier.features.viewpoint_free
-    assert (conf.familiar.m, conf.familiar.n) == (3, 4) and (conf.novel.m, conf.novel.n) == (6, 8)
-    assert (conf.unfamiliar.m, conf.unfamiliar.n) == (4, 6)  # a lone robot's first targets: as before
-    assert p.classifier.voting.per_origin and p.classifier.motion.moving_is_familiar
-    from common.schema import FAMILIAR, NOVEL, STATIC
+    assert p.classifier.features.viewpoint_free and p.classifier.fleet.enabled and p.classifier.voting.per_origin
+    for own in (conf.familiar, conf.unfamiliar, conf.novel, conf.static):
+        assert (own.m, own.n, own.min_displacement_m) == (4, 6, 0.3)
+    assert not conf.outlier.enabled and conf.window == 6
+    from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC
     from tests.test_tracker_management import _walk
 
     mc = p.tracker.management
-    familiar, novel, static = _walk(mc, FAMILIAR, 40), _walk(mc, NOVEL, 40), _walk(mc, STATIC, 40)
-    assert familiar is not None and novel is not None and static is not None
-    assert familiar < novel < static < 37
+    walks = {e: _walk(mc, e, 40) for e in (FAMILIAR, FLEET_MOVING, FLEET_STATIC, FLEET_NOVEL)}
+    assert walks == {FLEET_MOVING: 2, FAMILIAR: 3, FLEET_NOVEL: 3, FLEET_STATIC: 6}

@@ -44,7 +44,7 @@ from services.classifier.fuzzy_art import (
 )
 from services.classifier.model import FleetModels, FleetView, check_model, check_origins, motion_of
 from services.classifier.motion import MotionRecord
-from services.classifier.voting import VotingVector, category_evidence, dominant_mask
+from services.classifier.voting import VotingVector, category_evidence, dominant_mask, fleet_evidence
 
 F64 = NDArray[np.float64]
 #: Per-track category histograms kept: this many times ``limits.max_tracks`` (the oldest tracks' go first).
@@ -92,6 +92,7 @@ class ClassifierStage:
         self._histograms: dict[int, NDArray[np.float64]] = {}
         self._view: FleetView | None = None
         self._view_norm = np.zeros(0)
+        self._view_others: NDArray[np.bool_] = np.zeros(0, bool)  # view categories of other robots (fleet evidence)
         self._view_groups: NDArray[np.int64] | None = None  # origin of each view category (voting.per_origin)
         self.missing_verified = 0
         self.duplicate_verified = 0
@@ -159,6 +160,7 @@ class ClassifierStage:
         if self._view is None:
             self._view = self.fleet.view(self.model())
             self._view_norm = l1_rows(self._view.weights)
+            self._view_others = np.array([o != self.robot for o in self._view.origins], dtype=bool)
             self._view_groups = (np.unique(np.asarray(self._view.origins, dtype=object), return_inverse=True)[1]
                                  .astype(np.int64).reshape(-1)
                                  if self.config.voting.per_origin and self._view.count else None)
@@ -206,6 +208,8 @@ class ClassifierStage:
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin, self._view_groups)
         evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
                                      cfg.voting.familiar_belief, view.motion, cfg.motion, self._view_groups)
+        evidence = fleet_evidence(evidence, view.votes, category, self._view_others, view.motion, cfg.motion,
+                                  cfg.fleet, cfg.voting.mature_belief)
         self._prev = msg
         self._history[int(msg.scan_seq)] = (x, cs.cog)
         while len(self._history) > cfg.feature_history:

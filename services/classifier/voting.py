@@ -32,6 +32,17 @@ fleet's saturated beliefs (b_max) for as long as it takes its own votes to come 
 and the outlier rule (off by default) never confirms them; per origin they are what they would be alone
 (UNFAMILIAR while its own votes are immature). A cluster that fits no category is NOVEL once any origin's
 vector is mature.
+
+**Fleet evidence** (``classifier.fleet``): another robot's categories say what that robot learned, and only
+that. A cluster of another origin's category is ``FLEET_MOVING`` when that robot's record has it seen moving
+firmly (a share of at least ``fleet.moving_share`` from moving tracks, at least ``fleet.min_moving`` such
+clusters) and its belief in that robot's votes is at least ``fleet.moving_belief``; ``FLEET_STATIC`` when
+the record has it mostly on near-static tracks (share below ``fleet.static_share``); otherwise
+``UNFAMILIAR`` (the other robot's word is not clear: neither its eq. 8 nor its maturity say anything about
+this robot's targets). A cluster that fits no category, while some other origin's vector is mature, is
+``FLEET_NOVEL`` (no robot of the fleet has learned this shape). The robot's own categories are judged as
+above, so a robot with no other robot's categories in its view gets exactly the evidence it gets alone,
+and the tracker's ``fleet_*`` rules never apply to it.
 """
 
 from __future__ import annotations
@@ -39,9 +50,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import MotionParams, VotingParams
-from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
-from services.classifier.motion import seen_moving, seen_static
+from common.config import FleetEvidenceParams, MotionParams, VotingParams
+from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
+from services.classifier.motion import MOVING, decided, moving_share, seen_moving, seen_static
 
 F64 = NDArray[np.float64]
 
@@ -104,6 +115,37 @@ def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDA
     out[familiar] = FAMILIAR
     out[static] = STATIC
     out[immature] = UNFAMILIAR
+    return out
+
+
+def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[np.integer],
+                   others: NDArray[np.bool_], motion: F64 | None, motion_cfg: MotionParams,
+                   cfg: FleetEvidenceParams, mature_belief: float = 15.0) -> NDArray[np.int8]:
+    """``evidence`` (of :func:`category_evidence`) with the fleet's word on clusters of other robots'
+    categories (``others``: per view category, True when another robot created it) and on clusters that fit
+    no category of a view with another robot's mature votes (module docstring, "Fleet evidence"). Unchanged
+    when ``others`` holds no True or ``cfg.enabled`` is off."""
+    out = np.asarray(evidence, dtype=np.int8).copy()
+    b = np.asarray(votes, dtype=float)
+    fleet = np.asarray(others, dtype=bool).reshape(-1)[:b.size]
+    if not cfg.enabled or not fleet.any():
+        return out
+    c = np.asarray(categories, dtype=np.int64)
+    known = (c >= 0) & (c < b.size)
+    at = np.where(known, c, 0)
+    theirs = known & fleet[at]
+    record = np.zeros((b.size, 2)) if motion is None else np.asarray(motion, dtype=float).reshape(-1, 2)[:b.size]
+    if len(record) < b.size:
+        record = np.concatenate([record, np.zeros((b.size - len(record), 2))])
+    counted, share = decided(record, motion_cfg), moving_share(record)
+    moving = counted & (share >= cfg.moving_share) & (record[:, MOVING] >= cfg.min_moving) & (b >= cfg.moving_belief)
+    static = counted & (share < cfg.static_share)
+    out[theirs] = UNFAMILIAR
+    out[theirs & moving[at]] = FLEET_MOVING
+    out[theirs & static[at]] = FLEET_STATIC
+    mature_other = bool((b[fleet] >= mature_belief).any())
+    if mature_other:
+        out[~known] = FLEET_NOVEL
     return out
 
 

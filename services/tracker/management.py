@@ -23,7 +23,10 @@ confirmation rules):
      own, or the fleet's from the first frame) confirms quickly, an unknown one or one seen only on static
      structure on more evidence (a new shape is still learned on-line), and an outlier on much more or
      never. By default familiar, unfamiliar, novel and static are the same rule (graded ones cost a lone
-     robot; ``deploy/fleet/fleet-rule.toml`` grades them for a fleet) and outlier is off;
+     robot) and outlier is off. Before all of these, the fleet's word (``classifier.fleet``, other robots'
+     categories only): FLEET_STATIC, FLEET_MOVING or FLEET_NOVEL when that many hits were of that kind,
+     each with its rule (``confirmation.fleet_moving``: fewer hits, ``.fleet_static``: more motion); a robot
+     without other robots' categories never has them, so it confirms on the rules above alone;
   2. M-of-N of that rule: at least ``m`` hits in its last ``n`` frames;
   3. speed limits: ``min_speed ≤ |v̂| ≤ max_speed``, and it moved: the distance d between the cluster it
      was born on and its cluster of this frame (measured positions, not predictions) is at least the rule's
@@ -68,7 +71,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import ManagementParams
-from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
+from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import models
 
 F64 = NDArray[np.float64]
@@ -180,10 +183,12 @@ def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np
 def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     """What the classifier says of each track (T,): FAMILIAR when at least ``min_fraction`` of its hits in the
     window are familiar clusters, else STATIC, OUTLIER, NOVEL when that many are of that kind (in this
-    order), else UNFAMILIAR."""
+    order), else UNFAMILIAR; the fleet's kinds (FLEET_STATIC, FLEET_MOVING, FLEET_NOVEL, in this order) before
+    all of them."""
     hits = np.maximum(table.hits.sum(axis=1), 1)
     kind = np.full(table.count, UNFAMILIAR, np.int8)
-    for code in (NOVEL, OUTLIER, STATIC, FAMILIAR):  # the last that holds wins
+    # the last that holds wins; the fleet's word (classifier.fleet) after the robot's own, its static last
+    for code in (NOVEL, OUTLIER, STATIC, FAMILIAR, FLEET_NOVEL, FLEET_MOVING, FLEET_STATIC):
         kind[(table.evidence == code).sum(axis=1) >= min_fraction * hits] = code
     return kind
 
@@ -262,7 +267,8 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     kind = track_evidence(table, conf.min_fraction)
     passes = np.zeros(table.count, bool)
     for code, rule in ((FAMILIAR, conf.familiar), (UNFAMILIAR, conf.unfamiliar), (NOVEL, conf.novel),
-                       (OUTLIER, conf.outlier), (STATIC, conf.static)):
+                       (OUTLIER, conf.outlier), (STATIC, conf.static), (FLEET_MOVING, conf.fleet_moving),
+                       (FLEET_STATIC, conf.fleet_static), (FLEET_NOVEL, conf.fleet_novel)):
         if rule.enabled:
             hits = table.hits[:, -rule.n:].sum(axis=1)
             passes |= (kind == code) & (hits >= rule.m) & ((moved >= rule.min_displacement_m) | resumes)
