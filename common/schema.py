@@ -204,7 +204,7 @@ class Clusters(Message):
     dominant: np.ndarray = array("|b1", ("q",))
     beam_span: np.ndarray = array("<i4", ("q", 2))
     votes: np.ndarray = array("<f8", (None,), bound=("max_categories",))
-    #: FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL or STATIC per cluster (absent: every cluster UNFAMILIAR)
+    #: FAMILIAR … FLEET_NOVEL (above) per cluster (absent: every cluster UNFAMILIAR)
     evidence: np.ndarray | None = array("|i1", ("q",), optional=True)
     #: the scan's ``Moving.pose_sigma`` (absent: no pose uncertainty known)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
