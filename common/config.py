@@ -170,6 +170,11 @@ class VerifiedParams(_Table):
                                                                   "(1 = the next scan only, as eq. 6 reads)")
     completion_radius_m: float = Field(0.6, ge=0, le=10, description="a frozen beam joins the eq. 4 moving beams "
                                                                      "of its segment within this (0 = off)")
+    # the last free range (attenuation.py, "Verified targets"): a bin that eq. 4 found nearer while frozen keeps
+    # the background it had behind the target, so the target is still nearer than that once it is absorbed
+    free_range_frames: int = Field(0, ge=0, le=100_000, description="scans a bin remembers the range behind a "
+                                                                    "verified target after it was last verified "
+                                                                    "(0 = off)")
 
 
 class SurfaceParams(_Table):

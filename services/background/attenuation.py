@@ -59,6 +59,18 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   in the first scan, or one that recedes along the beams while untracked, leaves its own ranges in the
   bins, and eq. 4 then finds only the few beams where it is in front of the wall, at one edge, and loses
   the rest as it moves: surfaces.py completes the surface of a verified target.
+- The last free range (``verified.free_range_frames``; 0 = off). The freeze of eq. 6 holds a standing
+  target out of the background only while its track verifies it: once the track is lost (a few scans
+  without a cluster: one beam left, a passer-by in front), case 3 lowers the weights and within 1–2 s the
+  refresh of section I.C takes the target into the bin, after which eq. 4 compares it with itself and it is
+  never "nearer" again. A bin that eq. 4 finds nearer while frozen therefore also keeps the range it had
+  behind the target, r_free (the background before the target came), moved with the observer as a point of
+  its own (eq. 2, eq. 3). For ``free_range_frames`` scans after the bin was last verified, a reading more
+  than δ + ``frozen_sigma_max_m`` nearer than r_free is moving (eq. 5's test against r_free as well as
+  r*), whatever the bin now holds: a target absorbed while its track was lost is still nearer than what
+  lies behind it when a new track asks for it (re-acquisition, tracker/management.py). A reading at r_free
+  or beyond (the target left, the space behind it is seen again) forgets it. Only bins a verified target
+  stood in front of get one: static structure the background holds is never "nearer" and never remembered.
 - Receding targets (a surface moving away along the beams reads as consistent background): surfaces.py,
   :func:`services.background.surfaces.receding_surfaces`.
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
@@ -105,6 +117,8 @@ class BackgroundMap:
     trig: tuple[F64, F64, F64] | None = None  # bearings, their cos and sin (computed once per geometry)
     sums: tuple[F64, F64] | None = None  # running Σr and Σr² of the ring buffer's columns (for σ)
     recession: F64 | None = None  # per bin: how far consistent farther readings pushed the background (m)
+    free_range: F64 | None = None  # per bin: the range behind a verified target, NaN none (module docstring)
+    free_age: I32 | None = None  # per bin: scans since that bin was last verified
     head: int = 0
     frames: int = 0
 
@@ -352,6 +366,42 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     return r_back, w, nearer, case, refreshed
 
 
+def free_range_memory(bg: BackgroundMap, delta: F64, r: F64, no_return: B, r_prior: F64, nearer: B, frozen: B,
+                      config: BackgroundParams) -> tuple[B, F64 | None, I32 | None]:
+    """The last free range (module docstring, "Verified targets") for one frame on map ``bg`` (frame k-1):
+    ``r`` the scan (no return = the range limit), ``nearer`` eq. 4 case 3, ``frozen`` the bins of verified
+    targets. Returns the readings nearer than their bin's free range (moving) and the free ranges and their
+    ages for the map of frame k (None when off)."""
+    hold = config.verified.free_range_frames
+    n = bg.n
+    if hold <= 0:
+        return np.zeros(n, dtype=bool), None, None
+    r_free = np.full(n, np.nan)
+    age = np.zeros(n, dtype=np.int32)
+    if bg.free_range is not None and bg.free_age is not None and bg.trig is not None:
+        idx = np.flatnonzero(np.isfinite(bg.free_range))
+        if idx.size:
+            bearings, cos_b, sin_b = bg.trig
+            # eq. 2 and eq. 3 for the remembered points, as for the background's own
+            pts = propagate_background(bg.free_range[idx], bearings[idx], delta, (cos_b[idx], sin_b[idx]))
+            r_free, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
+                                           config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
+            age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, 0).astype(np.int32)
+            r_free = np.where(age <= hold, r_free, np.nan)
+    tol = config.attenuation.delta_m + config.verified.frozen_sigma_max_m
+    known = np.isfinite(r_free)
+    with np.errstate(invalid="ignore"):
+        moving = known & ~no_return & (r < r_free - tol)
+        # the space behind seen again: a return at r_free or beyond, or no return where r_free was free
+        seen = known & np.where(no_return, r_free >= bg.max_range_m - tol, r >= r_free - tol)
+    r_free = np.where(seen, np.nan, r_free)
+    verified = frozen & (nearer | moving)
+    record = verified & ~np.isfinite(r_free) & np.isfinite(r_prior)  # the first range behind it is kept
+    r_free = np.where(record, r_prior, r_free)
+    age = np.where(verified, 0, age).astype(np.int32)
+    return moving, r_free, age
+
+
 # --------------------------------------------------------------------------- the map
 
 
@@ -426,6 +476,10 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
                                                                 prior_free)
+    remembered, free_range, free_age = free_range_memory(bg, delta, r, no_return, r_prior, moving, frozen_mask,
+                                                         config)
+    n_remembered = int((remembered & ~moving).sum())
+    moving = moving | remembered
     receding = np.zeros(n, dtype=bool)
     recession = None
     if math.isfinite(config.recession.threshold_m):
@@ -451,7 +505,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     history[bg.head] = r_back
     nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, max_range_m=max_range_m,
                         r_back=r_back, weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
-                        recession=recession, head=(bg.head + 1) % config.attenuation.sigma_window,
+                        recession=recession, free_range=free_range, free_age=free_age,
+                        head=(bg.head + 1) % config.attenuation.sigma_window,
                         frames=bg.frames + 1)
     counts = np.bincount(case, minlength=5)
     held = frozen_mask & np.isfinite(r_prior)
@@ -460,7 +515,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         frozen=held,
         counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
                 "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
-                "frozen": int(held.sum()), "receding": int(receding.sum())},
+                "frozen": int(held.sum()), "receding": int(receding.sum()),
+                "remembered": n_remembered},
     )
     return nxt, result
 
