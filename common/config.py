@@ -175,6 +175,10 @@ class VerifiedParams(_Table):
     free_range_frames: int = Field(0, ge=0, le=100_000, description="scans a bin remembers the range behind a "
                                                                     "verified target after it was last verified "
                                                                     "(0 = off)")
+    free_range_tolerance_m: float = Field(0.2, gt=0, le=10, description="a reading this close to the remembered "
+                                                                        "place of a verified target is it")
+    free_range_min_travel_m: float = Field(1.0, ge=0, le=100, description="only targets whose track travelled "
+                                                                          "this far from its birth are remembered")
 
 
 class SurfaceParams(_Table):

@@ -236,6 +236,10 @@ class Verified(Message):
     clusters: np.ndarray = array("<i4", ("v",), bound=("max_clusters",))
     track_ids: np.ndarray = array("<i4", ("v",))
     occluded: np.ndarray = array("<i4", (None, 2), bound=("max_clusters", None))
+    #: per cluster, how far its track has travelled from its birth cluster (m; management.travelled): the
+    #: background remembers the place of a target that proved it moves (attenuation.py, "Verified targets");
+    #: absent: unknown, as if none had
+    travelled: np.ndarray | None = array("<f4", ("v",), optional=True)
 
 
 @dataclass

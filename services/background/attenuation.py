@@ -366,17 +366,17 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     return r_back, w, nearer, case, refreshed
 
 
-def free_range_memory(bg: BackgroundMap, delta: F64, r: F64, no_return: B, r_prior: F64, nearer: B, frozen: B,
+def free_range_memory(bg: BackgroundMap, delta: F64, r: F64, no_return: B, nearer: B, frozen: B, proved: B,
                       config: BackgroundParams) -> tuple[B, F64 | None, I32 | None]:
-    """The last free range (module docstring, "Verified targets") for one frame on map ``bg`` (frame k-1):
-    ``r`` the scan (no return = the range limit), ``nearer`` eq. 4 case 3, ``frozen`` the bins of verified
-    targets. Returns the readings nearer than their bin's free range (moving) and the free ranges and their
+    """The verified target's place (module docstring, "Verified targets") for one frame on map ``bg`` (frame
+    k-1): ``r`` the scan (no return = the range limit), ``nearer`` eq. 4 case 3, ``frozen`` the bins of
+    verified targets, ``proved`` those of targets whose track travelled far enough. Returns the readings at a remembered place (moving) and the remembered ranges and their
     ages for the map of frame k (None when off)."""
     hold = config.verified.free_range_frames
     n = bg.n
     if hold <= 0:
         return np.zeros(n, dtype=bool), None, None
-    r_free = np.full(n, np.nan)
+    r_held = np.full(n, np.nan)
     age = np.zeros(n, dtype=np.int32)
     if bg.free_range is not None and bg.free_age is not None and bg.trig is not None:
         idx = np.flatnonzero(np.isfinite(bg.free_range))
@@ -384,22 +384,21 @@ def free_range_memory(bg: BackgroundMap, delta: F64, r: F64, no_return: B, r_pri
             bearings, cos_b, sin_b = bg.trig
             # eq. 2 and eq. 3 for the remembered points, as for the background's own
             pts = propagate_background(bg.free_range[idx], bearings[idx], delta, (cos_b[idx], sin_b[idx]))
-            r_free, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
+            r_held, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
                                            config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
             age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, 0).astype(np.int32)
-            r_free = np.where(age <= hold, r_free, np.nan)
-    tol = config.attenuation.delta_m + config.verified.frozen_sigma_max_m
-    known = np.isfinite(r_free)
+            r_held = np.where(age <= hold, r_held, np.nan)
+    known = np.isfinite(r_held)
     with np.errstate(invalid="ignore"):
-        moving = known & ~no_return & (r < r_free - tol)
-        # the space behind seen again: a return at r_free or beyond, or no return where r_free was free
-        seen = known & np.where(no_return, r_free >= bg.max_range_m - tol, r >= r_free - tol)
-    r_free = np.where(seen, np.nan, r_free)
-    verified = frozen & (nearer | moving)
-    record = verified & ~np.isfinite(r_free) & np.isfinite(r_prior)  # the first range behind it is kept
-    r_free = np.where(record, r_prior, r_free)
-    age = np.where(verified, 0, age).astype(np.int32)
-    return moving, r_free, age
+        moving = known & ~no_return & (np.abs(r - r_held) < config.verified.free_range_tolerance_m)
+        seen_through = known & (no_return | (r >= r_held + config.verified.free_range_tolerance_m))  # the target left: what is behind is seen
+    r_held = np.where(seen_through, np.nan, r_held)
+    # eq. 4 case 3 in a frozen bin: a verified target in front of the background; its place is (re)taken from
+    # it alone, so a remembered place never creeps onto what stands beside it
+    place = frozen & proved & nearer
+    r_held = np.where(place, r, r_held)
+    age = np.where(place | (frozen & moving), 0, age).astype(np.int32)
+    return moving, r_held, age
 
 
 # --------------------------------------------------------------------------- the map
@@ -424,12 +423,13 @@ def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
                          config: BackgroundParams, frozen: B | None = None,
-                         veil: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         veil: B | None = None, proved: B | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
     laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``veil`` (n,) marks
     veiling points (scan_filters.py), never moving: where such a reading is nearer than the background, the
-    bin keeps its range and weight. Returns the map of frame k and what the frame found."""
+    bin keeps its range and weight. ``proved`` (n,) the frozen bins whose place is remembered (module
+    docstring, "The last free range"; None: all frozen bins). Returns the map of frame k and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
@@ -476,8 +476,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
                                                                 prior_free)
-    remembered, free_range, free_age = free_range_memory(bg, delta, r, no_return, r_prior, moving, frozen_mask,
-                                                         config)
+    remembered, free_range, free_age = free_range_memory(
+        bg, delta, r, no_return, moving, frozen_mask, frozen_mask if proved is None else proved & frozen_mask, config)
     n_remembered = int((remembered & ~moving).sum())
     moving = moving | remembered
     receding = np.zeros(n, dtype=bool)

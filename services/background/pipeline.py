@@ -179,8 +179,9 @@ class BackgroundStage:
         self._last_odom: F64 | None = None
         self._last_delta = np.zeros(3)
         self._verified: tuple[int, NDArray[np.int32]] | None = None
-        #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame) of recent Verifieds
-        self._occluded: list[tuple[int, F64]] = []
+        #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame, per span: its track
+        #: travelled ``free_range_min_travel_m``) of recent Verifieds
+        self._occluded: list[tuple[int, F64, NDArray[np.bool_]]] = []
         self._headings: dict[int, float] = {}  # pose heading θ of recent scans, by seq
         self._keyframe_pose = np.zeros(3)  # pose of the registration's reference scan
         self._keyframe_age = 0  # scans since it was taken (0: it is the previous scan)
@@ -205,18 +206,23 @@ class BackgroundStage:
         theta = self._headings.get(int(msg.scan_seq))
         if theta is not None and self.map is not None and spans.shape[0]:
             bearings = self.map.angle_min + self.map.angle_increment * spans.astype(np.float64) + theta
+            travelled = (np.zeros(0) if msg.travelled is None else np.asarray(msg.travelled, dtype=np.float64))
+            proved = (travelled >= self.config.verified.free_range_min_travel_m if travelled.shape[0] == spans.shape[0]
+                      else np.zeros(spans.shape[0], dtype=bool))
             self._occluded = [o for o in self._occluded if o[0] != int(msg.scan_seq)]
-            self._occluded.append((int(msg.scan_seq), bearings))
+            self._occluded.append((int(msg.scan_seq), bearings, proved))
 
-    def _frozen_mask(self, n: int, theta: float) -> NDArray[np.bool_] | None:
+    def _frozen_mask(self, n: int, theta: float, proved: bool = False) -> NDArray[np.bool_] | None:
         """Bins of this scan (heading ``theta``) occluded by the verified targets of the last
-        ``freeze_hold_frames`` scans (eq. 6)."""
+        ``freeze_hold_frames`` scans (eq. 6); with ``proved``, only by those whose track travelled
+        ``free_range_min_travel_m`` (the last free range, attenuation.py)."""
         assert self.map is not None and self._last_seq is not None
         first = self._last_seq - max(self.config.verified.freeze_hold_frames, 1) + 1
         self._occluded = [o for o in self._occluded if o[0] >= first]
-        if not self._occluded:
+        spans = [o[1][o[2]] if proved else o[1] for o in self._occluded]
+        if not any(s.shape[0] for s in spans):
             return None
-        bearings = np.concatenate([o[1] for o in self._occluded])
+        bearings = np.concatenate(spans)
         inc = self.map.angle_increment
         mid = self.map.angle_min + 0.5 * inc * (n - 1)
         rel = np.asarray(wrap_angle(bearings - theta - mid)) + mid
@@ -257,7 +263,7 @@ class BackgroundStage:
             self._last_seq += d
         if self._verified is not None:
             self._verified = (self._verified[0] + d, self._verified[1])
-        self._occluded = [(k + d, b) for k, b in self._occluded]
+        self._occluded = [(k + d, b, p) for k, b, p in self._occluded]
         self._headings = {k + d: th for k, th in self._headings.items()}
 
     def on_scan(self, msg: schema.Scan) -> schema.Moving | None:
@@ -286,7 +292,9 @@ class BackgroundStage:
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
             never = self._never_moving(scan, delta, frozen, diag)
-            moving = self._attenuate(scan, delta, frozen, never, diag)
+            proved = (self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
+                      if self.config.verified.free_range_frames > 0 else None)
+            moving = self._attenuate(scan, delta, frozen, never, diag, proved)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
@@ -412,7 +420,8 @@ class BackgroundStage:
         return attached if never is None else never | attached
 
     def _attenuate(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
-                   never: NDArray[np.bool_] | None, diag: dict[str, Any]) -> NDArray[np.bool_]:
+                   never: NDArray[np.bool_] | None, diag: dict[str, Any],
+                   proved: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
         """eq. 2–6 on the map (attenuation.py), then the verified targets' surfaces completed (surfaces.py):
         the moving beams."""
         c = self.config
@@ -420,7 +429,7 @@ class BackgroundStage:
         seen = scan.clean
         if c.free_space.dropout_gap_m > 0.0:
             seen = fill_dropouts(scan.clean, scan.bearings, c.free_space.dropout_gap_m)
-        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never)
+        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never, proved)
         self.last_frame = result
         result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
         moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,

@@ -293,12 +293,14 @@ class TrackerStage:
         return delete
 
     def verify(self, assoc: FrameAssociation, meas: Measurements, delete: B1, span: I64
-               ) -> tuple[NDArray[np.int32], NDArray[np.int32], I64]:
+               ) -> tuple[NDArray[np.int32], NDArray[np.int32], I64, NDArray[np.float32]]:
         """``Verified``: the most probable cluster of each confirmed track with a hit (each cluster given to
-        its most probable track) and the beams it occludes, widened by ``occlusion_margin_beams``."""
+        its most probable track), the beams it occludes, widened by ``occlusion_margin_beams``, and how far
+        its track has travelled (management.travelled)."""
         cfg, table = self.config, self.tracks
         verifying = table.confirmed & assoc.hit & ~delete & (assoc.best_beta >= cfg.verify_beta_min)
         clusters, ids, occ = np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.int64)
+        travel = np.zeros(0, np.float32)
         if verifying.any():
             tracks = np.flatnonzero(verifying)
             order = tracks[np.argsort(-assoc.best_beta[tracks], kind="stable")]
@@ -308,11 +310,12 @@ class TrackerStage:
             chosen = np.array(sorted(first.values()), dtype=np.int64)
             clusters = meas.index[assoc.best[chosen]].astype(np.int32)
             ids = table.ids[chosen].astype(np.int32)
+            travel = management.travelled(table)[chosen].astype(np.float32)
             if span.shape[0] == meas.n_message:
                 occ = span[clusters]
                 occ[:, 0] = np.maximum(occ[:, 0] - cfg.occlusion_margin_beams, 0)
                 occ[:, 1] = occ[:, 1] + cfg.occlusion_margin_beams
-        return clusters, ids, occ
+        return clusters, ids, occ, travel
 
     def delete(self, delete: B1, xbar: F64, Pbar: F64) -> tuple[F64, F64]:
         """Drop the tracks management marked (their estimates with them)."""
@@ -349,18 +352,20 @@ class TrackerStage:
 
     def _messages(self, msg: schema.Clusters, xbar: F64, Pbar: F64, rms: float, nis: float, nis_lower: float,
                   nis_upper: float,
-                  verified: tuple[NDArray[np.int32], NDArray[np.int32], I64]) -> tuple[schema.Tracks, schema.Verified]:
+                  verified: tuple[NDArray[np.int32], NDArray[np.int32], I64, NDArray[np.float32]]
+                  ) -> tuple[schema.Tracks, schema.Verified]:
         table = self.tracks
         self._stats["tracks"] = table.count
         self._stats["confirmed"] = int(table.confirmed.sum())
         seq = self._seq
         self._seq += 1
-        clusters, ids, occ = verified
+        clusters, ids, occ, travel = verified
         tracks_msg = schema.Tracks(
             robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
         verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
-                                       clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32))
+                                       clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32),
+                                       travelled=travel)
         return tracks_msg, verified_msg
