@@ -170,13 +170,13 @@ class VerifiedParams(_Table):
                                                                   "(1 = the next scan only, as eq. 6 reads)")
     completion_radius_m: float = Field(0.6, ge=0, le=10, description="a frozen beam joins the eq. 4 moving beams "
                                                                      "of its segment within this (0 = off)")
-    # the last free range (attenuation.py, "Verified targets"): a bin that eq. 4 found nearer while frozen keeps
-    # the background it had behind the target, so the target is still nearer than that once it is absorbed
-    free_range_frames: int = Field(0, ge=0, le=100_000, description="scans a bin remembers the range behind a "
-                                                                    "verified target after it was last verified "
+    # the last free range (attenuation.py, "Verified targets"): a bin in which a verified target that proved it
+    # moves stood nearer than the background keeps the range behind it, as under the freeze, for this long
+    free_range_frames: int = Field(0, ge=0, le=100_000, description="scans a bin keeps the range behind a verified "
+                                                                    "target after it was last seen in front of it "
                                                                     "(0 = off)")
     free_range_tolerance_m: float = Field(0.2, gt=0, le=10, description="a reading this close to the remembered "
-                                                                        "place of a verified target is it")
+                                                                        "range of a verified target is it")
     free_range_min_travel_m: float = Field(1.0, ge=0, le=100, description="only targets whose track travelled "
                                                                           "this far from its birth are remembered")
 

@@ -460,53 +460,11 @@ def test_free_standing_is_a_compact_surface_in_front_of_what_is_behind_it():
 # --------------------------------------------------------------------------- the last free range
 
 
-def _stand_then_lose_track(cfg: BackgroundParams, delta: np.ndarray | None = None) -> tuple[list[int], BackgroundMap]:
+def _stand_then_lose_track(cfg: BackgroundParams, proved: bool = True, leave: bool = False
+                           ) -> tuple[list[int], BackgroundMap]:
     """A wall at 6 m; a target comes and stands at 2 m in beams 18–21, verified (frozen) for 20 scans, then
-    its track is lost: 100 scans (8 s at 12.5 Hz) without a verified target. Moving beams of the target per
-    unverified scan."""
-    n = 40
-    base = np.full(n, 6.0)
-    scan = base.copy()
-    scan[18:22] = 2.0
-    frozen = occlusion_mask(np.array([[17, 22]]), n)
-    d = np.zeros(3) if delta is None else delta
-    bg = initialise_background(base, AMIN, INC, MAX_RANGE, cfg)
-    for _ in range(10):
-        bg, _ = attenuate_background(bg, base, d, cfg)
-    for _ in range(20):
-        bg, res = attenuate_background(bg, scan, d, cfg, frozen)
-        assert res.moving[18:22].all()
-    counts = []
-    for _ in range(100):
-        bg, res = attenuate_background(bg, scan, d, cfg)
-        assert not res.moving[:18].any() and not res.moving[22:].any()  # the wall is never moving
-        counts.append(int(res.moving[18:22].sum()))
-    return counts, bg
-
-
-def test_a_verified_target_absorbed_after_its_track_is_lost_is_still_nearer_than_its_free_range():
-    """Without the last free range the standing target is absorbed once the weights run out (the refresh of
-    section I.C) and is never moving again; with ``free_range_frames = 125`` (10 s) its 4 beams stay moving
-    through all 100 unverified scans, the bin holding the target (absorbed) and the wall behind it."""
-    counts, bg = _stand_then_lose_track(bg_params({"verified.free_range_frames": 0}))
-    assert counts[:19] == [4] * 19 and counts[21:] == [0] * 79  # weight 20 → 1 in 19 scans, refreshed at 20
-    assert bg.free_range is None
-    cfg = bg_params({"verified.free_range_frames": 125})
-    counts, bg = _stand_then_lose_track(cfg)
-    assert counts == [4] * 100
-    assert np.allclose(bg.r_back[18:22], 2.0)  # absorbed: eq. 4 alone no longer sees it
-    assert bg.free_range is not None and np.allclose(bg.free_range[18:22], 6.0)
-    assert np.isnan(np.delete(bg.free_range, range(18, 22))).all()
-    assert bg.free_age is not None and (bg.free_age[18:22] == 100).all()
-
-
-def test_the_free_range_expires_and_is_forgotten_when_the_space_behind_is_seen_again():
-    """``free_range_frames = 50``: the target absorbed at scan 20 after the loss is moving up to scan 50,
-    then absorbed. And a target that walks away (the wall seen again) leaves no memory: a box put down in
-    its place later, never verified, is absorbed as eq. 4 alone would."""
-    counts, _ = _stand_then_lose_track(bg_params({"verified.free_range_frames": 50}))
-    assert counts[:50] == [4] * 50 and counts[50:] == [0] * 50
-    cfg = bg_params({"verified.free_range_frames": 1000})
+    its track is lost: 100 scans (8 s at 12.5 Hz) without a verified target. ``proved``: its track had
+    travelled far enough. Moving beams of the target per unverified scan."""
     n = 40
     base = np.full(n, 6.0)
     scan = base.copy()
@@ -516,21 +474,71 @@ def test_the_free_range_expires_and_is_forgotten_when_the_space_behind_is_seen_a
     for _ in range(10):
         bg, _ = attenuate_background(bg, base, np.zeros(3), cfg)
     for _ in range(20):
-        bg, _ = attenuate_background(bg, scan, np.zeros(3), cfg, frozen)
-    bg, res = attenuate_background(bg, base, np.zeros(3), cfg)  # the target left
-    assert not res.moving.any() and bg.free_range is not None and np.isnan(bg.free_range).all()
+        bg, res = attenuate_background(bg, scan, np.zeros(3), cfg, frozen, proved=frozen & proved)
+        assert res.moving[18:22].all()
     counts = []
-    for _ in range(60):
+    for _ in range(100):
         bg, res = attenuate_background(bg, scan, np.zeros(3), cfg)
-        counts.append(int(res.moving.sum()))
-    assert counts[:19] == [4] * 19 and counts[21:] == [0] * 39
+        assert not res.moving[:18].any() and not res.moving[22:].any()  # the wall is never moving
+        counts.append(int(res.moving[18:22].sum()))
+    return counts, bg
+
+
+def test_a_standing_target_keeps_its_free_range_after_its_track_is_lost():
+    """Without the last free range the standing target is absorbed once the weights run out (the refresh of
+    section I.C, 20 → 1 in 19 scans) and is never moving again; with ``free_range_frames = 125`` (10 s) its
+    bins keep the wall behind it and its 4 beams stay moving through all 100 unverified scans; a target
+    whose track had not travelled ``free_range_min_travel_m`` (not proved) is absorbed as before."""
+    counts, bg = _stand_then_lose_track(bg_params({"verified.free_range_frames": 0}))
+    assert counts[:19] == [4] * 19 and counts[20:] == [0] * 80
+    assert bg.free_range is None and np.allclose(bg.r_back[18:22], 2.0)
+    cfg = bg_params({"verified.free_range_frames": 125})
+    counts, bg = _stand_then_lose_track(cfg, proved=False)
+    assert counts[:19] == [4] * 19 and counts[20:] == [0] * 80
+    counts, bg = _stand_then_lose_track(cfg)
+    assert counts == [4] * 100
+    assert np.allclose(bg.r_back[18:22], 6.0) and (bg.weight[18:22] == CFG.attenuation.w_max).all()
+    assert bg.free_range is not None and np.allclose(bg.free_range[18:22], 2.0)
+    assert np.isnan(np.delete(bg.free_range, range(18, 22))).all()
+    assert bg.free_age is not None and (bg.free_age[18:22] == 100).all()
+
+
+def test_the_free_range_expires_and_is_forgotten_when_the_space_behind_is_seen_again():
+    """``free_range_frames = 50``: the weights are held 50 scans after the loss, then fall (19 scans) and the
+    target is absorbed. A target that walks away (the wall seen again) leaves nothing: a box put down in its
+    place later, never verified, is absorbed as eq. 4 alone would; and a reading in a remembered bin that is
+    not the target (a box at 4 m where it stood at 2 m) is not held either."""
+    counts, _ = _stand_then_lose_track(bg_params({"verified.free_range_frames": 50}))
+    assert counts[:69] == [4] * 69 and counts[70:] == [0] * 30
+    cfg = bg_params({"verified.free_range_frames": 1000})
+    n = 40
+    base = np.full(n, 6.0)
+    for box_range, leave in ((2.0, True), (4.0, False)):
+        scan = base.copy()
+        scan[18:22] = 2.0
+        frozen = occlusion_mask(np.array([[17, 22]]), n)
+        bg = initialise_background(base, AMIN, INC, MAX_RANGE, cfg)
+        for _ in range(10):
+            bg, _ = attenuate_background(bg, base, np.zeros(3), cfg)
+        for _ in range(20):
+            bg, _ = attenuate_background(bg, scan, np.zeros(3), cfg, frozen, proved=frozen)
+        if leave:
+            bg, res = attenuate_background(bg, base, np.zeros(3), cfg)  # the target left
+            assert not res.moving.any() and bg.free_range is not None and np.isnan(bg.free_range).all()
+        box = base.copy()
+        box[18:22] = box_range
+        counts = []
+        for _ in range(60):
+            bg, res = attenuate_background(bg, box, np.zeros(3), cfg)
+            counts.append(int(res.moving.sum()))
+        assert counts[:19] == [4] * 19 and counts[20:] == [0] * 40
 
 
 def test_the_free_range_moves_with_the_observer():
-    """The observer turns 0.5° (one beam) a scan: the remembered wall moves with its bins as the background
-    does (eq. 2, eq. 3), and the target, standing in the world, stays moving after its track is lost."""
+    """The observer turns 0.5° (one beam) a scan: the remembered place moves with its bins as the background
+    does (eq. 2, eq. 3): 40 scans after the track is lost the target, standing in the world, is still moving
+    and the remembered ranges are in exactly its 4 beams, 40 beams lower than where it was verified."""
     n = 120
-    cfg = bg_params({"verified.free_range_frames": 125})
     delta = np.array([0.0, 0.0, INC])
     bearings = AMIN + INC * np.arange(n)
 
@@ -540,6 +548,7 @@ def test_the_free_range_moves_with_the_observer():
         r[(world >= AMIN + 98.5 * INC) & (world < AMIN + 102.5 * INC)] = 2.0
         return r
 
+    cfg = bg_params({"verified.free_range_frames": 125})
     bg = initialise_background(np.full(n, 6.0), AMIN, INC, MAX_RANGE, cfg)
     k = 0
     for _ in range(10):
@@ -547,9 +556,9 @@ def test_the_free_range_moves_with_the_observer():
         bg, _ = attenuate_background(bg, np.full(n, 6.0), delta, cfg)
     for _ in range(20):
         k += 1
-        target = scan_at(k) < 6.0
-        frozen = np.convolve(target, np.ones(3), "same") > 0
+        frozen = np.convolve(scan_at(k) < 6.0, np.ones(3), "same") > 0
         bg, res = attenuate_background(bg, scan_at(k), delta, cfg, frozen)
+    verified_at = np.flatnonzero(scan_at(k) < 6.0)
     counts = []
     for _ in range(40):
         k += 1
@@ -558,3 +567,7 @@ def test_the_free_range_moves_with_the_observer():
         assert not res.moving[s >= 6.0].any()
         counts.append(int(res.moving[s < 6.0].sum()))
     assert counts == [4] * 40
+    assert bg.free_range is not None
+    held = np.flatnonzero(np.isfinite(bg.free_range))
+    assert held.tolist() == np.flatnonzero(scan_at(k) < 6.0).tolist() == (verified_at - 40).tolist()
+    assert np.allclose(bg.free_range[held], 2.0)

@@ -383,3 +383,33 @@ def test_static_world_simulation_false_moving_rate():
 def test_relative_is_inverse_of_compose():  # the pose algebra the stage relies on
     a, b = np.array([1.0, 2.0, 0.3]), np.array([-0.5, 0.2, -1.0])
     np.testing.assert_allclose(relative(a, compose(a, b)), b, atol=1e-12)
+
+
+def test_a_verified_target_that_travelled_keeps_its_free_range_through_a_lost_track():
+    """The last free range through the stage (``Verified.travelled``): a person stands at (2, 0), verified for
+    20 scans, then no Verified for 100 scans (8 s, its track lost). With ``free_range_frames = 125`` and a
+    track that travelled 2 m its beams are still moving at the end; with 0.5 m of travel (below
+    ``free_range_min_travel_m``, a false track on static structure hops within its extent) or with the
+    option off (0: the default) it is absorbed, no beam moving after ~1.6 s."""
+    base = cast(np.zeros(3), PILLARS)
+    person = cast(np.zeros(3), PILLARS + [(2.0, 0.0, 0.25)])
+    on_person = np.flatnonzero(np.isfinite(person) & ~(np.abs(person - base) <= 0.5))  # the wall is beyond 9.6 m
+    out = {}
+    for frames, travelled in ((125, 2.0), (125, 0.5), (0, 2.0)):
+        stage = BackgroundStage(NO_ICP.with_overrides({"background.verified.free_range_frames": frames}))
+        for k in range(4):
+            stage.on_scan(scan_msg(k, base))
+        for k in range(4, 24):
+            m = stage.on_scan(scan_msg(k, person))
+            span = np.array([[int(m.beams.min()) - 1, int(m.beams.max()) + 1]], np.int32)
+            stage.on_verified(schema.Verified(robot="r", seq=k, stamp=m.stamp, scan_seq=k,
+                                              clusters=np.zeros(1, np.int32), track_ids=np.ones(1, np.int32),
+                                              occluded=span, travelled=np.array([travelled], np.float32)))
+        inner = on_person[2:-2]  # an edge beam may keep a neighbour's weight in eq. 3
+        counts = [int(stage.on_scan(scan_msg(k, person)).moving[inner].sum()) for k in range(24, 124)]
+        out[(frames, travelled)] = counts
+    n = on_person.size - 4
+    assert n >= 10
+    assert out[(125, 2.0)] == [n] * 100
+    for key in ((125, 0.5), (0, 2.0)):
+        assert out[key][:5] == [n] * 5 and out[key][30:] == [0] * 70

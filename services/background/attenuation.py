@@ -96,6 +96,8 @@ B = NDArray[np.bool_]
 
 #: case codes per bin (returned by :func:`update_background`): eq. 4's three, unknown, and revealed
 CASE_UNKNOWN, CASE_CONSISTENT, CASE_FARTHER, CASE_NEARER, CASE_REVEALED = 0, 1, 2, 3, 4
+#: the age of a bin that keeps no free range (the last free range, module docstring)
+FORGOTTEN = np.iinfo(np.int32).max
 
 
 @dataclass
@@ -117,8 +119,8 @@ class BackgroundMap:
     trig: tuple[F64, F64, F64] | None = None  # bearings, their cos and sin (computed once per geometry)
     sums: tuple[F64, F64] | None = None  # running Σr and Σr² of the ring buffer's columns (for σ)
     recession: F64 | None = None  # per bin: how far consistent farther readings pushed the background (m)
-    free_range: F64 | None = None  # per bin: the range behind a verified target, NaN none (module docstring)
-    free_age: I32 | None = None  # per bin: scans since that bin was last verified
+    free_range: F64 | None = None  # per bin: the remembered range of a verified target, NaN none (module docstring)
+    free_age: I32 | None = None  # per bin: scans since that place was last verified
     head: int = 0
     frames: int = 0
 
@@ -301,7 +303,7 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
 
 def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sigma: F64, frozen: B,
                       config: BackgroundParams, max_range_m: float, unobserved: B | None = None,
-                      prior_free: B | None = None) -> tuple[F64, I32, B, NDArray[np.int8], B]:
+                      prior_free: B | None = None, kept: B | None = None) -> tuple[F64, I32, B, NDArray[np.int8], B]:
     """eq. 4 (background ranges) and eq. 6 (weights) for one frame.
 
     ``r_prior`` r*(k|k-1) (NaN = unknown bin), ``w_prior`` the propagated weights, ``ranges`` r(k) cleaned by
@@ -323,6 +325,8 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     ``unobserved`` (optional, see :func:`observed_free`) marks readings where frame k-1 had not seen free
     space; a case 3 reading there is case 4 (revealed): the bin takes r with weight ``w_init``, not moving.
     ``prior_free`` (optional) marks bins whose background is a no return (for the range-limit rule).
+    ``kept`` (optional) marks bins that keep their last free range (module docstring): their weights are held
+    as in frozen bins (no refresh), and nothing else of the freeze applies to them.
     """
     # verified targets (eq. 6 freeze): σ capped, so a target the background history had once absorbed (σ
     # grown by its own past ranges) is still nearer than the surface behind it
@@ -347,8 +351,9 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     w = np.where(nearer | weak, np.maximum(w_prev - 1, config.attenuation.w_min), w)  # case 3
     fresh = ~known | revealed
     w = np.where(fresh, np.where(no_return, config.attenuation.w_no_return, config.attenuation.w_init), w)
-    w = np.where(frozen & ~fresh, w_prev, w).astype(np.int32)
-    held = (nearer | weak) & ~(~frozen & (w == config.attenuation.w_min))
+    hold_w = frozen if kept is None else frozen | kept
+    w = np.where(hold_w & ~fresh, w_prev, w).astype(np.int32)
+    held = (nearer | weak) & ~(~hold_w & (w == config.attenuation.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
     # a verified target in a bin the background knows nothing of (a hole of eq. 3, often a far wall seen at a
@@ -366,39 +371,46 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     return r_back, w, nearer, case, refreshed
 
 
-def free_range_memory(bg: BackgroundMap, delta: F64, r: F64, no_return: B, nearer: B, frozen: B, proved: B,
+def remembered_places(bg: BackgroundMap, delta: F64, r: F64, no_return: B,
                       config: BackgroundParams) -> tuple[B, F64 | None, I32 | None]:
-    """The verified target's place (module docstring, "Verified targets") for one frame on map ``bg`` (frame
-    k-1): ``r`` the scan (no return = the range limit), ``nearer`` eq. 4 case 3, ``frozen`` the bins of
-    verified targets, ``proved`` those of targets whose track travelled far enough. Returns the readings at a remembered place (moving) and the remembered ranges and their
-    ages for the map of frame k (None when off)."""
+    """The last free range (module docstring, "Verified targets"), before eq. 4 of frame k: the remembered
+    places of verified targets of frame k-1 moved into frame k (eq. 2 and eq. 3, as the background's own
+    points; ``free_range`` the range of the target in each bin, NaN none), one scan older, and the bins whose
+    reading ``r`` is still the target there (within ``free_range_tolerance_m``): they keep their weights."""
     hold = config.verified.free_range_frames
     n = bg.n
     if hold <= 0:
         return np.zeros(n, dtype=bool), None, None
     r_held = np.full(n, np.nan)
-    age = np.zeros(n, dtype=np.int32)
+    age = np.full(n, FORGOTTEN, dtype=np.int32)
     if bg.free_range is not None and bg.free_age is not None and bg.trig is not None:
         idx = np.flatnonzero(np.isfinite(bg.free_range))
         if idx.size:
             bearings, cos_b, sin_b = bg.trig
-            # eq. 2 and eq. 3 for the remembered points, as for the background's own
             pts = propagate_background(bg.free_range[idx], bearings[idx], delta, (cos_b[idx], sin_b[idx]))
             r_held, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
                                            config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
-            age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, 0).astype(np.int32)
+            age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, FORGOTTEN).astype(np.int32)
             r_held = np.where(age <= hold, r_held, np.nan)
-    known = np.isfinite(r_held)
     with np.errstate(invalid="ignore"):
-        moving = known & ~no_return & (np.abs(r - r_held) < config.verified.free_range_tolerance_m)
-        seen_through = known & (no_return | (r >= r_held + config.verified.free_range_tolerance_m))  # the target left: what is behind is seen
-    r_held = np.where(seen_through, np.nan, r_held)
-    # eq. 4 case 3 in a frozen bin: a verified target in front of the background; its place is (re)taken from
-    # it alone, so a remembered place never creeps onto what stands beside it
-    place = frozen & proved & nearer
+        kept = np.isfinite(r_held) & ~no_return & (np.abs(r - r_held) < config.verified.free_range_tolerance_m)
+    return kept, r_held, age
+
+
+def update_places(r_held: F64 | None, age: I32 | None, r: F64, no_return: B, frozen: B, proved: B,
+                  case: NDArray[np.int8], config: BackgroundParams) -> tuple[F64 | None, I32 | None]:
+    """The remembered places after eq. 4 of frame k: taken (age 0) where a proved verified target is nearer
+    than the background (case 3 in a frozen bin), forgotten where the reading is farther than the place (the
+    target left: what is behind it is seen)."""
+    if r_held is None or age is None:
+        return None, None
+    with np.errstate(invalid="ignore"):
+        seen = no_return | (r >= r_held + config.verified.free_range_tolerance_m)
+    r_held = np.where(seen, np.nan, r_held)
+    place = frozen & proved & (case == CASE_NEARER)
     r_held = np.where(place, r, r_held)
-    age = np.where(place | (frozen & moving), 0, age).astype(np.int32)
-    return moving, r_held, age
+    age = np.where(place, 0, np.where(np.isfinite(r_held), age, FORGOTTEN)).astype(np.int32)
+    return r_held, age
 
 
 # --------------------------------------------------------------------------- the map
@@ -473,13 +485,12 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                 unobserved |= near_background_surface(r, cos_b, sin_b, moved, bg, candidates,
                                                       config.free_space.near_surface_m,
                                                       config.free_space.near_surface_min_weight)
+    remembered, free_range, free_age = remembered_places(bg, delta, r, no_return, config)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
-                                                                prior_free)
-    remembered, free_range, free_age = free_range_memory(
-        bg, delta, r, no_return, moving, frozen_mask, frozen_mask if proved is None else proved & frozen_mask, config)
-    n_remembered = int((remembered & ~moving).sum())
-    moving = moving | remembered
+                                                                prior_free, remembered)
+    free_range, free_age = update_places(free_range, free_age, r, no_return, frozen_mask,
+                                         frozen_mask if proved is None else proved & frozen_mask, case, config)
     receding = np.zeros(n, dtype=bool)
     recession = None
     if math.isfinite(config.recession.threshold_m):
@@ -516,7 +527,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
                 "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
                 "frozen": int(held.sum()), "receding": int(receding.sum()),
-                "remembered": n_remembered},
+                "remembered": int((remembered & ~frozen_mask).sum())},
     )
     return nxt, result
 

@@ -292,8 +292,10 @@ class BackgroundStage:
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
             never = self._never_moving(scan, delta, frozen, diag)
-            proved = (self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
-                      if self.config.verified.free_range_frames > 0 else None)
+            proved = None
+            if self.config.verified.free_range_frames > 0:  # none proved unless a Verified says so
+                proved = self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
+                proved = np.zeros(scan.n, dtype=bool) if proved is None else proved
             moving = self._attenuate(scan, delta, frozen, never, diag, proved)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
