@@ -59,18 +59,21 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   in the first scan, or one that recedes along the beams while untracked, leaves its own ranges in the
   bins, and eq. 4 then finds only the few beams where it is in front of the wall, at one edge, and loses
   the rest as it moves: surfaces.py completes the surface of a verified target.
-- The last free range (``verified.free_range_frames``; 0 = off). The freeze of eq. 6 holds a standing
-  target out of the background only while its track verifies it: once the track is lost (a few scans
-  without a cluster: one beam left, a passer-by in front), case 3 lowers the weights and within 1–2 s the
-  refresh of section I.C takes the target into the bin, after which eq. 4 compares it with itself and it is
-  never "nearer" again. A bin that eq. 4 finds nearer while frozen therefore also keeps the range it had
-  behind the target, r_free (the background before the target came), moved with the observer as a point of
-  its own (eq. 2, eq. 3). For ``free_range_frames`` scans after the bin was last verified, a reading more
-  than δ + ``frozen_sigma_max_m`` nearer than r_free is moving (eq. 5's test against r_free as well as
-  r*), whatever the bin now holds: a target absorbed while its track was lost is still nearer than what
-  lies behind it when a new track asks for it (re-acquisition, tracker/management.py). A reading at r_free
-  or beyond (the target left, the space behind it is seen again) forgets it. Only bins a verified target
-  stood in front of get one: static structure the background holds is never "nearer" and never remembered.
+- The last free range (``verified.free_range_frames``; 0 = off, the default). The paper's freeze (eq. 6)
+  holds a standing target out of the background only while its track verifies it: case 3 keeps r* (eq. 4)
+  and the frozen weight never reaches 1. Once the track is lost (a few scans without a cluster: one beam
+  left, a passer-by in front), case 3 lowers the weights and within 1–2 s the refresh of section I.C takes
+  the target into the bin; eq. 4 then compares it with itself and it is never "nearer" again, so nothing
+  can ask for it again (a re-acquisition, tracker/management.py, needs moving beams). With the option, a
+  bin in which a verified target is nearer than the background (case 3 while frozen), of a track that
+  travelled ``free_range_min_travel_m`` (``Verified.travelled``: it proved that it moves; a false track on
+  static structure hops within its extent), remembers the target's range there, moved with the observer
+  as a point of its own (eq. 2, eq. 3). For ``free_range_frames`` scans after that, a bin whose reading is
+  still that target (within ``free_range_tolerance_m``) keeps its weight as under the freeze: it keeps the
+  range it had before the target came, the target stays nearer than it (eq. 4 case 3, eq. 5: moving) and
+  a new track can take it up. Nothing else of the freeze applies there (σ, the reveal rule), and a reading
+  behind the remembered range (the target left) forgets it. Static structure the background holds is never
+  case 3 under a verified target, so it is never remembered; what such a track froze while nearer is.
 - Receding targets (a surface moving away along the beams reads as consistent background): surfaces.py,
   :func:`services.background.surfaces.receding_surfaces`.
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
