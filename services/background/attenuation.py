@@ -59,6 +59,21 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   in the first scan, or one that recedes along the beams while untracked, leaves its own ranges in the
   bins, and eq. 4 then finds only the few beams where it is in front of the wall, at one edge, and loses
   the rest as it moves: surfaces.py completes the surface of a verified target.
+- The last free range (``verified.free_range_frames``; 0 = off, the default). The paper's freeze (eq. 6)
+  holds a standing target out of the background only while its track verifies it: case 3 keeps r* (eq. 4)
+  and the frozen weight never reaches 1. Once the track is lost (a few scans without a cluster: one beam
+  left, a passer-by in front), case 3 lowers the weights and within 1–2 s the refresh of section I.C takes
+  the target into the bin; eq. 4 then compares it with itself and it is never "nearer" again, so nothing
+  can ask for it again (a re-acquisition, tracker/management.py, needs moving beams). With the option, a
+  bin in which a verified target is nearer than the background (case 3 while frozen), of a track that
+  travelled ``free_range_min_travel_m`` (``Verified.travelled``: it proved that it moves; a false track on
+  static structure hops within its extent), remembers the target's range there, moved with the observer
+  as a point of its own (eq. 2, eq. 3). For ``free_range_frames`` scans after that, a bin whose reading is
+  still that target (within ``free_range_tolerance_m``) keeps its weight as under the freeze: it keeps the
+  range it had before the target came, the target stays nearer than it (eq. 4 case 3, eq. 5: moving) and
+  a new track can take it up. Nothing else of the freeze applies there (σ, the reveal rule), and a reading
+  behind the remembered range (the target left) forgets it. Static structure the background holds is never
+  case 3 under a verified target, so it is never remembered; what such a track froze while nearer is.
 - Receding targets (a surface moving away along the beams reads as consistent background): surfaces.py,
   :func:`services.background.surfaces.receding_surfaces`.
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer
@@ -84,6 +99,8 @@ B = NDArray[np.bool_]
 
 #: case codes per bin (returned by :func:`update_background`): eq. 4's three, unknown, and revealed
 CASE_UNKNOWN, CASE_CONSISTENT, CASE_FARTHER, CASE_NEARER, CASE_REVEALED = 0, 1, 2, 3, 4
+#: the age of a bin that keeps no free range (the last free range, module docstring)
+FORGOTTEN = np.iinfo(np.int32).max
 
 
 @dataclass
@@ -105,6 +122,8 @@ class BackgroundMap:
     trig: tuple[F64, F64, F64] | None = None  # bearings, their cos and sin (computed once per geometry)
     sums: tuple[F64, F64] | None = None  # running Σr and Σr² of the ring buffer's columns (for σ)
     recession: F64 | None = None  # per bin: how far consistent farther readings pushed the background (m)
+    free_range: F64 | None = None  # per bin: the remembered range of a verified target, NaN none (module docstring)
+    free_age: I32 | None = None  # per bin: scans since that place was last verified
     head: int = 0
     frames: int = 0
 
@@ -287,7 +306,7 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
 
 def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sigma: F64, frozen: B,
                       config: BackgroundParams, max_range_m: float, unobserved: B | None = None,
-                      prior_free: B | None = None) -> tuple[F64, I32, B, NDArray[np.int8], B]:
+                      prior_free: B | None = None, kept: B | None = None) -> tuple[F64, I32, B, NDArray[np.int8], B]:
     """eq. 4 (background ranges) and eq. 6 (weights) for one frame.
 
     ``r_prior`` r*(k|k-1) (NaN = unknown bin), ``w_prior`` the propagated weights, ``ranges`` r(k) cleaned by
@@ -309,6 +328,8 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     ``unobserved`` (optional, see :func:`observed_free`) marks readings where frame k-1 had not seen free
     space; a case 3 reading there is case 4 (revealed): the bin takes r with weight ``w_init``, not moving.
     ``prior_free`` (optional) marks bins whose background is a no return (for the range-limit rule).
+    ``kept`` (optional) marks bins that keep their last free range (module docstring): their weights are held
+    as in frozen bins (no refresh), and nothing else of the freeze applies to them.
     """
     # verified targets (eq. 6 freeze): σ capped, so a target the background history had once absorbed (σ
     # grown by its own past ranges) is still nearer than the surface behind it
@@ -333,8 +354,9 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     w = np.where(nearer | weak, np.maximum(w_prev - 1, config.attenuation.w_min), w)  # case 3
     fresh = ~known | revealed
     w = np.where(fresh, np.where(no_return, config.attenuation.w_no_return, config.attenuation.w_init), w)
-    w = np.where(frozen & ~fresh, w_prev, w).astype(np.int32)
-    held = (nearer | weak) & ~(~frozen & (w == config.attenuation.w_min))
+    hold_w = frozen if kept is None else frozen | kept
+    w = np.where(hold_w & ~fresh, w_prev, w).astype(np.int32)
+    held = (nearer | weak) & ~(~hold_w & (w == config.attenuation.w_min))
     refreshed = (nearer | weak) & ~held
     r_back = np.where(held, r_prior, ranges)
     # a verified target in a bin the background knows nothing of (a hole of eq. 3, often a far wall seen at a
@@ -350,6 +372,48 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
     case = (consistent.astype(np.int8) * CASE_CONSISTENT + farther * np.int8(CASE_FARTHER)
             + nearer * np.int8(CASE_NEARER) + revealed * np.int8(CASE_REVEALED)).astype(np.int8)
     return r_back, w, nearer, case, refreshed
+
+
+def remembered_places(bg: BackgroundMap, delta: F64, r: F64, no_return: B,
+                      config: BackgroundParams) -> tuple[B, F64 | None, I32 | None]:
+    """The last free range (module docstring, "Verified targets"), before eq. 4 of frame k: the remembered
+    places of verified targets of frame k-1 moved into frame k (eq. 2 and eq. 3, as the background's own
+    points; ``free_range`` the range of the target in each bin, NaN none), one scan older, and the bins whose
+    reading ``r`` is still the target there (within ``free_range_tolerance_m``): they keep their weights."""
+    hold = config.verified.free_range_frames
+    n = bg.n
+    if hold <= 0:
+        return np.zeros(n, dtype=bool), None, None
+    r_held = np.full(n, np.nan)
+    age = np.full(n, FORGOTTEN, dtype=np.int32)
+    if bg.free_range is not None and bg.free_age is not None and bg.trig is not None:
+        idx = np.flatnonzero(np.isfinite(bg.free_range))
+        if idx.size:
+            bearings, cos_b, sin_b = bg.trig
+            pts = propagate_background(bg.free_range[idx], bearings[idx], delta, (cos_b[idx], sin_b[idx]))
+            r_held, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
+                                           config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
+            age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, FORGOTTEN).astype(np.int32)
+            r_held = np.where(age <= hold, r_held, np.nan)
+    with np.errstate(invalid="ignore"):
+        kept = np.isfinite(r_held) & ~no_return & (np.abs(r - r_held) < config.verified.free_range_tolerance_m)
+    return kept, r_held, age
+
+
+def update_places(r_held: F64 | None, age: I32 | None, r: F64, no_return: B, frozen: B, proved: B,
+                  case: NDArray[np.int8], config: BackgroundParams) -> tuple[F64 | None, I32 | None]:
+    """The remembered places after eq. 4 of frame k: taken (age 0) where a proved verified target is nearer
+    than the background (case 3 in a frozen bin), forgotten where the reading is farther than the place (the
+    target left: what is behind it is seen)."""
+    if r_held is None or age is None:
+        return None, None
+    with np.errstate(invalid="ignore"):
+        seen = no_return | (r >= r_held + config.verified.free_range_tolerance_m)
+    r_held = np.where(seen, np.nan, r_held)
+    place = frozen & proved & (case == CASE_NEARER)
+    r_held = np.where(place, r, r_held)
+    age = np.where(place, 0, np.where(np.isfinite(r_held), age, FORGOTTEN)).astype(np.int32)
+    return r_held, age
 
 
 # --------------------------------------------------------------------------- the map
@@ -374,12 +438,13 @@ def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
                          config: BackgroundParams, frozen: B | None = None,
-                         veil: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         veil: B | None = None, proved: B | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
     laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``veil`` (n,) marks
     veiling points (scan_filters.py), never moving: where such a reading is nearer than the background, the
-    bin keeps its range and weight. Returns the map of frame k and what the frame found."""
+    bin keeps its range and weight. ``proved`` (n,) the frozen bins whose place is remembered (module
+    docstring, "The last free range"; None: all frozen bins). Returns the map of frame k and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
@@ -423,9 +488,12 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                 unobserved |= near_background_surface(r, cos_b, sin_b, moved, bg, candidates,
                                                       config.free_space.near_surface_m,
                                                       config.free_space.near_surface_min_weight)
+    remembered, free_range, free_age = remembered_places(bg, delta, r, no_return, config)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
-                                                                prior_free)
+                                                                prior_free, remembered)
+    free_range, free_age = update_places(free_range, free_age, r, no_return, frozen_mask,
+                                         frozen_mask if proved is None else proved & frozen_mask, case, config)
     receding = np.zeros(n, dtype=bool)
     recession = None
     if math.isfinite(config.recession.threshold_m):
@@ -451,7 +519,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     history[bg.head] = r_back
     nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, max_range_m=max_range_m,
                         r_back=r_back, weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
-                        recession=recession, head=(bg.head + 1) % config.attenuation.sigma_window,
+                        recession=recession, free_range=free_range, free_age=free_age,
+                        head=(bg.head + 1) % config.attenuation.sigma_window,
                         frames=bg.frames + 1)
     counts = np.bincount(case, minlength=5)
     held = frozen_mask & np.isfinite(r_prior)
@@ -460,7 +529,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         frozen=held,
         counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
                 "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
-                "frozen": int(held.sum()), "receding": int(receding.sum())},
+                "frozen": int(held.sum()), "receding": int(receding.sum()),
+                "remembered": int((remembered & ~frozen_mask).sum())},
     )
     return nxt, result
 
