@@ -222,6 +222,7 @@ def test_driver_process_recovers_reconnects_and_counts_every_error(router: Route
         total = len(fs.intact)
         bus.wait(lambda: _driver_stats(bus).get("telegrams") == total, 10, "the final stats")
         assert proc.poll() is None, "the driver died"
+        extra = _driver_stats(bus)  # while it runs: its last stats, at shutdown, say the port is closed
     finally:
         router.stop("driver")
         port.close()
@@ -231,7 +232,6 @@ def test_driver_process_recovers_reconnects_and_counts_every_error(router: Route
     k = fs.intact[len(fs.intact) // 2]
     scan = next(m for m in scans if m.scan_number == k)  # type: ignore[attr-defined]
     assert scan.status == k & 0xFF  # type: ignore[attr-defined]
-    extra = _driver_stats(bus)
     assert extra["reconnects"] == 1 and extra["connected"] is True
     assert {name: extra[name] for name in exp.counters} == exp.counters
     assert extra["crc_errors"] >= fs.data_flips  # type: ignore[operator]
