@@ -113,6 +113,18 @@ class FreeSpaceParams(_Table):
     near_surface_min_weight: int = Field(1, ge=1, le=1000, description="... a surface point whose bin has at least "
                                                                        "this weight (eq. 6): established structure, "
                                                                        "not a target the background absorbed")
+    stable_sigma_max_turn_deg: float = Field(math.inf, ge=0, description="in a frame where the laser turned more "
+                                                                         "than this (°), the σ of eq. 4 (a bin's "
+                                                                         "own history, swept over other surfaces) "
+                                                                         "does not say where the surface was "
+                                                                         "unstable: the reveal rule holds "
+                                                                         "everywhere (inf = never)")
+    bearing_margin_deg: float = Field(0.0, ge=0, le=45, description="the place of a nearer reading must have been "
+                                                                   "seen free this far in bearing beside it too "
+                                                                   "(the error of the motion estimate: a depth "
+                                                                   "edge one bin off reads as free; 0 = off)")
+    bearing_margin_turn: float = Field(0.0, ge=0, le=10, description="... plus this fraction of the frame's "
+                                                                     "rotation (rotation errors grow with it)")
     dropout_gap_m: float = Field(0.0, ge=0, le=10, description="no-return beams between two returns closer than "
                                                                "this are a dropout on one surface (a dark or "
                                                                "shiny spot): they read as that surface, "
@@ -263,6 +275,9 @@ class PoseUncertaintyParams(_Table):
     icp: MotionSigma = MotionSigma()
     odometry: MotionSigma = MotionSigma(floor_m=0.02, fraction=0.05, floor_deg=0.5, fraction_rot=0.05)
     constant_velocity: MotionSigma = MotionSigma(floor_m=0.05, fraction=0.5, floor_deg=1.0, fraction_rot=0.5)
+    measured: bool = Field(False, description="an ICP motion is at least as uncertain as the frame itself says: "
+                                              "its disagreement with odometry, or without odometry ICP's residual "
+                                              "(background/pipeline.py, measured_sigma)")
 
 
 class OdometryParams(_Table):

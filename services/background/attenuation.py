@@ -88,8 +88,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import minimum_filter1d
 
-from common.config import BackgroundParams
+from common.config import BackgroundParams, FreeSpaceParams
 from services.background.surfaces import near_background_surface, receding_surfaces
 
 F64 = NDArray[np.float64]
@@ -276,13 +277,17 @@ def rebin_by_bearing(points: F64, n: int, angle_min: float, angle_increment: flo
 
 def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angle_min: float,
                   angle_increment: float, margin_m: float, sigma_prev: F64 | None = None,
-                  stable_sigma_m: float = math.inf, trig: tuple[F64, F64] | None = None) -> B:
+                  stable_sigma_m: float = math.inf, trig: tuple[F64, F64] | None = None,
+                  margin_bins: int = 0) -> B:
     """Which current readings lie where frame k-1 saw free space: the point of beam l, moved into the laser
     frame of k-1 (``delta`` = pose of laser k in laser k-1), is more than ``margin_m`` nearer than the
     background of k-1 on both beams whose bearings bracket it there. Points outside the field of view of k-1
     were not observed (False). With ``sigma_prev`` (σ per bin of k-1), a place counts as not seen free only
     where the surface there was stable (σ ≤ ``stable_sigma_m`` on one of the two beams); a changing surface
-    (a moving object in the background) does not hide motion."""
+    (a moving object in the background) does not hide motion. With ``margin_bins`` > 0 the place must have
+    been seen free on every beam within that many bins beside the two: the bearing of a point moved into k-1
+    is only as good as the motion estimate, and at a depth edge (a wall end, a door frame, a chair leg) one
+    bin too far is the far wall, "seen free", so the edge itself would read as occupation of free space."""
     n = r_back_prev.shape[0]
     cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
     c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
@@ -294,11 +299,21 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
     lo, hi = np.floor(f).astype(np.int64), np.ceil(f).astype(np.int64)
     inside = (lo >= 0) & (hi <= n - 1)
     lo, hi = np.minimum(np.maximum(lo, 0), n - 1), np.minimum(np.maximum(hi, 0), n - 1)
-    reach = np.minimum(r_back_prev[lo], r_back_prev[hi])
+    prev = r_back_prev
+    if margin_bins > 0:  # the nearest background within margin_bins of each bin (NaN: unknown, not a surface)
+        prev = minimum_filter1d(np.where(np.isfinite(prev), prev, np.inf), 2 * margin_bins + 1, mode="nearest")
+    reach = np.minimum(prev[lo], prev[hi])
     free = inside & (np.hypot(px, py) < reach - margin_m)
     if sigma_prev is not None:
         free |= inside & (np.minimum(sigma_prev[lo], sigma_prev[hi]) > stable_sigma_m)
     return free
+
+
+def bearing_margin_bins(config: FreeSpaceParams, rotation: float, angle_increment: float) -> int:
+    """Bins of bearing error allowed when asking whether frame k-1 saw a place free (:func:`observed_free`):
+    ``bearing_margin_deg`` plus ``bearing_margin_turn`` of this frame's rotation (rad), in beams."""
+    margin = math.radians(config.bearing_margin_deg) + config.bearing_margin_turn * abs(rotation)
+    return int(math.ceil(margin / abs(angle_increment) - 1e-9)) if margin > 0.0 else 0
 
 
 # --------------------------------------------------------------------------- eq. 4, 6
@@ -479,8 +494,13 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     frozen_mask = np.zeros(n, dtype=bool) if frozen is None else np.asarray(frozen, dtype=bool)
     unobserved = None
     if config.free_space.enabled:
+        # σ holds the bin's own history, and a turning laser sweeps each bin over other surfaces (at a depth
+        # edge, the near and the far one): then it says nothing of whether the surface there was stable
+        turning = abs(float(delta[2])) > math.radians(config.free_space.stable_sigma_max_turn_deg)
         unobserved = ~observed_free(r, bearings, delta, bg.r_back, bg.angle_min, bg.angle_increment,
-                                    config.attenuation.delta_m, sigma, config.free_space.reveal_stable_sigma_m, trig)
+                                    config.attenuation.delta_m, None if turning else sigma,
+                                    config.free_space.reveal_stable_sigma_m, trig,
+                                    bearing_margin_bins(config.free_space, float(delta[2]), bg.angle_increment))
         if config.free_space.near_surface_m > 0.0:
             surface = ~no_return & np.isfinite(r_prior)
             candidates = surface & (r < r_prior - config.attenuation.delta_m)

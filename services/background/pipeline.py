@@ -384,6 +384,8 @@ class BackgroundStage:
         pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
                                   else c.pose_uncertainty.odometry if from_odom
                                   else c.pose_uncertainty.constant_velocity)
+        if c.pose_uncertainty.measured and reg.icp_used:
+            pose_sigma = np.maximum(pose_sigma, measured_sigma(delta, guess, reg, src, from_odom))
         self.icp_fallbacks += int(reg.fallback)
         diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                     guess="odom" if from_odom else "constant_velocity")
@@ -483,6 +485,21 @@ def motion_sigma(delta: F64, model: MotionSigma) -> F64:
     """One σ of a frame-to-frame motion ``delta`` (x, y, θ) estimated by ``model``'s source: (m, rad)."""
     return np.array([model.floor_m + model.fraction * math.hypot(float(delta[0]), float(delta[1])),
                      math.radians(model.floor_deg) + model.fraction_rot * abs(float(delta[2]))])
+
+
+def measured_sigma(delta: F64, guess: F64, reg: RegistrationResult, points: F64, from_odometry: bool) -> F64:
+    """One σ of an ICP motion ``delta`` measured on the frame itself (``pose_uncertainty.measured``): with
+    odometry, how far ICP and the odometry motion ``guess`` disagree (translation, rotation; two estimates
+    that disagree by this much leave the better one at least this uncertain); without, ICP's own residual
+    (the RMS nearest-neighbour distance of its inliers), and that over the median range of the registered
+    points as a rotation."""
+    if from_odometry:
+        return np.array([math.hypot(float(delta[0] - guess[0]), float(delta[1] - guess[1])),
+                         abs(float(wrap_angle(float(delta[2] - guess[2]))))])
+    if not math.isfinite(reg.residual) or not len(points):
+        return np.zeros(2)
+    reach = float(np.median(np.hypot(points[:, 0], points[:, 1])))
+    return np.array([reg.residual, reg.residual / max(reach, 1e-3)])
 
 
 def _plain(v: Any) -> Any:

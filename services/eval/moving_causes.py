@@ -109,10 +109,12 @@ def near_edge(ranges: F64, reach: int = 2) -> NDArray[np.bool_]:
     return out
 
 
-def classify(stage: BackgroundStage, moving: NDArray[np.bool_], ranges: F64, candidates: NDArray[np.bool_],
-             truth_moving: NDArray[np.bool_] | None, attached: NDArray[np.bool_] | None = None) -> Counter[str]:
-    """One cause per candidate beam (module docstring)."""
-    out: Counter[str] = Counter()
+def beam_causes(stage: BackgroundStage, moving: NDArray[np.bool_], ranges: F64, candidates: NDArray[np.bool_],
+                truth_moving: NDArray[np.bool_] | None, attached: NDArray[np.bool_] | None = None
+                ) -> NDArray[np.int8]:
+    """The cause of each candidate moving beam as an index into ``CAUSES`` (−1: not a candidate moving
+    beam); the first that applies (module docstring)."""
+    out = np.full(moving.shape, -1, np.int8)
     fr = stage.last_frame
     idx = np.flatnonzero(candidates & moving)
     if not idx.size or fr is None or stage.map is None:
@@ -122,26 +124,34 @@ def classify(stage: BackgroundStage, moving: NDArray[np.bool_], ranges: F64, can
     inc = incidence_deg(clean, bearings)
     edge = near_edge(clean)
     tol = stage.config.attenuation.delta_m + fr.sigma
+    code = {c: np.int8(k) for k, c in enumerate(CAUSES)}
     for i in idx:
         if attached is not None and attached[i]:
-            out["attached"] += 1
+            out[i] = code["attached"]
         elif truth_moving is not None and not truth_moving[i]:
-            out["pose"] += 1
+            out[i] = code["pose"]
         elif not fr.moving[i]:
-            out["completed"] += 1
+            out[i] = code["completed"]
         elif fr.case[i] != CASE_NEARER:
-            out["receding"] += 1
+            out[i] = code["receding"]
         elif fr.r_prior[i] >= stage.map.max_range_m - 1e-6:
-            out["into_range"] += 1
+            out[i] = code["into_range"]
         elif edge[i]:
-            out["edge"] += 1
+            out[i] = code["edge"]
         elif inc[i] >= GRAZING_DEG:
-            out["grazing"] += 1
+            out[i] = code["grazing"]
         elif (fr.r_prior[i] - tol[i]) - clean[i] < MARGINAL_M:
-            out["marginal"] += 1
+            out[i] = code["marginal"]
         else:
-            out["other"] += 1
+            out[i] = code["other"]
     return out
+
+
+def classify(stage: BackgroundStage, moving: NDArray[np.bool_], ranges: F64, candidates: NDArray[np.bool_],
+             truth_moving: NDArray[np.bool_] | None, attached: NDArray[np.bool_] | None = None) -> Counter[str]:
+    """One cause per candidate beam (module docstring), counted."""
+    codes = beam_causes(stage, moving, ranges, candidates, truth_moving, attached)
+    return Counter(CAUSES[int(c)] for c in codes[codes >= 0])
 
 
 def _percentiles(v: list[float]) -> dict[str, float]:

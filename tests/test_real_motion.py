@@ -1,0 +1,81 @@
+"""Confirmed false tracks on a real moving robot (issue 20): the first 300 scans of ``mit-csail.clf.gz``
+(a SICK LMS on a robot with odometry on every scan, driving and turning through offices, few people).
+docs/evaluation.md, "False tracks on the moving real recordings", has what each confirmed false track was:
+depth edges (wall ends, door frames) and thin furniture legs, seen mostly while the robot turns."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from common.config import FreeSpaceParams
+from services.background.attenuation import bearing_margin_bins, observed_free
+from services.eval.chain import Chain
+from services.eval.run import source_params
+from services.eval.sources import open_source
+from tests.conftest import need_data
+
+FRAMES = 300
+TURNING_DEG_S = 10.0
+BACKGROUND_FIX = ("background.free_space.stable_sigma_max_turn_deg=0.5", "background.free_space.bearing_margin_deg=1")
+CONFIRMATION_FIX = ("background.pose_uncertainty.measured=true", "tracker.management.pose_error_sigmas=3")
+
+
+@functools.lru_cache(maxsize=4)
+def _run(sets: tuple[str, ...]) -> tuple[dict[int, tuple[float, float]], float]:
+    """Confirmed tracks of the first FRAMES scans → (the robot's mean turn rate from the track's birth to its
+    confirmation in °/s, 0), and the moving beams a scan."""
+    src = open_source(str(need_data("mit-csail.clf.gz")), robot="t", max_frames=FRAMES)
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    born: dict[int, tuple[float, float]] = {}
+    confirmed: dict[int, tuple[float, float]] = {}
+    moving = scans = 0
+    heading = 0.0
+    last = None
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        if out is None:
+            continue
+        scans += 1
+        moving += int(np.asarray(out.moving.moving).sum())
+        theta = float(out.moving.pose[2])
+        heading += 0.0 if last is None else math.remainder(theta - last, 2 * math.pi)
+        last = theta
+        for tid, c in zip(out.tracks.ids, out.tracks.confirmed, strict=True):
+            born.setdefault(int(tid), (f.stamp, heading))
+            if c and int(tid) not in confirmed:
+                t0, h0 = born[int(tid)]
+                confirmed[int(tid)] = (math.degrees(abs(heading - h0)) / max(f.stamp - t0, 1e-9), 0.0)
+    return confirmed, moving / scans
+
+
+def test_observed_free_allows_a_bearing_margin_at_a_depth_edge() -> None:
+    # a wall end at 2 m over bins 0–9, the far wall at 6 m beyond; a reading at 2 m on bin 10 (one bin past the
+    # end, where the estimated rotation puts the end) was seen free by k-1 without a margin, not with one
+    n, inc = 40, math.radians(0.5)
+    bearings = -0.5 * n * inc + inc * np.arange(n)
+    prev = np.where(np.arange(n) < 10, 2.0, 6.0)
+    ranges = np.full(n, 6.0)
+    ranges[10] = 2.0
+    plain = observed_free(ranges, bearings, np.zeros(3), prev, bearings[0], inc, 0.4)
+    margin = observed_free(ranges, bearings, np.zeros(3), prev, bearings[0], inc, 0.4, margin_bins=2)
+    assert plain[10] and not margin[10]
+    assert plain[20] == margin[20]  # far from the edge nothing changes (6 m is not nearer than 6 m − 0.4)
+    cfg = FreeSpaceParams(bearing_margin_deg=1.0, bearing_margin_turn=0.5)
+    assert bearing_margin_bins(cfg, 0.0, inc) == 2
+    assert bearing_margin_bins(cfg, math.radians(4.0), inc) == 6  # 1° + 0.5 × 4° = 3° = 6 bins of 0.5°
+
+
+@pytest.mark.parametrize("fix", [BACKGROUND_FIX, CONFIRMATION_FIX], ids=["background", "confirmation"])
+def test_static_structure_seen_from_a_turning_robot_is_not_confirmed(fix: tuple[str, ...]) -> None:
+    before, moving_before = _run(())
+    after, moving_after = _run(fix)
+    turning_before = sum(rate >= TURNING_DEG_S for rate, _ in before.values())
+    turning_after = sum(rate >= TURNING_DEG_S for rate, _ in after.values())
+    print(f"{fix}: confirmed {len(before)} -> {len(after)}, while turning {turning_before} -> {turning_after}, "
+          f"moving beams a scan {moving_before:.2f} -> {moving_after:.2f}")
+    assert len(before) >= 15 and turning_before >= 8
+    assert len(after) <= 6 and turning_after <= 5
