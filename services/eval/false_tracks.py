@@ -153,7 +153,7 @@ def diagnose(source: str, *, gate: float = 0.5, frames: int | None = None, prese
         causes = beam_causes(chain.background, mv, ranges, cand, tm)
         bg = chain.background
         ok = (ranges > 0) & (ranges < bg.max_range_m) & np.isfinite(ranges)
-        bearings = f.scan.angle_min + f.scan.angle_increment * np.arange(mv.size)
+        bearings = np.asarray(f.scan.angle_min + f.scan.angle_increment * np.arange(mv.size), dtype=np.float64)
         st = np.asarray(out.tracks.state, float).reshape(-1, 5)
         odom = bg._last_odom
         ps = out.moving.pose_sigma
