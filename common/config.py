@@ -275,9 +275,10 @@ class PoseUncertaintyParams(_Table):
     icp: MotionSigma = MotionSigma()
     odometry: MotionSigma = MotionSigma(floor_m=0.02, fraction=0.05, floor_deg=0.5, fraction_rot=0.05)
     constant_velocity: MotionSigma = MotionSigma(floor_m=0.05, fraction=0.5, floor_deg=1.0, fraction_rot=0.5)
-    measured: bool = Field(False, description="an ICP motion is at least as uncertain as the frame itself says: "
-                                              "its disagreement with odometry, or without odometry ICP's residual "
-                                              "(background/pipeline.py, measured_sigma)")
+    measured: bool = Field(True, description="an ICP motion is at least as uncertain as the frame itself says: "
+                                             "its disagreement with odometry, or without odometry ICP's residual "
+                                             "(background/pipeline.py, measured_sigma); a constant-velocity "
+                                             "guess (no ICP, no odometry) has no measured σ and is not judged")
 
 
 class OdometryParams(_Table):
@@ -620,7 +621,7 @@ class ManagementParams(_Table):
     # people walk at 0.5–1.5 m/s, the paper's robots at up to 0.3 m/s
     min_speed: float = Field(0.1, ge=0, le=100, description="m/s")
     max_speed: float = Field(3.0, gt=0, le=100, description="m/s")
-    pose_error_sigmas: float = Field(0.0, ge=0, le=100, description="a track is confirmed only when its net motion "
+    pose_error_sigmas: float = Field(3.0, ge=0, le=100, description="a track is confirmed only when its net motion "
                                                                     "exceeds this many σ of the apparent motion the "
                                                                     "robot's pose errors give a static object "
                                                                     "(0 = off)")

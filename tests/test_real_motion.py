@@ -21,7 +21,8 @@ from tests.conftest import need_data
 FRAMES = 300
 TURNING_DEG_S = 10.0
 BACKGROUND_FIX = ("background.free_space.stable_sigma_max_turn_deg=0.5", "background.free_space.bearing_margin_deg=1")
-CONFIRMATION_FIX = ("background.pose_uncertainty.measured=true", "tracker.management.pose_error_sigmas=3")
+CONFIRMATION_FIX = ("background.pose_uncertainty.measured=true", "tracker.management.pose_error_sigmas=3")  # default
+WITHOUT = ("background.pose_uncertainty.measured=false", "tracker.management.pose_error_sigmas=0")  # neither fix
 
 
 @functools.lru_cache(maxsize=4)
@@ -71,11 +72,33 @@ def test_observed_free_allows_a_bearing_margin_at_a_depth_edge() -> None:
 
 @pytest.mark.parametrize("fix", [BACKGROUND_FIX, CONFIRMATION_FIX], ids=["background", "confirmation"])
 def test_static_structure_seen_from_a_turning_robot_is_not_confirmed(fix: tuple[str, ...]) -> None:
-    before, moving_before = _run(())
-    after, moving_after = _run(fix)
+    before, moving_before = _run(WITHOUT)
+    after, moving_after = _run(WITHOUT + fix)
     turning_before = sum(rate >= TURNING_DEG_S for rate, _ in before.values())
     turning_after = sum(rate >= TURNING_DEG_S for rate, _ in after.values())
     print(f"{fix}: confirmed {len(before)} -> {len(after)}, while turning {turning_before} -> {turning_after}, "
           f"moving beams a scan {moving_before:.2f} -> {moving_after:.2f}")
     assert len(before) >= 15 and turning_before >= 8
     assert len(after) <= 6 and turning_after <= 5
+
+
+def test_a_blind_constant_velocity_guess_has_no_measured_pose_error() -> None:
+    # leigh_person_following (no odometry, ICP short of points in about half its scans): with the measured σ
+    # (default) a frame whose motion is the damped last one carries σ unknown (zeros), so the confirmation
+    # rule against pose error does not judge it; the constant-velocity model would give it 5 cm and more
+    src = open_source(str(need_data("leigh_person_following_outdoor_1.npz")), robot="t", max_frames=150)
+
+    def sigmas(sets: tuple[str, ...]) -> tuple[list[float], list[float]]:
+        chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+        blind, icp = [], []
+        for f in src.frames:
+            out = chain.step(f.scan, f.odom)
+            if out is not None and out.moving.seq > 0:
+                (icp if out.moving.icp_used else blind).append(float(np.max(out.moving.pose_sigma)))
+        return blind, icp
+
+    blind, icp = sigmas(())
+    assert len(blind) >= 20 and max(blind) == 0.0
+    assert len(icp) >= 20 and min(icp) >= 0.01  # the ICP model's floor, or what the frame measured
+    blind_model, _ = sigmas(("background.pose_uncertainty.measured=false",))
+    assert len(blind_model) >= 20 and min(blind_model) >= 0.05

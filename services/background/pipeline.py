@@ -384,8 +384,13 @@ class BackgroundStage:
         pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
                                   else c.pose_uncertainty.odometry if from_odom
                                   else c.pose_uncertainty.constant_velocity)
-        if c.pose_uncertainty.measured and reg.icp_used:
-            pose_sigma = np.maximum(pose_sigma, measured_sigma(delta, guess, reg, src, from_odom))
+        if c.pose_uncertainty.measured:
+            # σ as measured on the frame: an ICP motion at least its disagreement with the guess (or its
+            # residual); odometry alone its model; a blind constant-velocity guess (no ICP, no odometry) has
+            # nothing that measures it, so its σ is unknown (zeros, as the tracker reads an absent σ) and
+            # the confirmation rule against pose error does not judge that frame
+            pose_sigma = (np.maximum(pose_sigma, measured_sigma(delta, guess, reg, src, from_odom)) if reg.icp_used
+                          else pose_sigma if from_odom else np.zeros(2))
         self.icp_fallbacks += int(reg.fallback)
         diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                     guess="odom" if from_odom else "constant_velocity")
