@@ -173,7 +173,9 @@ def test_views_converge_within_5_s_of_a_restart_and_no_learned_category_is_lost(
     run.procs.wait_for(run.views_agree, back + CONVERGE_S - time.monotonic(),
                        "within 5 s of the restart the same fleet view on both robots")
     converged = time.monotonic()
-    assert run.frame("r1") > frame_before, "the run went on: r1 kept scanning through the restart"
+    # the sim's frame comes in its stats, once a second: a restart that converges sooner is not yet in them
+    run.procs.wait_for(lambda: run.frame("r1") > frame_before, 3.0, "the run went on: r1 kept scanning through "
+                       "the restart")
 
     after = {r: w.latest_model(r) for r in ("r1", "r2")}
     for r in ("r1", "r2"):
