@@ -129,16 +129,8 @@ def diagnose(source: str, *, gate: float = 0.5, frames: int | None = None, prese
     log = RunLog(funnel_gate_m=gate)
     recs: list[FrameRecord] = []
     lives: dict[int, TrackLife] = {}
-    prev_true: F64 | None = None
     for f in src.frames:
-        truth_moving = None
-        if oracle is not None:
-            tp = np.asarray(f.true_pose, float)
-            oracle.true_delta = np.zeros(3) if prev_true is None else relative(prev_true, tp)
-            for o in f.odom:
-                oracle.on_odom(o)
-            truth_moving = oracle.on_scan(f.scan)
-            prev_true = tp
+        truth_moving = None if oracle is None else oracle.see(f)
         out = chain.step(f.scan, f.odom)
         if out is None:
             continue

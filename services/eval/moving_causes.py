@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from common import schema
 from common.config import add_params_arguments, load_params
 from common.geometry import relative, wrap_angle
 from services.background.attenuation import CASE_NEARER, beam_bearings
@@ -66,6 +67,16 @@ class TrueMotionStage(BackgroundStage):
     """The background stage with the true frame-to-frame motion (``true_delta``, set before each scan)."""
 
     true_delta: F64 = np.zeros(3)
+    _true_pose: F64 | None = None
+
+    def see(self, frame: Any) -> schema.Moving | None:
+        """One frame of a source with true poses: its true motion since the frame before, its odometry, its scan."""
+        tp = np.asarray(frame.true_pose, float)
+        self.true_delta = np.zeros(3) if self._true_pose is None else relative(self._true_pose, tp)
+        self._true_pose = tp
+        for o in frame.odom:
+            self.on_odom(o)
+        return self.on_scan(frame.scan)
 
     def _register(self, scan: ScanReading, odom: F64 | None, diag: dict[str, Any]
                   ) -> tuple[F64, RegistrationResult, F64]:
@@ -184,11 +195,7 @@ def diagnose(source: str, *, frames: int | None = None, preset: str | None = Non
     seen: dict[str, list[float]] = {"false": [], "target": []}
     for f in src.frames:
         if oracle is not None:
-            tp = np.asarray(f.true_pose, float)
-            oracle.true_delta = np.zeros(3) if prev_true is None else relative(prev_true, tp)
-            for o in f.odom:
-                oracle.on_odom(o)
-            truth_moving = oracle.on_scan(f.scan)
+            truth_moving = oracle.see(f)
         odom_before = chain.background._last_odom
         out = chain.step(f.scan, f.odom)
         if out is None:
