@@ -37,11 +37,8 @@ from numpy.typing import NDArray
 
 from common.config import add_params_arguments, load_params
 from common.geometry import inverse, relative, transform_points
-from services.eval.chain import Chain
-from services.eval.moving_causes import CAUSES, EDGE_M, GRAZING_DEG, TrueMotionStage, beam_causes, incidence_deg
-from services.eval.run import source_params
+from services.eval.moving_causes import CAUSES, EDGE_M, GRAZING_DEG, beam_causes, incidence_deg, open_diagnostic
 from services.eval.scoring import RunLog, ScoringConfig, clear_mot
-from services.eval.sources import open_source
 
 F64 = NDArray[np.float64]
 
@@ -121,11 +118,8 @@ def apparent_displacement(p: F64, est_b: F64, est_c: F64, ref_b: F64, ref_c: F64
 def diagnose(source: str, *, gate: float = 0.5, frames: int | None = None, preset: str | None = None,
              sets: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run SOURCE and describe its confirmed false tracks (module docstring)."""
-    src = open_source(source, robot="diag", max_frames=frames)
-    params = source_params(src, preset=preset, sets=sets)
-    chain = Chain("diag", params, through_wire=False)
-    has_truth = all(f.true_pose is not None for f in src.frames)
-    oracle = TrueMotionStage(params) if has_truth else None
+    src, params, chain, oracle = open_diagnostic(source, frames=frames, preset=preset, sets=sets)
+    has_truth = oracle is not None
     log = RunLog(funnel_gate_m=gate)
     recs: list[FrameRecord] = []
     lives: dict[int, TrackLife] = {}

@@ -43,14 +43,14 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from common import schema
-from common.config import add_params_arguments, load_params
+from common.config import Params, add_params_arguments, load_params
 from common.geometry import relative, wrap_angle
 from services.background.attenuation import CASE_NEARER, beam_bearings
 from services.background.pipeline import BackgroundStage, ScanReading
 from services.background.registration import RegistrationResult
 from services.eval.chain import Chain
 from services.eval.run import source_params
-from services.eval.sources import open_source
+from services.eval.sources import Source, open_source
 
 F64 = NDArray[np.float64]
 
@@ -173,14 +173,21 @@ def _percentiles(v: list[float]) -> dict[str, float]:
             "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+def open_diagnostic(source: str, *, frames: int | None, preset: str | None, sets: tuple[str, ...]
+                    ) -> tuple[Source, Params, Chain, TrueMotionStage | None]:
+    """SOURCE opened for a diagnostic: its parameters, the in-process chain, and beside it, where every frame
+    knows the laser's true pose, a background stage fed the true motion (:meth:`TrueMotionStage.see`)."""
+    src = open_source(source, robot="diag", max_frames=frames)
+    params = source_params(src, preset=preset, sets=sets)
+    has_truth = all(f.true_pose is not None for f in src.frames)
+    return src, params, Chain("diag", params, through_wire=False), TrueMotionStage(params) if has_truth else None
+
+
 def diagnose(source: str, *, frames: int | None = None, preset: str | None = None,
              sets: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run SOURCE and count its false moving beams by cause (module docstring)."""
-    src = open_source(source, robot="diag", max_frames=frames)
-    params = source_params(src, preset=preset, sets=sets)
-    chain = Chain("diag", params, through_wire=False)
-    has_truth = all(f.true_pose is not None for f in src.frames)
-    oracle = TrueMotionStage(params) if has_truth else None
+    src, params, chain, oracle = open_diagnostic(source, frames=frames, preset=preset, sets=sets)
+    has_truth = oracle is not None
     causes: Counter[str] = Counter()
     static_beams = 0
     scans = 0
