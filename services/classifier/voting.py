@@ -104,9 +104,7 @@ def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDA
     familiar = np.asarray(dominant, dtype=bool) & known & (bc >= familiar_belief)
     static = np.zeros(c.shape, dtype=bool)
     if motion is not None and motion_cfg is not None and b.size:
-        record = np.asarray(motion, dtype=float).reshape(-1, 2)[:b.size]
-        if len(record) < b.size:
-            record = np.concatenate([record, np.zeros((b.size - len(record), 2))])
+        record = _record(motion, b.size)
         static = voted & seen_static(record, motion_cfg)[at]
         if motion_cfg.moving_is_familiar:
             familiar |= voted & seen_moving(record, motion_cfg)[at] & (bc >= familiar_belief)
@@ -116,6 +114,13 @@ def category_evidence(votes: F64, categories: NDArray[np.integer], dominant: NDA
     out[static] = STATIC
     out[immature] = UNFAMILIAR
     return out
+
+
+def _record(motion: F64 | None, c: int) -> F64:
+    """The (c, 2) motion record of the c categories of a vector: ``motion`` cut or padded with empty rows
+    (a category the record does not cover yet is not counted), zeros for None."""
+    record = np.zeros((0, 2)) if motion is None else np.asarray(motion, dtype=float).reshape(-1, 2)[:c]
+    return record if len(record) == c else np.concatenate([record, np.zeros((c - len(record), 2))])
 
 
 def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[np.integer],
@@ -134,9 +139,7 @@ def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[n
     known = (c >= 0) & (c < b.size)
     at = np.where(known, c, 0)
     theirs = known & fleet[at]
-    record = np.zeros((b.size, 2)) if motion is None else np.asarray(motion, dtype=float).reshape(-1, 2)[:b.size]
-    if len(record) < b.size:
-        record = np.concatenate([record, np.zeros((b.size - len(record), 2))])
+    record = _record(motion, b.size)
     counted, share = decided(record, motion_cfg), moving_share(record)
     moving = counted & (share >= cfg.moving_share) & (record[:, MOVING] >= cfg.min_moving) & (b >= cfg.moving_belief)
     static = counted & (share < cfg.static_share)
