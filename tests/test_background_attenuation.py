@@ -460,11 +460,9 @@ def test_free_standing_is_a_compact_surface_in_front_of_what_is_behind_it():
 # --------------------------------------------------------------------------- the last free range
 
 
-def _stand_then_lose_track(cfg: BackgroundParams, proved: bool = True, leave: bool = False
-                           ) -> tuple[list[int], BackgroundMap]:
-    """A wall at 6 m; a target comes and stands at 2 m in beams 18–21, verified (frozen) for 20 scans, then
-    its track is lost: 100 scans (8 s at 12.5 Hz) without a verified target. ``proved``: its track had
-    travelled far enough. Moving beams of the target per unverified scan."""
+def _stood_verified(cfg: BackgroundParams, proved: bool = True) -> tuple[BackgroundMap, np.ndarray, np.ndarray]:
+    """A wall at 6 m (10 scans); a target comes and stands at 2 m in beams 18–21, verified (frozen) for 20
+    scans, always moving. ``proved``: its track had travelled far enough. The map, the wall and the scan."""
     n = 40
     base = np.full(n, 6.0)
     scan = base.copy()
@@ -476,6 +474,13 @@ def _stand_then_lose_track(cfg: BackgroundParams, proved: bool = True, leave: bo
     for _ in range(20):
         bg, res = attenuate_background(bg, scan, np.zeros(3), cfg, frozen, proved=frozen & proved)
         assert res.moving[18:22].all()
+    return bg, base, scan
+
+
+def _stand_then_lose_track(cfg: BackgroundParams, proved: bool = True) -> tuple[list[int], BackgroundMap]:
+    """:func:`_stood_verified`, then its track is lost: 100 scans (8 s at 12.5 Hz) without a verified target.
+    Moving beams of the target per unverified scan."""
+    bg, _, scan = _stood_verified(cfg, proved)
     counts = []
     for _ in range(100):
         bg, res = attenuate_background(bg, scan, np.zeros(3), cfg)
@@ -511,17 +516,8 @@ def test_the_free_range_expires_and_is_forgotten_when_the_space_behind_is_seen_a
     counts, _ = _stand_then_lose_track(bg_params({"verified.free_range_frames": 50}))
     assert counts[:69] == [4] * 69 and counts[70:] == [0] * 30
     cfg = bg_params({"verified.free_range_frames": 1000})
-    n = 40
-    base = np.full(n, 6.0)
     for box_range, leave in ((2.0, True), (4.0, False)):
-        scan = base.copy()
-        scan[18:22] = 2.0
-        frozen = occlusion_mask(np.array([[17, 22]]), n)
-        bg = initialise_background(base, AMIN, INC, MAX_RANGE, cfg)
-        for _ in range(10):
-            bg, _ = attenuate_background(bg, base, np.zeros(3), cfg)
-        for _ in range(20):
-            bg, _ = attenuate_background(bg, scan, np.zeros(3), cfg, frozen, proved=frozen)
+        bg, base, _ = _stood_verified(cfg)
         if leave:
             bg, res = attenuate_background(bg, base, np.zeros(3), cfg)  # the target left
             assert not res.moving.any() and bg.free_range is not None and np.isnan(bg.free_range).all()
