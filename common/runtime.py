@@ -464,13 +464,16 @@ class Service:
 
     def run(self, until: Callable[[], bool] | None = None) -> None:
         """Dispatch samples and timers until SIGTERM/SIGINT, :meth:`stop` or ``until()`` is true."""
-        if threading.current_thread() is threading.main_thread():
+        owns_process = threading.current_thread() is threading.main_thread()
+        if owns_process:
             self.install_signal_handlers()
-        if self.limits.gc_freeze:
+        if self.limits.gc_freeze and owns_process:
             # Everything allocated so far (imports, the parameter tree, the stages' tables) lives as long as
             # the process: collected once now and left out of every later collection, so that a full
             # collection during the stream only walks what the frames allocate, not the whole heap (a full
-            # collection of a service's start-up heap pauses for tens of ms: docs/performance.md).
+            # collection of a service's start-up heap pauses for tens of ms: docs/performance.md). Only a
+            # service that owns its process does it: one run in a thread of another program (a test, an
+            # embedding) must not freeze that program's heap.
             gc.collect()
             gc.freeze()
             self._gc_pauses.clear()  # that collection was before the service took any sample

@@ -93,19 +93,32 @@ def test_stats_carry_each_inputs_handler_time_and_each_publishers_put_time(route
 
 def test_a_running_service_leaves_its_start_up_heap_out_of_later_collections(router: Router) -> None:
     import gc
+    import signal
 
-    gc.unfreeze()
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     settings = ZenohSettings(mode="client", connect=[router.endpoint])
-    with Service("tracker", robot=ROBOT, settings=settings) as svc:
-        assert gc.get_freeze_count() == 0
-        worker = threading.Thread(target=svc.run, kwargs={"until": lambda: gc.get_freeze_count() > 0},
-                                  daemon=True)
-        worker.start()
-        worker.join(timeout=10.0)
-        frozen = gc.get_freeze_count()
-    gc.unfreeze()
-    assert frozen > 1000  # the start-up objects (modules, the parameter tree, …) are out of the collector's way
-    with Service("tracker", robot=ROBOT, settings=settings,
-                 params=Params().with_overrides({"limits.gc_freeze": False})) as svc:
-        svc.run(until=lambda: True)
-        assert gc.get_freeze_count() == 0
+    try:
+        gc.unfreeze()
+        with Service("tracker", robot=ROBOT, settings=settings) as svc:  # on the main thread: owns the process
+            deadline = time.monotonic() + 10.0
+            svc.run(until=lambda: gc.get_freeze_count() > 0 or time.monotonic() > deadline)
+            frozen = gc.get_freeze_count()
+        gc.unfreeze()
+        assert frozen > 1000  # the start-up objects (modules, the parameter tree, …) are out of the collector's way
+        with Service("tracker", robot=ROBOT, settings=settings,
+                     params=Params().with_overrides({"limits.gc_freeze": False})) as svc:
+            svc.run(until=lambda: True)
+            assert gc.get_freeze_count() == 0
+        # run in a thread of another program (a test, an embedding): that program's heap is not frozen
+        with Service("tracker", robot=ROBOT, settings=settings) as svc:
+            ran = threading.Event()
+            worker = threading.Thread(target=svc.run, daemon=True,
+                                      kwargs={"until": lambda: ran.set() or ran.is_set()})
+            worker.start()
+            worker.join(timeout=10.0)
+            assert ran.is_set() and not worker.is_alive()
+            assert gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
