@@ -163,6 +163,11 @@ class AttachedParams(_Table):
     min_motion_m: float = Field(0.3, ge=0, le=100, description="only while the laser moved this far over the "
                                                                "window ...")
     min_turn_deg: float = Field(15.0, ge=0, le=360, description="... or turned this much")
+    hold: bool = Field(True, description="a beam found attached keeps that range for the rest of the run, and "
+                                          "every return of it at or nearer than that range is attached: the "
+                                          "robot's body does not leave, and a beam at its edge flickers between "
+                                          "the body and what lies beyond (False: attached only while the beam "
+                                          "keeps the range it was found at)")
 
 
 class SlowApproachParams(_Table):

@@ -118,6 +118,38 @@ def test_the_robot_body_seen_by_a_real_moving_robot_is_not_moving() -> None:
     assert total_with < total_without
 
 
+def _moving_on_the_body_edges(hold: bool) -> tuple[int, int]:
+    """leigh_negative_2_left_scan, scans 40–299 (after the filter's first window): the moving beams on the
+    edges of the robot's body, where a beam flickers between the body and the room beyond it (beams 12–16,
+    the base 0.12 m away, on it in 75–99 % of the scans; beams 756–763, a part 0.72 m away, in 77–89 %), and
+    all moving beams."""
+    from services.driver.recordings import read_recording, record_to_scan
+    from tests.conftest import need_data
+
+    rec = read_recording(need_data("leigh_negative_2_left_scan.npz"))
+    stage = BackgroundStage(Params.model_validate({"scanner": {"max_range_m": 11.0},
+                                                   "background": {"attached": {"hold": hold}}}))
+    edges = total = 0
+    for k, s in enumerate(rec.scans[:300]):
+        out = stage.on_scan(record_to_scan(s, robot="r", seq=k))
+        assert out is not None
+        if k >= 40:
+            edges += int(out.moving[12:17].sum()) + int(out.moving[756:764].sum())
+            total += int(out.moving.sum())
+    return edges, total
+
+
+def test_the_edge_of_the_robot_body_stays_attached_while_it_flickers() -> None:
+    """Without ``attached.hold`` an edge beam loses its attached range the first time it sees past the body,
+    and the next return on the body is nearer than the room it just saw: moving, and confirmed as a track
+    beside the laser (13 of augment_leigh_negative_2's 40 false tracks sat 0.12 or 0.72 m from it)."""
+    edges_without, total_without = _moving_on_the_body_edges(False)
+    edges_with, total_with = _moving_on_the_body_edges(True)
+    assert edges_without >= 300, edges_without  # 465 (scans 40–299)
+    assert edges_with * 20 < edges_without, edges_with  # 6
+    assert total_with < total_without
+
+
 # --------------------------------------------------------------------------- grazing surfaces
 
 

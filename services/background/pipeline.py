@@ -419,9 +419,21 @@ class BackgroundStage:
                                               >= math.radians(a.min_turn_deg)):
             found = attached_returns(np.stack(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
                                      a.max_range_m)
-            self._attached_range = np.where(found, scan.clean, self._attached_range)
+            if a.hold:
+                if frozen is not None:
+                    found &= ~frozen  # a verified target is not learned as the robot's body
+                self._attached_range = np.where(found, np.fmax(scan.clean, self._attached_range),
+                                                self._attached_range)
+            else:
+                self._attached_range = np.where(found, scan.clean, self._attached_range)
         with np.errstate(invalid="ignore"):
-            attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m  # False for NaN
+            if a.hold:  # nothing can be nearer than the body in its beam: the body, or a mixed pixel at its edge
+                attached = scan.clean <= self._attached_range + a.tolerance_m  # False for NaN
+            else:
+                attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m
+        if a.hold:
+            diag["attached"] = int(attached.sum())
+            return attached if never is None else never | attached
         if frozen is not None:
             attached &= ~frozen
         self._attached_range = np.where(attached, self._attached_range, np.nan)
