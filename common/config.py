@@ -66,6 +66,12 @@ class ScannerParams(_Table):
     mount_y_m: float = Field(0.0, ge=-100, le=100, description="laser position on the base, y (m)")
     mount_yaw_deg: float = Field(0.0, ge=-360, le=360, description="laser heading on the base (°)")
     upside_down: bool = Field(False, description="mounted upside down: beam order reversed, angles negated")
+    deskew: bool = Field(False, description="the beams of one scan are measured one after the other, by a "
+                                            "mirror that turns once per scan (1/rate_hz): eq. 2 moves each "
+                                            "bin with the motion between its own measuring times where the "
+                                            "velocity changes, and eq. 5 places each moving beam from the "
+                                            "laser's pose at its time (services/background/deskew.py). Off: "
+                                            "the scan is taken at once (docs/evaluation.md has what it does)")
 
     @property
     def scan_period_s(self) -> float:

@@ -218,10 +218,18 @@ def propagate_background(r_back: F64, bearings: F64, delta: F64,
     ``R = R(θ)ᵀ`` and ``T = -R(θ)ᵀ t``. ``trig`` = (cos φ, sin φ) if already known.
     """
     cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
-    c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
-    px = r_back * cos_b - float(delta[0])
-    py = r_back * sin_b - float(delta[1])
+    c, s, dx, dy = _motion_terms(delta)
+    px = r_back * cos_b - dx
+    py = r_back * sin_b - dy
     return np.stack([c * px + s * py, -s * px + c * py], axis=-1)
+
+
+def _motion_terms(delta: F64) -> tuple[F64 | float, F64 | float, F64 | float, F64 | float]:
+    """cos θ, sin θ, x, y of a motion (3,), or of one motion per bin (n, 3) (deskew.py, ``bin_motion``)."""
+    d = np.asarray(delta, dtype=np.float64)
+    if d.ndim == 1:
+        return math.cos(float(d[2])), math.sin(float(d[2])), float(d[0]), float(d[1])
+    return np.cos(d[:, 2]), np.sin(d[:, 2]), d[:, 0], d[:, 1]
 
 
 def rebin_by_bearing(points: F64, n: int, angle_min: float, angle_increment: float,
@@ -290,9 +298,9 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
     bin too far is the far wall, "seen free", so the edge itself would read as occupation of free space."""
     n = r_back_prev.shape[0]
     cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
-    c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+    c, s, dx, dy = _motion_terms(delta)
     x, y = ranges * cos_b, ranges * sin_b
-    px, py = c * x - s * y + float(delta[0]), s * x + c * y + float(delta[1])
+    px, py = c * x - s * y + dx, s * x + c * y + dy
     f = _fractional_bin(px, py, angle_min, angle_increment, n)
     near = np.rint(f)
     f = np.where(np.abs(f - near) < 1e-6, near, f)  # on a beam (up to rounding): that beam alone
@@ -453,13 +461,16 @@ def initialise_background(ranges: NDArray[np.floating], angle_min: float, angle_
 
 def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta: F64,
                          config: BackgroundParams, frozen: B | None = None,
-                         veil: B | None = None, proved: B | None = None) -> tuple[BackgroundMap, FrameResult]:
+                         veil: B | None = None, proved: B | None = None,
+                         bin_delta: F64 | None = None) -> tuple[BackgroundMap, FrameResult]:
     """One frame of section I.B–C on map ``bg`` (frame k-1) with the scan ``ranges`` of frame k (raw: NaN,
     inf, ≤ 0 or beyond ``max_range_m`` are no return), taken after the laser moved by ``delta`` (pose of
     laser k in laser k-1). ``frozen`` (n,) marks bins occluded by verified targets. ``veil`` (n,) marks
     veiling points (scan_filters.py), never moving: where such a reading is nearer than the background, the
     bin keeps its range and weight. ``proved`` (n,) the frozen bins whose place is remembered (module
-    docstring, "The last free range"; None: all frozen bins). Returns the map of frame k and what the frame found."""
+    docstring, "The last free range"; None: all frozen bins). ``bin_delta`` (n, 3): eq. 2's motion per bin
+    where the beams of a scan are measured over its sweep (deskew.py; None: ``delta`` for every bin). Returns
+    the map of frame k and what the frame found."""
     n = bg.n
     raw = np.asarray(ranges, dtype=np.float64)
     if raw.shape != (n,):
@@ -474,7 +485,8 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     bearings, cos_b, sin_b = bg.trig
     trig = (cos_b, sin_b)
     # eq. 2 then eq. 3; weights travel with the background point they belong to
-    moved = propagate_background(bg.r_back, bearings, delta, trig)
+    per_bin = delta if bin_delta is None else bin_delta
+    moved = propagate_background(bg.r_back, bearings, per_bin, trig)
     r_prior, source = rebin_by_bearing(moved, n, bg.angle_min, bg.angle_increment, max_range_m,
                                        config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
     w_prior = np.where(source >= 0, bg.weight[source], config.attenuation.w_init).astype(np.int32)
@@ -497,7 +509,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         # σ holds the bin's own history, and a turning laser sweeps each bin over other surfaces (at a depth
         # edge, the near and the far one): then it says nothing of whether the surface there was stable
         turning = abs(float(delta[2])) > math.radians(config.free_space.stable_sigma_max_turn_deg)
-        unobserved = ~observed_free(r, bearings, delta, bg.r_back, bg.angle_min, bg.angle_increment,
+        unobserved = ~observed_free(r, bearings, per_bin, bg.r_back, bg.angle_min, bg.angle_increment,
                                     config.attenuation.delta_m, None if turning else sigma,
                                     config.free_space.reveal_stable_sigma_m, trig,
                                     bearing_margin_bins(config.free_space, float(delta[2]), bg.angle_increment))
@@ -558,11 +570,20 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
 # --------------------------------------------------------------------------- eq. 5
 
 
-def moving_points(ranges: F64, bearings: F64, moving: B, pose: F64) -> tuple[F64, I32]:
-    """eq. 5: the points of the moving beams in absolute coordinates, for the laser pose (x_R, y_R, θ_R).
-    Returns points (s, 2) and their beam indices (s,)."""
+def moving_points(ranges: F64, bearings: F64, moving: B, pose: F64,
+                  beam_pose: F64 | None = None) -> tuple[F64, I32]:
+    """eq. 5: the points of the moving beams in absolute coordinates, for the laser pose (x_R, y_R, θ_R);
+    with ``beam_pose`` (n, 3), each beam from the laser's pose at its own time, in the frame of ``pose``
+    (deskew.py). Returns points (s, 2) and their beam indices (s,)."""
     beams = np.flatnonzero(moving).astype(np.int32)
     r = np.asarray(ranges, dtype=np.float64)[beams]
-    a = bearings[beams] + float(pose[2])
-    pts = np.stack([r * np.cos(a) + float(pose[0]), r * np.sin(a) + float(pose[1])], axis=-1)
+    if beam_pose is None:
+        a = bearings[beams] + float(pose[2])
+        pts = np.stack([r * np.cos(a) + float(pose[0]), r * np.sin(a) + float(pose[1])], axis=-1)
+        return pts.reshape(-1, 2), beams
+    q = np.asarray(beam_pose, dtype=np.float64)[beams]
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    ox, oy = float(pose[0]) + c * q[:, 0] - s * q[:, 1], float(pose[1]) + s * q[:, 0] + c * q[:, 1]
+    a = bearings[beams] + float(pose[2]) + q[:, 2]
+    pts = np.stack([r * np.cos(a) + ox, r * np.sin(a) + oy], axis=-1)
     return pts.reshape(-1, 2), beams

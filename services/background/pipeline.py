@@ -55,6 +55,7 @@ from services.background.attenuation import (
     occlusion_mask,
     returns_mask,
 )
+from services.background.deskew import beam_ages, beam_poses, beam_time_s, bin_motion
 from services.background.registration import FrameRegistration, RegistrationResult
 from services.background.scan_filters import attached_returns, fill_dropouts, veiling_points
 from services.background.surfaces import complete_verified
@@ -178,6 +179,7 @@ class BackgroundStage:
         self.order = ScanOrder(self.params.limits.max_late_frames)
         self._last_odom: F64 | None = None
         self._last_delta = np.zeros(3)
+        self._last_dt = math.nan  # seconds of the frame Δ_{k-1} (NaN: none since the map started)
         self._verified: tuple[int, NDArray[np.int32]] | None = None
         #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame, per span: its track
         #: travelled ``free_range_min_travel_m``) of recent Verifieds
@@ -252,6 +254,7 @@ class BackgroundStage:
         self.registration.reset()
         self._last_odom = None
         self._last_delta = np.zeros(3)
+        self._last_dt = math.nan
         self._verified = None
         self._occluded = []
         self._headings = {}
@@ -284,10 +287,12 @@ class BackgroundStage:
         diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
                                 "icp_reason": "", "valid": int(scan.valid.sum())}
         reason = self._reset_reason(msg, scan.n, scan.max_range)
+        beam_pose = None
         if reason:
             moving, reg, pose_sigma = self._start_map(msg, scan, odom, reason), None, np.zeros(2)
             diag["reset"] = reason
         else:
+            timing = self._timing(msg, scan.n)
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
@@ -296,10 +301,14 @@ class BackgroundStage:
             if self.config.verified.free_range_frames > 0:  # none proved unless a Verified says so
                 proved = self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
                 proved = np.zeros(scan.n, dtype=bool) if proved is None else proved
-            moving = self._attenuate(scan, delta, frozen, never, diag, proved)
+            skew = self._skew(delta, timing)
+            moving = self._attenuate(scan, delta, frozen, never, diag, proved,
+                                     None if skew is None else skew[0])
+            beam_pose = None if skew is None else skew[1]
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
+            self._last_dt = float(msg.stamp - self._last_stamp)
         self._recent.append(scan.clean)
         del self._recent[:-self.config.attached.window]
         self._last_odom = odom
@@ -309,7 +318,7 @@ class BackgroundStage:
         self._headings[int(msg.seq)] = float(self.pose[2])
         if len(self._headings) > max(self.config.verified.freeze_hold_frames, 1) + 4:
             del self._headings[min(self._headings)]
-        pts, beams = moving_points(scan.ranges, scan.bearings, moving, self.pose)
+        pts, beams = moving_points(scan.ranges, scan.bearings, moving, self.pose, beam_pose)
         diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)
         return schema.Moving(
             robot=msg.robot, seq=msg.seq, stamp=msg.stamp, scan_seq=msg.seq,
@@ -440,9 +449,29 @@ class BackgroundStage:
         diag["attached"] = int(attached.sum())
         return attached if never is None else never | attached
 
+    def _timing(self, msg: schema.Scan, n: int) -> tuple[float, F64] | None:
+        """The frame's seconds and each beam's age before the last beam (deskew.py), where the beams of a
+        scan are measured over its sweep (``scanner.deskew``) and there is a previous scan; else None."""
+        sc = self.params.scanner
+        dt = float(msg.stamp - self._last_stamp)
+        if not sc.deskew or not (dt > 0.0 and math.isfinite(dt)):
+            return None
+        return dt, beam_ages(n, beam_time_s(msg.angle_increment, sc.rate_hz), dt)
+
+    def _skew(self, delta: F64, timing: tuple[float, F64] | None) -> tuple[F64 | None, F64] | None:
+        """Where the beams of a scan are measured over the sweep (``timing``, :meth:`_timing`): eq. 2's
+        motion per bin (None while there is no previous frame motion to compare with) and the laser pose at
+        each beam's time for eq. 5. None: the scan is taken at once."""
+        if timing is None:
+            return None
+        dt, tau = timing
+        bins = (bin_motion(delta, dt, self._last_delta, self._last_dt, tau)
+                if math.isfinite(self._last_dt) and self._last_dt > 0.0 else None)
+        return bins, beam_poses(delta, dt, tau)
+
     def _attenuate(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
                    never: NDArray[np.bool_] | None, diag: dict[str, Any],
-                   proved: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+                   proved: NDArray[np.bool_] | None = None, bin_delta: F64 | None = None) -> NDArray[np.bool_]:
         """eq. 2–6 on the map (attenuation.py), then the verified targets' surfaces completed (surfaces.py):
         the moving beams."""
         c = self.config
@@ -450,7 +479,7 @@ class BackgroundStage:
         seen = scan.clean
         if c.free_space.dropout_gap_m > 0.0:
             seen = fill_dropouts(scan.clean, scan.bearings, c.free_space.dropout_gap_m)
-        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never, proved)
+        self.map, result = attenuate_background(self.map, seen, delta, c, frozen, never, proved, bin_delta)
         self.last_frame = result
         result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
         moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,
