@@ -259,7 +259,17 @@ class RegistrationParams(_Table):
                                                                 "its surfaces ...")
     densify_gap_m: float = Field(0.5, ge=0, le=10, description="... between neighbours closer than this")
     source_voxel_m: float = Field(0.0, ge=0, le=10, description="the current scan voxel-downsampled to this (0 = all)")
-    min_points: int = Field(30, ge=1, le=100_000, description="valid returns needed in both frames")
+    min_points: int = Field(30, ge=1, le=100_000, description="valid returns needed in both frames (in the "
+                                                              "reference: in its local map)")
+    local_map_points: int = Field(0, ge=0, le=1_000_000, description="the reference holds the scans before it too "
+                                                                     "(moved into its frame by their poses) until "
+                                                                     "it has this many points (0: the previous scan "
+                                                                     "alone): a sparse scan (outdoors, a short "
+                                                                     "range) is registered against a local map, a "
+                                                                     "dense one still frame to frame")
+    local_map_frames: int = Field(20, ge=1, le=10_000, description="... of at most this many scans")
+    map_points_per_voxel: int = Field(20, ge=1, le=100_000, description="kiss-icp's cap on the points of a "
+                                                                        "voxel of the reference map")
     inlier_distance_m: float = Field(0.1, gt=0, le=10, description="a point is an inlier if its nearest neighbour "
                                                                    "is nearer")
     min_inlier_fraction: float = Field(0.5, ge=0, le=1)
@@ -289,7 +299,12 @@ class PoseUncertaintyParams(_Table):
     measured: bool = Field(True, description="an ICP motion is at least as uncertain as the frame itself says: "
                                              "its disagreement with odometry, or without odometry ICP's residual "
                                              "(background/pipeline.py, measured_sigma); a constant-velocity "
-                                             "guess (no ICP, no odometry) has no measured σ and is not judged")
+                                             "guess (no ICP, no odometry) the RMS error of that guess on the "
+                                             "recent frames where ICP held (guess_*), else no σ (not judged)")
+    guess_window: int = Field(100, ge=1, le=100_000, description="frames without odometry whose ICP held that the "
+                                                                 "σ of a constant-velocity guess is fitted on")
+    guess_min_frames: int = Field(0, ge=0, le=100_000, description="... at least this many of them (0: never "
+                                                                   "fitted: such a frame has no σ)")
 
 
 class OdometryParams(_Table):

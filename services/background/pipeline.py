@@ -180,6 +180,9 @@ class BackgroundStage:
         self._last_odom: F64 | None = None
         self._last_delta = np.zeros(3)
         self._last_dt = math.nan  # seconds of the frame Δ_{k-1} (NaN: none since the map started)
+        #: squared error (m², rad²) of the constant-velocity guess on the recent frames whose ICP it started
+        #: (no odometry): what a frame left on that guess is measured by (``pose_uncertainty.guess_window``)
+        self._guess_errors: list[tuple[float, float]] = []
         self._verified: tuple[int, NDArray[np.int32]] | None = None
         #: (scan_seq, first and last occluded bearing (n_spans, 2) in the odometry frame, per span: its track
         #: travelled ``free_range_min_travel_m``) of recent Verifieds
@@ -255,6 +258,7 @@ class BackgroundStage:
         self._last_odom = None
         self._last_delta = np.zeros(3)
         self._last_dt = math.nan
+        self._guess_errors = []
         self._verified = None
         self._occluded = []
         self._headings = {}
@@ -363,7 +367,7 @@ class BackgroundStage:
                                          self.config)
         if odom is not None:
             self.pose = odom.copy()
-        self.registration.set_reference(scan.points)
+        self.registration.set_reference(scan.points, self.pose)
         self._keyframe_pose, self._keyframe_age = self.pose.copy(), 0
         return np.zeros(scan.n, dtype=bool)
 
@@ -393,17 +397,34 @@ class BackgroundStage:
         pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
                                   else c.pose_uncertainty.odometry if from_odom
                                   else c.pose_uncertainty.constant_velocity)
-        if c.pose_uncertainty.measured:
+        pu = c.pose_uncertainty
+        if not from_odom and reg.icp_used:  # how far this frame's own guess was from what ICP found
+            err = relative(c.registration.velocity_guess * self._last_delta, delta)
+            self._guess_errors.append((float(err[0] ** 2 + err[1] ** 2), float(err[2] ** 2)))
+            del self._guess_errors[:-max(pu.guess_window, 1)]
+        if pu.measured:
             # σ as measured on the frame: an ICP motion at least its disagreement with the guess (or its
-            # residual); odometry alone its model; a blind constant-velocity guess (no ICP, no odometry) has
-            # nothing that measures it, so its σ is unknown (zeros, as the tracker reads an absent σ) and
-            # the confirmation rule against pose error does not judge that frame
+            # residual); odometry alone its model; a constant-velocity guess (no ICP, no odometry) the RMS
+            # error of that guess on the recent frames where ICP did hold (guess_sigma), or, before there
+            # are guess_min_frames of them, unknown (zeros, as the tracker reads an absent σ): the
+            # confirmation rule against pose error does not judge that frame
             pose_sigma = (np.maximum(pose_sigma, measured_sigma(delta, guess, reg, src, from_odom)) if reg.icp_used
-                          else pose_sigma if from_odom else np.zeros(2))
+                          else pose_sigma if from_odom else self.guess_sigma())
         self.icp_fallbacks += int(reg.fallback)
         diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
+
+    def guess_sigma(self) -> F64:
+        """One σ (m, rad) of the constant-velocity guess, fitted on this run: the RMS of its error (translation,
+        rotation) against ICP over the last ``pose_uncertainty.guess_window`` frames without odometry whose ICP
+        held. Zeros (unknown) before ``guess_min_frames`` such frames, or with ``guess_min_frames = 0``. (The
+        RMS, not a median: the frames left on the guess are the hard ones, and a median of the easy ones
+        underestimates them further.)"""
+        pu = self.config.pose_uncertainty
+        if pu.guess_min_frames <= 0 or len(self._guess_errors) < pu.guess_min_frames:
+            return np.zeros(2)
+        return np.sqrt(np.asarray(self._guess_errors).mean(axis=0))
 
     def _never_moving(self, scan: ScanReading, delta: F64, frozen: NDArray[np.bool_] | None,
                       diag: dict[str, Any]) -> NDArray[np.bool_] | None:
@@ -511,7 +532,7 @@ class BackgroundStage:
         if self._register_static:
             static = valid & (~moving if rc.static_only_moving else True) & (~frozen if frozen is not None else True)
             ref = points[static[valid]]
-        self.registration.set_reference(ref)
+        self.registration.set_reference(ref, pose)
         self._keyframe_pose, self._keyframe_age = pose.copy(), 0
 
     def _unusable(self, msg: schema.Scan) -> schema.Moving:

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from common.config import RegistrationParams
-from common.geometry import relative
+from common.geometry import compose, relative, transform_points
 
 F64 = NDArray[np.float64]
 
@@ -98,29 +98,53 @@ class FrameRegistration:
         self._prev: F64 | None = None
         self._prev_tree: cKDTree | None = None
         self._prev_map: object | None = None
+        #: the reference scans of the local map, oldest first: (laser pose, points in its laser frame)
+        self._history: list[tuple[F64, F64]] = []
 
     def reset(self) -> None:
         self._prev = self._prev_tree = self._prev_map = None
+        self._history = []
 
     @property
     def has_reference(self) -> bool:
         return self._prev is not None
 
-    def set_reference(self, points: F64) -> None:
-        """Make ``points`` (laser frame, (m, 2)) the previous frame."""
+    @property
+    def reference_pose(self) -> F64:
+        """The laser pose of the newest reference scan (the origin when none was given)."""
+        return self._history[-1][0].copy() if self._history else np.zeros(3)
+
+    def set_reference(self, points: F64, pose: F64 | None = None) -> None:
+        """Make ``points`` (laser frame, (m, 2)) the previous frame; ``pose`` is that laser's pose (needed by
+        the local map, ``local_map_points``: the reference then holds the scans before it as well, moved into
+        its frame by their poses, until it has that many points)."""
         c = self.config
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        here = np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64).copy()
+        self._history = [*self._history, (here, pts)] if c.local_map_points > 0 and pose is not None else [(here, pts)]
+        # the newest scans until the map holds local_map_points points (or local_map_frames scans)
+        keep, count = 0, 0
+        for _, p in reversed(self._history):
+            keep += 1
+            count += p.shape[0]
+            if count >= c.local_map_points or keep >= c.local_map_frames:
+                break
+        self._history = self._history[-keep:]
         self._prev = pts
         self._prev_map = None
         self._prev_tree = None
-        if pts.shape[0] >= c.min_points:
-            pts = densify(pts, c.densify_gap_m, c.densify_step_m)
+        if count >= c.min_points:
+            # each scan densified along its own surfaces (in beam order), then moved into the newest frame
+            dense = [densify(p, c.densify_gap_m, c.densify_step_m) for _, p in self._history]
+            dense = [d if k == len(dense) - 1 else transform_points(relative(here, self._history[k][0]), d)
+                     for k, d in enumerate(dense)]
+            ref = np.concatenate(dense) if len(dense) > 1 else dense[0]
             # unbalanced sliding-midpoint tree with 32-point leaves: quicker to build, the same exact
             # nearest-neighbour distances (a k-d tree's shape changes only the search, not the distances)
-            self._prev_tree = cKDTree(pts, leafsize=32, balanced_tree=False)
+            self._prev_tree = cKDTree(ref, leafsize=32, balanced_tree=False)
             vmap = kiss_icp_pybind._VoxelHashMap(voxel_size=self.config.voxel_size_m,
-                                                 max_distance=1e9, max_points_per_voxel=20)
-            vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(pts)))
+                                                 max_distance=1e9, max_points_per_voxel=c.map_points_per_voxel)
+            vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(ref)))
             self._prev_map = vmap
 
     def _inlier_stats(self, pts: F64, *deltas: F64) -> list[tuple[float, float]]:
@@ -150,7 +174,7 @@ class FrameRegistration:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         result = self.align(pts, guess, guess_from_odometry)
         if self.config.enabled:
-            self.set_reference(pts)
+            self.set_reference(pts, compose(self.reference_pose, result.delta))
         return result
 
     def align(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
