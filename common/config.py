@@ -278,6 +278,11 @@ class RegistrationParams(_Table):
                                                              "fraction than the guess")
     max_correction_m: float = Field(0.5, ge=0, le=100, description="largest ICP change of the odometry motion")
     max_correction_deg: float = Field(10.0, ge=0, le=180, description="... and of its rotation")
+    max_speed_mps: float = Field(0.0, ge=0, le=100, description="without odometry, an ICP motion faster than this "
+                                                                "over the scan interval falls back (0 = no bound)")
+    max_turn_dps: float = Field(0.0, ge=0, le=10_000, description="... or turning faster than this (°/s)")
+    min_interval_s: float = Field(0.02, ge=0, le=10, description="... over at least this interval (scans stamped "
+                                                                 "closer together)")
 
 
 class MotionSigma(_Table):

@@ -98,3 +98,27 @@ def test_a_constant_velocity_frame_carries_a_sigma_of_the_size_of_its_error():
     assert np.all(s > 0)
     ratio = np.median(e / s, axis=0)
     assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+
+def _fast_icp_frames(scans, sets: dict, speed_mps: float) -> tuple[int, int]:
+    """Frames whose accepted ICP motion is faster than ``speed_mps``, and frames refused as implausible."""
+    stage = BackgroundStage(Params().with_overrides(sets))
+    prev = None
+    fast = refused = 0
+    for s in scans:
+        m = stage.on_scan(s)
+        if prev is not None and m.icp_used:
+            d = np.asarray(m.pose) - prev[0]
+            fast += math.hypot(d[0], d[1]) > speed_mps * (s.stamp - prev[1])
+        refused += m.diagnostics.get("icp_reason") == "implausible"
+        prev = (np.asarray(m.pose), s.stamp)
+    return fast, refused
+
+
+def test_without_odometry_an_icp_motion_faster_than_the_robot_falls_back(leigh_outdoor):
+    """The first 600 outdoor scans (a robot following a walking person): 88 accepted ICP motions are faster than
+    2 m/s; with ``registration.max_speed_mps = 2`` none is, and those ICP results fall back as implausible."""
+    fast, refused = _fast_icp_frames(leigh_outdoor, {}, 2.0)
+    assert fast >= 50 and refused == 0
+    fast, refused = _fast_icp_frames(leigh_outdoor, {"background.registration.max_speed_mps": 2.0}, 2.0)
+    assert fast == 0 and refused >= 30

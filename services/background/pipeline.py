@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -175,6 +175,7 @@ class BackgroundStage:
         self.icp_fallbacks = 0
         self.odom_sources: Counter[str] = Counter()
         self._last_stamp = -math.inf
+        self._dt = math.nan  # stamp of this scan minus the previous one's
         self._last_seq: int | None = None
         self.order = ScanOrder(self.params.limits.max_late_frames)
         self._last_odom: F64 | None = None
@@ -297,6 +298,7 @@ class BackgroundStage:
             diag["reset"] = reason
         else:
             timing = self._timing(msg, scan.n)
+            self._dt = float(msg.stamp - self._last_stamp)
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
@@ -394,6 +396,11 @@ class BackgroundStage:
         reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
                                       guess_from_odometry=from_odom)
         delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
+        if not from_odom and reg.icp_used and not self._plausible(delta):
+            # without odometry nothing else bounds ICP: a motion faster than the robot can move is a wrong match
+            reg = replace(reg, delta=reg.delta if kf is None else relative(kf, compose(self.pose, guess)),
+                          icp_used=False, fallback=True, reason="implausible")
+            delta = guess
         pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
                                   else c.pose_uncertainty.odometry if from_odom
                                   else c.pose_uncertainty.constant_velocity)
@@ -414,6 +421,14 @@ class BackgroundStage:
         diag.update(inliers=reg.inliers, residual=reg.residual, icp_reason=reg.reason,
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
+
+    def _plausible(self, delta: F64) -> bool:
+        """Whether the motion ``delta`` over this scan's interval is within the robot's speed and turn rate
+        (``registration.max_speed_mps``, ``max_turn_dps``; 0 = no bound; an interval not known: no bound)."""
+        rc = self.config.registration
+        dt = max(self._dt, rc.min_interval_s) if math.isfinite(self._dt) else math.inf
+        return ((rc.max_speed_mps <= 0.0 or math.hypot(float(delta[0]), float(delta[1])) <= rc.max_speed_mps * dt)
+                and (rc.max_turn_dps <= 0.0 or abs(float(delta[2])) <= math.radians(rc.max_turn_dps) * dt))
 
     def guess_sigma(self) -> F64:
         """One σ (m, rad) of the constant-velocity guess, fitted on this run: the RMS of its error (translation,
