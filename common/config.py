@@ -464,6 +464,10 @@ class MotionParams(_Table):
                                                              "was seen moving")
     static_share: float = Field(0.2, ge=0, le=1, description="... below this, it was seen (almost) only on "
                                                              "static structure: STATIC evidence")
+    unverified_near_m: float = Field(0.5, ge=0, le=100, description="a cluster the tracker did not verify is "
+                                                                    "counted as unverified for its category "
+                                                                    "unless it lies within this (m) of a verified "
+                                                                    "cluster of the same scan (part of that target)")
     moving_is_familiar: bool = Field(False, description="a category seen moving is FAMILIAR even when eq. 8 does "
                                                         "not make it dominant (a fleet's view mixes robots' votes, "
                                                         "and a shape it saw moving is known whatever the others' "
@@ -487,6 +491,17 @@ class FleetEvidenceParams(_Table):
     static_share: float = Field(0.5, ge=0, le=1, description="a category whose share of clusters from moving "
                                                              "tracks is below this (with classifier.motion.min_count "
                                                              "counted) gives FLEET_STATIC")
+    moving_verified_share: float = Field(0.0, ge=0, le=1, description="share of its classified clusters that its "
+                                                                      "robot's tracker verified a category needs to "
+                                                                      "give FLEET_MOVING (motion.py, unverified)")
+    static_verified_share: float = Field(0.0, ge=0, le=1, description="a category of which its robot's tracker "
+                                                                      "verified less than this share of its "
+                                                                      "classified clusters (with "
+                                                                      "classifier.motion.min_count verified) gives "
+                                                                      "FLEET_STATIC: a shape of clutter")
+    second_opinion: bool = Field(False, description="a cluster of an own category is also classified against the "
+                                                    "other robots' categories alone, and is FLEET_STATIC when the "
+                                                    "best of those is")
 
 
 class ClassifierParams(_Table):

@@ -262,6 +262,8 @@ class Model(Message):
     #: per category, the verified clusters learned from moving and from near-static tracks (services/classifier/
     #: motion.py); absent: no record (the models before it), as if none were counted
     motion: np.ndarray | None = array("<f8", ("c", 2), optional=True)
+    #: per category, its clusters that the tracker did not verify (motion.py); absent: none counted
+    unverified: np.ndarray | None = array("<f8", ("c",), optional=True)
 
 
 @dataclass

@@ -468,3 +468,58 @@ def test_a_category_seen_only_on_static_tracks_needs_more_hits_one_seen_moving_c
             assert clusters.evidence.tolist() == [expected]
             frames[expected] = _walk(params.tracker.management, expected, 40)
     assert frames == {FLEET_MOVING: 2, FLEET_STATIC: 6, FAMILIAR: 3, STATIC: 3}
+
+
+def test_the_record_counts_clusters_the_tracker_did_not_verify_apart_from_verified_targets() -> None:
+    """motion.py, the unverified counts: a cluster of one of the own categories that the tracker did not
+    verify counts one for its category, unless it lies within unverified_near_m (0.5 m) of a verified cluster
+    of the same scan; the count is bounded by count_max and scaled down with the verified counts; it does not
+    change the verified counts nor, so, the moving share."""
+    from common.config import MotionParams
+    from services.classifier.motion import MotionRecord, moving_share, verified_share
+
+    cfg = MotionParams(count_max=100.0)
+    assert cfg.unverified_near_m == 0.5
+    rec = MotionRecord(cfg, np.array([[30.0, 10.0], [0.0, 0.0]]))
+    cog = np.array([[0.0, 0.0], [0.4, 0.0], [3.0, 0.0], [5.0, 5.0]])
+    assert rec.add_unverified(np.array([0, 0, 0, -1]), cog, np.array([[0.1, 0.0]]))
+    assert rec.unverified.tolist() == [1.0, 0.0]  # the two within 0.5 m of the verified one are part of it
+    assert rec.add_unverified(np.array([1, 1]), cog[:2], np.zeros((0, 2)))
+    assert rec.unverified.tolist() == [1.0, 2.0]
+    assert not rec.add_unverified(np.array([-1]), cog[:1], np.zeros((0, 2)))
+    for _ in range(200):
+        rec.add_unverified(np.array([1]), cog[:1], np.zeros((0, 2)))
+    assert rec.unverified[1] == 100.0  # bounded
+    assert rec.counts.tolist() == [[30.0, 10.0], [0.0, 0.0]] and moving_share(rec.counts)[0] == 0.75
+    assert verified_share(rec.counts, rec.unverified).tolist() == [40.0 / 41.0, 0.0]
+    rec.counts[0], rec.unverified[0] = (75.0, 25.0), 60.0
+    rec._count(0, 0)  # 101 counted: scaled to 100, the unverified count with them
+    assert np.isclose(rec.counts[0].sum(), 100.0) and np.isclose(rec.unverified[0], 60.0 * 100.0 / 101.0)
+    rec.reset(0)
+    assert rec.unverified[0] == 0.0 and rec.counts[0].tolist() == [0.0, 0.0]
+
+
+def test_the_stage_counts_its_unverified_clusters_into_the_model_and_the_view_merges_them() -> None:
+    """A classifier whose category's cluster is seen but not verified counts it (the model carries the counts,
+    encoded and decoded); a fleet view takes them from the robot that made the category; bounds refuse
+    counts of another shape, negative or over count_max."""
+    from services.classifier.model import check_model, unverified_of
+
+    stage = ClassifierStage(robot="a")
+    walk_scans(stage, 0, 5, 0.03, track=1)
+    assert stage.model().unverified.tolist() == [0.0]
+    for k in range(5, 12):  # the same shape, seen and not verified (a tentative track the tracker rejects)
+        stage.on_moving(arc_scan(k, (2.0, -0.45)))
+        stage.on_verified(verified(k, [], []))
+    m = schema.decode(schema.encode(stage.model()), schema.Model)
+    assert unverified_of(m).tolist() == [7.0]
+    b = ClassifierStage(robot="b")
+    assert b.on_fleet_model(m, sender="a")
+    assert b.view().unverified.tolist() == [7.0]
+    for bad in (np.zeros(2), np.array([-1.0]), np.array([np.inf])):
+        with pytest.raises(ValueError, match="unverified"):
+            check_model(schema.Model(**{**m.__dict__, "unverified": bad}))
+    with pytest.raises(ValueError, match="unverified"):
+        check_model(schema.Model(**{**m.__dict__, "unverified": np.array([5.0])}), max_motion=4.0)
+    old = schema.Model(**{**m.__dict__, "unverified": None})  # a model from before the counts: none counted
+    assert unverified_of(old).tolist() == [0.0]

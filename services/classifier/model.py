@@ -3,8 +3,9 @@
 **Model** (``common.schema.Model``): complement-coded weights (c, 28), votes (c,), the robot that made the
 model (``origin``), the robot that created each category (``origins``), ``version`` (grows on every
 change), ``iteration`` (the voting iteration counter, so forgetting resumes in step after a restart),
-``epoch`` (below) and ``motion`` (where each category was seen: its verified clusters from moving and from
-near-static tracks, motion.py; absent in models from before it, read as nothing counted).
+``epoch`` (below), ``motion`` (where each category was seen: its verified clusters from moving and from
+near-static tracks, motion.py; absent in models from before it, read as nothing counted) and
+``unverified`` (its clusters the tracker did not verify, motion.py; absent: none counted).
 
 **Epoch**: the start of a model's history. A classifier that starts without its model file (first start,
 file lost, file refused as bad) starts a new epoch, :func:`new_epoch`: the wall-clock time of that start in
@@ -21,7 +22,8 @@ changes nothing. Epochs travel and are bounded like versions: ``0 ≤ epoch ≤ 
 **ModelStore(path, robot)**: the model file is a small msgpack envelope (:func:`encode_model_file`):
 ``format`` ("artrack-model"), ``file_version``, ``writer`` (the robot that wrote it), ``sha256`` (of the
 model bytes) and ``model`` (the msgpack encoding of that message). ``file_version`` 2 is written (its
-models carry ``motion``); files of version 1 (the same envelope, models without ``motion``) are still read.
+models carry ``motion``, and since the unverified counts ``unverified``, an optional field that a reader
+from before ignores); files of version 1 (the same envelope, models without ``motion``) are still read.
 Saving is atomic: write a temporary
 file in the same folder, fsync it, rename it over the file, fsync the folder. A model is checked (encoded
 and decoded again) before it is written, so a bad model never replaces a good file. Loading a file that
@@ -38,17 +40,18 @@ within the voting vector's [b_min, b_max], at most ``max_categories`` categories
 max_version`` (``limits.max_model_version``: a version that cannot be counted on from would stop every
 later save), the same for ``iteration``, ``0 ≤ epoch ≤ max_epoch`` (``limits.max_model_epoch``), and a
 motion record (if any) of two finite counts in [0, ``max_motion``] per category
-(``classifier.motion.count_max``).
+(``classifier.motion.count_max``), and as many unverified counts (if any) in the same bounds.
 
 **Fleet merge rule** (:class:`FleetModels`): for each origin robot only its latest model counts: the newer
 ``epoch`` wins at once, whatever the versions (a robot that lost its file is followed from its first model
 on); within one epoch the higher ``version`` wins; equal versions are ordered by the bytes of the encoded
-weights, votes and motion record (larger wins), so the choice never depends on arrival order. The merged
+weights, votes, motion record and unverified counts (larger wins), so the choice never depends on arrival
+order. The merged
 view is then built from the latest model of each origin: the own robot's categories first (in its order, so
 local category numbers stay stable), then the other origins in sorted name order, each in its own category
 order. A category whose weights are bit-identical to one already in the view is not repeated; the kept
-one takes the larger vote and, count by count, the larger motion record (a model without a record counts
-0, 0), so the view does not depend on which robot's copy came first. The view is therefore a
+one takes the larger vote and, count by count, the larger motion record and unverified count (a model
+without them counts 0), so the view does not depend on which robot's copy came first. The view is therefore a
 deterministic function of the set of latest models: offering the same model twice changes nothing and the
 order of arrival does not matter.
 
@@ -124,6 +127,12 @@ def check_model(msg: schema.Model, dim: int = 14, *, max_categories: int | None 
             raise ValueError(f"motion record of shape {motion.shape}, expected ({w.shape[0]}, 2) finite counts")
         if motion.size and (motion.min() < 0.0 or motion.max() > max_motion):
             raise ValueError(f"motion counts outside [0, {max_motion:g}]")
+    if msg.unverified is not None:
+        u = np.asarray(msg.unverified)
+        if u.shape != (w.shape[0],) or not np.all(np.isfinite(u)):
+            raise ValueError(f"unverified counts of shape {u.shape}, expected ({w.shape[0]},) finite counts")
+        if u.size and (u.min() < 0.0 or u.max() > max_motion):
+            raise ValueError(f"unverified counts outside [0, {max_motion:g}]")
 
 
 def new_epoch(clock_ns: int | None = None) -> int:
@@ -240,11 +249,18 @@ def motion_of(msg: schema.Model) -> F64:
     return np.zeros((c, 2)) if msg.motion is None else np.asarray(msg.motion, dtype=float).reshape(c, 2)
 
 
+def unverified_of(msg: schema.Model) -> F64:
+    """A model's unverified counts (c,); zeros (none counted) for a model without them."""
+    c = len(msg.votes)
+    return np.zeros(c) if msg.unverified is None else np.asarray(msg.unverified, dtype=float).reshape(c)
+
+
 def _order_key(msg: schema.Model) -> tuple[int, int, bytes]:
     w = np.ascontiguousarray(msg.weights, dtype="<f8").tobytes()
     v = np.ascontiguousarray(msg.votes, dtype="<f8").tobytes()
     m = np.ascontiguousarray(motion_of(msg), dtype="<f8").tobytes()
-    return msg.epoch, msg.version, w + b"|" + v + b"|" + m
+    u = np.ascontiguousarray(unverified_of(msg), dtype="<f8").tobytes()
+    return msg.epoch, msg.version, w + b"|" + v + b"|" + m + b"|" + u
 
 
 def newer(a: schema.Model, b: schema.Model) -> bool:
@@ -261,6 +277,7 @@ class FleetView:
     votes: F64  # (c,)
     origins: list[str]  # robot that created each category
     motion: F64  # (c, 2) where each category was seen: verified clusters from moving, near-static tracks
+    unverified: F64  # (c,) its clusters the tracker did not verify (motion.py)
 
     @property
     def count(self) -> int:
@@ -277,7 +294,7 @@ class FleetView:
     def same_as(self, other: FleetView | None) -> bool:
         return (other is not None and self.origins == other.origins
                 and np.array_equal(self.weights, other.weights) and np.array_equal(self.votes, other.votes)
-                and np.array_equal(self.motion, other.motion))
+                and np.array_equal(self.motion, other.motion) and np.array_equal(self.unverified, other.unverified))
 
 
 def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim: int = 14) -> FleetView:
@@ -290,25 +307,28 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
     votes: list[float] = []
     origins: list[str] = []
     motion: list[F64] = []
+    unverified: list[float] = []
     index: dict[bytes, int] = {}
     for name in names:
         m = models[name]
         w = np.asarray(m.weights, dtype=float).reshape(-1, 2 * dim)
-        rec = motion_of(m)
+        rec, unv = motion_of(m), unverified_of(m)
         for j in range(len(w)):
             k = np.ascontiguousarray(w[j], dtype="<f8").tobytes()
             v = float(m.votes[j])
             if k in index:
                 votes[index[k]] = max(votes[index[k]], v)
                 motion[index[k]] = np.maximum(motion[index[k]], rec[j])
+                unverified[index[k]] = max(unverified[index[k]], float(unv[j]))
                 continue
             index[k] = len(votes)
             weights.append(w[j])
             votes.append(v)
             motion.append(rec[j].copy())
+            unverified.append(float(unv[j]))
             origins.append(m.origins[j] if j < len(m.origins) else m.origin)
     return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins,
-                     np.array(motion, dtype=float).reshape(-1, 2))
+                     np.array(motion, dtype=float).reshape(-1, 2), np.array(unverified, dtype=float))
 
 
 class FleetModelRefused(ValueError):

@@ -24,6 +24,20 @@ second, a false track on static structure wanders within the structure's extent.
 ``moving_share``, *seen on static structure* when it is below ``static_share`` (:func:`seen_moving`,
 :func:`seen_static`); in between (people who also stand, say) neither. A person standing for the
 ``static_after`` clusters (4 s by default) counts as near-static: the share, not a single track, decides.
+
+**The clusters the tracker never verified** (``unverified``, (c,)): the verified counts above say what the
+robot's *confirmed* tracks did, and a phantom that drifts with the pose error is confirmed and "moving" like
+a person. What tells them apart is what the tracker did with the rest of the category's clusters: a shape
+of people is verified nearly whenever it is seen (its tracks are confirmed within a few frames and live on),
+a shape of static structure is seen over and over and almost never verified (its tentative tracks are
+rejected by the motion and pose-error rules and deleted without travelling), the few phantoms that pass
+being the exception. So each cluster of a scan that the tracker did not verify, classified into one of the
+robot's own categories, counts one for that category, unless it lies within ``unverified_near_m`` of a
+verified cluster of the same scan (a leg of a verified person, a split cluster: part of a verified target).
+The *verified share* of a category is verified / (verified + unverified) (:func:`verified_share`). It is
+bounded like the verified counts: scaled down with them, and kept at most ``count_max`` on its own. Only
+the fleet's word (voting.py, ``fleet_evidence``) reads it: a robot's judgement of its own categories, and so
+a lone robot's tracks, do not depend on it.
 """
 
 from __future__ import annotations
@@ -61,6 +75,14 @@ def seen_static(counts: F64, cfg: MotionParams) -> NDArray[np.bool_]:
     return decided(counts, cfg) & (moving_share(counts) < cfg.static_share)
 
 
+def verified_share(counts: F64, unverified: F64) -> F64:
+    """Share of each category's classified clusters that the tracker verified (module docstring): verified
+    / (verified + unverified), 1 when nothing is counted (no word against it)."""
+    verified = np.asarray(counts, dtype=float).reshape(-1, 2).sum(axis=1)
+    total = verified + np.asarray(unverified, dtype=float).reshape(-1)
+    return np.divide(verified, total, out=np.ones(len(total)), where=total > 0.0)
+
+
 @dataclass
 class _Track:
     first: F64  # (2,) its first verified cluster's centre of gravity
@@ -70,24 +92,33 @@ class _Track:
 
 
 class MotionRecord:
-    """The counts of one robot's own categories and the verified tracks being decided (at most ``max_tracks``
-    of them: the oldest go first, so memory stays bounded)."""
+    """The counts of one robot's own categories (verified ``counts`` (c, 2) and ``unverified`` (c,)) and the
+    verified tracks being decided (at most ``max_tracks`` of them: the oldest go first, so memory stays
+    bounded)."""
 
-    def __init__(self, cfg: MotionParams | None = None, counts: F64 | None = None, max_tracks: int = 100_000) -> None:
+    def __init__(self, cfg: MotionParams | None = None, counts: F64 | None = None, max_tracks: int = 100_000,
+                 unverified: F64 | None = None) -> None:
         self.cfg = cfg or MotionParams()
         self.counts = np.zeros((0, 2)) if counts is None else np.asarray(counts, dtype=float).reshape(-1, 2).copy()
+        self.unverified = np.zeros(len(self.counts))
+        if unverified is not None:
+            u = np.asarray(unverified, dtype=float).reshape(-1)[:len(self.counts)]
+            self.unverified[:len(u)] = u
         self.max_tracks = max_tracks
         self._tracks: OrderedDict[int, _Track] = OrderedDict()
 
     def resize(self, n: int) -> None:
-        """Make room for ``n`` categories (new ones start at 0, 0)."""
+        """Make room for ``n`` categories (new ones start at 0, 0 and 0 unverified)."""
         if n > len(self.counts):
             self.counts = np.concatenate([self.counts, np.zeros((n - len(self.counts), 2))])
+        if n > len(self.unverified):
+            self.unverified = np.concatenate([self.unverified, np.zeros(n - len(self.unverified))])
 
     def reset(self, category: int) -> None:
         """A recycled category: a new shape, nothing counted yet (pending clusters of it are dropped too)."""
         self.resize(category + 1)
         self.counts[category] = 0.0
+        self.unverified[category] = 0.0
         for t in self._tracks.values():
             t.pending = [c for c in t.pending if c != category]
 
@@ -115,10 +146,28 @@ class MotionRecord:
         t.pending = []
         return True
 
+    def add_unverified(self, categories: NDArray[np.integer], cog: F64, verified_cog: F64) -> bool:
+        """The clusters of one scan that the tracker did not verify: ``categories`` (n,) (−1: none of the own
+        categories) at ``cog`` (n, 2), the scan's verified clusters at ``verified_cog`` (v, 2). True if a
+        count changed."""
+        c = np.asarray(categories, dtype=np.int64).reshape(-1)
+        keep = c >= 0
+        if keep.any() and len(verified_cog):
+            d = np.hypot(*(np.asarray(cog, dtype=float)[:, None, :] - np.asarray(verified_cog, dtype=float)[None]
+                           ).transpose(2, 0, 1))
+            keep &= d.min(axis=1) > self.cfg.unverified_near_m
+        if not keep.any():
+            return False
+        self.resize(int(c[keep].max()) + 1)
+        np.add.at(self.unverified, c[keep], 1.0)
+        np.minimum(self.unverified, self.cfg.count_max, out=self.unverified)
+        return True
+
     def _count(self, category: int, kind: int) -> None:
         self.resize(category + 1)
         row = self.counts[category]
         row[kind] += 1.0
         total = row.sum()
         if total > self.cfg.count_max:
+            self.unverified[category] *= self.cfg.count_max / total
             row *= self.cfg.count_max / total

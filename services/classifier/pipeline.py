@@ -5,7 +5,8 @@
                                           learning; category and dominance (eq. 8) per cluster
     on_verified(Verified) -> None:        the clusters of scan ``scan_seq`` that the tracker verified are
                                           learned by Fuzzy ART and voted for; per-track histograms; where
-                                          each category was seen (motion.py: moving or near-static tracks)
+                                          each category was seen (motion.py: moving or near-static tracks),
+                                          and its clusters the tracker did not verify
     on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
 
 A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing.
@@ -42,7 +43,7 @@ from services.classifier.fuzzy_art import (
     complement_code,
     l1_rows,
 )
-from services.classifier.model import FleetModels, FleetView, check_model, check_origins, motion_of
+from services.classifier.model import FleetModels, FleetView, check_model, check_origins, motion_of, unverified_of
 from services.classifier.motion import MotionRecord
 from services.classifier.voting import VotingVector, category_evidence, dominant_mask, fleet_evidence
 
@@ -88,7 +89,8 @@ class ClassifierStage:
         self._seq = -1
         self._stamp = 0.0
         self._prev: schema.Moving | None = None
-        self._history: OrderedDict[int, tuple[F64, F64]] = OrderedDict()  # scan → (features, centres of gravity)
+        # scan → (features, centres of gravity, own category of each cluster or −1: motion.py, unverified)
+        self._history: OrderedDict[int, tuple[F64, F64, NDArray[np.int32]]] = OrderedDict()
         self._histograms: dict[int, NDArray[np.float64]] = {}
         self._view: FleetView | None = None
         self._view_norm = np.zeros(0)
@@ -110,9 +112,10 @@ class ClassifierStage:
         self._version += 1
         self._view = None
 
-    def _motion_record(self, counts: F64 | None = None) -> MotionRecord:
+    def _motion_record(self, counts: F64 | None = None, unverified: F64 | None = None) -> MotionRecord:
         return MotionRecord(self.config.motion, counts,
-                            max_tracks=HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks)
+                            max_tracks=HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks,
+                            unverified=unverified)
 
     def model(self) -> schema.Model:
         c = self.art.n_categories
@@ -121,7 +124,8 @@ class ClassifierStage:
         return schema.Model(robot=self.robot, seq=self._version, stamp=self._stamp, origin=self.robot,
                             version=self._version, weights=self.art.weights.reshape(c, 2 * N_FEATURES),
                             votes=self.voting.b[:c].copy(), origins=list(self.category_origins),
-                            iteration=self.voting.iteration, epoch=self.epoch, motion=self.motion.counts[:c].copy())
+                            iteration=self.voting.iteration, epoch=self.epoch, motion=self.motion.counts[:c].copy(),
+                            unverified=self.motion.unverified[:c].copy())
 
     def load_model(self, msg: schema.Model) -> None:
         """Restore this robot's own model (e.g. from its file); ValueError if it is another robot's or out of
@@ -134,7 +138,7 @@ class ClassifierStage:
         self.art.set_weights(msg.weights)
         c = self.art.n_categories
         self.voting = VotingVector(self.config.voting, np.asarray(msg.votes, dtype=float), msg.iteration)
-        self.motion = self._motion_record(motion_of(msg))
+        self.motion = self._motion_record(motion_of(msg), unverified_of(msg))
         self.category_origins = list(msg.origins) if msg.origins else [msg.origin] * c
         self._version = int(msg.version)
         self.epoch = int(msg.epoch)
@@ -208,10 +212,16 @@ class ClassifierStage:
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin, self._view_groups)
         evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
                                      cfg.voting.familiar_belief, view.motion, cfg.motion, self._view_groups)
+        second = None
+        if cfg.fleet.enabled and cfg.fleet.second_opinion and self._view_others.any():
+            theirs = np.flatnonzero(self._view_others)
+            f = classify_with(view.weights[theirs], self._view_norm[theirs], x, cfg.fuzzy_art)
+            second = np.where(f >= 0, theirs[np.maximum(f, 0)], -1)
         evidence = fleet_evidence(evidence, view.votes, category, self._view_others, view.motion, cfg.motion,
-                                  cfg.fleet, cfg.voting.mature_belief)
+                                  cfg.fleet, cfg.voting.mature_belief, view.unverified, second)
         self._prev = msg
-        self._history[int(msg.scan_seq)] = (x, cs.cog)
+        own = np.where(category < self.art.n_categories, category, -1).astype(np.int32)  # own come first
+        self._history[int(msg.scan_seq)] = (x, cs.cog, own)
         while len(self._history) > cfg.feature_history:
             old, _ = self._history.popitem(last=False)
             self._learned.discard(old)
@@ -236,12 +246,14 @@ class ClassifierStage:
             if len(msg.clusters):
                 self.missing_verified += 1
             return
-        x, cog = scan
+        x, cog, own = scan
         self._learned.add(seq)
         changed = False
+        verified = np.zeros(len(x), bool)
         for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
             if not 0 <= int(idx) < len(x):
                 continue
+            verified[int(idx)] = True
             c = self._learn(x[int(idx)])
             self.voting.resize(self.art.n_categories)
             self.voting.vote(c)
@@ -251,6 +263,8 @@ class ClassifierStage:
             h[c] += 1.0
             if len(self._histograms) > HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks:
                 del self._histograms[next(iter(self._histograms))]  # the oldest track's: memory stays bounded
+        if self.motion.add_unverified(own[~verified], cog[~verified], cog[verified]):
+            changed = True
         if changed:
             self._changed()
 

@@ -36,12 +36,18 @@ vector is mature.
 **Fleet evidence** (``classifier.fleet``): another robot's categories say what that robot learned, and only
 that. A cluster of another origin's category is ``FLEET_MOVING`` when that robot's record has it seen moving
 firmly (a share of at least ``fleet.moving_share`` from moving tracks, at least ``fleet.min_moving`` such
-clusters) and its belief in that robot's votes is at least ``fleet.moving_belief``; ``FLEET_STATIC`` when
-the record has it mostly on near-static tracks (share below ``fleet.static_share``); otherwise
+clusters) and its belief in that robot's votes is at least ``fleet.moving_belief``, and that robot's tracker
+verified at least ``fleet.moving_verified_share`` of its classified clusters (motion.py, the unverified
+counts: a phantom category is confirmed and "moving" now and then, but seen far more often unverified);
+``FLEET_STATIC`` when the record has it mostly on near-static tracks (share below ``fleet.static_share``)
+or its verified share is below ``fleet.static_verified_share`` (a shape of clutter); otherwise
 ``UNFAMILIAR`` (the other robot's word is not clear: neither its eq. 8 nor its maturity say anything about
 this robot's targets). A cluster that fits no category, while some other origin's vector is mature, is
-``FLEET_NOVEL`` (no robot of the fleet has learned this shape). The robot's own categories are judged as
-above, so a robot with no other robot's categories in its view gets exactly the evidence it gets alone,
+``FLEET_NOVEL`` (no robot of the fleet has learned this shape). With ``fleet.second_opinion`` a cluster
+of one of the robot's own categories is also classified against the other robots' categories alone, and is
+``FLEET_STATIC`` when the best of those is (a robot's own categories learned on its own phantoms are
+"familiar" to it; the fleet may know that shape as clutter). Otherwise the robot's own categories are judged
+as above, so a robot with no other robot's categories in its view gets exactly the evidence it gets alone,
 and the tracker's ``fleet_*`` rules never apply to it.
 """
 
@@ -52,7 +58,7 @@ from numpy.typing import NDArray
 
 from common.config import FleetEvidenceParams, MotionParams, VotingParams
 from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
-from services.classifier.motion import MOVING, decided, moving_share, seen_moving, seen_static
+from services.classifier.motion import MOVING, decided, moving_share, seen_moving, seen_static, verified_share
 
 F64 = NDArray[np.float64]
 
@@ -125,10 +131,14 @@ def _record(motion: F64 | None, c: int) -> F64:
 
 def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[np.integer],
                    others: NDArray[np.bool_], motion: F64 | None, motion_cfg: MotionParams,
-                   cfg: FleetEvidenceParams, mature_belief: float = 15.0) -> NDArray[np.int8]:
+                   cfg: FleetEvidenceParams, mature_belief: float = 15.0, unverified: F64 | None = None,
+                   fleet_categories: NDArray[np.integer] | None = None) -> NDArray[np.int8]:
     """``evidence`` (of :func:`category_evidence`) with the fleet's word on clusters of other robots'
     categories (``others``: per view category, True when another robot created it) and on clusters that fit
-    no category of a view with another robot's mature votes (module docstring, "Fleet evidence"). Unchanged
+    no category of a view with another robot's mature votes (module docstring, "Fleet evidence");
+    ``unverified``: the view's unverified counts (c,) (None: none counted); ``fleet_categories``: each
+    cluster's best category among the other robots' alone (view indices, −1: none; ``fleet.second_opinion``),
+    so that a cluster of an own category whose best fleet category is FLEET_STATIC is FLEET_STATIC. Unchanged
     when ``others`` holds no True or ``cfg.enabled`` is off."""
     out = np.asarray(evidence, dtype=np.int8).copy()
     b = np.asarray(votes, dtype=float)
@@ -141,11 +151,19 @@ def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[n
     theirs = known & fleet[at]
     record = _record(motion, b.size)
     counted, share = decided(record, motion_cfg), moving_share(record)
-    moving = counted & (share >= cfg.moving_share) & (record[:, MOVING] >= cfg.min_moving) & (b >= cfg.moving_belief)
-    static = counted & (share < cfg.static_share)
+    unv = np.zeros(b.size) if unverified is None else np.asarray(unverified, dtype=float).reshape(-1)[:b.size]
+    ver = verified_share(record, np.concatenate([unv, np.zeros(b.size - len(unv))]))
+    moving = (counted & (share >= cfg.moving_share) & (record[:, MOVING] >= cfg.min_moving) & (b >= cfg.moving_belief)
+              & (ver >= cfg.moving_verified_share))
+    static = counted & ((share < cfg.static_share) | (ver < cfg.static_verified_share))
     out[theirs] = UNFAMILIAR
     out[theirs & moving[at]] = FLEET_MOVING
     out[theirs & static[at]] = FLEET_STATIC
+    if fleet_categories is not None:
+        f = np.asarray(fleet_categories, dtype=np.int64).reshape(c.shape)
+        fk = (f >= 0) & (f < b.size)
+        fat = np.where(fk, f, 0)
+        out[known & ~theirs & fk & fleet[fat] & static[fat]] = FLEET_STATIC
     mature_other = bool((b[fleet] >= mature_belief).any())
     if mature_other:
         out[~known] = FLEET_NOVEL

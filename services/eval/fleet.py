@@ -61,6 +61,7 @@ from common.config import Params, ScannerParams, add_params_arguments, params_fr
 from common.launch import Launcher
 from common.net import free_port
 from common.zconfig import ZenohSettings, open_session
+from services.classifier.model import motion_of, unverified_of
 from services.eval.scoring import to_truth_frame
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -553,8 +554,12 @@ def learn_model(source: str, robot: str, sets: tuple[str, ...], params_files: tu
         if f.targets is not None:
             kinds.update(k for k in f.targets.kinds if k != "unknown")
     model = chain.classifier.model()
+    # per category: its vote, verified clusters of moving / near-static tracks, clusters never verified
+    record = [[round(float(v), 2), *(round(float(x), 1) for x in m), round(float(u), 1)]
+              for v, m, u in zip(model.votes, motion_of(model), unverified_of(model), strict=True)]
     return model, {"source": src.name, "frames": len(frames), "kinds": sorted(kinds),
-                   "categories": int(len(model.votes)), "max_vote": float(max(model.votes, default=0.0))}
+                   "categories": int(len(model.votes)), "max_vote": float(max(model.votes, default=0.0)),
+                   "record": record}
 
 
 def run_b_in_process(source: str, robot: str, fleet_model: schema.Model | None, sender: str, sets: tuple[str, ...],

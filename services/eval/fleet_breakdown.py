@@ -46,12 +46,59 @@ class TrackBook:
         travel = management.travelled(table)
         mc = chain.params.tracker.management
         kinds = management.track_evidence(table, mc.confirmation.min_fraction)
+        held = self._conditions(table, travel, kinds, mc, out)
         for i, tid in enumerate(table.ids.tolist()):
             t = self.tracks.setdefault(tid, {"birth_stamp": float(table.birth_stamp[i]), "max_travel_m": 0.0,
-                                             "confirmed": None})
+                                             "confirmed": None, "last_false": {}})
             t["max_travel_m"] = max(t["max_travel_m"], float(travel[i]))
+            if t["confirmed"] is None:
+                stamp = float(out.clusters.stamp)
+                for name, ok in held.items():
+                    if not ok[i]:
+                        t["last_false"][name] = stamp
+                t.setdefault("kinds", []).append((stamp, int(kinds[i])))
             if table.confirmed[i] and t["confirmed"] is None:
-                t["confirmed"] = self._confirmation(chain, table, i, int(kinds[i]), float(travel[i]), frame)
+                conf = self._confirmation(chain, table, i, int(kinds[i]), float(travel[i]), frame)
+                other = [st for st, k in t.pop("kinds", []) if k != int(kinds[i])]
+                if other:
+                    t["last_false"]["evidence"] = max(other)
+                conf["bound_by"] = self._bound(t)
+                t["confirmed"] = conf
+
+    @staticmethod
+    def _conditions(table: Any, travel: Any, kinds: Any, mc: Any, out: Any) -> dict[str, Any]:
+        """Each confirmation condition of management.confirmable, per track, this frame: "hits" (the M of N of
+        its kind's rule), "displacement" (that rule's min_displacement_m), "speed" (min_speed ≤ |v̂| ≤
+        max_speed and d / age ≥ min_speed), "pose_error" (d ≥ pose_error_sigmas σ) and "d2" (max_mean_d2).
+        (The evidence, in :meth:`step`: the track's kind is the one it is confirmed as.)"""
+        from services.tracker import management, models
+
+        conf = mc.confirmation
+        rules = {schema.FAMILIAR: conf.familiar, schema.UNFAMILIAR: conf.unfamiliar, schema.NOVEL: conf.novel,
+                 schema.OUTLIER: conf.outlier, schema.STATIC: conf.static, schema.FLEET_MOVING: conf.fleet_moving,
+                 schema.FLEET_STATIC: conf.fleet_static, schema.FLEET_NOVEL: conf.fleet_novel}
+        T = table.count
+        m = np.array([rules[int(k)].m for k in kinds])
+        n = np.array([rules[int(k)].n for k in kinds])
+        disp = np.array([rules[int(k)].min_displacement_m for k in kinds])
+        hits = np.array([table.hits[i, -n[i]:].sum() for i in range(T)])
+        xbar = np.einsum("tr,trd->td", table.mu, table.x)
+        speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
+        age = np.maximum(float(out.clusters.stamp) - table.birth_stamp, 1e-9)
+        sigma = management.apparent_motion_sigma(table, np.asarray(out.clusters.pose, dtype=float)[:2])
+        pose = travel >= mc.pose_error_sigmas * sigma if mc.pose_error_sigmas > 0 else np.ones(T, bool)
+        seen = np.isfinite(table.d2)
+        mean_d2 = np.where(seen, table.d2, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+        return {"hits": hits >= m, "displacement": travel >= disp,
+                "speed": (speed >= mc.min_speed) & (speed <= mc.max_speed) & (travel / age >= mc.min_speed),
+                "pose_error": pose, "d2": mean_d2 <= mc.max_mean_d2}
+
+    @staticmethod
+    def _bound(t: dict[str, Any]) -> dict[str, Any]:
+        """What held a track back longest: for each condition, the last time (s after its birth) it failed
+        while tentative; the evidence counts as failing while the track's kind differed from the one it was
+        confirmed as."""
+        return {k: round(v - t["birth_stamp"], 3) for k, v in sorted(t["last_false"].items())}
 
     def _confirmation(self, chain: Any, table: Any, i: int, kind: int, travel: float, frame: Any) -> dict[str, Any]:
         view = chain.classifier.view()
@@ -70,6 +117,7 @@ class TrackBook:
         if 0 <= c < len(votes):
             info.update({"origin": "own" if view.origins[c] == self.own else "fleet", "vote": float(votes[c]),
                          "motion": motion[c].tolist() if c < len(motion) else None,
+                         "unverified": float(view.unverified[c]) if c < len(view.unverified) else None,
                          "seen_moving": bool(moving[c]) if c < len(moving) else False,
                          "seen_static": bool(static[c]) if c < len(static) else False})
         else:
@@ -113,7 +161,9 @@ class TrackBook:
             out[k] = {"target": tid, "delay_s": t["delay_s"],
                       "birth_after_s": round(tr["birth_stamp"] - seen, 3) if tr else None,
                       "confirm_after_birth_s": round(conf["stamp"] - tr["birth_stamp"], 3) if conf else None,
-                      "hits": conf.get("hits"), "kind": conf.get("kind"), "origin": conf.get("origin")}
+                      "hits": conf.get("hits"), "kind": conf.get("kind"), "origin": conf.get("origin"),
+                      "bound_by": conf.get("bound_by"), "category": conf.get("category"),
+                      "record": [conf.get("vote"), conf.get("motion"), conf.get("unverified")]}
         return out
 
 
@@ -124,7 +174,19 @@ class TrackBook:
         return {"false": false, "true": len(true), "false_by_kind": summarise(false),
                 "false_max_travel_m": sorted(round(t["max_travel_m"], 2) for t in false),
                 "true_max_travel_m": sorted(round(t["max_travel_m"], 2) for t in true),
+                "false_verified_share": sorted(v for v in map(verified_share_at, false) if v is not None),
+                "true_verified_share": sorted(v for v in map(verified_share_at, true) if v is not None),
                 "first": self.first_tracks(result["targets"], kinds)}
+
+
+def verified_share_at(track: dict[str, Any]) -> float | None:
+    """The verified share (motion.py) of a confirmed track's most frequent category when it was confirmed, in
+    the robot's view then (None: no category, or no record)."""
+    c = track["confirmed"]
+    m, u = c.get("motion"), c.get("unverified")
+    if m is None or u is None or sum(m) + u <= 0:
+        return None
+    return round(sum(m) / (sum(m) + u), 3)
 
 
 def summarise(false: list[dict[str, Any]]) -> dict[str, int]:
