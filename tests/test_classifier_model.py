@@ -523,3 +523,27 @@ def test_the_stage_counts_its_unverified_clusters_into_the_model_and_the_view_me
         check_model(schema.Model(**{**m.__dict__, "unverified": np.array([5.0])}), max_motion=4.0)
     old = schema.Model(**{**m.__dict__, "unverified": None})  # a model from before the counts: none counted
     assert unverified_of(old).tolist() == [0.0]
+
+
+def test_a_second_opinion_makes_an_own_category_of_a_shape_the_fleet_saw_on_static_structure_fleet_static() -> None:
+    """classifier.fleet.second_opinion: robot b learned a leg-like shape itself (its own category, verified on
+    a walking track: FAMILIAR to b); robot a saw the same shape only on a track that stood still (its record:
+    near-static). With a's model in b's view, b's cluster of that shape stays FAMILIAR (its own category is
+    the best match, and b's own categories are judged as alone); with the second opinion it is FLEET_STATIC
+    (the best of a's categories is), and without a's model the second opinion changes nothing."""
+    from common.schema import FAMILIAR, FLEET_STATIC
+
+    a = ClassifierStage(robot="a")
+    walk_scans(a, 0, 60, 0.0, track=1)
+    model_a = schema.decode(schema.encode(a.model()), schema.Model)
+    got = {}
+    for second in (False, True):
+        params = Params().with_overrides({"classifier.fleet.second_opinion": second})
+        b = ClassifierStage(params, robot="b")
+        walk_scans(b, 0, 40, 0.03, track=2)
+        alone = b.on_moving(arc_scan(100, (2.0, -0.55)))
+        assert b.on_fleet_model(model_a, sender="a")
+        clusters = b.on_moving(arc_scan(101, (2.0, -0.55)))
+        assert clusters.category.tolist() == [0]  # b's own category
+        got[second] = (int(alone.evidence[0]), int(clusters.evidence[0]))
+    assert got == {False: (FAMILIAR, FAMILIAR), True: (FAMILIAR, FLEET_STATIC)}

@@ -163,3 +163,34 @@ def test_fleet_evidence_judges_only_other_robots_categories() -> None:
     # the other robot's votes immature: a cluster that fits nothing is not the fleet's to judge
     young = np.array([50.0, 50.0, 10.0, 10.0, 10.0, 5.0])
     assert fleet_evidence(base, young, cats, others, motion, mcfg, fcfg)[-1] == NOVEL
+
+
+def test_fleet_evidence_weighs_the_clusters_the_other_robots_tracker_never_verified() -> None:
+    """classifier.fleet.moving_verified_share / static_verified_share (motion.py, the unverified counts):
+    another robot's category seen moving firmly with belief, whose clusters that robot's tracker verified
+    mostly (share 0.95), stays FLEET_MOVING; one with the same verified record but seen ten times as often
+    unverified (share 0.09: a phantom's shape, confirmed now and then) is not FLEET_MOVING but FLEET_STATIC;
+    one verified half the time is UNFAMILIAR. The own categories keep what category_evidence said whatever
+    their unverified counts, and without the counts (a model from before them) nothing changes."""
+    from common.config import FleetEvidenceParams, MotionParams
+    from common.schema import FAMILIAR, FLEET_MOVING, FLEET_STATIC, UNFAMILIAR
+    from services.classifier.voting import category_evidence, fleet_evidence
+
+    votes = np.array([50.0, 40.0, 40.0, 40.0])
+    motion = np.array([[80.0, 0.0], [60.0, 5.0], [60.0, 5.0], [60.0, 5.0]])
+    unverified = np.array([5000.0, 3.0, 650.0, 65.0])
+    others = np.array([False, True, True, True])
+    cats = np.array([0, 1, 2, 3])
+    groups = others.astype(np.int64)
+    mcfg = MotionParams()
+    fcfg = FleetEvidenceParams(moving_verified_share=0.6, static_verified_share=0.3)
+    base = category_evidence(votes, cats, dominant_mask(votes, cats, groups=groups), 15.0, motion=motion,
+                             motion_cfg=mcfg, groups=groups)
+    out = fleet_evidence(base, votes, cats, others, motion, mcfg, fcfg, unverified=unverified)
+    assert out.tolist() == [FAMILIAR, FLEET_MOVING, FLEET_STATIC, UNFAMILIAR]
+    assert fleet_evidence(base, votes, cats, others, motion, mcfg, fcfg).tolist() == [FAMILIAR] + [FLEET_MOVING] * 3
+    # by default the verified shares are not asked (docs/fleet.md: what they cost B's targets)
+    default = FleetEvidenceParams()
+    assert (default.moving_verified_share, default.static_verified_share) == (0.0, 0.0)
+    assert fleet_evidence(base, votes, cats, others, motion, mcfg, default, unverified=unverified).tolist() == (
+        [FAMILIAR] + [FLEET_MOVING] * 3)
