@@ -103,11 +103,16 @@ def track_groups(gated: B1) -> I64:
     """Group label of each track (T,). Fast path: when no measurement is gated by two tracks, every track
     is its own group and no graph is built; otherwise the groups of the tracks involved in sharing, by
     :func:`closure_groups` (small) or :func:`independent_groups` (scipy, large)."""
+    return _track_groups(gated)[0]
+
+
+def _track_groups(gated: B1) -> tuple[I64, bool]:
+    """:func:`track_groups` and whether every track is its own group (no measurement gated by two)."""
     T = gated.shape[0]
     labels = np.arange(T, dtype=np.int64)
     shared = gated.sum(axis=0) > 1
     if not shared.any():
-        return labels
+        return labels, True
     rows = np.flatnonzero(gated[:, shared].any(axis=1))
     sub_gated = gated[rows]
     if rows.size <= CLOSURE_MAX_TRACKS:
@@ -115,7 +120,7 @@ def track_groups(gated: B1) -> I64:
     else:
         _, sub, _ = independent_groups(sub_gated[:, sub_gated.any(axis=0)])
     labels[rows] = T + sub  # offset keeps them apart from the singleton labels
-    return labels
+    return labels, False
 
 
 def _normalised_weights(ell: F64, miss: F64) -> F64:
@@ -268,8 +273,8 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
         beta[nothing, 0] = 1.0
     else:
         beta /= denom
-    track_group = track_groups(gated) if split else np.zeros(T, dtype=np.int64)
-    if split and track_group[-1] == T - 1 and np.array_equal(track_group, np.arange(T)):
+    track_group, singletons = _track_groups(gated) if split else (np.zeros(T, dtype=np.int64), T == 1)
+    if singletons:
         return Association(beta, gated, track_group, T, 1)
     sizes = np.bincount(track_group)  # tracks per group label (labels are < 2T), in label order
     approximate = 0

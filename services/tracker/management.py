@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -132,11 +133,18 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
                       np.zeros((0, window)))
 
 
+@lru_cache(maxsize=16)
+def _initial_covariance_one(position_std: float, velocity_std: float, omega_std: float) -> F64:
+    """The (5, 5) P of :func:`initial_covariance` (read-only: shared by every call with these σ)."""
+    P = np.diag([position_std**2, velocity_std**2, position_std**2, velocity_std**2, omega_std**2])
+    P.flags.writeable = False
+    return P
+
+
 def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
     """P of a new (or reset) track, (n, 5, 5)."""
-    diag = np.array([position_std**2, cfg.init_velocity_std**2, position_std**2, cfg.init_velocity_std**2,
-                     cfg.init_omega_std**2])
-    return np.broadcast_to(np.diag(diag), (n, models.STATE_DIM, models.STATE_DIM)).copy()
+    P = _initial_covariance_one(float(position_std), float(cfg.init_velocity_std), float(cfg.init_omega_std))
+    return np.repeat(P[None], n, axis=0)
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
@@ -155,7 +163,7 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
     ev[:, -1] = evidence
     return TrackTable(np.arange(first_id, first_id + n, dtype=np.int64),
                       np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
-                      np.broadcast_to(mu0, (n, r)).copy(), np.zeros(n, bool), hits, cats, ev,
+                      np.repeat(np.asarray(mu0, dtype=float)[None], n, axis=0), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
                       np.full((n, N), np.nan))
@@ -226,8 +234,11 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
     keeps its older track), or whose last cluster was less than ``reacquire.min_travel_m`` from its first (a
     false track on static structure hops within its extent), is not lost."""
     keep = lost.stamp >= stamp - cfg.reacquire.within_s
-    travel = travelled(table)
-    gone = delete & table.confirmed & (table.misses > 0) & (travel >= cfg.reacquire.min_travel_m)
+    gone = delete & table.confirmed & (table.misses > 0)
+    if gone.any():
+        gone &= travelled(table) >= cfg.reacquire.min_travel_m
+    if not gone.any():  # the usual frame: nobody lost, nothing or little forgotten
+        return lost if keep.all() else LostTracks(lost.ids[keep], lost.xy[keep], lost.stamp[keep])
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
                       np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]))
@@ -279,24 +290,25 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     """Tracks to delete this frame (module docstring)."""
     a, b, d = Pbar[:, models.IX, models.IX], Pbar[:, models.IX, models.IY], Pbar[:, models.IY, models.IY]
     largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # largest eigenvalue of the 2×2 block
-    finite = np.isfinite(xbar).all(axis=1) & np.isfinite(Pbar).all(axis=(1, 2))
+    T = table.count
+    finite = np.isfinite(xbar).all(axis=1) & np.isfinite(Pbar.reshape(T, Pbar[0].size if T else 0)).all(axis=1)
     speed = np.hypot(xbar[:, models.IVX], xbar[:, models.IVY])
     travel = travelled(table)
     standing = (speed < cfg.standing_speed) & (travel >= cfg.standing_min_travel_m)
-    confirmed_limit = np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses)
-    misses = np.where(table.confirmed, table.misses > confirmed_limit - 1, table.misses > cfg.tentative_max_misses - 1)
-    delete = misses | ~finite | ~(largest <= cfg.max_position_std**2)
-    if table.confirmed.any():
-        pos = xbar[:, [models.IX, models.IY]]
-        conf_pos = pos[table.confirmed]
-        dist = np.sqrt(((pos[:, None, :] - conf_pos[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
-        delete |= ~table.confirmed & (dist < cfg.merge_distance)
+    # the misses that delete a track (integers: misses > limit − 1 is misses ≥ limit)
+    limit = np.where(table.confirmed, np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses),
+                     cfg.tentative_max_misses)
+    delete = (table.misses >= limit) | ~finite | ~(largest <= cfg.max_position_std**2)
+    ci = np.flatnonzero(table.confirmed)
+    if ci.size:
+        pos = xbar[:, models.IX:models.IY + 1:models.IY - models.IX]  # (x, y), a view
+        diff = pos[:, None, :] - pos[ci][None, :, :]
+        dist = np.sqrt((diff * diff).sum(axis=-1))  # (T, C): every track to every confirmed one
+        delete |= ~table.confirmed & (dist.min(axis=1) < cfg.merge_distance)
         # two confirmed tracks on one target (JPDA lets tracks that share measurements coalesce): the one with
         # more consecutive misses goes, on a tie the younger (higher id), so the target keeps its older id
-        ci = np.flatnonzero(table.confirmed)
         if ci.size > 1:
-            cp = pos[ci]
-            close = np.sqrt(((cp[:, None, :] - cp[None, :, :]) ** 2).sum(axis=-1)) < cfg.merge_distance
+            close = dist[ci] < cfg.merge_distance
             m, ids = table.misses[ci], table.ids[ci]
             better = (m[None, :] < m[:, None]) | ((m[None, :] == m[:, None]) & (ids[None, :] < ids[:, None]))
             delete[ci] |= (close & better).any(axis=1)  # row j: some other track i is close and better
@@ -304,9 +316,18 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
 
 
 #: up to this many points :func:`close_pairs` tests every pair (a few numpy calls); beyond, it asks a k-d tree,
-#: so that a flood of clusters stays linear. scipy.spatial is imported only then: it and what it pulls in
-#: (scipy.special, scipy.sparse, scipy.linalg) are ~16 MB of the tracker's resident memory
+#: so that a flood of clusters stays linear. The k-d tree (common/kdtree.py, with scipy.sparse, which it pulls
+#: in) is imported only then: ~11 MB of the tracker's resident memory
 PAIRS_MATRIX_MAX = 64
+
+
+@lru_cache(maxsize=PAIRS_MATRIX_MAX + 1)
+def _upper_pairs(n: int) -> I64:
+    """The pairs (i, j), i < j < n, of the upper triangle in (i, j) order, (n(n−1)/2, 2) (read-only, cached:
+    ``np.triu_indices`` builds an n × n mask on every call)."""
+    pairs = np.stack(np.triu_indices(n, 1), axis=1)
+    pairs.flags.writeable = False
+    return pairs
 
 
 def close_pairs(zc: F64, r: float) -> I64:
@@ -315,9 +336,9 @@ def close_pairs(zc: F64, r: float) -> I64:
     followed by the same strict test, so both give exactly the pairs of the matrix."""
     n = zc.shape[0]
     if n <= PAIRS_MATRIX_MAX:
-        pairs = np.stack(np.triu_indices(n, 1), axis=1)  # already in (i, j) order
+        pairs = _upper_pairs(n)  # already in (i, j) order
     else:
-        from scipy.spatial import cKDTree
+        from common.kdtree import cKDTree
 
         pairs = cKDTree(zc).query_pairs(r * (1.0 + 1e-9), output_type="ndarray").astype(np.int64)
     if pairs.size:
@@ -357,8 +378,7 @@ def frequent_category(categories: I64) -> I64:
     if T == 0 or not valid.any():
         return np.full(T, -1, np.int64)
     n_cat = int(categories.max()) + 1
-    counts = np.zeros((T, n_cat), np.int64)
-    rows = np.broadcast_to(np.arange(T)[:, None], categories.shape)
-    np.add.at(counts, (rows[valid], categories[valid]), 1)
+    rows = np.nonzero(valid)[0]  # the row of each valid entry, in the order of categories[valid]
+    counts = np.bincount(rows * n_cat + categories[valid], minlength=T * n_cat).reshape(T, n_cat)
     best = counts.argmax(axis=1)
     return np.where(counts.max(axis=1) > 0, best, -1).astype(np.int64)

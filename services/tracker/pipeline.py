@@ -132,13 +132,17 @@ class TrackerStage:
         """Centres of gravity that are finite and not absurdly far (the others are dropped, counted), with
         their categories; a message whose category arrays do not fit has none."""
         cog = np.asarray(msg.cog, dtype=float).reshape(-1, 2)
-        finite = np.isfinite(cog).all(axis=1)
-        valid = finite & (np.abs(cog) <= self.config.max_coordinate).all(axis=1)
-        self._stats["dropped_nan"] += int((~finite).sum())
-        self._stats["dropped_far"] += int((finite & ~valid).sum())
-        keep = np.flatnonzero(valid)
-        z = cog if keep.size == cog.shape[0] else cog[keep]
         n = cog.shape[0]
+        # |x| ≤ max is False for NaN: the usual message, every centre finite and near, in one test
+        if bool((np.abs(cog) <= self.config.max_coordinate).all()):
+            keep = np.arange(n)
+        else:
+            finite = np.isfinite(cog).all(axis=1)
+            valid = finite & (np.abs(cog) <= self.config.max_coordinate).all(axis=1)
+            self._stats["dropped_nan"] += int((~finite).sum())
+            self._stats["dropped_far"] += int((finite & ~valid).sum())
+            keep = np.flatnonzero(valid)
+        z = cog if keep.size == n else cog[keep]
         cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
         cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
         ev_all = np.asarray(msg.evidence if msg.evidence is not None else (), dtype=np.int8).reshape(-1)
@@ -152,6 +156,8 @@ class TrackerStage:
         """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py), (q,); σ_z² for
         all when the model is constant or the message's offsets do not fit its clusters."""
         cfg, n = self.config.measurement, cog.shape[0]
+        if not cfg.per_cluster:
+            return np.full(n, self.config.imm.sigma_z**2)
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
         fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
