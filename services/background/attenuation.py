@@ -88,7 +88,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import minimum_filter1d
 
 from common.config import BackgroundParams, FreeSpaceParams
 from services.background.surfaces import near_background_surface, receding_surfaces
@@ -259,13 +258,13 @@ def rebin_by_bearing(points: F64, n: int, angle_min: float, angle_increment: flo
         pair = np.flatnonzero((span >= 1.0) & (span <= max_fill_bins)
                               & (dx * dx + dy * dy < connect_m * connect_m))
         if pair.size:
-            k = int(span[pair].max())
-            if k == 1:  # the usual case: at most one bin between neighbours
+            width = span[pair].astype(np.int64)  # bins of each pair, ≥ 1
+            if int(width.max()) == 1:  # at most one bin between neighbours
                 rep, bins = pair, lo[pair]
-            else:
-                valid = np.arange(k)[None, :] < span[pair, None]
-                bins = (lo[pair, None] + np.arange(k)[None, :])[valid]
-                rep = np.broadcast_to(pair[:, None], valid.shape)[valid]
+            else:  # pair p fills bins lo_p, lo_p + 1, …, lo_p + width_p − 1, the pairs in order
+                rep = np.repeat(pair, width)
+                first = np.cumsum(width) - width  # where each pair's bins start in rep
+                bins = lo[rep] + (np.arange(rep.size) - np.repeat(first, width))
             r_a, r_b = r[rep], r[rep + 1]
             t = (bins - fa[rep]) / (fb[rep] - fa[rep])  # span >= 1 means fa != fb
             cand_bin = np.concatenate([cand_bin, bins.astype(np.int64)])
@@ -309,12 +308,23 @@ def observed_free(ranges: F64, bearings: F64, delta: F64, r_back_prev: F64, angl
     lo, hi = np.minimum(np.maximum(lo, 0), n - 1), np.minimum(np.maximum(hi, 0), n - 1)
     prev = r_back_prev
     if margin_bins > 0:  # the nearest background within margin_bins of each bin (NaN: unknown, not a surface)
-        prev = minimum_filter1d(np.where(np.isfinite(prev), prev, np.inf), 2 * margin_bins + 1, mode="nearest")
+        prev = running_minimum(np.where(np.isfinite(prev), prev, np.inf), margin_bins)
     reach = np.minimum(prev[lo], prev[hi])
     free = inside & (np.hypot(px, py) < reach - margin_m)
     if sigma_prev is not None:
         free |= inside & (np.minimum(sigma_prev[lo], sigma_prev[hi]) > stable_sigma_m)
     return free
+
+
+def running_minimum(values: F64, half: int) -> F64:
+    """The minimum of ``values`` (n,) over the bins i − half … i + half of each bin i, the end values repeated
+    beyond both ends (scipy.ndimage's ``minimum_filter1d(values, 2·half + 1, mode="nearest")``, without
+    importing scipy.ndimage into the background)."""
+    v = np.asarray(values, dtype=np.float64)
+    if half <= 0 or v.size == 0:
+        return v.copy()
+    padded = np.concatenate([np.full(half, v[0]), v, np.full(half, v[-1])])
+    return np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1).min(axis=1)
 
 
 def bearing_margin_bins(config: FreeSpaceParams, rotation: float, angle_increment: float) -> int:

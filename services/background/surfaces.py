@@ -53,9 +53,15 @@ def scan_segments(ranges: F64, bearings: F64, gap_m: float) -> I64:
     """Segment index of every beam (n,): consecutive returns closer than ``gap_m`` share one; a no return
     (NaN) starts a new one."""
     r = np.asarray(ranges, dtype=np.float64)
-    x, y = r * np.cos(bearings), r * np.sin(bearings)
-    step = np.hypot(np.diff(x), np.diff(y))
-    return np.concatenate([[0], np.cumsum(~(step < gap_m))]).astype(np.int64)
+    return _segments_of(r * np.cos(bearings), r * np.sin(bearings), gap_m)
+
+
+def _segments_of(x: F64, y: F64, gap_m: float) -> I64:
+    """:func:`scan_segments` of the beams' points (x, y): labels 0, 1, … in beam order, +1 at each gap."""
+    out = np.zeros(x.shape[0], dtype=np.int64)
+    if x.shape[0] > 1:
+        np.cumsum(~(np.hypot(np.diff(x), np.diff(y)) < gap_m), out=out[1:])
+    return out
 
 
 def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float, jump_m: float,
@@ -63,13 +69,20 @@ def free_standing(ranges: F64, bearings: F64, gap_m: float, max_extent_m: float,
     """Beams on a compact free-standing surface: their scan segment (consecutive returns closer than
     ``gap_m``) spans at most ``max_extent_m`` end to end, and the beam beyond each end reads at least
     ``jump_m`` farther or has no return (an object in front of what is behind it, not a stretch of wall or a
-    surface meeting a nearer one). ``ranges`` NaN for no return."""
+    surface meeting a nearer one). ``ranges`` NaN for no return; ``segment`` (:func:`scan_segments`) if known."""
     r = np.asarray(ranges, dtype=np.float64)
-    n = r.shape[0]
     x, y = r * np.cos(bearings), r * np.sin(bearings)
-    if segment is None:
-        segment = scan_segments(r, bearings, gap_m)
-    _, first = np.unique(segment, return_index=True)
+    return _free_standing(r, x, y, _segments_of(x, y, gap_m) if segment is None else segment, max_extent_m,
+                          jump_m)
+
+
+def _free_standing(r: F64, x: F64, y: F64, segment: I64, max_extent_m: float, jump_m: float) -> B:
+    """:func:`free_standing` of the beams' ranges r and points (x, y) with their segments (labels 0, 1, … in
+    beam order, as :func:`scan_segments` gives them)."""
+    n = r.shape[0]
+    # the first beam of each segment (what np.unique(segment, return_index=True) gives for such labels)
+    first = np.flatnonzero(segment[1:] != segment[:-1]) + 1 if n > 1 else np.zeros(0, np.int64)
+    first = np.concatenate([np.zeros(min(n, 1), np.int64), first])
     last = np.concatenate([first[1:] - 1, [n - 1]])
     extent = np.hypot(x[last] - x[first], y[last] - y[first])
     before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
@@ -95,8 +108,8 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
         return moving
     r = np.asarray(ranges, dtype=np.float64)
     x, y = r * np.cos(bearings), r * np.sin(bearings)
-    segment = scan_segments(r, bearings, gap_m)
-    free = free_standing(r, bearings, gap_m, max_extent_m, jump_m, segment)
+    segment = _segments_of(x, y, gap_m)
+    free = _free_standing(r, x, y, segment, max_extent_m, jump_m)
     cand = np.flatnonzero(frozen & ~moving & free)
     src = np.flatnonzero(seeds)
     hit = np.zeros(cand.size, dtype=bool)
@@ -130,9 +143,9 @@ def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_r
         clean = np.where(no_return, np.nan, r)
         if veil is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
             clean = np.where(veil & np.isfinite(r_prior), r_prior, clean)
-        segment = scan_segments(clean, bearings, config.surface.gap_m)
-        receding &= free_standing(clean, bearings, config.surface.gap_m, config.surface.max_extent_m,
-                                  config.surface.jump_m, segment)
+        x, y = clean * np.cos(bearings), clean * np.sin(bearings)
+        segment = _segments_of(x, y, config.surface.gap_m)
+        receding &= _free_standing(clean, x, y, segment, config.surface.max_extent_m, config.surface.jump_m)
         # the surface moved away as a whole, not a few noisy beams of it: enough of its beams were pushed
         # back by at least half the threshold
         half = np.bincount(segment, recession > 0.5 * rc.threshold_m) / np.bincount(segment)
@@ -144,7 +157,7 @@ def near_background_surface(r: F64, cos_b: F64, sin_b: F64, moved: F64, bg: Back
                             radius_m: float, min_weight: int = 1) -> B:
     """Readings (of ``candidates``) within ``radius_m`` of a propagated background surface point of any bin
     whose weight is at least ``min_weight``."""
-    from scipy.spatial import cKDTree
+    from common.kdtree import cKDTree
 
     surf = ~bg.is_free if bg.is_free is not None else np.ones(bg.n, dtype=bool)
     surf &= bg.weight >= min_weight

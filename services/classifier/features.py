@@ -212,10 +212,12 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     if np.any(fit):
         z = dx ** 2 + dy ** 2
         suz, svz, sz = _segment_sums(np.concatenate([dx * z, dy * z, z]), seg3, q, 3)
-        zeros = np.zeros(q)
-        a = np.stack([np.stack([sxx, sxy, zeros], -1), np.stack([sxy, syy, zeros], -1),
-                      np.stack([zeros, zeros, n], -1)], axis=1)[fit]
-        rhs = -np.stack([suz, svz, sz], -1)[fit]
+        nf = int(np.count_nonzero(fit))
+        a = np.zeros((nf, 3, 3))  # [[sxx, sxy, 0], [sxy, syy, 0], [0, 0, n]] of each fitted cluster
+        a[:, 0, 0], a[:, 1, 1], a[:, 2, 2] = sxx[fit], syy[fit], n[fit]
+        a[:, 0, 1] = a[:, 1, 0] = sxy[fit]
+        rhs = np.empty((nf, 3))
+        rhs[:, 0], rhs[:, 1], rhs[:, 2] = -suz[fit], -svz[fit], -sz[fit]
         sol = np.linalg.solve(a, rhs[..., None])[..., 0]
         centre = -0.5 * sol[:, :2]
         rad = np.sqrt(np.maximum((sol[:, 0] ** 2 + sol[:, 1] ** 2) / 4.0 - sol[:, 2], 0.0))
