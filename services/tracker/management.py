@@ -286,6 +286,14 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     return ok & passes & ~table.confirmed
 
 
+def _distances(x: F64, y: F64, cols: I64) -> F64:
+    """Euclidean distances (n, c) from every point (x, y) to the points of the indices ``cols``:
+    √(dx² + dy²), the value ``sqrt(((p − q) ** 2).sum(axis=-1))`` gives (a sum of two terms has one order)."""
+    dx = x[:, None] - x[cols][None, :]
+    dy = y[:, None] - y[cols][None, :]
+    return np.sqrt(dx * dx + dy * dy)
+
+
 def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) -> B1:
     """Tracks to delete this frame (module docstring)."""
     a, b, d = Pbar[:, models.IX, models.IX], Pbar[:, models.IX, models.IY], Pbar[:, models.IY, models.IY]
@@ -301,17 +309,17 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     delete = (table.misses >= limit) | ~finite | ~(largest <= cfg.max_position_std**2)
     ci = np.flatnonzero(table.confirmed)
     if ci.size:
-        pos = xbar[:, models.IX:models.IY + 1:models.IY - models.IX]  # (x, y), a view
-        diff = pos[:, None, :] - pos[ci][None, :, :]
-        dist = np.sqrt((diff * diff).sum(axis=-1))  # (T, C): every track to every confirmed one
+        dist = _distances(xbar[:, models.IX], xbar[:, models.IY], ci)  # (T, C): every track to every confirmed one
         delete |= ~table.confirmed & (dist.min(axis=1) < cfg.merge_distance)
         # two confirmed tracks on one target (JPDA lets tracks that share measurements coalesce): the one with
         # more consecutive misses goes, on a tie the younger (higher id), so the target keeps its older id
         if ci.size > 1:
             close = dist[ci] < cfg.merge_distance
-            m, ids = table.misses[ci], table.ids[ci]
-            better = (m[None, :] < m[:, None]) | ((m[None, :] == m[:, None]) & (ids[None, :] < ids[:, None]))
-            delete[ci] |= (close & better).any(axis=1)  # row j: some other track i is close and better
+            np.fill_diagonal(close, False)  # a track is never better than itself
+            if close.any():
+                m, ids = table.misses[ci], table.ids[ci]
+                better = (m[None, :] < m[:, None]) | ((m[None, :] == m[:, None]) & (ids[None, :] < ids[:, None]))
+                delete[ci] |= (close & better).any(axis=1)  # row j: some other track i is close and better
     return delete
 
 
@@ -356,7 +364,9 @@ def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: Management
     if cand.size == 0:
         return cand
     if track_pos.shape[0]:
-        d = np.sqrt(((z[cand, None, :] - track_pos[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+        dx = z[cand, 0][:, None] - track_pos[None, :, 0]
+        dy = z[cand, 1][:, None] - track_pos[None, :, 1]
+        d = np.sqrt(dx * dx + dy * dy).min(axis=1)
         cand = cand[d >= cfg.init_min_separation]
     if cand.size <= 1:
         return cand
