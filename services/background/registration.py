@@ -14,14 +14,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from kiss_icp.pybind import kiss_icp_pybind
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from common.config import RegistrationParams
 from common.geometry import compose, relative, transform_points
+from common.kdtree import cKDTree  # scipy's, without the rest of scipy.spatial (docs/performance.md)
 
 F64 = NDArray[np.float64]
 
@@ -96,7 +97,7 @@ class FrameRegistration:
                                                   convergence_criterion=c.convergence,
                                                   max_num_threads=c.threads)
         self._prev: F64 | None = None
-        self._prev_tree: cKDTree | None = None
+        self._prev_tree: Any = None  # a cKDTree of the reference
         self._prev_map: object | None = None
         #: the reference scans of the local map, oldest first: (laser pose, points in its laser frame)
         self._history: list[tuple[F64, F64]] = []
