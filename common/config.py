@@ -324,6 +324,28 @@ class OdometryParams(_Table):
                                                                "ICP alone)")
 
 
+class StaticMemoryParams(_Table):
+    """A world-frame memory of static structure (background/static_memory.py): a moving beam within r of the
+    static returns of at least ``min_scans`` distinct recent scans is not moving."""
+
+    enabled: bool = Field(False, description="False: eq. 4's moving beams as they are")
+    scans: int = Field(10, ge=1, le=1000, description="the static returns of the last this many scans are kept ...")
+    window_s: float = Field(1.0, gt=0, le=3600, description="... and of at most this long before the scan")
+    min_scans: int = Field(2, ge=1, le=1000, description="distinct scans with a static return within r: structure")
+    radius_m: float = Field(0.05, gt=0, le=1, description="r (the radius of a place)")
+    pose_sigmas: float = Field(0.0, ge=0, le=100, description="r grows by this many σ of the frame's motion "
+                                                              "estimate (σ_t + range · σ_θ, Moving.pose_sigma)")
+    radius_max_m: float = Field(0.15, gt=0, le=2, description="r at most this (the grid's cell)")
+    verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
+                                                                   "are neither remembered nor vetoed")
+
+    @model_validator(mode="after")
+    def _radius_fits(self) -> StaticMemoryParams:
+        if self.radius_m > self.radius_max_m:
+            raise ValueError(f"radius_m={self.radius_m} must not exceed radius_max_m={self.radius_max_m}")
+        return self
+
+
 class BackgroundParams(_Table):
     attenuation: AttenuationParams = AttenuationParams()
     free_space: FreeSpaceParams = FreeSpaceParams()
@@ -336,6 +358,7 @@ class BackgroundParams(_Table):
     registration: RegistrationParams = RegistrationParams()
     odometry: OdometryParams = OdometryParams()
     pose_uncertainty: PoseUncertaintyParams = PoseUncertaintyParams()
+    static_memory: StaticMemoryParams = StaticMemoryParams()
     geometry_tol: float = Field(1e-6, ge=0, le=1, description="an angle_min / angle_increment change beyond this "
                                                               "resets the map (rad)")
 

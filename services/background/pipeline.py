@@ -58,6 +58,7 @@ from services.background.attenuation import (
 from services.background.deskew import beam_ages, beam_poses, beam_time_s, bin_motion
 from services.background.registration import FrameRegistration, RegistrationResult
 from services.background.scan_filters import attached_returns, fill_dropouts, veiling_points
+from services.background.static_memory import StaticMemory, veto_static
 from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
@@ -197,6 +198,7 @@ class BackgroundStage:
         self._recent_motion: list[tuple[float, float]] = []
         self._register_static = self.config.registration.static_only  # this scan registers static beams only
         self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
+        self.static_memory = StaticMemory(self.config.static_memory)  # static_memory.py (used when enabled)
 
     # ---- inputs
 
@@ -264,6 +266,7 @@ class BackgroundStage:
         self._occluded = []
         self._headings = {}
         self._recent, self._recent_motion, self._attached_range = [], [], None
+        self.static_memory.clear()
 
     def _renumber(self, d: int) -> None:
         """The driver numbers scans anew (restart, wrap): what is kept by scan seq follows (scan_order.py)."""
@@ -311,6 +314,9 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
+            if self.config.static_memory.enabled:  # moving beams on structure seen static lately are not
+                moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
+                                                            moving, scan.valid, frozen, never, pose_sigma, msg.stamp)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta

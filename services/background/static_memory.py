@@ -1,0 +1,176 @@
+"""A world-frame memory of static structure (issue 20): what the background held static over the last scans,
+as points in the absolute frame of eq. 5, so that a moving beam on structure the robot has just seen static is
+not moving.
+
+The background of eq. 2–6 is polar: one range per bin, rebinned every frame with the registered motion. An
+occluding edge (a wall end, a door frame) or a thin leg seen from a moving, turning robot keeps landing in
+bins whose history is the far wall behind it, and eq. 4 finds it "nearer" than the background although the
+robot saw it, static, a scan or two before. In the world frame it has not moved. The memory keeps the world
+points (eq. 5, at the estimated pose) of the returns of the last ``scans`` scans (and at most ``window_s``
+seconds) that were not moving, and a moving beam whose world point lies within r of returns of at least
+``min_scans`` *distinct* scans is not moving: a place hit scan after scan is structure, one stray static
+return beside a target is not.
+
+What a target must not lose to it:
+
+- itself: the returns of verified targets (the bins they occlude, ``Verified`` of the last scans, eq. 6) and
+  returns within ``verified_margin_m`` of them are never remembered, and a beam there is never vetoed; the
+  beams the memory vetoes are not remembered either, so a veto does not feed itself;
+- a person who stood, then walks: what the background absorbed of them is remembered for at most
+  ``scans`` / ``window_s``, and a leg leaves a radius of a few centimetres within a step;
+- a person walking along a wall, or a leg passing a chair leg: only beams within r (a few centimetres) of
+  remembered points are vetoed, not the target's other beams.
+
+Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
+poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
+(``Moving.pose_sigma``: σ_t + range · σ_θ), at most ``radius_max_m``.
+
+The index is a hashed grid of cell ``radius_max_m``, rebuilt from the remembered points each frame by one
+sort (no tree): a query looks in the 3 × 3 cells around each point and counts the distinct scans of the
+points within its r.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.config import StaticMemoryParams
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+B = NDArray[np.bool_]
+
+#: the 3 × 3 neighbourhood of a cell
+_OFFSETS = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.int64)
+#: cell coordinates are packed into one int64 key (x in the high half); a world beyond ±2³¹ cells wraps
+_HALF = np.int64(1 << 31)
+
+
+def cell_keys(cells: I64) -> I64:
+    """One int64 key per integer cell (c, 2)."""
+    c = np.asarray(cells, dtype=np.int64)
+    return ((c[..., 0] + _HALF) << np.int64(32)) | ((c[..., 1] + _HALF) & np.int64(0xFFFFFFFF))
+
+
+@dataclass
+class StaticMemory:
+    """The static returns of the last scans in the world frame (module docstring)."""
+
+    config: StaticMemoryParams
+    #: per remembered scan: its number (counted here), stamp and world points (m, 2)
+    _scans: list[tuple[int, float, F64]] = field(default_factory=list)
+    _count: int = 0  # scans taken
+    _index: tuple[F64, I64, I64] | None = None  # points, scan numbers, keys: sorted by key (None: stale)
+
+    def clear(self) -> None:
+        """Forget everything (the background map starts again)."""
+        self._scans.clear()
+        self._index = None
+
+    @property
+    def points(self) -> int:
+        """How many points are remembered."""
+        return sum(p.shape[0] for _, _, p in self._scans)
+
+    def remember(self, stamp: float, points: F64) -> None:
+        """Take the world points (m, 2) of one scan's static returns; forget scans older than ``scans`` scans or
+        ``window_s`` seconds before ``stamp`` (a stamp earlier than the newest kept: everything before)."""
+        c = self.config
+        if self._scans and stamp < self._scans[-1][1]:
+            self._scans.clear()
+        self._scans.append((self._count, float(stamp), np.asarray(points, dtype=np.float64).reshape(-1, 2)))
+        self._count += 1
+        keep = [s for s in self._scans[-c.scans:] if stamp - s[1] <= c.window_s]
+        self._scans[:] = keep
+        self._index = None
+
+    def _build(self) -> tuple[F64, I64, I64]:
+        if self._index is None:
+            if self._scans:
+                pts = np.concatenate([p for _, _, p in self._scans])
+                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p in self._scans])
+            else:
+                pts, scan = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+            keys = cell_keys(np.floor(pts / self.config.radius_max_m).astype(np.int64))
+            order = np.argsort(keys, kind="stable")
+            self._index = (pts[order], scan[order], keys[order])
+        return self._index
+
+    def distinct_scans(self, query: F64, radius: F64 | float) -> I64:
+        """Per query point (q, 2): how many distinct remembered scans have a point within ``radius`` of it
+        (per point or one for all; clipped to ``radius_max_m``, the cell of the grid)."""
+        q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
+        nq = q.shape[0]
+        r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (nq,)), self.config.radius_max_m)
+        pts, scan, keys = self._build()
+        if nq == 0 or keys.shape[0] == 0:
+            return np.zeros(nq, dtype=np.int64)
+        cell = np.floor(q / self.config.radius_max_m).astype(np.int64)
+        around = cell_keys(cell[:, None, :] + _OFFSETS[None, :, :]).ravel()  # (q·9,)
+        lo = np.searchsorted(keys, around, side="left")
+        hi = np.searchsorted(keys, around, side="right")
+        size = hi - lo
+        total = int(size.sum())
+        if total == 0:
+            return np.zeros(nq, dtype=np.int64)
+        owner = np.repeat(np.arange(around.shape[0]) // _OFFSETS.shape[0], size)  # query of each candidate
+        # candidate j of neighbourhood cell i is keys[lo[i] + j]
+        start = np.repeat(lo - np.concatenate([[0], np.cumsum(size)[:-1]]), size)
+        cand = start + np.arange(total)
+        d2 = np.sum((pts[cand] - q[owner]) ** 2, axis=1)
+        near = d2 <= r[owner] ** 2
+        pairs = np.unique(owner[near] * (self._count + 1) + scan[cand[near]])  # distinct (query, scan)
+        return np.bincount(pairs // (self._count + 1), minlength=nq).astype(np.int64)
+
+
+def world_points(ranges: F64, bearings: F64, pose: F64) -> F64:
+    """eq. 5 for every beam: (n, 2) points in the absolute frame for the laser pose (x, y, θ)."""
+    a = bearings + float(pose[2])
+    return np.stack([ranges * np.cos(a) + float(pose[0]), ranges * np.sin(a) + float(pose[1])], axis=-1)
+
+
+def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
+    """Beams of verified targets (``frozen``: the bins they occlude) and returns within ``margin_m`` of one of
+    their returns."""
+    n = world.shape[0]
+    if frozen is None or not frozen.any():
+        return np.zeros(n, dtype=bool)
+    near = frozen.copy()
+    own = world[frozen & valid]
+    if margin_m > 0.0 and own.shape[0]:
+        idx = np.flatnonzero(valid & ~frozen)
+        d2 = np.min(np.sum((world[idx][:, None, :] - own[None, :, :]) ** 2, axis=2), axis=1)
+        near[idx[d2 <= margin_m * margin_m]] = True
+    return near
+
+
+def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, moving: B, valid: B,
+                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float) -> tuple[B, int]:
+    """One frame (module docstring): the moving beams (n,) without those on remembered static structure, and
+    how many were vetoed; then this scan's static returns are remembered (not the vetoed beams, not those on or
+    near verified targets, not the beams that cannot be moving: veiling points, returns attached to the robot).
+    ``ranges`` NaN for no return; ``pose`` the laser pose of eq. 5; ``pose_sigma`` (σ_t m, σ_θ rad) of this
+    frame's motion (zeros: unknown, r is ``radius_m``)."""
+    c = memory.config
+    r = np.where(valid, ranges, 0.0)
+    world = world_points(r, bearings, pose)
+    verified = near_verified(world, valid, frozen, c.verified_margin_m)
+    ask = np.flatnonzero(moving & valid & ~verified)
+    out = moving
+    vetoed = 0
+    if ask.size:
+        sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
+        radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[ask] * sigma[1])
+        static = memory.distinct_scans(world[ask], radius) >= c.min_scans
+        if static.any():
+            out = moving.copy()
+            out[ask[static]] = False
+            vetoed = int(static.sum())
+    keep = valid & ~moving & ~verified
+    if never is not None:
+        keep &= ~never
+    memory.remember(stamp, world[keep])
+    return out, vetoed
