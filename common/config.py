@@ -338,6 +338,10 @@ class StaticMemoryParams(_Table):
     radius_max_m: float = Field(0.15, gt=0, le=2, description="r at most this (the grid's cell)")
     verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
                                                                    "are neither remembered nor vetoed")
+    segment_fraction: float = Field(0.0, ge=0, le=1, description="the moving beams of a scan segment (background."
+                                                                 "surface.gap_m) are vetoed together when this "
+                                                                 "fraction of them lie on structure, else none "
+                                                                 "(0: each beam by itself)")
 
     @model_validator(mode="after")
     def _radius_fits(self) -> StaticMemoryParams:

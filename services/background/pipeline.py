@@ -316,7 +316,8 @@ class BackgroundStage:
             beam_pose = None if skew is None else skew[1]
             if self.config.static_memory.enabled:  # moving beams on structure seen static lately are not
                 moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
-                                                            moving, scan.valid, frozen, never, pose_sigma, msg.stamp)
+                                                            moving, scan.valid, frozen, never, pose_sigma, msg.stamp,
+                                                            self.config.surface.gap_m)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta

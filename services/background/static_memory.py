@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import StaticMemoryParams
+from services.background.surfaces import scan_segments
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -148,10 +149,12 @@ def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
 
 
 def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, moving: B, valid: B,
-                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float) -> tuple[B, int]:
+                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, gap_m: float) -> tuple[B, int]:
     """One frame (module docstring): the moving beams (n,) without those on remembered static structure, and
     how many were vetoed; then this scan's static returns are remembered (not the vetoed beams, not those on or
     near verified targets, not the beams that cannot be moving: veiling points, returns attached to the robot).
+    With ``segment_fraction`` > 0 the veto takes whole segments (consecutive returns closer than ``gap_m``): the
+    moving beams of a segment go together when that fraction of them lie on structure, else none of them.
     ``ranges`` NaN for no return; ``pose`` the laser pose of eq. 5; ``pose_sigma`` (σ_t m, σ_θ rad) of this
     frame's motion (zeros: unknown, r is ``radius_m``)."""
     c = memory.config
@@ -165,6 +168,10 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
         radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[ask] * sigma[1])
         static = memory.distinct_scans(world[ask], radius) >= c.min_scans
+        if c.segment_fraction > 0.0 and static.any():
+            segment = scan_segments(ranges, bearings, gap_m)[ask]
+            on = np.bincount(segment, static) / np.maximum(np.bincount(segment), 1)
+            static = on[segment] >= c.segment_fraction
         if static.any():
             out = moving.copy()
             out[ask[static]] = False

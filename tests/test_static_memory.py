@@ -1,0 +1,120 @@
+"""The world-frame memory of static structure (services/background/static_memory.py; issue 20): distinct-scan
+counting, rolling eviction, the verified-target exclusion, and on real scans, the moving beams and confirmed
+tracks it removes while a target walking past static structure is still tracked."""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import Params, ParamsError, StaticMemoryParams
+from services.background.static_memory import StaticMemory, cell_keys, veto_static
+from services.eval.chain import Chain
+from services.eval.run import source_params
+from services.eval.sources import open_source
+from tests.conftest import need_data
+
+ON = ("background.static_memory.enabled=true",)
+OFF = ("background.static_memory.enabled=false",)
+GAP = 0.15  # background.surface.gap_m
+
+
+def _memory(**kw: float) -> StaticMemory:
+    return StaticMemory(StaticMemoryParams(enabled=True, **kw))
+
+
+def test_a_place_counts_the_distinct_scans_that_hit_it_not_their_points() -> None:
+    mem = _memory(radius_m=0.05, radius_max_m=0.15)
+    mem.remember(0.0, np.array([[1.0, 0.0], [1.01, 0.0], [1.02, 0.0]]))  # one scan, three points
+    mem.remember(0.1, np.array([[1.0, 0.02]]))
+    mem.remember(0.2, np.array([[3.0, 3.0]]))
+    q = np.array([[1.0, 0.0], [1.06, 0.0], [1.2, 0.0], [3.0, 3.04], [3.0, 3.06]])
+    assert mem.distinct_scans(q, 0.05).tolist() == [2, 1, 0, 1, 0]
+    # a radius per point, clipped to the grid's cell (0.15 m: the 0.18 m to (1.02, 0) is not reached)
+    assert mem.distinct_scans(q[:3], np.array([0.01, 0.2, 0.2])).tolist() == [1, 2, 0]
+    assert mem.points == 5
+
+
+def test_neighbouring_cells_are_searched_across_cell_and_sign_boundaries() -> None:
+    mem = _memory(radius_m=0.05, radius_max_m=0.15)
+    for k, p in enumerate([(0.151, 0.0), (-0.001, -0.001), (0.149, 0.149)]):
+        mem.remember(0.1 * k, np.array([p]))
+    assert mem.distinct_scans(np.array([[0.149, 0.0], [0.001, 0.001], [0.151, 0.151]]), 0.05).tolist() == [1, 1, 1]
+    # distinct cells, distinct keys (negative coordinates included)
+    cells = np.array([[0, 0], [-1, 0], [0, -1], [-1, -1], [1, 0], [0, 1]])
+    assert len(set(cell_keys(cells).tolist())) == len(cells)
+
+
+def test_old_scans_roll_out_by_count_by_time_and_when_time_goes_back() -> None:
+    at = np.array([[2.0, 1.0]])
+    mem = _memory(scans=3, window_s=10.0)
+    for k in range(5):
+        mem.remember(0.1 * k, at)
+    assert mem.distinct_scans(at, 0.05).tolist() == [3]  # the last 3 of 5
+    mem = _memory(scans=10, window_s=1.0)
+    for t in (0.0, 0.5, 1.4):
+        mem.remember(t, at)
+    assert mem.distinct_scans(at, 0.05).tolist() == [2]  # 0.0 is more than 1 s before 1.4
+    mem.remember(0.2, at)  # a stamp before the newest kept: the memory starts again
+    assert mem.distinct_scans(at, 0.05).tolist() == [1]
+    mem.clear()
+    assert mem.distinct_scans(at, 0.05).tolist() == [0] and mem.points == 0
+
+
+def _beams(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    inc = math.radians(0.5)
+    return -0.5 * n * inc + inc * np.arange(n), np.full(n, 3.0)
+
+
+def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_target() -> None:
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid = np.ones(n, bool)
+    pose = np.array([1.0, -2.0, 0.3])
+    mem = _memory(min_scans=2, verified_margin_m=0.03)
+    still = np.zeros(n, bool)
+    for k in range(2):  # two scans of a static surface, nothing verified: every beam remembered
+        out, vetoed = veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+        assert vetoed == 0 and not out.any()
+    assert mem.points == 2 * n
+    moving = np.zeros(n, bool)
+    moving[[5, 20, 21, 30]] = True
+    frozen = np.zeros(n, bool)
+    frozen[20] = True  # a verified target's bin; beams 19 and 21 are 2.6 cm from it (within the margin)
+    never = np.zeros(n, bool)
+    never[35] = True  # a veiling point
+    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, frozen, never, np.zeros(2), 0.2, GAP)
+    assert vetoed == 2 and np.flatnonzero(out).tolist() == [20, 21]
+    # this scan remembered its static beams only: not the moving (vetoed) ones, the verified ones nor the
+    # veiling point; a target's trail does not become "structure"
+    assert mem.points == 3 * n - 6
+    # only one scan of that place: not yet structure
+    mem = _memory(min_scans=2)
+    veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.0, GAP)
+    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    assert vetoed == 0 and out.tolist() == moving.tolist()
+
+
+def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid = np.ones(n, bool)
+    mem = _memory(min_scans=1, radius_m=0.03, pose_sigmas=2.0, radius_max_m=0.15)
+    veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
+    moving = np.ones(n, bool)
+    shifted = np.array([0.08, 0.0, 0.0])  # the whole scan 8 cm off (a pose error)
+    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    assert vetoed == 0
+    mem.clear()
+    veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
+    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.array([0.03, 0.0]), 0.1, GAP)
+    assert vetoed == n  # r = 0.03 + 2 × 0.03 = 0.09 m
+
+
+def test_the_radius_cannot_exceed_the_grid_cell() -> None:
+    with pytest.raises(ParamsError, match="radius_m"):
+        Params().with_overrides({"background.static_memory.radius_m": 0.2})
