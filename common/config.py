@@ -336,8 +336,13 @@ class StaticMemoryParams(_Table):
     pose_sigmas: float = Field(0.0, ge=0, le=100, description="r grows by this many σ of the frame's motion "
                                                               "estimate (σ_t + range · σ_θ, Moving.pose_sigma)")
     radius_max_m: float = Field(0.15, gt=0, le=2, description="r at most this (the grid's cell)")
+    voxel_m: float = Field(0.01, ge=0, le=1, description="a scan's remembered points thinned to one per voxel of "
+                                                         "this size (0: all)")
     verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
                                                                    "are neither remembered nor vetoed")
+    proved_only: bool = Field(False, description="only verified targets whose track travelled background.verified."
+                                                 "free_range_min_travel_m are kept out (a false track on static "
+                                                 "structure hops within its extent; False: every verified target)")
     segment_fraction: float = Field(0.0, ge=0, le=1, description="the moving beams of a scan segment (background."
                                                                  "surface.gap_m) are vetoed together when this "
                                                                  "fraction of them lie on structure, else none "

@@ -315,8 +315,10 @@ class BackgroundStage:
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
             if self.config.static_memory.enabled:  # moving beams on structure seen static lately are not
+                own = (self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
+                       if self.config.static_memory.proved_only else frozen)
                 moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
-                                                            moving, scan.valid, frozen, never, pose_sigma, msg.stamp,
+                                                            moving, scan.valid, own, never, pose_sigma, msg.stamp,
                                                             self.config.surface.gap_m)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose

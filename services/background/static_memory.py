@@ -25,9 +25,10 @@ Pose error: remembered points are placed with the poses of their own scans, so t
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
 (``Moving.pose_sigma``: σ_t + range · σ_θ), at most ``radius_max_m``.
 
-The index is a hashed grid of cell ``radius_max_m``, rebuilt from the remembered points each frame by one
-sort (no tree): a query looks in the 3 × 3 cells around each point and counts the distinct scans of the
-points within its r.
+Each scan's points are thinned to one per ``voxel_m`` (a wall a metre away holds a dozen beams in a
+hand's width). The index is a hashed grid of cell ``radius_max_m``, rebuilt from the remembered points each
+frame by one sort (no tree): a query looks in the 3 × 3 cells around each point and counts the distinct
+scans of the points within its r.
 """
 
 from __future__ import annotations
@@ -82,7 +83,11 @@ class StaticMemory:
         c = self.config
         if self._scans and stamp < self._scans[-1][1]:
             self._scans.clear()
-        self._scans.append((self._count, float(stamp), np.asarray(points, dtype=np.float64).reshape(-1, 2)))
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if c.voxel_m > 0.0 and pts.shape[0]:  # one point per voxel: a near wall holds many beams per cell
+            _, first = np.unique(cell_keys(np.floor(pts / c.voxel_m).astype(np.int64)), return_index=True)
+            pts = pts[np.sort(first)]
+        self._scans.append((self._count, float(stamp), pts))
         self._count += 1
         keep = [s for s in self._scans[-c.scans:] if stamp - s[1] <= c.window_s]
         self._scans[:] = keep
