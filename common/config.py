@@ -343,10 +343,13 @@ class StaticMemoryParams(_Table):
     proved_only: bool = Field(False, description="only verified targets whose track travelled background.verified."
                                                  "free_range_min_travel_m are kept out (a false track on static "
                                                  "structure hops within its extent; False: every verified target)")
-    segment_fraction: float = Field(0.0, ge=0, le=1, description="the moving beams of a scan segment (background."
-                                                                 "surface.gap_m) are vetoed together when this "
-                                                                 "fraction of them lie on structure, else none "
-                                                                 "(0: each beam by itself)")
+    remember_vetoed: bool = Field(False, description="the beams it vetoes are remembered too (structure that stays "
+                                                     "\"moving\" scan after scan stays known; False: only what eq. 4 "
+                                                     "held static, so a veto never feeds itself)")
+    cluster_fraction: float = Field(0.0, ge=0, le=1, description="the moving beams of one cluster (the "
+                                                                 "classifier's break_distance_m) are vetoed "
+                                                                 "together when this fraction of them lie on "
+                                                                 "structure, else none (0: each beam by itself)")
 
     @model_validator(mode="after")
     def _radius_fits(self) -> StaticMemoryParams:

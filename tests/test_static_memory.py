@@ -20,7 +20,7 @@ from tests.conftest import need_data
 
 ON = ("background.static_memory.enabled=true",)
 OFF = ("background.static_memory.enabled=false",)
-GAP = 0.15  # background.surface.gap_m
+GAP = 0.5  # classifier.clustering.break_distance_m
 
 
 def _memory(**kw: float) -> StaticMemory:

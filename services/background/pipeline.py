@@ -319,7 +319,7 @@ class BackgroundStage:
                        if self.config.static_memory.proved_only else frozen)
                 moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
                                                             moving, scan.valid, own, never, pose_sigma, msg.stamp,
-                                                            self.config.surface.gap_m)
+                                                            self.params.classifier.clustering.break_distance_m)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta

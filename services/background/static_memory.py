@@ -39,7 +39,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import StaticMemoryParams
-from services.background.surfaces import scan_segments
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -153,36 +152,49 @@ def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
     return near
 
 
+def moving_clusters(world: F64, moving: B, break_m: float) -> I64:
+    """The clusters the classifier will make of the moving beams (clustering.py: moving points in beam order,
+    split where consecutive ones are more than ``break_m`` apart): a cluster index per moving beam, in beam
+    order."""
+    p = world[moving]
+    if not p.shape[0]:
+        return np.zeros(0, dtype=np.int64)
+    step = np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1]))
+    return np.concatenate([[0], np.cumsum(step > break_m)]).astype(np.int64)
+
+
 def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, moving: B, valid: B,
-                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, gap_m: float) -> tuple[B, int]:
+                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float) -> tuple[B, int]:
     """One frame (module docstring): the moving beams (n,) without those on remembered static structure, and
     how many were vetoed; then this scan's static returns are remembered (not the vetoed beams, not those on or
     near verified targets, not the beams that cannot be moving: veiling points, returns attached to the robot).
-    With ``segment_fraction`` > 0 the veto takes whole segments (consecutive returns closer than ``gap_m``): the
-    moving beams of a segment go together when that fraction of them lie on structure, else none of them.
-    ``ranges`` NaN for no return; ``pose`` the laser pose of eq. 5; ``pose_sigma`` (σ_t m, σ_θ rad) of this
-    frame's motion (zeros: unknown, r is ``radius_m``)."""
+    With ``cluster_fraction`` > 0 the veto takes whole clusters (:func:`moving_clusters` with ``break_m``,
+    the classifier's break distance): a cluster is vetoed when that fraction of its beams lie on structure and
+    none is on a verified target, else none of its beams is, so that the veto does not cut a cluster in parts
+    (its centre of gravity would jump: motion to the tracker). ``ranges`` NaN for no return; ``pose`` the
+    laser pose of eq. 5; ``pose_sigma`` (σ_t m, σ_θ rad) of this frame's motion (zeros: unknown, r is
+    ``radius_m``)."""
     c = memory.config
     r = np.where(valid, ranges, 0.0)
     world = world_points(r, bearings, pose)
     verified = near_verified(world, valid, frozen, c.verified_margin_m)
-    ask = np.flatnonzero(moving & valid & ~verified)
-    out = moving
-    vetoed = 0
-    if ask.size:
+    moving = moving & valid
+    ask = moving & ~verified
+    static = np.zeros(r.shape[0], dtype=bool)
+    if ask.any():
         sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
-        radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[ask] * sigma[1])
-        static = memory.distinct_scans(world[ask], radius) >= c.min_scans
-        if c.segment_fraction > 0.0 and static.any():
-            segment = scan_segments(ranges, bearings, gap_m)[ask]
-            on = np.bincount(segment, static) / np.maximum(np.bincount(segment), 1)
-            static = on[segment] >= c.segment_fraction
-        if static.any():
-            out = moving.copy()
-            out[ask[static]] = False
-            vetoed = int(static.sum())
-    keep = valid & ~moving & ~verified
+        idx = np.flatnonzero(ask)
+        radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[idx] * sigma[1])
+        static[idx] = memory.distinct_scans(world[idx], radius) >= c.min_scans
+        if c.cluster_fraction > 0.0 and static.any():
+            cluster = moving_clusters(world, moving, break_m)
+            size = np.bincount(cluster)
+            on = np.bincount(cluster, static[moving], minlength=size.size) / size
+            own = np.bincount(cluster, verified[moving], minlength=size.size) > 0
+            static[moving] = ((on >= c.cluster_fraction) & ~own)[cluster]
+    out = moving & ~static
+    keep = valid & ~(out if c.remember_vetoed else moving) & ~verified
     if never is not None:
         keep &= ~never
     memory.remember(stamp, world[keep])
-    return out, vetoed
+    return out, int(static.sum())
