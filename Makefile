@@ -27,7 +27,7 @@ PURE := common $(wildcard services/driver/s300.py services/driver/beams.py servi
   services/sim/effects.py services/sim/generate.py \
   services/sim/scenario.py services/sim/world.py services/sim/raycast.py services/sim/simulator.py \
   services/sim/recording_world.py services/sim/augment.py \
-  services/background/attenuation.py services/background/deskew.py services/background/surfaces.py services/background/scan_filters.py services/background/registration.py services/background/pipeline.py \
+  services/background/attenuation.py services/background/deskew.py services/background/surfaces.py services/background/scan_filters.py services/background/registration.py services/background/pipeline.py services/background/static_memory.py \
   services/classifier/clustering.py services/classifier/features.py services/classifier/fuzzy_art.py \
   services/classifier/voting.py services/classifier/model.py services/classifier/pipeline.py services/classifier/motion.py \
   services/tracker/models.py services/tracker/measurement.py services/tracker/imm.py services/tracker/jpda.py services/tracker/management.py \

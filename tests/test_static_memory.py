@@ -18,9 +18,12 @@ from services.eval.run import source_params
 from services.eval.sources import open_source
 from tests.conftest import need_data
 
-ON = ("background.static_memory.enabled=true",)
+ON = ("background.static_memory.enabled=true", "background.static_memory.cluster_fraction=0.5",
+      "background.static_memory.proved_only=true")
 OFF = ("background.static_memory.enabled=false",)
 GAP = 0.5  # classifier.clustering.break_distance_m
+FRAMES = 300
+CONFIRMED_BEFORE, CONFIRMED_AFTER = 5, 3
 
 
 def _memory(**kw: float) -> StaticMemory:
@@ -111,10 +114,107 @@ def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
     assert vetoed == 0
     mem.clear()
     veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
-    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.array([0.03, 0.0]), 0.1, GAP)
+    sigma = np.array([0.03, 0.0])
+    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, sigma, 0.1, GAP)
     assert vetoed == n  # r = 0.03 + 2 × 0.03 = 0.09 m
 
 
 def test_the_radius_cannot_exceed_the_grid_cell() -> None:
     with pytest.raises(ParamsError, match="radius_m"):
         Params().with_overrides({"background.static_memory.radius_m": 0.2})
+
+
+# ---- on real scans, and a target that walks past static structure
+
+
+@functools.lru_cache(maxsize=4)
+def _mit_csail(sets: tuple[str, ...]) -> tuple[int, float, float]:
+    """The first FRAMES scans of mit-csail.clf.gz (a robot with odometry driving and turning through offices,
+    few people): confirmed tracks, moving beams a scan, vetoed beams a scan."""
+    src = open_source(str(need_data("mit-csail.clf.gz")), robot="t", max_frames=FRAMES)
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    confirmed: set[int] = set()
+    moving = vetoed = scans = 0
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        if out is None:
+            continue
+        scans += 1
+        moving += int(np.asarray(out.moving.moving).sum())
+        vetoed += int(out.moving.diagnostics.get("static_memory", 0))
+        confirmed |= {int(i) for i, c in zip(out.tracks.ids, out.tracks.confirmed, strict=True) if c}
+    return len(confirmed), moving / scans, vetoed / scans
+
+
+def test_on_real_scans_the_memory_removes_moving_beams_and_confirmed_tracks_on_static_structure() -> None:
+    before = _mit_csail(OFF)
+    after = _mit_csail(ON)
+    print(f"mit-csail, first {FRAMES} scans: confirmed {before[0]} -> {after[0]}, moving beams a scan "
+          f"{before[1]:.2f} -> {after[1]:.2f} (vetoed {after[2]:.2f})")
+    assert before[2] == 0.0 and after[2] >= 2.0
+    assert before[1] >= 12.0 and after[1] <= 0.75 * before[1]
+    assert before[0] >= CONFIRMED_BEFORE and after[0] <= CONFIRMED_AFTER
+
+
+PAST_STRUCTURE = """
+name = "past_structure"
+duration_s = 40.0
+seed = 3
+
+[world]
+# a 6 m wide room with a wall stub, four posts 10 cm across in a row 0.3 m from the person's path and a box
+walls = [[-1.0, -3.0, 12.0, -3.0], [-1.0, 3.0, 12.0, 3.0], [-1.0, -3.0, -1.0, 3.0], [12.0, -3.0, 12.0, 3.0],
+         [6.0, -3.0, 6.0, -1.5]]
+boxes = [[3.0, 2.5, 0.1, 0.1, 0.0], [5.0, 2.5, 0.1, 0.1, 0.0], [7.0, 2.5, 0.1, 0.1, 0.0], [9.0, 2.5, 0.1, 0.1, 0.0],
+         [4.0, -2.0, 0.6, 0.6, 30.0]]
+
+[observer]
+# the robot weaves and turns (up to 15°/s) while the person walks past the posts, to and fro
+start = [0.0, 0.0, 0.0]
+waypoints = [[2.0, -0.8], [3.5, 0.8], [5.0, -0.8], [3.0, 0.0], [1.0, 0.5]]
+max_speed_mps = 0.3
+max_turn_dps = 15.0
+odom_noise = [0.02, 0.01]
+
+[[targets]]
+kind = "person"
+waypoints = [[10.5, 2.2], [2.0, 2.2], [10.5, 2.2]]
+speed_mps = 0.9
+loop = true
+"""
+
+
+def _past_structure(path: Path, sets: tuple[str, ...]) -> tuple[float, float, int]:
+    """The person of PAST_STRUCTURE: the fraction of its beams moving, of the frames it is seen in (≥ 3 beams)
+    with a confirmed track within 0.5 m of it, and the beams the memory vetoed."""
+    src = open_source(str(path), robot="t")
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    seen = tracked = hit = moving = vetoed = 0
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        if out is None or f.beam_hit is None or f.targets is None:
+            continue
+        vetoed += int(out.moving.diagnostics.get("static_memory", 0))
+        on = np.asarray(f.beam_hit) > 0
+        if on.sum() < 3:
+            continue
+        seen += 1
+        hit += int(on.sum())
+        moving += int((np.asarray(out.moving.moving, bool) & on).sum())
+        state, confirmed = np.asarray(out.tracks.state), np.asarray(out.tracks.confirmed, bool)
+        if confirmed.any():
+            x, y = f.targets.xy[0]
+            tracked += bool(np.min(np.hypot(state[confirmed, 0] - x, state[confirmed, 2] - y)) < 0.5)
+    return moving / hit, tracked / seen, vetoed
+
+
+def test_a_person_walking_past_posts_and_walls_stays_moving_and_tracked(tmp_path: Path) -> None:
+    path = tmp_path / "past_structure.toml"
+    path.write_text(PAST_STRUCTURE)
+    m_off, t_off, _ = _past_structure(path, OFF)
+    m_on, t_on, vetoed = _past_structure(path, ON)
+    print(f"person past posts: beams moving {m_off:.3f} -> {m_on:.3f}, frames tracked {t_off:.3f} -> {t_on:.3f}, "
+          f"vetoed {vetoed}")
+    assert vetoed >= 50  # the memory is at work in this scene (the posts and walls a turning robot sees)
+    assert m_on >= 0.9 and m_on >= m_off - 0.01
+    assert t_on >= 0.45 and t_on >= t_off - 0.02

@@ -15,7 +15,9 @@ Per scan k (paper section I.B–C):
    at the same range scan after scan while it moves; ``background.attached``) never moving, and the
    occlusion freeze from the ``Verified`` of scan k-1 (and of the scans before it, up to
    ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
-   frame and put back into beams by the current heading, so the freeze follows a turning observer;
+   frame and put back into beams by the current heading, so the freeze follows a turning observer; with
+   ``background.static_memory.enabled``, moving beams on structure that recent scans held static in the
+   world frame are not moving (static_memory.py);
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
    odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is

@@ -15,11 +15,20 @@ What a target must not lose to it:
 
 - itself: the returns of verified targets (the bins they occlude, ``Verified`` of the last scans, eq. 6) and
   returns within ``verified_margin_m`` of them are never remembered, and a beam there is never vetoed; the
-  beams the memory vetoes are not remembered either, so a veto does not feed itself;
+  beams the memory vetoes are not remembered either (unless ``remember_vetoed``), so a veto does not feed
+  itself. With ``proved_only`` that holds only for targets whose track travelled
+  ``background.verified.free_range_min_travel_m`` (``Verified.travelled``): a false track confirmed on a
+  depth edge hops within its extent, and when every verified target is kept out, such a track holds its own
+  place out of the memory, keeps its bins frozen and the completion of its surface (surfaces.py) going;
 - a person who stood, then walks: what the background absorbed of them is remembered for at most
   ``scans`` / ``window_s``, and a leg leaves a radius of a few centimetres within a step;
 - a person walking along a wall, or a leg passing a chair leg: only beams within r (a few centimetres) of
-  remembered points are vetoed, not the target's other beams.
+  remembered points count, and with ``cluster_fraction`` a cluster goes only when that fraction of its beams
+  lie there: a person whose one leg brushes a post keeps both;
+- the tracker: a veto of some beams of a cluster moves its centre of gravity, which the tracker reads as
+  motion (the confirmation against pose error is passed by exactly that). With ``cluster_fraction`` the veto
+  takes the clusters the classifier will make (the moving beams in beam order, broken at
+  ``classifier.clustering.break_distance_m``) whole or not at all.
 
 Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
