@@ -343,6 +343,9 @@ class StaticMemoryParams(_Table):
     proved_only: bool = Field(False, description="only verified targets whose track travelled background.verified."
                                                  "free_range_min_travel_m are kept out (a false track on static "
                                                  "structure hops within its extent; False: every verified target)")
+    moving_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a moving beam of their "
+                                                                 "scan are not remembered (a target the "
+                                                                 "background half absorbed; 0 = off)")
     remember_vetoed: bool = Field(False, description="the beams it vetoes are remembered too (structure that stays "
                                                      "\"moving\" scan after scan stays known; False: only what eq. 4 "
                                                      "held static, so a veto never feeds itself)")

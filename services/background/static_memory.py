@@ -203,6 +203,8 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
             static[moving] = ((on >= c.cluster_fraction) & ~own)[cluster]
     out = moving & ~static
     keep = valid & ~(out if c.remember_vetoed else moving) & ~verified
+    if c.moving_margin_m > 0.0:  # what eq. 4 held static beside a moving beam may be the rest of that target
+        keep &= ~near_verified(world, valid, moving, c.moving_margin_m)
     if never is not None:
         keep &= ~never
     memory.remember(stamp, world[keep])
