@@ -331,6 +331,9 @@ class StaticMemoryParams(_Table):
     enabled: bool = Field(False, description="False: eq. 4's moving beams as they are")
     scans: int = Field(10, ge=1, le=1000, description="the static returns of the last this many scans are kept ...")
     window_s: float = Field(1.0, gt=0, le=3600, description="... and of at most this long before the scan")
+    min_age_s: float = Field(0.0, ge=0, le=3600, description="only scans at least this old count: a leg stands "
+                                                             "still in the world for most of a stride, structure "
+                                                             "stays")
     min_scans: int = Field(2, ge=1, le=1000, description="distinct scans with a static return within r: structure")
     radius_m: float = Field(0.05, gt=0, le=1, description="r (the radius of a place)")
     pose_sigmas: float = Field(0.0, ge=0, le=100, description="r grows by this many σ of the frame's motion "
@@ -340,6 +343,10 @@ class StaticMemoryParams(_Table):
                                                          "this size (0: all)")
     verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
                                                                    "are neither remembered nor vetoed")
+    verified_hold_s: float = Field(0.0, ge=0, le=3600, description="... nor returns within verified_margin_m of "
+                                                                   "where a verified target was over this long "
+                                                                   "(a standing target whose track was lost; 0: "
+                                                                   "the Verifieds' bins only)")
     proved_only: bool = Field(False, description="only verified targets whose track travelled background.verified."
                                                  "free_range_min_travel_m are kept out (a false track on static "
                                                  "structure hops within its extent; False: every verified target)")

@@ -42,6 +42,7 @@ scans of the points within its r.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,11 +75,23 @@ class StaticMemory:
     _scans: list[tuple[int, float, F64]] = field(default_factory=list)
     _count: int = 0  # scans taken
     _index: tuple[F64, I64, I64] | None = None  # points, scan numbers, keys: sorted by key (None: stale)
+    _indexed: float = math.inf  # the index holds the scans stamped at or before this
+    #: where verified targets were over the last ``verified_hold_s`` (the same ring, of their returns)
+    targets: StaticMemory | None = None
+
+    def __post_init__(self) -> None:
+        c = self.config
+        if c.verified_hold_s > 0.0 and self.targets is None:
+            self.targets = StaticMemory(c.model_copy(update={
+                "window_s": c.verified_hold_s, "scans": 1_000_000, "verified_hold_s": 0.0,
+                "radius_max_m": max(c.verified_margin_m, 1e-3)}))
 
     def clear(self) -> None:
         """Forget everything (the background map starts again)."""
         self._scans.clear()
         self._index = None
+        if self.targets is not None:
+            self.targets.clear()
 
     @property
     def points(self) -> int:
@@ -101,25 +114,29 @@ class StaticMemory:
         self._scans[:] = keep
         self._index = None
 
-    def _build(self) -> tuple[F64, I64, I64]:
-        if self._index is None:
-            if self._scans:
-                pts = np.concatenate([p for _, _, p in self._scans])
-                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p in self._scans])
+    def _build(self, before: float) -> tuple[F64, I64, I64]:
+        """The index of the scans stamped at or before ``before``."""
+        if self._index is None or self._indexed != before:
+            scans = [s for s in self._scans if s[1] <= before]
+            if scans:
+                pts = np.concatenate([p for _, _, p in scans])
+                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p in scans])
             else:
                 pts, scan = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
             keys = cell_keys(np.floor(pts / self.config.radius_max_m).astype(np.int64))
             order = np.argsort(keys, kind="stable")
             self._index = (pts[order], scan[order], keys[order])
+            self._indexed = before
         return self._index
 
-    def distinct_scans(self, query: F64, radius: F64 | float) -> I64:
-        """Per query point (q, 2): how many distinct remembered scans have a point within ``radius`` of it
-        (per point or one for all; clipped to ``radius_max_m``, the cell of the grid)."""
+    def distinct_scans(self, query: F64, radius: F64 | float, before: float = math.inf) -> I64:
+        """Per query point (q, 2): how many distinct remembered scans (stamped at or before ``before``) have a
+        point within ``radius`` of it (per point or one for all; clipped to ``radius_max_m``, the cell of the
+        grid)."""
         q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
         nq = q.shape[0]
         r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (nq,)), self.config.radius_max_m)
-        pts, scan, keys = self._build()
+        pts, scan, keys = self._build(before)
         if nq == 0 or keys.shape[0] == 0:
             return np.zeros(nq, dtype=np.int64)
         cell = np.floor(q / self.config.radius_max_m).astype(np.int64)
@@ -187,6 +204,11 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
     r = np.where(valid, ranges, 0.0)
     world = world_points(r, bearings, pose)
     verified = near_verified(world, valid, frozen, c.verified_margin_m)
+    if memory.targets is not None:  # where a verified target was lately: a target whose track was just lost
+        memory.targets.remember(stamp, world[valid & frozen] if frozen is not None else np.zeros((0, 2)))
+        if valid.any():
+            idx = np.flatnonzero(valid & ~verified)
+            verified[idx] = memory.targets.distinct_scans(world[idx], c.verified_margin_m) > 0
     moving = moving & valid
     ask = moving & ~verified
     static = np.zeros(r.shape[0], dtype=bool)
@@ -194,7 +216,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
         idx = np.flatnonzero(ask)
         radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[idx] * sigma[1])
-        static[idx] = memory.distinct_scans(world[idx], radius) >= c.min_scans
+        static[idx] = memory.distinct_scans(world[idx], radius, stamp - c.min_age_s) >= c.min_scans
         if c.cluster_fraction > 0.0 and static.any():
             cluster = moving_clusters(world, moving, break_m)
             size = np.bincount(cluster)
