@@ -343,20 +343,20 @@ class StaticMemoryParams(_Table):
                                                          "this size (0: all)")
     verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
                                                                    "are neither remembered nor vetoed")
-    verified_hold_s: float = Field(0.0, ge=0, le=3600, description="... nor returns within verified_margin_m of "
+    verified_hold_s: float = Field(10.0, ge=0, le=3600, description="... nor returns within verified_margin_m of "
                                                                    "where a verified target was over this long "
                                                                    "(a standing target whose track was lost; 0: "
                                                                    "the Verifieds' bins only)")
-    proved_only: bool = Field(False, description="only verified targets whose track travelled background.verified."
+    proved_only: bool = Field(True, description="only verified targets whose track travelled background.verified."
                                                  "free_range_min_travel_m are kept out (a false track on static "
                                                  "structure hops within its extent; False: every verified target)")
-    moving_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a moving beam of their "
+    moving_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a moving beam of their "
                                                                  "scan are not remembered (a target the "
                                                                  "background half absorbed; 0 = off)")
     remember_vetoed: bool = Field(False, description="the beams it vetoes are remembered too (structure that stays "
                                                      "\"moving\" scan after scan stays known; False: only what eq. 4 "
                                                      "held static, so a veto never feeds itself)")
-    cluster_fraction: float = Field(0.0, ge=0, le=1, description="the moving beams of one cluster (the "
+    cluster_fraction: float = Field(0.5, ge=0, le=1, description="the moving beams of one cluster (the "
                                                                  "classifier's break_distance_m) are vetoed "
                                                                  "together when this fraction of them lie on "
                                                                  "structure, else none (0: each beam by itself)")
@@ -365,6 +365,8 @@ class StaticMemoryParams(_Table):
     def _radius_fits(self) -> StaticMemoryParams:
         if self.radius_m > self.radius_max_m:
             raise ValueError(f"radius_m={self.radius_m} must not exceed radius_max_m={self.radius_max_m}")
+        if self.min_age_s >= self.window_s:
+            raise ValueError(f"min_age_s={self.min_age_s} must be below window_s={self.window_s}")
         return self
 
 
