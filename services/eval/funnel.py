@@ -89,8 +89,8 @@ class Recorder:
         orig = bp.attenuate_background
 
         def wrapped(bg: Any, ranges: Any, delta: Any, config: Any, frozen: Any = None, veil: Any = None,
-                    proved: Any = None) -> Any:
-            nxt, res = orig(bg, ranges, delta, config, frozen, veil, proved)
+                    proved: Any = None, bin_delta: Any = None) -> Any:
+            nxt, res = orig(bg, ranges, delta, config, frozen, veil, proved, bin_delta)
             n = res.case.shape[0]
             r = attenuation.clean_ranges(np.asarray(ranges, float), bg.max_range_m)
             sigma = res.sigma
