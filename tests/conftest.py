@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -62,3 +63,18 @@ def need_data(name: str) -> Path:
     if not p.exists():
         pytest.skip(f"{p} not found: the shared data folder is missing")
     return p
+
+
+def recording_steps(name: str, sets: tuple[str, ...], frames: int) -> Iterator[tuple[Any, Any]]:
+    """The first ``frames`` scans of the shared recording ``name`` through the in-process chain with the tree
+    ``sets``: (source frame, the chain's output) for each scan that gave one (skips without the data)."""
+    from services.eval.chain import Chain
+    from services.eval.run import source_params
+    from services.eval.sources import open_source
+
+    src = open_source(str(need_data(name)), robot="t", max_frames=frames)
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        if out is not None:
+            yield f, out

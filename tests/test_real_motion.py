@@ -16,7 +16,7 @@ from services.background.attenuation import bearing_margin_bins, observed_free
 from services.eval.chain import Chain
 from services.eval.run import source_params
 from services.eval.sources import open_source
-from tests.conftest import need_data
+from tests.conftest import need_data, recording_steps
 
 FRAMES = 300
 TURNING_DEG_S = 10.0
@@ -29,17 +29,12 @@ WITHOUT = ("background.pose_uncertainty.measured=false", "tracker.management.pos
 def _run(sets: tuple[str, ...]) -> tuple[dict[int, tuple[float, float]], float]:
     """Confirmed tracks of the first FRAMES scans → (the robot's mean turn rate from the track's birth to its
     confirmation in °/s, 0), and the moving beams a scan."""
-    src = open_source(str(need_data("mit-csail.clf.gz")), robot="t", max_frames=FRAMES)
-    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
     born: dict[int, tuple[float, float]] = {}
     confirmed: dict[int, tuple[float, float]] = {}
     moving = scans = 0
     heading = 0.0
     last = None
-    for f in src.frames:
-        out = chain.step(f.scan, f.odom)
-        if out is None:
-            continue
+    for f, out in recording_steps("mit-csail.clf.gz", sets, FRAMES):
         scans += 1
         moving += int(np.asarray(out.moving.moving).sum())
         theta = float(out.moving.pose[2])

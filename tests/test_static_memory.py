@@ -16,7 +16,7 @@ from services.background.static_memory import StaticMemory, cell_keys, veto_stat
 from services.eval.chain import Chain
 from services.eval.run import source_params
 from services.eval.sources import open_source
-from tests.conftest import need_data
+from tests.conftest import recording_steps
 
 ON = ("background.static_memory.enabled=true",)
 OFF = ("background.static_memory.enabled=false",)
@@ -195,14 +195,9 @@ def test_the_radius_cannot_exceed_the_grid_cell() -> None:
 def _mit_csail(sets: tuple[str, ...]) -> tuple[int, float, float]:
     """The first FRAMES scans of mit-csail.clf.gz (a robot with odometry driving and turning through offices,
     few people): confirmed tracks, moving beams a scan, vetoed beams a scan."""
-    src = open_source(str(need_data("mit-csail.clf.gz")), robot="t", max_frames=FRAMES)
-    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
     confirmed: set[int] = set()
     moving = vetoed = scans = 0
-    for f in src.frames:
-        out = chain.step(f.scan, f.odom)
-        if out is None:
-            continue
+    for _, out in recording_steps("mit-csail.clf.gz", sets, FRAMES):
         scans += 1
         moving += int(np.asarray(out.moving.moving).sum())
         vetoed += int(out.moving.diagnostics.get("static_memory", 0))
