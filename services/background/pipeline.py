@@ -302,30 +302,32 @@ class BackgroundStage:
             moving, reg, pose_sigma = self._start_map(msg, scan, odom, reason), None, np.zeros(2)
             diag["reset"] = reason
         else:
-            timing = self._timing(msg, scan.n)
             self._dt = float(msg.stamp - self._last_stamp)
+            timing = self._timing(msg, scan.n)
             delta, reg, pose_sigma = self._register(scan, odom, diag)
             new_pose = compose(self.pose, delta)
             frozen = self._frozen_mask(scan.n, float(new_pose[2]))
             never = self._never_moving(scan, delta, frozen, diag)
+            sm = self.config.static_memory
+            proved_frozen = (self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
+                             if self.config.verified.free_range_frames > 0 or (sm.enabled and sm.proved_only)
+                             else None)
             proved = None
             if self.config.verified.free_range_frames > 0:  # none proved unless a Verified says so
-                proved = self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
-                proved = np.zeros(scan.n, dtype=bool) if proved is None else proved
+                proved = np.zeros(scan.n, dtype=bool) if proved_frozen is None else proved_frozen
             skew = self._skew(delta, timing)
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if self.config.static_memory.enabled:  # moving beams on structure seen static lately are not
-                own = (self._frozen_mask(scan.n, float(new_pose[2]), proved=True)
-                       if self.config.static_memory.proved_only else frozen)
+            if sm.enabled:  # moving beams on structure seen static lately are not
+                own = proved_frozen if sm.proved_only else frozen
                 moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
                                                             moving, scan.valid, own, never, pose_sigma, msg.stamp,
                                                             self.params.classifier.clustering.break_distance_m)
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
-            self._last_dt = float(msg.stamp - self._last_stamp)
+            self._last_dt = self._dt
         self._recent.append(scan.clean)
         del self._recent[:-self.config.attached.window]
         self._last_odom = odom
@@ -404,13 +406,12 @@ class BackgroundStage:
             src = scan.points if held is None else scan.points[~held[scan.registered]]
         # against a keyframe older than the previous scan, the guess and the result are poses in its frame
         kf = self._keyframe_pose if self._keyframe_age > 0 else None
-        reg = self.registration.align(src, guess if kf is None else relative(kf, compose(self.pose, guess)),
-                                      guess_from_odometry=from_odom)
+        guess_ref = guess if kf is None else relative(kf, compose(self.pose, guess))
+        reg = self.registration.align(src, guess_ref, guess_from_odometry=from_odom)
         delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
         if not from_odom and reg.icp_used and not self._plausible(delta):
             # without odometry nothing else bounds ICP: a motion faster than the robot can move is a wrong match
-            reg = replace(reg, delta=reg.delta if kf is None else relative(kf, compose(self.pose, guess)),
-                          icp_used=False, fallback=True, reason="implausible")
+            reg = replace(reg, delta=guess_ref, icp_used=False, fallback=True, reason="implausible")
             delta = guess
         pose_sigma = motion_sigma(delta, c.pose_uncertainty.icp if reg.icp_used
                                   else c.pose_uncertainty.odometry if from_odom
@@ -487,20 +488,18 @@ class BackgroundStage:
                 attached = scan.clean <= self._attached_range + a.tolerance_m  # False for NaN
             else:
                 attached = np.abs(scan.clean - self._attached_range) <= a.tolerance_m
-        if a.hold:
-            diag["attached"] = int(attached.sum())
-            return attached if never is None else never | attached
-        if frozen is not None:
-            attached &= ~frozen
-        self._attached_range = np.where(attached, self._attached_range, np.nan)
+        if not a.hold:  # attached only while the beam keeps the range it was found at
+            if frozen is not None:
+                attached &= ~frozen
+            self._attached_range = np.where(attached, self._attached_range, np.nan)
         diag["attached"] = int(attached.sum())
         return attached if never is None else never | attached
 
     def _timing(self, msg: schema.Scan, n: int) -> tuple[float, F64] | None:
-        """The frame's seconds and each beam's age before the last beam (deskew.py), where the beams of a
-        scan are measured over its sweep (``scanner.deskew``) and there is a previous scan; else None."""
+        """The frame's seconds (``_dt``) and each beam's age before the last beam (deskew.py), where the beams
+        of a scan are measured over its sweep (``scanner.deskew``) and there is a previous scan; else None."""
         sc = self.params.scanner
-        dt = float(msg.stamp - self._last_stamp)
+        dt = self._dt
         if not sc.deskew or not (dt > 0.0 and math.isfinite(dt)):
             return None
         return dt, beam_ages(n, beam_time_s(msg.angle_increment, sc.rate_hz), dt)

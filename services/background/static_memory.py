@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import StaticMemoryParams
+from services.background.attenuation import moving_points
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -157,12 +158,6 @@ class StaticMemory:
         return np.bincount(pairs // (self._count + 1), minlength=nq).astype(np.int64)
 
 
-def world_points(ranges: F64, bearings: F64, pose: F64) -> F64:
-    """eq. 5 for every beam: (n, 2) points in the absolute frame for the laser pose (x, y, θ)."""
-    a = bearings + float(pose[2])
-    return np.stack([ranges * np.cos(a) + float(pose[0]), ranges * np.sin(a) + float(pose[1])], axis=-1)
-
-
 def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
     """Beams of verified targets (``frozen``: the bins they occlude) and returns within ``margin_m`` of one of
     their returns."""
@@ -202,7 +197,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
     ``radius_m``)."""
     c = memory.config
     r = np.where(valid, ranges, 0.0)
-    world = world_points(r, bearings, pose)
+    world, _ = moving_points(r, bearings, np.ones(r.shape[0], dtype=bool), pose)  # eq. 5 for every beam
     verified = near_verified(world, valid, frozen, c.verified_margin_m)
     if memory.targets is not None:  # where a verified target was lately: a target whose track was just lost
         memory.targets.remember(stamp, world[valid & frozen] if frozen is not None else np.zeros((0, 2)))
