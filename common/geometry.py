@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -43,6 +45,20 @@ def transform_points(pose: F64, pts: F64) -> F64:
 def transform_vectors(pose: F64, vec: F64) -> F64:
     """Free vectors (velocities) (n, 2) rotated by the pose's heading."""
     return np.asarray(vec, dtype=float).reshape(-1, 2) @ rot(float(pose[2])).T
+
+
+def pose_to_matrix(pose: F64) -> F64:
+    """(x, y, θ) as a 4x4 homogeneous transform (z = 0, rotation about z): kiss-icp's pose form."""
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    m = np.eye(4)
+    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = c, -s, s, c
+    m[0, 3], m[1, 3] = float(pose[0]), float(pose[1])
+    return m
+
+
+def matrix_to_pose(m: F64) -> F64:
+    """The planar part (x, y, yaw) of a 4x4 transform."""
+    return np.array([m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])])
 
 
 def beam_angles(n: int, angle_min: float, angle_increment: float) -> F64:

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from common.config import RegistrationParams
-from common.geometry import compose, relative
+from common.geometry import compose, matrix_to_pose, pose_to_matrix, relative
 from services.background.attenuation import beam_bearings, returns_mask
-from services.background.registration import FrameRegistration, matrix_to_pose, pose_to_matrix
+from services.background.registration import FrameRegistration
 from tests.conftest import need_data
 
 

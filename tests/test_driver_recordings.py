@@ -129,6 +129,11 @@ def test_carmen_robotlaser1_rawlaser1_and_odom_lines(tmp_path: Path) -> None:
     ("text.clf", b"FLASER 3 a b c 0 0 0 0 0 0 1.0 h 0\n", "malformed FLASER"),
     ("count.clf", b"FLASER -4 0 0 0 0 0 0 1 h 0\n", "implausible number"),
     ("bad.clf.gz", b"\x1f\x8b\x08\x00garbage", "cannot read"),
+    ("rem.clf", b"RAWLASER1 0 -1.5708 3.1416 1.5708 8.0 0.01 0 3 1 1 1 -2 101.0 h 1.0\n",
+     "rem.clf:1: .*negative remission"),
+    ("raw.clf", b"RAWLASER1 0 -1.5708 3.1416 1.5708 8.0 0.01 0 3 1 1 1 2 0.5 0.5\n", "missing timestamp after"),
+    ("robot.clf", b"ROBOTLASER1 0 -1.5708 3.1416 1.5708 8.0 0.01 0 3 1 1 1 0 1 2 0.3 h 1.0\n",
+     "missing poses or timestamp after"),
 ])
 def test_bad_input_raises_recording_error(tmp_path: Path, name: str, content: bytes | None, message: str) -> None:
     p = tmp_path / name

@@ -21,24 +21,10 @@ from kiss_icp.pybind import kiss_icp_pybind
 from numpy.typing import NDArray
 
 from common.config import RegistrationParams
-from common.geometry import compose, relative, transform_points
+from common.geometry import compose, matrix_to_pose, pose_to_matrix, relative, transform_points
 from common.kdtree import cKDTree  # scipy's, without the rest of scipy.spatial (docs/performance.md)
 
 F64 = NDArray[np.float64]
-
-
-def pose_to_matrix(pose: F64) -> F64:
-    """(x, y, θ) as a 4x4 homogeneous transform (z = 0, rotation about z)."""
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    m = np.eye(4)
-    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = c, -s, s, c
-    m[0, 3], m[1, 3] = float(pose[0]), float(pose[1])
-    return m
-
-
-def matrix_to_pose(m: F64) -> F64:
-    """The planar part (x, y, yaw) of a 4x4 transform."""
-    return np.array([m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])])
 
 
 def densify(points: F64, max_gap_m: float, step_m: float) -> F64:

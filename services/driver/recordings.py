@@ -370,17 +370,23 @@ def _laser_config(parts: list[str], max_beams: int) -> tuple[float, float, float
     return start, increment, rmax, n, 9
 
 
+def _after_remissions(parts: list[str], at: int, need: int, what: str) -> list[str]:
+    """The fields after the remission block ``m [rem]`` that starts at ``parts[at]``; at least ``need`` of them."""
+    m = int(parts[at])
+    if m < 0:
+        raise ValueError(f"negative remission count {m}")
+    tail = parts[at + 1 + m:]
+    if len(tail) < need:
+        raise ValueError(f"missing {what} after the readings")
+    return tail
+
+
 def _robotlaser1(parts: list[str], index: int, max_beams: int) -> ScanRecord:
     # ROBOTLASER1 type start fov res max_range accuracy remission_mode n [r] m [rem] laser_x laser_y
     #   laser_theta robot_x robot_y robot_theta tv rv forward_safety side_safety turn_axis timestamp host …
     start, increment, rmax, n, first = _laser_config(parts, max_beams)
     ranges = _ranges(parts, first, n, rmax)
-    m = int(parts[first + n])
-    if m < 0:
-        raise ValueError(f"negative remission count {m}")
-    tail = parts[first + n + 1 + m:]
-    if len(tail) < 12:
-        raise ValueError("missing poses or timestamp after the readings")
+    tail = _after_remissions(parts, first + n, 12, "poses or timestamp")
     odom = np.array([_num(tail[0]), _num(tail[1]), float(wrap_angle(_num(tail[2])))])
     return ScanRecord(index=index, stamp=_num(tail[11]), ranges=ranges, angle_min=start,
                       angle_increment=increment, range_max=rmax, odom=odom,
@@ -391,12 +397,7 @@ def _rawlaser1(parts: list[str], index: int, max_beams: int) -> ScanRecord:
     # RAWLASER1 type start fov res max_range accuracy remission_mode n [r] m [rem] timestamp host …
     start, increment, rmax, n, first = _laser_config(parts, max_beams)
     ranges = _ranges(parts, first, n, rmax)
-    m = int(parts[first + n])
-    if m < 0:
-        raise ValueError(f"negative remission count {m}")
-    tail = parts[first + n + 1 + m:]
-    if len(tail) < 1:
-        raise ValueError("missing timestamp after the readings")
+    tail = _after_remissions(parts, first + n, 1, "timestamp")
     return ScanRecord(index=index, stamp=_num(tail[0]), ranges=ranges, angle_min=start,
                       angle_increment=increment, range_max=rmax)
 

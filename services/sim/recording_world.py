@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from common.geometry import compose, relative, transform_points
+from common.geometry import compose, matrix_to_pose, pose_to_matrix, relative, transform_points
 from services.driver.recordings import ScanRecord
 
 F64 = NDArray[np.float64]
@@ -81,18 +81,6 @@ def scan_points(ranges: F32 | F64, angle_min: float, angle_increment: float, kee
         ok &= keep
     a = angle_min + angle_increment * np.flatnonzero(ok)
     return np.stack([r[ok] * np.cos(a), r[ok] * np.sin(a)], axis=1)
-
-
-def _pose_matrix(pose: F64) -> F64:
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    m = np.eye(4)
-    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = c, -s, s, c
-    m[0, 3], m[1, 3] = float(pose[0]), float(pose[1])
-    return m
-
-
-def _planar(m: F64) -> F64:
-    return np.array([m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])])
 
 
 def _as_3d(points: F64) -> F64:
@@ -160,10 +148,10 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
         if ok:
             source = voxel_down_sample(frame, 1.5 * c.voxel_size_m)
             m = registration.align_points_to_map(points=source, voxel_map=local_map,
-                                                 initial_guess=_pose_matrix(guess),
+                                                 initial_guess=pose_to_matrix(guess),
                                                  max_correspondance_distance=3.0 * c.sigma_m,
                                                  kernel=c.sigma_m / 3.0)
-            new = _planar(np.asarray(m))
+            new = matrix_to_pose(np.asarray(m))
             moved = relative(pose, new)
             slack = max(dt, 0.05)
             ok = (bool(np.all(np.isfinite(new)))
@@ -178,7 +166,7 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
         pose = new
         poses[k] = pose
         if (k == 0 or ok) and len(frame):
-            local_map.update(frame, _pose_matrix(pose))  # kiss-icp moves the points by the pose itself
+            local_map.update(frame, pose_to_matrix(pose))  # kiss-icp moves the points by the pose itself
             recent = [*recent[1 - INLIER_SCANS:], transform_points(pose, frame[:, :2])]
     return Trajectory(poses, refused)
 
