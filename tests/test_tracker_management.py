@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ManagementParams, Params
-from common.schema import FAMILIAR, NOVEL, OUTLIER, STATIC, UNFAMILIAR
+from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import imm, management
 
 
@@ -175,3 +175,71 @@ def test_the_tracker_service_starts_without_scipy_spatial() -> None:
     code = "import sys, services.tracker.service; print('scipy.spatial' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _kind_by_loop(table: management.TrackTable, min_fraction: float) -> np.ndarray:
+    """track_evidence as one count and one comparison per kind, the last that holds winning (its earlier form)."""
+    hits = np.maximum(table.hits.sum(axis=1), 1)
+    kind = np.full(table.count, UNFAMILIAR, np.int8)
+    for code in (NOVEL, OUTLIER, STATIC, FAMILIAR, FLEET_NOVEL, FLEET_MOVING, FLEET_STATIC):
+        kind[(table.evidence == code).sum(axis=1) >= min_fraction * hits] = code
+    return kind
+
+
+def _confirmable_by_loop(table: management.TrackTable, xbar: np.ndarray, stamp: float, laser_xy: np.ndarray,
+                         cfg: ManagementParams, resumes: np.ndarray) -> np.ndarray:
+    """confirmable in its earlier form: the M-of-N rule of each kind in turn, each with the sum of its window's
+    slice (what the lookup by kind replaces); rules 1–4 and the mean d² as confirmable has them."""
+    speed = np.hypot(xbar[:, 1], xbar[:, 3])
+    moved = management.travelled(table)
+    age = np.maximum(stamp - table.birth_stamp, 1e-9)
+    motion = (speed >= cfg.min_speed) & (speed <= cfg.max_speed) & (moved / age >= cfg.min_speed)
+    if cfg.pose_error_sigmas > 0.0:
+        motion &= moved >= cfg.pose_error_sigmas * management.apparent_motion_sigma(table, laser_xy)
+    ok = table.hits[:, -1] & (motion | resumes)
+    seen = np.isfinite(table.d2)
+    ok &= np.where(seen, table.d2, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1) <= cfg.max_mean_d2
+    conf = cfg.confirmation
+    kind = _kind_by_loop(table, conf.min_fraction)
+    passes = np.zeros(table.count, bool)
+    for code, rule in ((FAMILIAR, conf.familiar), (UNFAMILIAR, conf.unfamiliar), (NOVEL, conf.novel),
+                       (OUTLIER, conf.outlier), (STATIC, conf.static), (FLEET_MOVING, conf.fleet_moving),
+                       (FLEET_STATIC, conf.fleet_static), (FLEET_NOVEL, conf.fleet_novel)):
+        if rule.enabled:
+            hits = table.hits[:, -rule.n:].sum(axis=1)
+            passes |= (kind == code) & (hits >= rule.m) & ((moved >= rule.min_displacement_m) | resumes)
+    return ok & passes & ~table.confirmed
+
+
+def test_track_kinds_and_confirmation_rules_by_table_lookup_equal_the_rule_by_rule_loop() -> None:
+    rng = np.random.default_rng(7)
+    trees = [Params(), Params().with_overrides({"tracker.management.confirmation.outlier.enabled": True,
+                                                "tracker.management.confirmation.novel.n": 3,
+                                                "tracker.management.confirmation.novel.m": 2,
+                                                "tracker.management.confirmation.familiar.n": 40,
+                                                "tracker.management.confirmation.static.enabled": False})]
+    kinds_seen: set[int] = set()
+    confirmed = 0
+    for params in trees:
+        cfg = params.tracker.management
+        N = cfg.confirmation.window
+        for trial in range(150):
+            T = int(rng.integers(0, 25))
+            t = management.TrackTable(
+                np.arange(T), rng.normal(size=(T, 2, 5)), np.zeros((T, 2, 5, 5)), np.full((T, 2), 0.5),
+                rng.random(T) < 0.2, rng.random((T, N)) < rng.random(), rng.integers(-2, 10, (T, N)),
+                rng.integers(-2, 8, (T, N)).astype(np.int8), rng.integers(0, 5, T), rng.normal(size=(T, 2)),
+                rng.random(T), rng.normal(size=(T, 2)), rng.random((T, 2)) * 1e-4, rng.random(T) * 1e-2,
+                np.where(rng.random((T, N)) < 0.5, rng.random((T, N)) * 4, np.nan))
+            xbar = rng.normal(size=(T, 5))
+            resumes = rng.random(T) < 0.2 if trial % 2 else np.zeros(T, bool)
+            for min_fraction in (0.0, 0.4, 0.5, 1.0):
+                kind = management.track_evidence(t, min_fraction)
+                assert kind.dtype == np.int8
+                assert kind.tolist() == _kind_by_loop(t, min_fraction).tolist()
+                kinds_seen.update(kind.tolist())
+            new = management.confirmable(t, xbar, 3.0, np.zeros(2), cfg, resumes)
+            assert new.tolist() == _confirmable_by_loop(t, xbar, 3.0, np.zeros(2), cfg, resumes).tolist()
+            confirmed += int(new.sum())
+    assert kinds_seen == {FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL, STATIC, FLEET_MOVING, FLEET_STATIC, FLEET_NOVEL}
+    assert confirmed > 20  # the cases confirm some tracks, not only refuse all

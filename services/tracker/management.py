@@ -71,7 +71,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import ManagementParams
+from common.config import ConfirmationParams, ManagementParams
 from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import models
 
@@ -81,6 +81,8 @@ B1 = NDArray[np.bool_]
 
 #: Category recorded for a frame in which the track had no hit.
 NO_CLUSTER = -2
+#: The kinds of :func:`track_evidence` in the order they are tried: the last that holds wins.
+_KIND_ORDER = np.array([NOVEL, OUTLIER, STATIC, FAMILIAR, FLEET_NOVEL, FLEET_MOVING, FLEET_STATIC], np.int8)
 
 
 @dataclass
@@ -194,11 +196,12 @@ def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     order), else UNFAMILIAR; the fleet's kinds (FLEET_STATIC, FLEET_MOVING, FLEET_NOVEL, in this order) before
     all of them."""
     hits = np.maximum(table.hits.sum(axis=1), 1)
-    kind = np.full(table.count, UNFAMILIAR, np.int8)
-    # the last that holds wins; the fleet's word (classifier.fleet) after the robot's own, its static last
-    for code in (NOVEL, OUTLIER, STATIC, FAMILIAR, FLEET_NOVEL, FLEET_MOVING, FLEET_STATIC):
-        kind[(table.evidence == code).sum(axis=1) >= min_fraction * hits] = code
-    return kind
+    # the count of each kind in every window in one comparison (T, N, K), then the last kind of _KIND_ORDER
+    # that holds wins (the fleet's word after the robot's own, its static last): integer counts, so exactly
+    # what one count and one comparison per kind gives
+    holds = (table.evidence[:, :, None] == _KIND_ORDER).sum(axis=1) >= (min_fraction * hits)[:, None]
+    last = holds.shape[1] - 1 - np.argmax(holds[:, ::-1], axis=1)
+    return np.where(holds.any(axis=1), _KIND_ORDER[last], np.int8(UNFAMILIAR)).astype(np.int8)
 
 
 def travelled(table: TrackTable) -> F64:
@@ -276,14 +279,39 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
         ok &= mean_d2 <= cfg.max_mean_d2
     conf = cfg.confirmation
     kind = track_evidence(table, conf.min_fraction)
-    passes = np.zeros(table.count, bool)
-    for code, rule in ((FAMILIAR, conf.familiar), (UNFAMILIAR, conf.unfamiliar), (NOVEL, conf.novel),
-                       (OUTLIER, conf.outlier), (STATIC, conf.static), (FLEET_MOVING, conf.fleet_moving),
-                       (FLEET_STATIC, conf.fleet_static), (FLEET_NOVEL, conf.fleet_novel)):
-        if rule.enabled:
-            hits = table.hits[:, -rule.n:].sum(axis=1)
-            passes |= (kind == code) & (hits >= rule.m) & ((moved >= rule.min_displacement_m) | resumes)
+    # each track's rule is that of its kind: the rule's fields looked up by kind, and the hits among the last
+    # n frames read from the counts from the newest frame back (integers: what each slice's sum gives)
+    enabled, m, n, displacement = _rule_table(conf)
+    back = np.cumsum(table.hits[:, ::-1], axis=1)
+    n_k = np.minimum(n[kind], table.hits.shape[1]) - 1
+    hits = back[np.arange(table.count), n_k] if table.count else np.zeros(0, np.int64)
+    passes = enabled[kind] & (hits >= m[kind]) & ((moved >= displacement[kind]) | resumes)
     return ok & passes & ~table.confirmed
+
+
+_RULE_TABLES: dict[int, tuple[ConfirmationParams, tuple[B1, I64, I64, F64]]] = {}
+
+
+def _rule_table(conf: ConfirmationParams) -> tuple[B1, I64, I64, F64]:
+    """The confirmation rule of each kind (indexed by its code): enabled, M, N, the net displacement; kept
+    per parameter table (by identity: hashing the frozen table would cost more than the lookup saves)."""
+    cached = _RULE_TABLES.get(id(conf))
+    if cached is not None and cached[0] is conf:
+        return cached[1]
+    rules = {FAMILIAR: conf.familiar, UNFAMILIAR: conf.unfamiliar, NOVEL: conf.novel, OUTLIER: conf.outlier,
+             STATIC: conf.static, FLEET_MOVING: conf.fleet_moving, FLEET_STATIC: conf.fleet_static,
+             FLEET_NOVEL: conf.fleet_novel}
+    size = max(rules) + 1
+    enabled, m, n = np.zeros(size, bool), np.zeros(size, np.int64), np.ones(size, np.int64)
+    displacement = np.zeros(size)
+    for code, rule in rules.items():
+        enabled[code], m[code], n[code], displacement[code] = rule.enabled, rule.m, rule.n, rule.min_displacement_m
+    for a in (enabled, m, n, displacement):
+        a.flags.writeable = False
+    if len(_RULE_TABLES) >= 16:
+        _RULE_TABLES.clear()
+    _RULE_TABLES[id(conf)] = (conf, (enabled, m, n, displacement))
+    return enabled, m, n, displacement
 
 
 def _distances(x: F64, y: F64, cols: I64) -> F64:
