@@ -194,3 +194,16 @@ def test_fleet_evidence_weighs_the_clusters_the_other_robots_tracker_never_verif
     assert (default.moving_verified_share, default.static_verified_share) == (0.0, 0.0)
     assert fleet_evidence(base, votes, cats, others, motion, mcfg, default, unverified=unverified).tolist() == (
         [FAMILIAR] + [FLEET_MOVING] * 3)
+
+
+def test_origin_groups_are_the_inverse_of_np_unique_over_the_origins() -> None:
+    from services.classifier.pipeline import origin_groups
+
+    rng = np.random.default_rng(3)
+    names = ["r1", "r10", "r2", "Robot", "robot-b", "a", "Z", ""]
+    for n in (1, 2, 5, 30):
+        for _ in range(20):
+            origins = [names[i] for i in rng.integers(0, len(names), n)]
+            groups = origin_groups(origins)
+            expected = np.unique(np.asarray(origins, dtype=object), return_inverse=True)[1].astype(np.int64)
+            assert groups.dtype == np.int64 and groups.tolist() == expected.reshape(-1).tolist()

@@ -67,6 +67,13 @@ def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTParams) -> N
     return out
 
 
+def origin_groups(origins: list[str]) -> NDArray[np.int64]:
+    """The group of each category (n,): the index of its origin among the sorted distinct origins, what
+    ``np.unique(origins, return_inverse=True)`` gives (by a dict: np.unique sorts an object array slowly)."""
+    index = {o: i for i, o in enumerate(sorted(set(origins)))}
+    return np.array([index[o] for o in origins], dtype=np.int64)
+
+
 class ClassifierStage:
     def __init__(self, params: Params | None = None, robot: str = "robot") -> None:
         self.params = params or Params()
@@ -165,8 +172,7 @@ class ClassifierStage:
             self._view = self.fleet.view(self.model())
             self._view_norm = l1_rows(self._view.weights)
             self._view_others = np.array([o != self.robot for o in self._view.origins], dtype=bool)
-            self._view_groups = (np.unique(np.asarray(self._view.origins, dtype=object), return_inverse=True)[1]
-                                 .astype(np.int64).reshape(-1)
+            self._view_groups = (origin_groups(self._view.origins)
                                  if self.config.voting.per_origin and self._view.count else None)
         return self._view
 
