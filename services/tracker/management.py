@@ -272,7 +272,9 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     if cfg.pose_error_sigmas > 0.0:
         motion &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
     resumes = np.zeros(table.count, bool) if resumes is None else resumes
-    ok = table.hits[:, -1] & (motion | resumes)
+    ok = table.hits[:, -1] & (motion | resumes) & ~table.confirmed
+    if not ok.any():  # the usual frame: no tentative track with a hit moves like a target; the rest is moot
+        return ok
     if math.isfinite(cfg.max_mean_d2):
         seen = np.isfinite(table.d2)
         mean_d2 = np.where(seen, table.d2, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
@@ -284,9 +286,9 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     enabled, m, n, displacement = _rule_table(conf)
     back = np.cumsum(table.hits[:, ::-1], axis=1)
     n_k = np.minimum(n[kind], table.hits.shape[1]) - 1
-    hits = back[np.arange(table.count), n_k] if table.count else np.zeros(0, np.int64)
+    hits = back[np.arange(table.count), n_k]
     passes = enabled[kind] & (hits >= m[kind]) & ((moved >= displacement[kind]) | resumes)
-    return ok & passes & ~table.confirmed
+    return ok & passes
 
 
 _RULE_TABLES: dict[int, tuple[ConfirmationParams, tuple[B1, I64, I64, F64]]] = {}
