@@ -614,7 +614,7 @@ class IMMParams(_Table):
 class MeasurementParams(_Table):
     """The centre-of-gravity noise of each cluster (services/tracker/measurement.py), R of the update when
     ``per_cluster``: σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²
-    (+ the pose term)."""
+    (+ the pose term), and for a track (sigma_dextent · Δextent)² (measurement.pair_variance)."""
 
     per_cluster: bool = Field(False, description="R from each cluster (below); false: R = imm.sigma_z² I")
     sigma_floor: float = Field(0.06, gt=0, le=10, description="σ of a cluster of many points (m)")
@@ -624,8 +624,14 @@ class MeasurementParams(_Table):
                                                               "between a cluster's first and last point")
     sigma_range: float = Field(0.0, ge=0, le=1, description="plus (sigma_range · range)², range the cluster's "
                                                             "distance from the laser (m per m)")
+    sigma_dextent: float = Field(0.0, ge=0, le=10, description="plus (sigma_dextent · Δextent)² for track t and "
+                                                               "cluster m, Δextent = |extent_m − extent of t's "
+                                                               "latest hit's cluster| (a leg swings, a face "
+                                                               "turns into view)")
     from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that fits it "
                                                "best (smallest d², inside the gate); false: its latest hit's")
+    confirm_in_model: bool = Field(False, description="confirmation's d² (management.max_mean_d2) with the R the "
+                                                      "filter used; false: with R = imm.sigma_z² I")
     pose: bool = Field(False, description="plus σ_t² + (range · σ_θ)² of the scan's motion estimate "
                                           "(Clusters.pose_sigma): the robot's own pose error moves every cluster")
 

@@ -102,7 +102,8 @@ class TrackTable:
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
-    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.cog_variance)
+    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.pair_variance)
+    extent: F64  # (T,) extent of its latest hit's cluster (m; NaN when not measured)
     d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
 
     @property
@@ -113,7 +114,7 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.d2[keep])
+                          self.meas_var[keep], self.extent[keep], self.d2[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -123,7 +124,7 @@ class TrackTable:
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
                           c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
-                          c([self.d2, other.d2]))
+                          c([self.extent, other.extent]), c([self.d2, other.d2]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -132,7 +133,7 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
                       np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
                       np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0),
-                      np.zeros((0, window)))
+                      np.zeros(0), np.zeros((0, window)))
 
 
 @lru_cache(maxsize=16)
@@ -150,9 +151,10 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               evidence: NDArray[np.int8], cfg: ManagementParams, meas_var: F64 | None = None) -> TrackTable:
+               evidence: NDArray[np.int8], cfg: ManagementParams, meas_var: F64 | None = None,
+               extent: F64 | None = None) -> TrackTable:
     """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit
-    (``meas_var``: the σ² of each z, default position_std²)."""
+    (``meas_var``: the σ² of each z, default position_std²; ``extent``: its cluster's, default NaN)."""
     n, r, N = z.shape[0], mu0.size, cfg.confirmation.window
     x = np.zeros((n, models.STATE_DIM))
     x[:, models.IX], x[:, models.IY] = z[:, 0], z[:, 1]
@@ -168,19 +170,23 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.repeat(np.asarray(mu0, dtype=float)[None], n, axis=0), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
+                      np.full(n, np.nan) if extent is None else np.asarray(extent, dtype=float).copy(),
                       np.full((n, N), np.nan))
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
-                 pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None) -> None:
+                 pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None,
+                 extent: F64 | None = None) -> None:
     """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
-    measurement variances ``meas_var`` and squared Mahalanobis distances ``d2``) and the σ of the robot's
-    motion estimate (2,) (in place)."""
+    measurement variances ``meas_var``, squared Mahalanobis distances ``d2`` and extents ``extent``) and the
+    σ of the robot's motion estimate (2,) (in place)."""
     d2_now = np.full(table.count, np.nan) if d2 is None else np.where(hit, d2, np.nan)
     table.d2 = np.concatenate([table.d2[:, 1:], d2_now[:, None]], axis=1)
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
     if meas_var is not None:
         table.meas_var = np.where(hit, meas_var, table.meas_var)
+    if extent is not None:
+        table.extent = np.where(hit, extent, table.extent)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],

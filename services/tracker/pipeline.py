@@ -52,6 +52,7 @@ class Measurements:
     laser: F64  # (3,) the laser pose of the scan (absolute frame)
     var: F64  # (M,) σ² per axis of each centre of gravity (measurement.cog_variance)
     pose_sigma: F64  # (2,) σ of the scan's motion estimate (m, rad); zeros when unknown
+    extent: F64  # (M,) extent of each cluster (measurement.cluster_geometry; NaN when R is constant)
 
 
 @dataclass
@@ -68,6 +69,7 @@ class FrameAssociation:
     v: F64  # (T, r, M, 2) innovations
     S: F64  # (T, r, 2, 2) innovation covariances
     d2_best: F64  # (T,) squared Mahalanobis distance of the best cluster (the mode it fits best)
+    var_best: F64  # (T,) σ² of the best cluster for the track (measurement.pair_variance)
 
 
 class TrackerStage:
@@ -150,23 +152,26 @@ class TrackerStage:
         sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
         laser = np.asarray(msg.pose, dtype=float).reshape(3)
         sigma = np.where(np.isfinite(sigma), sigma, 0.0)
-        return Measurements(z, keep, cat, ev, n, laser, self.cog_variance(msg, cog, laser, sigma)[keep], sigma)
+        var, extent = self.cog_variance(msg, cog, laser, sigma)
+        return Measurements(z, keep, cat, ev, n, laser, var[keep], sigma, extent[keep])
 
-    def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64, pose_sigma: F64) -> F64:
-        """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py), (q,); σ_z² for
-        all when the model is constant or the message's offsets do not fit its clusters."""
+    def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64, pose_sigma: F64) -> tuple[F64, F64]:
+        """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py) and its extent,
+        (q,) each; σ_z² and NaN for all when the model is constant or the message's offsets do not fit its
+        clusters."""
         cfg, n = self.config.measurement, cog.shape[0]
+        constant = np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
         if not cfg.per_cluster:
-            return np.full(n, self.config.imm.sigma_z**2)
+            return constant
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
         fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
                                                      and bool((np.diff(offsets) >= 0).all())))
-        if not cfg.per_cluster or not fits:
-            return np.full(n, self.config.imm.sigma_z**2)
+        if not fits:
+            return constant
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
         var = measurement.cog_variance(count, extent, rng, cfg, pose_sigma)
-        return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2)
+        return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2), extent
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
@@ -213,8 +218,9 @@ class TrackerStage:
         cfg, table, z = self.config, self.tracks, meas.z
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
+        var_tm = self._pair_variance(meas)
         if cfg.measurement.per_cluster and cfg.measurement.from_best and M and T:
-            pred, (v, d2, lik) = self._noise_of_best(pred, z, d2, meas.var)
+            pred, (v, d2, lik) = self._noise_of_best(pred, z, d2, var_tm)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
@@ -232,30 +238,44 @@ class TrackerStage:
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
-        d2_best = self._d2_nominal(pred, v, d2, best) if M else np.full(T, np.nan)
-        assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best)
+        d2_best = self._d2_confirmation(pred, v, d2, best) if M else np.full(T, np.nan)
+        var_best = var_tm[np.arange(T), best] if M else np.full(T, cfg.imm.sigma_z**2)
+        assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best,
+                                 var_best)
         return assoc, xbar, Pbar
 
-    def _d2_nominal(self, pred: imm.Prediction, v: F64, d2: F64, best: I64) -> F64:
-        """d² of each track's best cluster (the mode it fits best) with R = σ_z² I, whatever R the filter
-        used: confirmation's ``max_mean_d2`` asks whether a tentative track's clusters were where it predicted
-        them, and a larger R for sparse clusters must not excuse the jumps of sparse clutter."""
+    def _pair_variance(self, meas: Measurements) -> F64:
+        """σ²_tm (T, M) of every cluster for every track (measurement.pair_variance); the clusters' own σ² for
+        every track without the Δextent term."""
+        cfg = self.config.measurement
+        if cfg.per_cluster and cfg.sigma_dextent > 0.0:
+            return measurement.pair_variance(meas.var, meas.extent, self.tracks.extent, cfg)
+        return np.broadcast_to(meas.var[None, :], (self.tracks.count, meas.var.size))
+
+    def _d2_confirmation(self, pred: imm.Prediction, v: F64, d2: F64, best: I64) -> F64:
+        """d² of each track's best cluster (the mode it fits best) for confirmation's ``max_mean_d2``: with
+        the R the filter used when ``confirm_in_model`` (a leg's swing, a face turning into view are inside
+        the R of that cluster for that track), else with R = σ_z² I whatever R the filter used (a larger R for
+        sparse clusters alone must not excuse the jumps of sparse clutter)."""
         T = v.shape[0]
-        if not self.config.measurement.per_cluster:
+        cfg = self.config.measurement
+        if not cfg.per_cluster or cfg.confirm_in_model:
             return np.asarray(d2.min(axis=1)[np.arange(T), best])
         _, S0 = imm.predict_measurement(pred.x, pred.P, imm.measurement_noise(self.config.imm))
         Sinv, _ = imm.inv2(S0)
         vb = v[np.arange(T), :, best]  # (T, r, 2)
         return np.asarray(np.einsum("tja,tjab,tjb->tj", vb, Sinv, vb).min(axis=1))
 
-    def _noise_of_best(self, pred: imm.Prediction, z: F64, d2: F64, var: F64
+    def _noise_of_best(self, pred: imm.Prediction, z: F64, d2: F64, var_tm: F64
                           ) -> tuple[imm.Prediction, tuple[F64, F64, F64]]:
         """The prediction with each track's R from this frame's cluster that fits it best (smallest d² over
-        the modes, inside the gate; a track with none keeps the R of its latest hit), and its innovations."""
+        the modes, inside the gate; σ²_tm of ``var_tm`` (T, M); a track with none keeps the R of its latest
+        hit), and its innovations."""
         d2_min = d2.min(axis=1)  # (T, M)
+        rows = np.arange(d2_min.shape[0])
         best = d2_min.argmin(axis=1)
-        inside = d2_min[np.arange(d2_min.shape[0]), best] <= self._gamma
-        track_var = np.where(inside, var[best], self.tracks.meas_var)
+        inside = d2_min[rows, best] <= self._gamma
+        track_var = np.where(inside, var_tm[rows, best], self.tracks.meas_var)
         pred = imm.with_measurement_prediction(pred.x, pred.P, pred.cbar, self.config.imm, track_var)
         return pred, imm.innovations(pred, z)
 
@@ -277,7 +297,8 @@ class TrackerStage:
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
-                                meas.var[best] if M else None, assoc.d2_best)
+                                assoc.var_best if M else None, assoc.d2_best,
+                                meas.extent[best] if M else None)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
         new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
         resumed = new & (near >= 0)
@@ -349,7 +370,8 @@ class TrackerStage:
             new_idx = new_idx[:ids_left]
         if new_idx.size:
             born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
-                                         meas.category[new_idx], meas.evidence[new_idx], mc, meas.var[new_idx])
+                                         meas.category[new_idx], meas.evidence[new_idx], mc, meas.var[new_idx],
+                                         meas.extent[new_idx])
             self._next_id += int(new_idx.size)
             self._stats["initiated"] += int(new_idx.size)
             self.tracks = self.tracks.extend(born)
