@@ -627,11 +627,14 @@ class MeasurementParams(_Table):
     sigma_dextent: float = Field(0.0, ge=0, le=10, description="plus (sigma_dextent · Δextent)² for track t and "
                                                                "cluster m, Δextent = |extent_m − extent of t's "
                                                                "latest hit's cluster| (a leg swings, a face "
-                                                               "turns into view)")
+                                                               "turns into view); in confirmation's d² also "
+                                                               "without per_cluster")
     from_best: bool = Field(False, description="a track's R in a frame is that of this frame's cluster that fits it "
                                                "best (smallest d², inside the gate); false: its latest hit's")
-    confirm_in_model: bool = Field(False, description="confirmation's d² (management.max_mean_d2) with the R the "
-                                                      "filter used; false: with R = imm.sigma_z² I")
+    confirm_in_model: bool = Field(False, description="with per_cluster, confirmation's d² "
+                                                      "(management.max_mean_d2) with the R the filter used; "
+                                                      "false: with R = imm.sigma_z² I plus the sigma_dextent "
+                                                      "term")
     pose: bool = Field(False, description="plus σ_t² + (range · σ_θ)² of the scan's motion estimate "
                                           "(Clusters.pose_sigma): the robot's own pose error moves every cluster")
 

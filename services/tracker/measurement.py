@@ -16,14 +16,17 @@ error of the scan does to a point at that range. Off (``per_cluster`` false), R 
 The strongest predictor of a large innovation is the change of the cluster's extent since the track's
 previous cluster: a leg swings out of or into the other's shadow, another face of a box comes into view,
 and the centre of gravity moves by about half that change with the body standing still. So the R of
-cluster m *for track t* is (:func:`pair_variance`, T × M)
+cluster m *for track t* is (T × M; :func:`extent_change_variance`)
 
     σ²_tm = σ²_m + (sigma_dextent · |extent_m − extent_t|)²
 
-extent_t that of the track's latest hit's cluster. A track takes the σ²_tm of this frame's cluster that
-fits it best (``from_best``) or that of its latest hit; confirmation's mean d² (rule 5 of management.py)
-reads the same R with ``confirm_in_model``, so a leg's swing is inside its R and what the rule still
-rejects is a jump between objects of a steady shape (clutter, a wall end), whose extent does not change.
+extent_t that of the track's latest hit's cluster. With ``per_cluster`` a track's R is the σ²_tm of this
+frame's cluster that fits it best (``from_best``) or that of its latest hit. Confirmation's mean d² (rule 5
+of services/tracker/management.py) reads the same change term on top of σ_z² (or of the cluster's own σ²_m
+with ``confirm_in_model``): a leg's swing is inside its R, and what the rule still rejects is a track that
+jumps while its clusters keep their shape (clutter, a wall end, a jump to another object of that size).
+A larger σ²_m of sparse clusters alone would excuse the jumps of sparse clutter, so it stays out of the
+rule by default.
 """
 
 from __future__ import annotations
@@ -63,9 +66,9 @@ def cog_variance(n: F64, extent: F64, rng: F64, cfg: MeasurementParams, pose_sig
     return var
 
 
-def pair_variance(var: F64, extent: F64, track_extent: F64, cfg: MeasurementParams) -> F64:
-    """σ²_tm (T, M) of cluster m for track t (module docstring): the cluster's own σ²_m ``var`` (M,) plus
-    (sigma_dextent · |extent_m − extent_t|)², ``track_extent`` (T,) the extent of each track's latest
-    hit's cluster (NaN: not known, no term)."""
+def extent_change_variance(extent: F64, track_extent: F64, cfg: MeasurementParams) -> F64:
+    """(sigma_dextent · |extent_m − extent_t|)² (T, M), the term of σ²_tm that cluster m has for track t
+    (module docstring): ``extent`` (M,) of the clusters, ``track_extent`` (T,) of each track's latest hit's
+    cluster (NaN, not known: no term)."""
     d = np.abs(np.asarray(extent, dtype=float)[None, :] - np.asarray(track_extent, dtype=float)[:, None])
-    return np.asarray(var, dtype=float)[None, :] + (cfg.sigma_dextent * np.where(np.isfinite(d), d, 0.0)) ** 2
+    return (cfg.sigma_dextent * np.where(np.isfinite(d), d, 0.0)) ** 2

@@ -161,7 +161,7 @@ class TrackerStage:
         clusters."""
         cfg, n = self.config.measurement, cog.shape[0]
         constant = np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
-        if not cfg.per_cluster:
+        if not cfg.per_cluster and cfg.sigma_dextent == 0.0:
             return constant
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
@@ -170,6 +170,8 @@ class TrackerStage:
         if not fits:
             return constant
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
+        if not cfg.per_cluster:
+            return constant[0], extent
         var = measurement.cog_variance(count, extent, rng, cfg, pose_sigma)
         return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2), extent
 
@@ -218,7 +220,8 @@ class TrackerStage:
         cfg, table, z = self.config, self.tracks, meas.z
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
-        var_tm = self._pair_variance(meas)
+        change = self._extent_change(meas)
+        var_tm = meas.var[None, :] + change if cfg.measurement.per_cluster else np.broadcast_to(meas.var, (T, M))
         if cfg.measurement.per_cluster and cfg.measurement.from_best and M and T:
             pred, (v, d2, lik) = self._noise_of_best(pred, z, d2, var_tm)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
@@ -238,30 +241,31 @@ class TrackerStage:
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
-        d2_best = self._d2_confirmation(pred, v, d2, best) if M else np.full(T, np.nan)
+        d2_best = self._d2_confirmation(pred, v, d2, best, change) if M else np.full(T, np.nan)
         var_best = var_tm[np.arange(T), best] if M else np.full(T, cfg.imm.sigma_z**2)
         assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best,
                                  var_best)
         return assoc, xbar, Pbar
 
-    def _pair_variance(self, meas: Measurements) -> F64:
-        """σ²_tm (T, M) of every cluster for every track (measurement.pair_variance); the clusters' own σ² for
-        every track without the Δextent term."""
+    def _extent_change(self, meas: Measurements) -> F64:
+        """The term of σ²_tm (T, M) that the change of extent gives every cluster for every track
+        (measurement.extent_change_variance); zeros without it."""
         cfg = self.config.measurement
-        if cfg.per_cluster and cfg.sigma_dextent > 0.0:
-            return measurement.pair_variance(meas.var, meas.extent, self.tracks.extent, cfg)
-        return np.broadcast_to(meas.var[None, :], (self.tracks.count, meas.var.size))
+        if cfg.sigma_dextent > 0.0:
+            return measurement.extent_change_variance(meas.extent, self.tracks.extent, cfg)
+        return np.zeros((self.tracks.count, meas.z.shape[0]))
 
-    def _d2_confirmation(self, pred: imm.Prediction, v: F64, d2: F64, best: I64) -> F64:
-        """d² of each track's best cluster (the mode it fits best) for confirmation's ``max_mean_d2``: with
-        the R the filter used when ``confirm_in_model`` (a leg's swing, a face turning into view are inside
-        the R of that cluster for that track), else with R = σ_z² I whatever R the filter used (a larger R for
-        sparse clusters alone must not excuse the jumps of sparse clutter)."""
+    def _d2_confirmation(self, pred: imm.Prediction, v: F64, d2: F64, best: I64, change: F64) -> F64:
+        """d² of each track's best cluster (the mode it fits best) for confirmation's ``max_mean_d2``
+        (measurement.py): with the R the filter used when ``confirm_in_model`` or when R is the constant σ_z²
+        I, else with R = (σ_z² + the change term of that cluster for that track) I, whatever R the filter
+        used."""
         T = v.shape[0]
         cfg = self.config.measurement
-        if not cfg.per_cluster or cfg.confirm_in_model:
+        if (not cfg.per_cluster and cfg.sigma_dextent == 0.0) or (cfg.per_cluster and cfg.confirm_in_model):
             return np.asarray(d2.min(axis=1)[np.arange(T), best])
-        _, S0 = imm.predict_measurement(pred.x, pred.P, imm.measurement_noise(self.config.imm))
+        var = self.config.imm.sigma_z**2 + change[np.arange(T), best]
+        _, S0 = imm.predict_measurement(pred.x, pred.P, imm.measurement_noise(self.config.imm, var)[:, None])
         Sinv, _ = imm.inv2(S0)
         vb = v[np.arange(T), :, best]  # (T, r, 2)
         return np.asarray(np.einsum("tja,tjab,tjb->tj", vb, Sinv, vb).min(axis=1))
