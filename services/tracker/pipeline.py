@@ -273,9 +273,16 @@ class TrackerStage:
     def _noise_of_best(self, pred: imm.Prediction, z: F64, d2: F64, var_tm: F64
                           ) -> tuple[imm.Prediction, tuple[F64, F64, F64]]:
         """The prediction with each track's R from this frame's cluster that fits it best (smallest d² over
-        the modes, inside the gate; σ²_tm of ``var_tm`` (T, M); a track with none keeps the R of its latest
-        hit), and its innovations."""
-        d2_min = d2.min(axis=1)  # (T, M)
+        the modes, inside the gate, each pair with its own σ²_tm of ``var_tm`` (T, M); a track with none keeps
+        the R of its latest hit), and its innovations."""
+        xy = slice(models.IX, models.IY + 1, models.IY - models.IX)
+        HPH = pred.P[..., xy, xy]  # (T, r, 2, 2)
+        v = z[None, None, :, :] - pred.zhat[:, :, None, :]  # (T, r, M, 2)
+        a = HPH[:, :, None, 0, 0] + var_tm[:, None, :]
+        c = HPH[:, :, None, 1, 1] + var_tm[:, None, :]
+        b = HPH[:, :, None, 0, 1]
+        pair_d2 = (c * v[..., 0] ** 2 - 2.0 * b * v[..., 0] * v[..., 1] + a * v[..., 1] ** 2) / (a * c - b * b)
+        d2_min = pair_d2.min(axis=1)  # (T, M)
         rows = np.arange(d2_min.shape[0])
         best = d2_min.argmin(axis=1)
         inside = d2_min[rows, best] <= self._gamma
