@@ -635,6 +635,10 @@ class MeasurementParams(_Table):
                                                       "(management.max_mean_d2) with the R the filter used; "
                                                       "false: with R = imm.sigma_z² I plus the sigma_dextent "
                                                       "term")
+    swing_only: bool = Field(False, description="confirmation's d² takes the sigma_dextent term only for an "
+                                                "extent change of the opposite sign to the track's previous "
+                                                "one (a swing returns; a wall end seen from a moving robot "
+                                                "grows steadily)")
     pose: bool = Field(False, description="plus σ_t² + (range · σ_θ)² of the scan's motion estimate "
                                           "(Clusters.pose_sigma): the robot's own pose error moves every cluster")
 

@@ -40,7 +40,10 @@ confirmation rules):
      knows its pose poorly, and a static object far from it needs to seem to move far before it counts;
   5. its clusters were where it predicted them: the mean squared Mahalanobis distance of its hits in the
      window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
-     gate (clutter, a low scan rate) gathers motion without being one target.
+     gate (clutter, a low scan rate) gathers motion without being one target. The distance is the
+     pipeline's (services/tracker/measurement.py): with R = σ_z² I, plus the change of the cluster's extent
+     since the track's previous cluster (``tracker.measurement.sigma_dextent``: a leg that hides behind the
+     other moves the centre of gravity with the person standing still).
 - **Re-acquisition** (``reacquire``; ``reacquire.within_s = 0`` switches it off): a confirmed track that was
   deleted (its target lost in a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from
   its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
@@ -104,6 +107,7 @@ class TrackTable:
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
     meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.pair_variance)
     extent: F64  # (T,) extent of its latest hit's cluster (m; NaN when not measured)
+    extent_change: F64  # (T,) that extent minus the one of the hit before (m; NaN when not known)
     d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
 
     @property
@@ -114,7 +118,8 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.extent[keep], self.d2[keep])
+                          self.meas_var[keep], self.extent[keep], self.extent_change[keep],
+                          self.d2[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -124,7 +129,8 @@ class TrackTable:
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
                           c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
-                          c([self.extent, other.extent]), c([self.d2, other.d2]))
+                          c([self.extent, other.extent]), c([self.extent_change, other.extent_change]),
+                          c([self.d2, other.d2]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -133,7 +139,7 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
                       np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
                       np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0),
-                      np.zeros(0), np.zeros((0, window)))
+                      np.zeros(0), np.zeros(0), np.zeros((0, window)))
 
 
 @lru_cache(maxsize=16)
@@ -171,7 +177,7 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
                       np.full(n, np.nan) if extent is None else np.asarray(extent, dtype=float).copy(),
-                      np.full((n, N), np.nan))
+                      np.full(n, np.nan), np.full((n, N), np.nan))
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
@@ -186,6 +192,7 @@ def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np
     if meas_var is not None:
         table.meas_var = np.where(hit, meas_var, table.meas_var)
     if extent is not None:
+        table.extent_change = np.where(hit, extent - table.extent, table.extent_change)
         table.extent = np.where(hit, extent, table.extent)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)

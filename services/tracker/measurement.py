@@ -26,7 +26,10 @@ of services/tracker/management.py) reads the same change term on top of σ_z² (
 with ``confirm_in_model``): a leg's swing is inside its R, and what the rule still rejects is a track that
 jumps while its clusters keep their shape (clutter, a wall end, a jump to another object of that size).
 A larger σ²_m of sparse clusters alone would excuse the jumps of sparse clutter, so it stays out of the
-rule by default.
+rule by default. With ``swing_only`` the rule takes the change term only for a change that reverses the
+track's previous one (:func:`reverses`): a leg's swing returns, while the end of a wall seen from a moving
+robot grows steadily and its centre of gravity drifts with it, which is the apparent motion the rule must
+not excuse.
 """
 
 from __future__ import annotations
@@ -72,3 +75,12 @@ def extent_change_variance(extent: F64, track_extent: F64, cfg: MeasurementParam
     cluster (NaN, not known: no term)."""
     d = np.abs(np.asarray(extent, dtype=float)[None, :] - np.asarray(track_extent, dtype=float)[:, None])
     return (cfg.sigma_dextent * np.where(np.isfinite(d), d, 0.0)) ** 2
+
+
+def reverses(extent: F64, track_extent: F64, track_change: F64) -> NDArray[np.bool_]:
+    """(T, M): cluster m's extent change for track t has the opposite sign of the track's change at its
+    latest hit (a leg hides and shows again: a swing returns; the end of a wall seen from a moving robot
+    grows or shrinks steadily); False where either is not known or zero."""
+    d = np.asarray(extent, dtype=float)[None, :] - np.asarray(track_extent, dtype=float)[:, None]
+    with np.errstate(invalid="ignore"):
+        return np.asarray(d * np.asarray(track_change, dtype=float)[:, None] < 0.0)

@@ -241,6 +241,8 @@ class TrackerStage:
         best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
+        if cfg.measurement.swing_only and M and T:
+            change = np.where(measurement.reverses(meas.extent, table.extent, table.extent_change), change, 0.0)
         d2_best = self._d2_confirmation(pred, v, d2, best, change) if M else np.full(T, np.nan)
         var_best = var_tm[np.arange(T), best] if M else np.full(T, cfg.imm.sigma_z**2)
         assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best,
