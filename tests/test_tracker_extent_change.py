@@ -84,15 +84,15 @@ def test_the_change_term_does_not_excuse_clutter_whose_shape_does_not_change() -
     assert jittering_clutter(Params().with_overrides({DEXTENT: 0.5})) <= jittering_clutter(Params())
 
 
-def model_noise_walk(params: Params, frames: int = 700, seed: int = 6) -> tuple[float, float]:
+def model_noise_walk(params: Params, frames: int = 700, seed: int = 6) -> tuple[float, float, float]:
     """A target walking at 1 m/s whose cluster is either narrow (0.1 m) or wide (0.5 m), its extent changing
     in a fifth of the scans, with a centre of gravity drawn with the model's σ²_tm = 0.02² + (0.5 Δextent)²
     (white: σ 0.02 m for a steady shape, 0.20 m after a change); the fraction of frames whose time-averaged
-    NIS lies in its two-sided 95 % band, and its mean."""
+    NIS lies in its two-sided 95 % band, its mean, and the fraction of frames its confirmed track had a hit."""
     rng = np.random.default_rng(seed)
     stage = TrackerStage(params)
     wide, last_extent = False, 0.1
-    inside, values = [], []
+    inside, values, hits = [], [], []
     for k in range(frames):
         if rng.random() < 0.2:
             wide = not wide
@@ -102,21 +102,39 @@ def model_noise_walk(params: Params, frames: int = 700, seed: int = 6) -> tuple[
         last_extent = extent
         pts = cog + np.stack([np.linspace(-extent / 2, extent / 2, 9), np.zeros(9)], axis=1)
         tracks, _ = stage.on_clusters(_clusters(k, pts, [9]))
+        if k >= 100:
+            hits.append(bool((stage.tracks.misses[stage.tracks.confirmed] == 0).all()))
         if k >= 100 and np.isfinite(tracks.nis):
             inside.append(tracks.nis_lower <= tracks.nis <= tracks.nis_upper)
             values.append(tracks.nis)
     assert len(inside) > 500  # confirmed all along
-    return float(np.mean(inside)), float(np.mean(values))
+    return float(np.mean(inside)), float(np.mean(values)), float(np.mean(hits))
 
 
 def test_nis_of_a_target_with_the_models_noise_is_in_band_about_95_percent() -> None:
     """R of this frame's cluster for this track (per_cluster, from_best, the change term): the NIS is inside
-    its band in 87 % of frames (mean 1.75; the PDA's v̄ = β v shrinks the rare far jumps, so it is not 95 %);
-    with the constant σ_z = 0.06 m it is in 25 % (mean 0.91: below for the steady shape)."""
+    its band in 87 % of frames (mean 1.75; the PDA's v̄ = β v shrinks the rare far jumps, so it is not 95 %)
+    and the track has a hit in every frame; with the constant σ_z = 0.06 m the NIS is in band in 25 % (mean
+    0.91: below for the steady shape); with the cluster's own R alone (0.02 m) the jumps after a change fall
+    outside the gate (hits in 82 % of frames), so its NIS (87 %) only looks right."""
     base = {"tracker.imm.q_cv": 0.002, "tracker.imm.q_ct": 0.002}
     cluster = base | {"tracker.measurement.per_cluster": True, "tracker.measurement.sigma_floor": 0.02,
                       "tracker.measurement.from_best": True}
-    fitted, fitted_mean = model_noise_walk(Params().with_overrides(cluster | {DEXTENT: 0.5}))
-    constant, _ = model_noise_walk(Params().with_overrides(base))
-    assert fitted > 0.8 and 1.5 < fitted_mean < 2.5, (fitted, fitted_mean)
+    fitted, fitted_mean, fitted_hits = model_noise_walk(Params().with_overrides(cluster | {DEXTENT: 0.5}))
+    _, _, alone_hits = model_noise_walk(Params().with_overrides(cluster))
+    constant, _, _ = model_noise_walk(Params().with_overrides(base))
+    assert fitted > 0.8 and 1.5 < fitted_mean < 2.5 and fitted_hits > 0.99, (fitted, fitted_mean, fitted_hits)
     assert constant < 0.4, constant
+    assert alone_hits < 0.9, alone_hits
+
+
+def test_swing_only_excuses_a_change_that_reverses_the_previous_one() -> None:
+    """``reverses``: a track that grew (+0.4 m) sees a shrink as a return and a further growth as none; a
+    track whose previous change is unknown (NaN) or zero sees none. With ``swing_only`` the person whose leg
+    hides every other scan (each change reverses the last) is still confirmed at its 5th scan."""
+    extent = np.array([0.12, 0.9])
+    track_extent, track_change = np.array([0.52, 0.52, 0.52]), np.array([0.4, np.nan, 0.0])
+    np.testing.assert_array_equal(measurement.reverses(extent, track_extent, track_change),
+                                  [[True, False], [False, False], [False, False]])
+    first, d2 = swinging_legs(Params().with_overrides({DEXTENT: 0.5, "tracker.measurement.swing_only": True}))
+    assert first is not None and first <= 8 and d2 < 1.2, (first, d2)
