@@ -68,7 +68,7 @@ and are never reused. Everything is batched over tracks.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -105,10 +105,17 @@ class TrackTable:
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
-    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.pair_variance)
-    extent: F64  # (T,) extent of its latest hit's cluster (m; NaN when not measured)
-    extent_change: F64  # (T,) that extent minus the one of the hit before (m; NaN when not known)
+    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (for this track: measurement.py)
     d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
+    # (T,) extent of its latest hit's cluster, and that minus the one of the hit before (m; NaN when not
+    # known: the default, a table built without them)
+    extent: F64 = field(default_factory=lambda: np.zeros(0))
+    extent_change: F64 = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        for name in ("extent", "extent_change"):
+            if getattr(self, name).shape != (self.count,):
+                setattr(self, name, np.full(self.count, np.nan))
 
     @property
     def count(self) -> int:
@@ -118,8 +125,7 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.extent[keep], self.extent_change[keep],
-                          self.d2[keep])
+                          self.meas_var[keep], self.d2[keep], self.extent[keep], self.extent_change[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -129,8 +135,8 @@ class TrackTable:
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
                           c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
-                          c([self.extent, other.extent]), c([self.extent_change, other.extent_change]),
-                          c([self.d2, other.d2]))
+                          c([self.d2, other.d2]), c([self.extent, other.extent]),
+                          c([self.extent_change, other.extent_change]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -139,7 +145,7 @@ def empty_table(n_modes: int, window: int) -> TrackTable:
                       np.zeros((0, n_modes)), np.zeros(0, bool), np.zeros((0, window), bool),
                       np.zeros((0, window), np.int64), np.zeros((0, window), np.int8), np.zeros(0, np.int64),
                       np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0),
-                      np.zeros(0), np.zeros(0), np.zeros((0, window)))
+                      np.zeros((0, window)))
 
 
 @lru_cache(maxsize=16)
@@ -176,8 +182,8 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.repeat(np.asarray(mu0, dtype=float)[None], n, axis=0), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
-                      np.full(n, np.nan) if extent is None else np.asarray(extent, dtype=float).copy(),
-                      np.full(n, np.nan), np.full((n, N), np.nan))
+                      np.full((n, N), np.nan),
+                      np.full(n, np.nan) if extent is None else np.asarray(extent, dtype=float).copy())
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
