@@ -1,7 +1,8 @@
 """The change of a cluster's extent since the track's previous cluster in R (services/tracker/measurement.py):
 σ²_tm with numbers, a walking person whose leg hides behind the other now and then (confirmed with the
 change term in confirmation's d², not without it), and a target whose centre-of-gravity noise is the
-model's, where the NIS is inside its two-sided band about 95 % of the time with that R."""
+model's, whose NIS is inside its two-sided band in most frames with that R and whose track keeps its
+hits."""
 
 from __future__ import annotations
 
@@ -111,7 +112,7 @@ def model_noise_walk(params: Params, frames: int = 700, seed: int = 6) -> tuple[
     return float(np.mean(inside)), float(np.mean(values)), float(np.mean(hits))
 
 
-def test_nis_of_a_target_with_the_models_noise_is_in_band_about_95_percent() -> None:
+def test_nis_of_a_target_with_the_models_noise_is_in_band_and_its_track_keeps_its_hits() -> None:
     """R of this frame's cluster for this track (per_cluster, from_best, the change term): the NIS is inside
     its band in 87 % of frames (mean 1.75; the PDA's v̄ = β v shrinks the rare far jumps, so it is not 95 %)
     and the track has a hit in every frame; with the constant σ_z = 0.06 m the NIS is in band in 25 % (mean
