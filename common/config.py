@@ -614,7 +614,7 @@ class IMMParams(_Table):
 class MeasurementParams(_Table):
     """The centre-of-gravity noise of each cluster (services/tracker/measurement.py), R of the update when
     ``per_cluster``: σ² = sigma_floor² + sigma_point² / n + (sigma_extent · extent)² + (sigma_range · range)²
-    (+ the pose term), and for a track (sigma_dextent · Δextent)² (measurement.pair_variance)."""
+    (+ the pose term), and for a track (sigma_dextent · Δextent)² (measurement.extent_change_variance)."""
 
     per_cluster: bool = Field(False, description="R from each cluster (below); false: R = imm.sigma_z² I")
     sigma_floor: float = Field(0.06, gt=0, le=10, description="σ of a cluster of many points (m)")

@@ -69,7 +69,7 @@ class FrameAssociation:
     v: F64  # (T, r, M, 2) innovations
     S: F64  # (T, r, 2, 2) innovation covariances
     d2_best: F64  # (T,) squared Mahalanobis distance of the best cluster (the mode it fits best)
-    var_best: F64  # (T,) σ² of the best cluster for the track (measurement.pair_variance)
+    var_best: F64  # (T,) σ² of the best cluster for the track (σ²_tm of measurement.py)
 
 
 class TrackerStage:
@@ -223,7 +223,7 @@ class TrackerStage:
         change = self._extent_change(meas)
         var_tm = meas.var[None, :] + change if cfg.measurement.per_cluster else np.broadcast_to(meas.var, (T, M))
         if cfg.measurement.per_cluster and cfg.measurement.from_best and M and T:
-            pred, (v, d2, lik) = self._noise_of_best(pred, z, d2, var_tm)
+            pred, (v, d2, lik) = self._noise_of_best(pred, z, var_tm)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
         jc = cfg.jpda
@@ -272,7 +272,7 @@ class TrackerStage:
         vb = v[np.arange(T), :, best]  # (T, r, 2)
         return np.asarray(np.einsum("tja,tjab,tjb->tj", vb, Sinv, vb).min(axis=1))
 
-    def _noise_of_best(self, pred: imm.Prediction, z: F64, d2: F64, var_tm: F64
+    def _noise_of_best(self, pred: imm.Prediction, z: F64, var_tm: F64
                           ) -> tuple[imm.Prediction, tuple[F64, F64, F64]]:
         """The prediction with each track's R from this frame's cluster that fits it best (smallest d² over
         the modes, inside the gate, each pair with its own σ²_tm of ``var_tm`` (T, M); a track with none keeps
