@@ -40,7 +40,10 @@ confirmation rules):
      knows its pose poorly, and a static object far from it needs to seem to move far before it counts;
   5. its clusters were where it predicted them: the mean squared Mahalanobis distance of its hits in the
      window is at most ``max_mean_d2``. A tentative track that jumps from one object to another in its wide
-     gate (clutter, a low scan rate) gathers motion without being one target.
+     gate (clutter, a low scan rate) gathers motion without being one target. The distance is the
+     pipeline's (services/tracker/measurement.py): with R = σ_z² I, plus the change of the cluster's extent
+     since the track's previous cluster (``tracker.measurement.sigma_dextent``: a leg that hides behind the
+     other moves the centre of gravity with the person standing still).
 - **Re-acquisition** (``reacquire``; ``reacquire.within_s = 0`` switches it off): a confirmed track that was
   deleted (its target lost in a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from
   its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
@@ -65,7 +68,7 @@ and are never reused. Everything is batched over tracks.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -102,8 +105,17 @@ class TrackTable:
     birth_stamp: F64  # (T,)
     last_z: F64  # (T, 2) the cluster of its latest hit
     pose_var: F64  # (T, 2) Σ σ_t², Σ σ_θ² of the robot's motion estimates since its birth (m², rad²)
-    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (measurement.cog_variance)
+    meas_var: F64  # (T,) σ² per axis of its latest hit's centre of gravity (for this track: measurement.py)
     d2: F64  # (T, N) squared Mahalanobis distance of that frame's cluster, NaN without a hit
+    # (T,) extent of its latest hit's cluster, and that minus the one of the hit before (m; NaN when not
+    # known: the default, a table built without them)
+    extent: F64 = field(default_factory=lambda: np.zeros(0))
+    extent_change: F64 = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        for name in ("extent", "extent_change"):
+            if getattr(self, name).shape != (self.count,):
+                setattr(self, name, np.full(self.count, np.nan))
 
     @property
     def count(self) -> int:
@@ -113,7 +125,7 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.d2[keep])
+                          self.meas_var[keep], self.d2[keep], self.extent[keep], self.extent_change[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -123,7 +135,8 @@ class TrackTable:
                           c([self.misses, other.misses]), c([self.birth, other.birth]),
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
                           c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
-                          c([self.d2, other.d2]))
+                          c([self.d2, other.d2]), c([self.extent, other.extent]),
+                          c([self.extent_change, other.extent_change]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -150,9 +163,10 @@ def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F6
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
-               evidence: NDArray[np.int8], cfg: ManagementParams, meas_var: F64 | None = None) -> TrackTable:
+               evidence: NDArray[np.int8], cfg: ManagementParams, meas_var: F64 | None = None,
+               extent: F64 | None = None) -> TrackTable:
     """Tentative tracks at measurements z (n, 2), ids first_id, first_id + 1, …; the birth frame is a hit
-    (``meas_var``: the σ² of each z, default position_std²)."""
+    (``meas_var``: the σ² of each z, default position_std²; ``extent``: its cluster's, default NaN)."""
     n, r, N = z.shape[0], mu0.size, cfg.confirmation.window
     x = np.zeros((n, models.STATE_DIM))
     x[:, models.IX], x[:, models.IY] = z[:, 0], z[:, 1]
@@ -168,19 +182,24 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
                       np.repeat(np.asarray(mu0, dtype=float)[None], n, axis=0), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
-                      np.full((n, N), np.nan))
+                      np.full((n, N), np.nan),
+                      np.full(n, np.nan) if extent is None else np.asarray(extent, dtype=float).copy())
 
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
-                 pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None) -> None:
+                 pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None,
+                 extent: F64 | None = None) -> None:
     """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
-    measurement variances ``meas_var`` and squared Mahalanobis distances ``d2``) and the σ of the robot's
-    motion estimate (2,) (in place)."""
+    measurement variances ``meas_var``, squared Mahalanobis distances ``d2`` and extents ``extent``) and the
+    σ of the robot's motion estimate (2,) (in place)."""
     d2_now = np.full(table.count, np.nan) if d2 is None else np.where(hit, d2, np.nan)
     table.d2 = np.concatenate([table.d2[:, 1:], d2_now[:, None]], axis=1)
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
     if meas_var is not None:
         table.meas_var = np.where(hit, meas_var, table.meas_var)
+    if extent is not None:
+        table.extent_change = np.where(hit, extent - table.extent, table.extent_change)
+        table.extent = np.where(hit, extent, table.extent)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],

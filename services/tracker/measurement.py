@@ -12,6 +12,24 @@ n its points, extent the distance between its first and last point (the points c
 its distance from the laser (``tracker.measurement``); with ``pose``, plus what the robot's own pose
 error of the scan does to a point at that range. Off (``per_cluster`` false), R is the constant
 ``tracker.imm.sigma_z``² I of the paper's filters.
+
+The strongest predictor of a large innovation is the change of the cluster's extent since the track's
+previous cluster: a leg swings out of or into the other's shadow, another face of a box comes into view,
+and the centre of gravity moves by about half that change with the body standing still. So the R of
+cluster m *for track t* is (T × M; :func:`extent_change_variance`)
+
+    σ²_tm = σ²_m + (sigma_dextent · |extent_m − extent_t|)²
+
+extent_t that of the track's latest hit's cluster. With ``per_cluster`` a track's R is the σ²_tm of this
+frame's cluster that fits it best (``from_best``) or that of its latest hit. Confirmation's mean d² (rule 5
+of services/tracker/management.py) reads the same change term on top of σ_z² (or of the cluster's own σ²_m
+with ``confirm_in_model``): a leg's swing is inside its R, and what the rule still rejects is a track that
+jumps while its clusters keep their shape (clutter, a wall end, a jump to another object of that size).
+A larger σ²_m of sparse clusters alone would excuse the jumps of sparse clutter, so it stays out of the
+rule by default. With ``swing_only`` the rule takes the change term only for a change that reverses the
+track's previous one (:func:`reverses`): a leg's swing returns, while the end of a wall seen from a moving
+robot grows steadily and its centre of gravity drifts with it, which is the apparent motion the rule must
+not excuse.
 """
 
 from __future__ import annotations
@@ -49,3 +67,20 @@ def cog_variance(n: F64, extent: F64, rng: F64, cfg: MeasurementParams, pose_sig
     if cfg.pose and pose_sigma is not None:
         var = var + pose_sigma[0] ** 2 + (rng * pose_sigma[1]) ** 2
     return var
+
+
+def extent_change_variance(extent: F64, track_extent: F64, cfg: MeasurementParams) -> F64:
+    """(sigma_dextent · |extent_m − extent_t|)² (T, M), the term of σ²_tm that cluster m has for track t
+    (module docstring): ``extent`` (M,) of the clusters, ``track_extent`` (T,) of each track's latest hit's
+    cluster (NaN, not known: no term)."""
+    d = np.abs(np.asarray(extent, dtype=float)[None, :] - np.asarray(track_extent, dtype=float)[:, None])
+    return (cfg.sigma_dextent * np.where(np.isfinite(d), d, 0.0)) ** 2
+
+
+def reverses(extent: F64, track_extent: F64, track_change: F64) -> NDArray[np.bool_]:
+    """(T, M): cluster m's extent change for track t has the opposite sign of the track's change at its
+    latest hit (a leg hides and shows again: a swing returns; the end of a wall seen from a moving robot
+    grows or shrinks steadily); False where either is not known or zero."""
+    d = np.asarray(extent, dtype=float)[None, :] - np.asarray(track_extent, dtype=float)[:, None]
+    with np.errstate(invalid="ignore"):
+        return np.asarray(d * np.asarray(track_change, dtype=float)[:, None] < 0.0)
