@@ -202,6 +202,9 @@ class VerifiedParams(_Table):
                                                                         "range of a verified target is it")
     free_range_min_travel_m: float = Field(1.0, ge=0, le=100, description="only targets whose track travelled "
                                                                           "this far from its birth are remembered")
+    free_range_moving: bool = Field(False, description="a bin that still reads a remembered target is moving "
+                                                       "(eq. 5), and renews its place while the target is "
+                                                       "verified (attenuation.py, the last free range)")
 
 
 class SurfaceParams(_Table):
@@ -704,6 +707,8 @@ class ReacquireParams(_Table):
     min_travel_m: float = Field(1.0, ge=0, le=1000, description="only a lost track whose last cluster was at least "
                                                                 "this far from its first (a target that came, not "
                                                                 "static structure a false track hopped on)")
+    keep_birth: bool = Field(True, description="a resumed track keeps the lost track's birth cluster (its proof "
+                                               "that it moved, management.travelled); false: born where resumed")
 
 
 class ManagementParams(_Table):

@@ -72,7 +72,11 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   still that target (within ``free_range_tolerance_m``) keeps its weight as under the freeze: it keeps the
   range it had before the target came, the target stays nearer than it (eq. 4 case 3, eq. 5: moving) and
   a new track can take it up. Nothing else of the freeze applies there (σ, the reveal rule), and a reading
-  behind the remembered range (the target left) forgets it. Static structure the background holds is never
+  behind the remembered range (the target left) forgets it. With ``free_range_moving`` such a bin is also
+  reported moving (eq. 5: the target is still in front of the range that was free before it came, whatever
+  the background learned since), and a bin that still reads the target while its track verifies it renews
+  its place: a target that came and stands keeps its moving beams, its cluster and its track for as long
+  as it stands there, and loses them when it leaves (the reading behind it is seen). Static structure the background holds is never
   case 3 under a verified target, so it is never remembered; what such a track froze while nearer is.
 - Receding targets (a surface moving away along the beams reads as consistent background): surfaces.py,
   :func:`services.background.surfaces.receding_surfaces`.
@@ -434,16 +438,23 @@ def remembered_places(bg: BackgroundMap, delta: F64, r: F64, no_return: B,
 
 
 def update_places(r_held: F64 | None, age: I32 | None, r: F64, no_return: B, frozen: B, proved: B,
-                  case: NDArray[np.int8], config: BackgroundParams) -> tuple[F64 | None, I32 | None]:
+                  case: NDArray[np.int8], config: BackgroundParams,
+                  kept: B | None = None) -> tuple[F64 | None, I32 | None]:
     """The remembered places after eq. 4 of frame k: taken (age 0) where a proved verified target is nearer
     than the background (case 3 in a frozen bin), forgotten where the reading is farther than the place (the
-    target left: what is behind it is seen)."""
+    target left: what is behind it is seen); with ``free_range_moving``, renewed (age 0) where a proved
+    verified target still reads its place (``kept``, from :func:`remembered_places`)."""
     if r_held is None or age is None:
         return None, None
     with np.errstate(invalid="ignore"):
         seen = no_return | (r >= r_held + config.verified.free_range_tolerance_m)
     r_held = np.where(seen, np.nan, r_held)
     place = frozen & proved & (case == CASE_NEARER)
+    if config.verified.free_range_moving and kept is not None:
+        # a proved target that is verified again where it still stands renews its places (held moving, below)
+        renew = frozen & proved & kept & np.isfinite(r_held)
+        age = np.where(renew, 0, age).astype(np.int32)
+        r_held = np.where(renew, r, r_held)  # where it reads now: the place does not drift with the odometry
     r_held = np.where(place, r, r_held)
     age = np.where(place, 0, np.where(np.isfinite(r_held), age, FORGOTTEN)).astype(np.int32)
     return r_held, age
@@ -535,7 +546,10 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                                                                 frozen_mask, config, max_range_m, unobserved,
                                                                 prior_free, remembered)
     free_range, free_age = update_places(free_range, free_age, r, no_return, frozen_mask,
-                                         frozen_mask if proved is None else proved & frozen_mask, case, config)
+                                         frozen_mask if proved is None else proved & frozen_mask, case, config,
+                                         remembered)
+    if config.verified.free_range_moving:  # the target still stands in front of the range it freed: moving
+        moving = moving | remembered
     receding = np.zeros(n, dtype=bool)
     recession = None
     if math.isfinite(config.recession.threshold_m):

@@ -46,7 +46,9 @@ confirmation rules):
   its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
   ``reacquire.radius_m`` of it is confirmed on the M-of-N of its rule and ``max_mean_d2`` alone, without the
   motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to move
-  again), and takes the lost track's id (the same target, resumed). Without it a target lost while it stands
+  again), and takes the lost track's id and its birth cluster (the same target, resumed: it keeps its proof
+  of motion, ``travelled``, so that a second loss is remembered and resumed again, and the standing rule and
+  the background's last free range, which ask for it, hold it as they held the first). Without it a target lost while it stands
   is never confirmed again, and the background, no longer told that it is a target (eq. 6), absorbs it.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
@@ -220,15 +222,20 @@ def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
 
 @dataclass
 class LostTracks:
-    """Confirmed tracks deleted recently (module docstring, "Re-acquisition"): id, last cluster, when."""
+    """Confirmed tracks deleted recently (module docstring, "Re-acquisition"): id, last cluster, when, and
+    the cluster it was born on (a resumed track keeps it: its proof that it moved, ``travelled``)."""
 
     ids: I64
     xy: F64
     stamp: F64
+    birth: F64
 
     @staticmethod
     def empty() -> LostTracks:
-        return LostTracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
+        return LostTracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
+
+    def select(self, keep: B1) -> LostTracks:
+        return LostTracks(self.ids[keep], self.xy[keep], self.stamp[keep], self.birth[keep])
 
 
 def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float, cfg: ManagementParams) -> LostTracks:
@@ -241,10 +248,11 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
     if gone.any():
         gone &= travelled(table) >= cfg.reacquire.min_travel_m
     if not gone.any():  # the usual frame: nobody lost, nothing or little forgotten
-        return lost if keep.all() else LostTracks(lost.ids[keep], lost.xy[keep], lost.stamp[keep])
+        return lost if keep.all() else lost.select(keep)
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
-                      np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]))
+                      np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]),
+                      np.concatenate([lost.birth[keep], table.birth[gone]]))
 
 
 def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: ManagementParams) -> I64:

@@ -281,14 +281,17 @@ class TrackerStage:
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
         new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
         resumed = new & (near >= 0)
-        if resumed.any():  # the same target again: the lost track's id, and it is no longer lost
+        if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
             idx = np.flatnonzero(resumed)
             _, first = np.unique(near[idx], return_index=True)
             later = np.setdiff1d(idx, idx[first])  # one lost track resumes once: the others wait a frame
             new[later] = resumed[later] = False
-            table.ids = np.where(resumed, self._lost.ids[np.maximum(near, 0)], table.ids)
+            src = np.maximum(near, 0)
+            table.ids = np.where(resumed, self._lost.ids[src], table.ids)
+            if self.config.management.reacquire.keep_birth:
+                table.birth = np.where(resumed[:, None], self._lost.birth[src], table.birth)
             gone = np.isin(np.arange(self._lost.ids.size), near[resumed])
-            self._lost = management.LostTracks(self._lost.ids[~gone], self._lost.xy[~gone], self._lost.stamp[~gone])
+            self._lost = self._lost.select(~gone)
             self._stats["resumed"] += int(resumed.sum())
         table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
