@@ -315,3 +315,34 @@ def test_a_target_lost_while_it_stands_is_resumed_with_its_id() -> None:
     for k in range(40):
         tracks, _ = stage.on_clusters(clusters(k, np.array([3.0, 1.0])))
     assert not tracks.confirmed.any() and stage.stats["resumed"] == 0
+
+
+def _stand_and_drop_out_twice(params: Params) -> tuple[list[int], list[int], list[float]]:
+    """A target walks 30 frames (about 1 m), stands, and is unseen for 30 frames twice (a person passing in
+    front, then another): the confirmed ids after each return and the ``Verified.travelled`` at the end."""
+    stage = TrackerStage(params)
+    for k in range(30):
+        stage.on_clusters(clusters(k, walker(k)))
+    stand, k, ids = walker(29), 30, []
+    for _ in range(2):
+        for k in range(k, k + 20):
+            tracks, verified = stage.on_clusters(clusters(k, stand))
+        for k in range(k + 1, k + 31):
+            stage.on_clusters(clusters(k, np.zeros((0, 2))))
+        for k in range(k + 1, k + 11):
+            tracks, verified = stage.on_clusters(clusters(k, stand))
+        ids.append(tracks.ids[tracks.confirmed].tolist())
+        k += 1
+    return ids[0], ids[1], np.asarray(verified.travelled).tolist()
+
+
+def test_a_resumed_track_keeps_its_proof_that_it_moved_and_is_resumed_again() -> None:
+    """Re-acquisition resumes a standing target lost for 2.4 s; lost a second time, it is resumed again (one
+    id through both) only if the resumed track kept the lost track's birth: born again where it stands, it
+    had travelled 0 m, less than ``reacquire.min_travel_m``, and is not remembered as lost."""
+    first, second, travelled = _stand_and_drop_out_twice(Params())
+    assert first == [1] and second == [1]
+    assert len(travelled) == 1 and travelled[0] >= 1.0  # the background's last free range still sees it proved
+    off = Params().with_overrides({"tracker.management.reacquire.keep_birth": False})
+    first, second, travelled = _stand_and_drop_out_twice(off)
+    assert first == [1] and second == []

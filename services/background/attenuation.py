@@ -128,6 +128,7 @@ class BackgroundMap:
     recession: F64 | None = None  # per bin: how far consistent farther readings pushed the background (m)
     free_range: F64 | None = None  # per bin: the remembered range of a verified target, NaN none (module docstring)
     free_age: I32 | None = None  # per bin: scans since that place was last verified
+    free_gap: F64 | None = None  # per bin: how far behind that place the free range was (m; free_range_moving)
     head: int = 0
     frames: int = 0
 
@@ -412,52 +413,67 @@ def update_background(r_prior: F64, w_prior: I32, ranges: F64, no_return: B, sig
 
 
 def remembered_places(bg: BackgroundMap, delta: F64, r: F64, no_return: B,
-                      config: BackgroundParams) -> tuple[B, F64 | None, I32 | None]:
+                      config: BackgroundParams) -> tuple[B, F64 | None, I32 | None, F64 | None]:
     """The last free range (module docstring, "Verified targets"), before eq. 4 of frame k: the remembered
     places of verified targets of frame k-1 moved into frame k (eq. 2 and eq. 3, as the background's own
     points; ``free_range`` the range of the target in each bin, NaN none), one scan older, and the bins whose
-    reading ``r`` is still the target there (within ``free_range_tolerance_m``): they keep their weights."""
+    reading ``r`` is still the target there (within ``free_range_tolerance_m``): they keep their weights.
+    With ``free_range_moving`` also the gap behind each place (carried with its point), and a bin is kept
+    only where its reading is still δ nearer than the free range behind the place (the place's range plus
+    its gap): what stood behind the target (a box, a wall) is never the target."""
     hold = config.verified.free_range_frames
     n = bg.n
     if hold <= 0:
-        return np.zeros(n, dtype=bool), None, None
+        return np.zeros(n, dtype=bool), None, None, None
     r_held = np.full(n, np.nan)
     age = np.full(n, FORGOTTEN, dtype=np.int32)
+    gap = np.full(n, np.nan) if config.verified.free_range_moving else None
     if bg.free_range is not None and bg.free_age is not None and bg.trig is not None:
         idx = np.flatnonzero(np.isfinite(bg.free_range))
         if idx.size:
             bearings, cos_b, sin_b = bg.trig
             pts = propagate_background(bg.free_range[idx], bearings[idx], delta, (cos_b[idx], sin_b[idx]))
+            # with free_range_moving a place lands only in the bins of its own points: a place interpolated
+            # between two of them would make what stands between them (a table leg) the target
+            connect = 0.0 if config.verified.free_range_moving else config.attenuation.rebin_connect_m
             r_held, src = rebin_by_bearing(pts, n, bg.angle_min, bg.angle_increment, bg.max_range_m,
-                                           config.attenuation.rebin_connect_m, config.attenuation.rebin_max_fill_bins)
+                                           connect, config.attenuation.rebin_max_fill_bins)
             age = np.where(src >= 0, bg.free_age[idx][np.maximum(src, 0)] + 1, FORGOTTEN).astype(np.int32)
             r_held = np.where(age <= hold, r_held, np.nan)
+            if gap is not None and bg.free_gap is not None:
+                gap = np.where(src >= 0, bg.free_gap[idx][np.maximum(src, 0)], np.nan)
     with np.errstate(invalid="ignore"):
         kept = np.isfinite(r_held) & ~no_return & (np.abs(r - r_held) < config.verified.free_range_tolerance_m)
-    return kept, r_held, age
+        if gap is not None:
+            kept &= r < r_held + gap - config.attenuation.delta_m
+    return kept, r_held, age, gap
 
 
 def update_places(r_held: F64 | None, age: I32 | None, r: F64, no_return: B, frozen: B, proved: B,
-                  case: NDArray[np.int8], config: BackgroundParams,
-                  kept: B | None = None) -> tuple[F64 | None, I32 | None]:
+                  case: NDArray[np.int8], config: BackgroundParams, kept: B | None = None,
+                  gap: F64 | None = None, r_prior: F64 | None = None) -> tuple[F64 | None, I32 | None, F64 | None]:
     """The remembered places after eq. 4 of frame k: taken (age 0) where a proved verified target is nearer
     than the background (case 3 in a frozen bin), forgotten where the reading is farther than the place (the
     target left: what is behind it is seen); with ``free_range_moving``, renewed (age 0) where a proved
-    verified target still reads its place (``kept``, from :func:`remembered_places`)."""
+    verified target still reads its place (``kept``, from :func:`remembered_places`), at the range it reads
+    now, the free range behind it (``gap``, taken from r*(k|k-1) ``r_prior``) unchanged."""
     if r_held is None or age is None:
-        return None, None
+        return None, None, None
     with np.errstate(invalid="ignore"):
         seen = no_return | (r >= r_held + config.verified.free_range_tolerance_m)
     r_held = np.where(seen, np.nan, r_held)
     place = frozen & proved & (case == CASE_NEARER)
-    if config.verified.free_range_moving and kept is not None:
-        # a proved target that is verified again where it still stands renews its places (held moving, below)
+    if gap is not None and kept is not None and r_prior is not None:
+        # a proved target that is verified again where it still stands renews its places (held moving, below),
+        # at the range it reads now (the place does not drift with the odometry), behind it the same free range
         renew = frozen & proved & kept & np.isfinite(r_held)
         age = np.where(renew, 0, age).astype(np.int32)
-        r_held = np.where(renew, r, r_held)  # where it reads now: the place does not drift with the odometry
+        gap = np.where(renew, r_held + gap - r, gap)
+        r_held = np.where(renew, r, r_held)
+        gap = np.where(place, r_prior - r, np.where(np.isfinite(r_held), gap, np.nan))
     r_held = np.where(place, r, r_held)
     age = np.where(place, 0, np.where(np.isfinite(r_held), age, FORGOTTEN)).astype(np.int32)
-    return r_held, age
+    return r_held, age, gap
 
 
 # --------------------------------------------------------------------------- the map
@@ -541,13 +557,13 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
                 unobserved |= near_background_surface(r, cos_b, sin_b, moved, bg, candidates,
                                                       config.free_space.near_surface_m,
                                                       config.free_space.near_surface_min_weight)
-    remembered, free_range, free_age = remembered_places(bg, delta, r, no_return, config)
+    remembered, free_range, free_age, free_gap = remembered_places(bg, delta, r, no_return, config)
     r_back, weight, moving, case, refreshed = update_background(r_prior, w_prior, r, no_return, sigma,
                                                                 frozen_mask, config, max_range_m, unobserved,
                                                                 prior_free, remembered)
-    free_range, free_age = update_places(free_range, free_age, r, no_return, frozen_mask,
-                                         frozen_mask if proved is None else proved & frozen_mask, case, config,
-                                         remembered)
+    free_range, free_age, free_gap = update_places(free_range, free_age, r, no_return, frozen_mask,
+                                                   frozen_mask if proved is None else proved & frozen_mask, case,
+                                                   config, remembered, free_gap, r_prior)
     if config.verified.free_range_moving:  # the target still stands in front of the range it freed: moving
         moving = moving | remembered
     receding = np.zeros(n, dtype=bool)
@@ -575,7 +591,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     history[bg.head] = r_back
     nxt = BackgroundMap(angle_min=bg.angle_min, angle_increment=bg.angle_increment, max_range_m=max_range_m,
                         r_back=r_back, weight=weight, history=history, is_free=is_free, trig=bg.trig, sums=sums,
-                        recession=recession, free_range=free_range, free_age=free_age,
+                        recession=recession, free_range=free_range, free_age=free_age, free_gap=free_gap,
                         head=(bg.head + 1) % config.attenuation.sigma_window,
                         frames=bg.frames + 1)
     counts = np.bincount(case, minlength=5)
