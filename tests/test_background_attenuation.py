@@ -567,3 +567,43 @@ def test_the_free_range_moves_with_the_observer():
     held = np.flatnonzero(np.isfinite(bg.free_range))
     assert held.tolist() == np.flatnonzero(scan_at(k) < 6.0).tolist() == (verified_at - 40).tolist()
     assert np.allclose(bg.free_range[held], 2.0)
+
+
+def test_a_remembered_target_is_moving_whatever_the_background_learned_since():
+    """``free_range_moving``: the target stood at 2 m before the wall at 6 m, verified 20 scans, then its
+    track is lost and its bins have learned it (r* = 2 m: what the nearest-wins rebinning of a moving
+    observer's background brings in from the beside bins). The weights held alone (the last free range) leave
+    it consistent with r*, never moving; with the option its 4 beams are moving through 50 unverified scans
+    (it still stands δ in front of the range it freed). With ``free_range_frames = 25`` a place renewed by
+    one verified scan lasts 25 scans from then, not from the scan it was taken; a target that walks away (the
+    wall seen again) is forgotten at once."""
+    def lose(cfg: BackgroundParams, scans: int, bg: BackgroundMap | None = None) -> tuple[list[int], BackgroundMap]:
+        if bg is None:
+            bg, _, _ = _stood_verified(cfg)
+            bg.r_back[18:22] = 2.0
+        scan = np.full(40, 6.0)
+        scan[18:22] = 2.0
+        counts = []
+        for _ in range(scans):
+            bg, res = attenuate_background(bg, scan, np.zeros(3), cfg)
+            assert not res.moving[:18].any() and not res.moving[22:].any()
+            counts.append(int(res.moving[18:22].sum()))
+        return counts, bg
+
+    held = bg_params({"verified.free_range_frames": 125})
+    assert lose(held, 50)[0] == [0] * 50
+    moving = bg_params({"verified.free_range_frames": 125, "verified.free_range_moving": True})
+    assert lose(moving, 50)[0] == [4] * 50
+    short = bg_params({"verified.free_range_frames": 25, "verified.free_range_moving": True})
+    counts, bg = lose(short, 20)
+    assert counts == [4] * 20
+    scan = np.full(40, 6.0)
+    scan[18:22] = 2.0
+    frozen = occlusion_mask(np.array([[17, 22]]), 40)
+    bg, res = attenuate_background(bg, scan, np.zeros(3), short, frozen, proved=frozen)  # verified once more
+    assert res.moving[18:22].all()
+    counts, bg = lose(short, 30, bg)
+    assert counts[:25] == [4] * 25 and counts[25:] == [0] * 5  # 25 scans from the renewal, then gone
+    counts, bg = lose(moving, 5)
+    bg, res = attenuate_background(bg, np.full(40, 6.0), np.zeros(3), moving)  # it walks away
+    assert not res.moving.any() and bg.free_range is not None and np.isnan(bg.free_range).all()

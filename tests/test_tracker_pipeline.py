@@ -323,16 +323,16 @@ def _stand_and_drop_out_twice(params: Params) -> tuple[list[int], list[int], lis
     stage = TrackerStage(params)
     for k in range(30):
         stage.on_clusters(clusters(k, walker(k)))
-    stand, k, ids = walker(29), 30, []
+    stand, ids = walker(29), []
+    frame = iter(range(30, 1000))
     for _ in range(2):
-        for k in range(k, k + 20):
-            tracks, verified = stage.on_clusters(clusters(k, stand))
-        for k in range(k + 1, k + 31):
-            stage.on_clusters(clusters(k, np.zeros((0, 2))))
-        for k in range(k + 1, k + 11):
-            tracks, verified = stage.on_clusters(clusters(k, stand))
+        for _ in range(20):
+            stage.on_clusters(clusters(next(frame), stand))
+        for _ in range(30):
+            stage.on_clusters(clusters(next(frame), np.zeros((0, 2))))
+        for _ in range(10):
+            tracks, verified = stage.on_clusters(clusters(next(frame), stand))
         ids.append(tracks.ids[tracks.confirmed].tolist())
-        k += 1
     return ids[0], ids[1], np.asarray(verified.travelled).tolist()
 
 

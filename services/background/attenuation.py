@@ -76,8 +76,10 @@ Conventions the paper leaves open, chosen here (each has a switch in the ``backg
   reported moving (eq. 5: the target is still in front of the range that was free before it came, whatever
   the background learned since), and a bin that still reads the target while its track verifies it renews
   its place: a target that came and stands keeps its moving beams, its cluster and its track for as long
-  as it stands there, and loses them when it leaves (the reading behind it is seen). Static structure the background holds is never
-  case 3 under a verified target, so it is never remembered; what such a track froze while nearer is.
+  as it stands there, and loses them when it leaves (the reading behind it is seen). Only a reading still
+  δ nearer than the free range behind the place (the gap, carried with its point) is kept, and a place
+  lands only in its own points' bins (no eq. 3 fill between them). Static structure the background holds is
+  never case 3 under a verified target, so it is never remembered; what such a track froze while nearer is.
 - Receding targets (a surface moving away along the beams reads as consistent background): surfaces.py,
   :func:`services.background.surfaces.receding_surfaces`.
 - σ is the population standard deviation of the bin's last ``sigma_window`` background values (0 with fewer

@@ -57,12 +57,17 @@ def watching_deletions(ends: dict[int, list[dict[str, Any]]], clock: list[float]
             limit = np.where(t.confirmed, np.where(standing, mc.standing_max_misses, mc.confirmed_max_misses),
                              mc.tentative_max_misses)
             for k in np.flatnonzero(delete):
-                rule = "misses" if t.misses[k] >= limit[k] else ("merged" if t.misses[k] < limit[k] and np.isfinite(
-                    xbar[k]).all() and Pbar[k, 0, 0] <= mc.max_position_std**2 else "covariance")
                 m = int(t.misses[k])
-                ends.setdefault(int(t.ids[k]), []).append({"resumed": int(t.ids[k]) in ends, "stamp": clock[-1], "last_hit": clock[max(len(clock) - 1 - m, 0)], "rule": rule, "confirmed": bool(t.confirmed[k]),
-                                       "misses": int(t.misses[k]), "travelled": float(travel[k]),
-                                       "speed": float(speed[k])})
+                if m >= limit[k]:
+                    rule = "misses"
+                elif np.isfinite(xbar[k]).all() and Pbar[k, 0, 0] <= mc.max_position_std**2:
+                    rule = "merged"
+                else:
+                    rule = "covariance"
+                ends.setdefault(int(t.ids[k]), []).append({
+                    "resumed": int(t.ids[k]) in ends, "stamp": clock[-1], "last_hit": clock[max(len(clock) - 1 - m, 0)],
+                    "rule": rule, "confirmed": bool(t.confirmed[k]), "misses": m, "travelled": float(travel[k]),
+                    "speed": float(speed[k])})
         return orig(self, delete, xbar, Pbar)
 
     TrackerStage.delete = wrapped  # type: ignore[method-assign]
@@ -130,7 +135,7 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
             history.setdefault(tid, []).append((ft.stamp, cause))
             if cause in STANDING and tid in last:
                 pending.append((tid, cause, ft.stamp, last[tid]))
-    out: Counter[str] = Counter()
+    totals: Counter[str] = Counter()
     by_miss: dict[str, Counter[str]] = {c: Counter() for c in STANDING}
     examples: dict[str, list[Any]] = {}
 
@@ -157,13 +162,14 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
             kind = f"deleted coasting, {moving}: " + ("occluded" if top.startswith("occluded") else top)
             if end["travelled"] < 1.0:
                 kind += " (resumed, travelled < 1 m)" if end["resumed"] else " (travelled < 1 m)"
-        out[kind] += 1
+        totals[kind] += 1
         by_miss[cause][kind] += 1
         ex = examples.setdefault(kind, [])
-        key = [tid, h, None if end is None else round(end["last_hit"], 2), None if end is None else round(end["stamp"], 2)]
+        key = [tid, h, None if end is None else round(end["last_hit"], 2),
+               None if end is None else round(end["stamp"], 2)]
         if key not in ex:
             ex.append(key)
-    return {"source": source, "name": src.name, "ends": dict(out), "by_miss": {k: dict(v) for k, v in by_miss.items()},
+    return {"source": source, "name": src.name, "ends": dict(totals), "by_miss": {k: dict(v) for k, v in by_miss.items()},
             "examples": examples}
 
 

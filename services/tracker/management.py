@@ -48,8 +48,9 @@ confirmation rules):
   motion rules 3–4 (its target already proved that it moves: a person who stopped is not seen to move
   again), and takes the lost track's id and its birth cluster (the same target, resumed: it keeps its proof
   of motion, ``travelled``, so that a second loss is remembered and resumed again, and the standing rule and
-  the background's last free range, which ask for it, hold it as they held the first). Without it a target lost while it stands
-  is never confirmed again, and the background, no longer told that it is a target (eq. 6), absorbs it.
+  the background's last free range, which ask for it, hold it as they held the first;
+  ``reacquire.keep_birth``). Without it a target lost while it stands is never confirmed again, and the
+  background, no longer told that it is a target (eq. 6), absorbs it.
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
   ``standing_speed`` and its latest cluster is at least ``standing_min_travel_m`` from its first (a target
