@@ -169,8 +169,8 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
                None if end is None else round(end["stamp"], 2)]
         if key not in ex:
             ex.append(key)
-    return {"source": source, "name": src.name, "ends": dict(totals), "by_miss": {k: dict(v) for k, v in by_miss.items()},
-            "examples": examples}
+    return {"source": source, "name": src.name, "ends": dict(totals),
+            "by_miss": {k: dict(v) for k, v in by_miss.items()}, "examples": examples}
 
 
 def main(argv: list[str] | None = None) -> int:
