@@ -64,8 +64,9 @@ def watching_deletions(ends: dict[int, list[dict[str, Any]]], clock: list[float]
                     rule = "merged"
                 else:
                     rule = "covariance"
+                resumed = int(t.ids[k]) in ends  # its id was deleted before: a resumed track (re-acquisition)
                 ends.setdefault(int(t.ids[k]), []).append({
-                    "resumed": int(t.ids[k]) in ends, "stamp": clock[-1], "last_hit": clock[max(len(clock) - 1 - m, 0)],
+                    "resumed": resumed, "stamp": clock[-1], "last_hit": clock[max(len(clock) - 1 - m, 0)],
                     "rule": rule, "confirmed": bool(t.confirmed[k]), "misses": m, "travelled": float(travel[k]),
                     "speed": float(speed[k])})
         return orig(self, delete, xbar, Pbar)
