@@ -183,6 +183,17 @@ def test_lbp_is_close_to_exact_on_a_sparse_group() -> None:
         jpda.marginals_ehm(np.ones((12, 12)), np.full(12, 0.1), max_nodes=100)
 
 
+def test_ehm_stops_a_layer_as_soon_as_it_passes_its_bound() -> None:
+    """A dense group (6 tracks, 400 clusters, all gated): its second layer would hold 80 201 nodes. EHM hands
+    over to the approximation once a layer passes ``max_nodes``, within one parent's children of it, instead of
+    building the whole layer first (a flood of clusters cost one frame 27 s that way)."""
+    rng = np.random.default_rng(0)
+    ell = rng.uniform(0.1, 1.0, (6, 400))
+    with pytest.raises(jpda.GroupTooLarge) as info:
+        jpda.marginals_ehm(ell, np.full(6, 0.1), max_nodes=20_000)
+    assert 20_000 < info.value.nodes <= 20_000 + 401
+
+
 def test_gate_threshold_equals_the_chi_square_quantile() -> None:
     from scipy.stats import chi2
 

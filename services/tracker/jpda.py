@@ -170,7 +170,11 @@ def marginals_enumeration(ell: F64, miss: F64) -> F64:
 
 
 class GroupTooLarge(Exception):
-    """The EHM net of a group outgrew its node bound."""
+    """The EHM net of a group outgrew its node bound (``nodes``: the layer's size when it stopped)."""
+
+    def __init__(self, message: str, nodes: int) -> None:
+        super().__init__(message)
+        self.nodes = nodes
 
 
 def marginals_ehm(ell: F64, miss: F64, max_nodes: int | None = None) -> F64:
@@ -204,8 +208,10 @@ def marginals_ehm(ell: F64, miss: F64, max_nodes: int | None = None) -> F64:
                 w = W[i, k + 1]
                 layer_edges.append((node, child, k + 1, w))
                 nxt[child] = nxt.get(child, 0.0) + f * w
-        if max_nodes is not None and len(nxt) > max_nodes:
-            raise GroupTooLarge(f"EHM layer {i + 1} of {n} holds {len(nxt)} nodes")
+            # A layer only grows: stop as soon as it passes the bound, not after building all of it
+            # (one layer of a dense group can cost seconds).
+            if max_nodes is not None and len(nxt) > max_nodes:
+                raise GroupTooLarge(f"EHM layer {i + 1} of {n} holds over {max_nodes} nodes", len(nxt))
         layers.append(nxt)
         edges.append(layer_edges)
     backward: list[dict[int, float]] = [{} for _ in range(n + 1)]
