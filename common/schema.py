@@ -59,7 +59,7 @@ _DTYPES = {"<f4", "<f8", "<i4", "<i8", "<u1", "<u2", "<i2", "|u1", "|b1"}
 
 @dataclass(frozen=True)
 class _Spec:
-    kind: str  # "array" | "float" | "int" | "str" | "bool" | "strlist" | "map"
+    kind: str  # "array" | "float" | "time" | "int" | "str" | "bool" | "strlist" | "map"
     dtype: str = ""
     shape: tuple[int | str | None, ...] = ()  # None: any length; str: tied to another field's dim
     optional: bool = False
@@ -89,6 +89,12 @@ def _check_scalar(name: str, value: Any, kind: str) -> Any:
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise SchemaError(f"{name}: expected a number, got {type(value).__name__}")
+        return float(value)
+    if kind == "time":  # a stamp: NaN or ±inf would reset every stage's clock as a time fault
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SchemaError(f"{name}: expected a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise SchemaError(f"{name}: {value} is not a finite time")
         return float(value)
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
@@ -125,7 +131,7 @@ class Message:
     TYPE: ClassVar[str] = ""
     robot: str = scalar("str")
     seq: int = scalar("int")
-    stamp: float = scalar("float")
+    stamp: float = scalar("time")
 
 
 @dataclass
@@ -535,7 +541,7 @@ def messages_equal(a: Message, b: Message) -> bool:
             ya = np.ascontiguousarray(y, dtype=np.dtype(spec.dtype))
             if xa.shape != ya.shape or xa.tobytes() != ya.tobytes():
                 return False
-        elif spec.kind == "float" and isinstance(x, float) and isinstance(y, float):
+        elif spec.kind in ("float", "time") and isinstance(x, float) and isinstance(y, float):
             if not (x == y or (math.isnan(x) and math.isnan(y))):
                 return False
         elif x != y:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import msgpack
 import numpy as np
@@ -51,6 +52,8 @@ def messages(draw: st.DrawFn, cls: type[schema.Message]) -> schema.Message:
             kwargs[f.name] = _array(spec.dtype, tuple(shape), draw)
         elif spec.kind == "float":
             kwargs[f.name] = draw(finite)
+        elif spec.kind == "time":
+            kwargs[f.name] = draw(st.floats(allow_nan=False, allow_infinity=False, width=64))
         elif spec.kind == "int":
             kwargs[f.name] = draw(st.integers(-(2**62), 2**62))
         elif spec.kind == "str":
@@ -63,6 +66,19 @@ def messages(draw: st.DrawFn, cls: type[schema.Message]) -> schema.Message:
             values = st.integers(-(2**63), 2**63 - 1) | st.text(max_size=5)
             kwargs[f.name] = draw(st.dictionaries(names, values, max_size=3))
     return cls(**kwargs)
+
+
+@pytest.mark.parametrize("cls", list(schema.MESSAGE_TYPES.values()), ids=list(schema.MESSAGE_TYPES))
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(data=st.data(), stamp=st.sampled_from([math.nan, math.inf, -math.inf]))
+def test_a_stamp_that_is_not_a_finite_time_is_refused(cls: type[schema.Message], data: st.DataObject,
+                                                     stamp: float) -> None:
+    """A NaN or infinite stamp is refused like any malformed message (counted invalid, as if lost), where it
+    was taken as a clock fault that reset the background map and every track's velocity."""
+    msg = data.draw(messages(cls))
+    msg.stamp = stamp
+    with pytest.raises(schema.SchemaError, match="stamp: .* is not a finite time"):
+        schema.decode(schema.encode(msg), cls)
 
 
 @pytest.mark.parametrize("cls", list(schema.MESSAGE_TYPES.values()), ids=list(schema.MESSAGE_TYPES))
