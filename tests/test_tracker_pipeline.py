@@ -211,6 +211,23 @@ def test_nan_and_absurd_clusters_are_dropped_and_counted() -> None:
     np.testing.assert_allclose(tracks.state[0, [0, 2]], [2.0, 2.0])
 
 
+def test_a_category_beyond_the_fleet_views_bound_is_no_category() -> None:
+    """One corrupt category (2^31 − 1, which int32 allows) is counted and taken as "none": the tracks are those
+    of the same walk without it (the track's category count is as wide as its largest category, and that
+    one asked for 6 GB)."""
+    runs = []
+    for corrupt in (False, True):
+        stage = TrackerStage()
+        for k in range(20):
+            category = [2**31 - 1 if corrupt and k == 10 else -1]
+            tracks, _ = stage.on_clusters(clusters(k, walker(k), category=category))
+        runs.append((tracks, stage.stats["category_out_of_range"]))
+    (clean, n_clean), (bad, n_bad) = runs
+    assert (n_clean, n_bad) == (0, 1)
+    assert bad.ids.tolist() == clean.ids.tolist() == [1] and bad.confirmed.tolist() == [True]
+    np.testing.assert_array_equal(bad.state, clean.state)
+
+
 finite = st.floats(-50.0, 50.0, allow_nan=False)
 anything = st.one_of(finite, st.just(float("nan")), st.just(float("inf")), st.just(-1e308), st.just(1e12))
 

@@ -90,7 +90,7 @@ class TrackerStage:
         self._stats: dict[str, int] = dict.fromkeys(
             ("dropped_nan", "dropped_far", "resets", "groups", "largest_group", "tracks", "confirmed", "deleted",
              "initiated", "approximate_groups", "initiation_refused", "nonfinite_tracks", "ids_unreserved",
-             "resumed"), 0)
+             "resumed", "category_out_of_range"), 0)
 
     @property
     def next_id(self) -> int:
@@ -124,7 +124,7 @@ class TrackerStage:
         verified = self.verify(assoc, meas, delete, np.asarray(msg.beam_span, dtype=np.int64).reshape(-1, 2))
         xbar, Pbar = self.delete(delete, xbar, Pbar)
         xbar, Pbar = self.initiate(assoc, meas, xbar, Pbar, stamp)
-        return self._messages(msg, xbar, Pbar, rms, nis, nis_lower, nis_upper, verified)
+        return self._messages(msg, stamp, xbar, Pbar, rms, nis, nis_lower, nis_upper, verified)
 
     # ------------------------------------------------------------------ the steps
 
@@ -145,6 +145,12 @@ class TrackerStage:
         z = cog if keep.size == n else cog[keep]
         cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
         cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
+        # A category outside the fleet view's bound is no category (the track's category count is as wide as
+        # the largest category: one corrupt 2^31 − 1 would ask for gigabytes)
+        bad = (cat < -1) | (cat >= self.params.limits.max_categories)
+        if bad.any():
+            self._stats["category_out_of_range"] += int(bad.sum())
+            cat = np.where(bad, -1, cat)
         ev_all = np.asarray(msg.evidence if msg.evidence is not None else (), dtype=np.int8).reshape(-1)
         ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
         sigma = np.zeros(2) if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float).reshape(2)
@@ -356,8 +362,8 @@ class TrackerStage:
             xbar, Pbar = np.concatenate([xbar, born.x[:, 0]]), np.concatenate([Pbar, born.P[:, 0]])  # modes equal
         return xbar, Pbar
 
-    def _messages(self, msg: schema.Clusters, xbar: F64, Pbar: F64, rms: float, nis: float, nis_lower: float,
-                  nis_upper: float,
+    def _messages(self, msg: schema.Clusters, stamp: float, xbar: F64, Pbar: F64, rms: float, nis: float,
+                  nis_lower: float, nis_upper: float,
                   verified: tuple[NDArray[np.int32], NDArray[np.int32], I64, NDArray[np.float32]]
                   ) -> tuple[schema.Tracks, schema.Verified]:
         table = self.tracks
@@ -367,11 +373,11 @@ class TrackerStage:
         self._seq += 1
         clusters, ids, occ, travel = verified
         tracks_msg = schema.Tracks(
-            robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
+            robot=msg.robot, seq=seq, stamp=stamp, scan_seq=msg.scan_seq,
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
-        verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=msg.stamp, scan_seq=msg.scan_seq,
+        verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=stamp, scan_seq=msg.scan_seq,
                                        clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32),
                                        travelled=travel)
         return tracks_msg, verified_msg
