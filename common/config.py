@@ -283,6 +283,13 @@ class RegistrationParams(_Table):
     max_turn_dps: float = Field(0.0, ge=0, le=10_000, description="... or turning faster than this (°/s)")
     min_interval_s: float = Field(0.02, ge=0, le=10, description="... over at least this interval (scans stamped "
                                                                  "closer together)")
+    odometry_max_speed_mps: float = Field(5.0, ge=0, le=100, description="an odometry step faster than this over "
+                                                                         "the scan interval is a jump (a base "
+                                                                         "restart, a frame reset), and the scan "
+                                                                         "is registered as if it had no "
+                                                                         "odometry (0 = no bound)")
+    odometry_max_turn_dps: float = Field(360.0, ge=0, le=10_000, description="... or turning faster than this "
+                                                                             "(°/s)")
 
 
 class MotionSigma(_Table):

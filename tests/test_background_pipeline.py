@@ -56,9 +56,11 @@ def odom_msg(seq: int, stamp: float, pose: np.ndarray) -> schema.Odom:
 
 
 def drive(stage: BackgroundStage, frames: int, *, person_from: int | None = None, scale: float = 1.0,
-          seed: int = 4, verify: bool = False) -> tuple[list[schema.Moving], list[np.ndarray]]:
+          seed: int = 4, verify: bool = False, jump: tuple[int, np.ndarray] | None = None
+          ) -> tuple[list[schema.Moving], list[np.ndarray]]:
     """The robot drives a curve at 0.3 m/s, 12.5 Hz; odometry is ``scale`` times the true motion. With
-    ``verify``, a stand-in tracker verifies the moving beams of each scan as one occluding target."""
+    ``verify``, a stand-in tracker verifies the moving beams of each scan as one occluding target. With
+    ``jump`` (k, offset), the odometry's frame jumps by ``offset`` from scan k on (a base restart)."""
     rng = np.random.default_rng(seed)
     true = np.array([0.0, 0.0, 0.0])
     odom = true.copy()
@@ -71,7 +73,8 @@ def drive(stage: BackgroundStage, frames: int, *, person_from: int | None = None
         discs = list(PILLARS)
         if person_from is not None and k >= person_from:
             discs.append((4.5, -0.5 + 0.05 * (k - person_from), 0.15))
-        out.append(stage.on_scan(scan_msg(k, cast(true, discs, sigma=0.01, rng=rng), odom=odom)))
+        reported = compose(jump[1], odom) if jump is not None and k >= jump[0] else odom
+        out.append(stage.on_scan(scan_msg(k, cast(true, discs, sigma=0.01, rng=rng), odom=reported)))
         truths.append(true)
         b = out[-1].beams
         if verify and b.size:
@@ -134,6 +137,28 @@ def test_pose_is_odometry_corrected_by_icp():
     # without ICP, Moving.pose is the odometry chain itself
     plain, _ = drive(BackgroundStage(NO_ICP), 60, scale=1.1)
     assert np.linalg.norm(plain[-1].pose[:2] - truths[-1][:2]) == pytest.approx(odom_err, rel=0.1)
+
+
+def test_an_odometry_jump_is_not_taken_as_the_robots_motion():
+    """The base restarts at scan 40 and its odometry frame jumps by (−3 m, 1 m, 29°): that step, faster than
+    ``registration.odometry_max_speed_mps``, is registered as a scan without odometry (ICP from the last
+    motion), and the scans after it see what they saw without the jump. With the bound off the jump was
+    the robot's motion for one scan: ICP's correction check fell back to it, and the room went moving."""
+    offset = np.array([-3.0, 1.0, 0.5])
+
+    def moving_after(params: Params, jump: tuple[int, np.ndarray] | None) -> tuple[int, int]:
+        stage = BackgroundStage(params)
+        moving, _ = drive(stage, 80, jump=jump)
+        return sum(int(m.moving.sum()) for m in moving[40:]), stage.odometry_jumps
+
+    clean, _ = moving_after(Params(), None)
+    bounded, jumps = moving_after(Params(), (40, offset))
+    unbounded, _ = moving_after(Params().with_overrides({"background.registration.odometry_max_speed_mps": 0.0,
+                                                         "background.registration.odometry_max_turn_dps": 0.0}),
+                                (40, offset))
+    assert jumps == 1
+    assert bounded <= clean + 5, (bounded, clean)
+    assert unbounded > 10 * max(clean, 10), (unbounded, clean)
 
 
 def test_nan_and_inf_ranges_are_no_return():

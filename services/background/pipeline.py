@@ -176,6 +176,7 @@ class BackgroundStage:
         self.pose = np.zeros(3)
         self.resets = 0
         self.icp_fallbacks = 0
+        self.odometry_jumps = 0  # odometry steps beyond registration.odometry_max_*, registered without odometry
         self.odom_sources: Counter[str] = Counter()
         self._last_stamp = -math.inf
         self._dt = math.nan  # stamp of this scan minus the previous one's
@@ -391,9 +392,16 @@ class BackgroundStage:
         """Δ_k, the laser's motion since the previous scan: odometry (or the damped last motion) refined by
         ICP against the previous scan or the keyframe; with its σ (``pose_uncertainty``)."""
         c = self.config
+        rc = c.registration
         from_odom = odom is not None and self._last_odom is not None
-        guess = (relative(self._last_odom, odom) if from_odom  # type: ignore[arg-type]
-                 else c.registration.velocity_guess * self._last_delta)
+        odom_step = relative(self._last_odom, odom) if from_odom else None  # type: ignore[arg-type]
+        if odom_step is not None and not self._plausible(odom_step, rc.odometry_max_speed_mps,
+                                                         rc.odometry_max_turn_dps):
+            # an odometry jump (a base restart, a reset frame) is not the robot's motion: this scan is
+            # registered as one without odometry, and the next step is measured from the jumped odometry
+            self.odometry_jumps += 1
+            odom, from_odom, odom_step = None, False, None
+        guess = odom_step if odom_step is not None else rc.velocity_guess * self._last_delta
         src = scan.points
         # without odometry, ICP alone holds the registration to the world: targets in the points drag it (a
         # standing robot "turns" with the people walking past), so only what the background holds static
@@ -409,7 +417,7 @@ class BackgroundStage:
         guess_ref = guess if kf is None else relative(kf, compose(self.pose, guess))
         reg = self.registration.align(src, guess_ref, guess_from_odometry=from_odom)
         delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
-        if not from_odom and reg.icp_used and not self._plausible(delta):
+        if not from_odom and reg.icp_used and not self._plausible(delta, rc.max_speed_mps, rc.max_turn_dps):
             # without odometry nothing else bounds ICP: a motion faster than the robot can move is a wrong match
             reg = replace(reg, delta=guess_ref, icp_used=False, fallback=True, reason="implausible")
             delta = guess
@@ -434,13 +442,12 @@ class BackgroundStage:
                     guess="odom" if from_odom else "constant_velocity")
         return delta, reg, pose_sigma
 
-    def _plausible(self, delta: F64) -> bool:
-        """Whether the motion ``delta`` over this scan's interval is within the robot's speed and turn rate
-        (``registration.max_speed_mps``, ``max_turn_dps``; 0 = no bound; an interval not known: no bound)."""
-        rc = self.config.registration
-        dt = max(self._dt, rc.min_interval_s) if math.isfinite(self._dt) else math.inf
-        return ((rc.max_speed_mps <= 0.0 or math.hypot(float(delta[0]), float(delta[1])) <= rc.max_speed_mps * dt)
-                and (rc.max_turn_dps <= 0.0 or abs(float(delta[2])) <= math.radians(rc.max_turn_dps) * dt))
+    def _plausible(self, delta: F64, max_speed_mps: float, max_turn_dps: float) -> bool:
+        """Whether the motion ``delta`` over this scan's interval is within a speed and turn rate (0 = no
+        bound; an interval not known: no bound), at least ``registration.min_interval_s`` long."""
+        dt = max(self._dt, self.config.registration.min_interval_s) if math.isfinite(self._dt) else math.inf
+        return ((max_speed_mps <= 0.0 or math.hypot(float(delta[0]), float(delta[1])) <= max_speed_mps * dt)
+                and (max_turn_dps <= 0.0 or abs(float(delta[2])) <= math.radians(max_turn_dps) * dt))
 
     def guess_sigma(self) -> F64:
         """One σ (m, rad) of the constant-velocity guess, fitted on this run: the RMS of its error (translation,

@@ -57,7 +57,7 @@ class BackgroundService:
         self.frames = 0
         self.moving_points = 0
         self.counters = service.counters.extra
-        self.counters.update(icp_fallbacks=0, resets=0, odom_source={s: 0 for s in ODOM_SOURCES},
+        self.counters.update(icp_fallbacks=0, odometry_jumps=0, resets=0, odom_source={s: 0 for s in ODOM_SOURCES},
                              feedback_timeouts=0, odom_timeouts=0, moving_points_per_frame=0.0,
                              moving_points_last=0)
 
@@ -146,6 +146,7 @@ class BackgroundService:
         self.frames += 1
         self.moving_points += int(moving.beams.shape[0])
         self.counters["icp_fallbacks"] = self.stage.icp_fallbacks
+        self.counters["odometry_jumps"] = self.stage.odometry_jumps
         self.counters["resets"] = self.stage.resets
         self.counters["odom_source"] = {s: int(self.stage.odom_sources.get(s, 0)) for s in ODOM_SOURCES}
         self.counters["moving_points_last"] = int(moving.beams.shape[0])
