@@ -196,16 +196,22 @@ def test_odometry_stops_and_comes_back(frames: list[SourceFrame], clean: Run) ->
 
 
 def test_non_finite_stamps_crash_nothing(frames: list[SourceFrame], clean: Run) -> None:
+    """On the wire a NaN or infinite stamp is refused by the decoder (the frame is as if lost); in process,
+    where nothing decodes, the stages take it as a clock fault: nothing crashes, the tracks stay finite and
+    every tracker output still goes on the wire."""
     bg, cl, tr = BackgroundStage(), ClassifierStage(robot=ROBOT), TrackerStage()
     for k, f in enumerate(frames[:60]):
         scan = wire(f.scan)
-        if k in (20, 21, 40):
+        bad = k in (20, 21, 40)
+        if bad:
             scan.stamp = (math.nan, math.inf, -math.inf)[(k - 20) % 3 if k != 40 else 2]
+            with pytest.raises(schema.SchemaError, match="not a finite time"):
+                wire(scan)
         for o in f.odom:
             bg.on_odom(o)
         mv = bg.on_scan(scan)  # type: ignore[arg-type]
-        cs = cl.on_moving(wire(mv))  # type: ignore[arg-type]
-        tracks, ver = tr.on_clusters(wire(cs))  # type: ignore[arg-type]
+        cs = cl.on_moving(mv if bad else wire(mv))  # type: ignore[arg-type]
+        tracks, ver = tr.on_clusters(cs if bad else wire(cs))  # type: ignore[arg-type]
         cl.on_verified(wire(ver))  # type: ignore[arg-type]
         bg.on_verified(wire(ver))  # type: ignore[arg-type]
         schema.encode(tracks)  # every output still goes on the wire
