@@ -2,11 +2,12 @@
 
 A :class:`Service` opens one Zenoh session, declares the liveliness token ``…/<node>/alive``, publishes
 ``…/<node>/stats`` about once a second, and shuts down cleanly on SIGTERM and SIGINT. Subscriptions
-decode through :mod:`common.schema` within the parameter tree's ``limits``; a payload that fails to decode
-or is over a bound is dropped, counted as ``invalid`` (``extra.over_limit`` for a bound) and logged (rate
-limited). All work runs in one dispatch thread, in arrival order, so pure cores need no locks; every piece
-of it (a message handler, work deferred with :meth:`Service.call_soon`, a periodic task, the stats) runs
-under one guard: an exception is counted in ``extra.errors`` and logged, and the service goes on.
+decode through :mod:`common.schema` within the parameter tree's ``limits``; a payload that fails to decode,
+is over a bound or fails the subscription's own ``check`` is dropped, counted as ``invalid``
+(``extra.over_limit`` for a bound) and logged (rate limited). All work runs in one dispatch thread, in
+arrival order, so pure cores need no locks; every piece of it (a message handler, work deferred with
+:meth:`Service.call_soon`, a periodic task, the stats) runs under one guard: an exception is counted in
+``extra.errors`` and logged, and the service goes on.
 
 Backlog: each subscription has its own bounded inbox (``limits.max_queued_messages`` and
 ``limits.max_queued_bytes``); when a subscription cannot be kept up with, its oldest waiting message is
@@ -311,13 +312,17 @@ class Service:
     # ---- subscribing
 
     def subscribe(self, key_expr: str, cls: type[M], handler: Callable[[M], None], *,
-                  counts_as_frame: bool = True, with_key: bool = False) -> None:
-        """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
+                  counts_as_frame: bool = True, with_key: bool = False,
+                  check: Callable[[M], None] | None = None) -> None:
+        """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread.
+        ``check`` (optional) checks a decoded message further (what the schema cannot say, e.g. that an index
+        lies inside an array of the same message); a ``schema.SchemaError`` it raises drops the message as
+        invalid, exactly as one that failed to decode, before the handler sees it."""
 
         timer = f"handle_{cls.__name__.lower()}"  # this input's handler time in stats, apart from the others
 
         def deliver(kp: tuple[str, bytes, float]) -> None:
-            self._deliver(kp, cls, handler, counts_as_frame, with_key, timer)
+            self._deliver(kp, cls, handler, counts_as_frame, with_key, timer, check)
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
             item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
@@ -334,10 +339,13 @@ class Service:
             key_expr, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
-                 counts_as_frame: bool, with_key: bool, timer: str) -> None:
+                 counts_as_frame: bool, with_key: bool, timer: str,
+                 check: Callable[[M], None] | None = None) -> None:
         key_expr, payload, arrived = item
         try:
             msg = schema.decode(payload, cls, self.limits)
+            if check is not None:
+                check(msg)
         except schema.SchemaError as exc:
             self.counters.invalid += 1
             if isinstance(exc, schema.LimitError):

@@ -9,7 +9,9 @@
                                           and its clusters the tracker did not verify
     on_fleet_model(Model) -> bool:        another robot's model; the fleet view is re-merged (model.py)
 
-A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing.
+A duplicated or late Moving (by its ``scan_seq``, common/scan_order.py) gives None and changes nothing. A
+Moving whose moving points name beams outside its scan (:func:`check_moving`) is refused with a
+``schema.SchemaError`` before it touches any state, so the same scan sent again intact is taken.
 
 Learning changes only this robot's own model (at most 10 categories). Classification uses the fleet view:
 the own categories first (so their numbers are the own model's), then the other robots' categories
@@ -65,6 +67,19 @@ def classify_with(view_w: F64, view_norm: F64, x: F64, cfg: FuzzyARTParams) -> N
         best = np.argmax(np.where(passing, t, -np.inf), axis=1)  # largest T, lowest index on ties
         out[rows] = np.where(passing.any(axis=1), best, -1)
     return out
+
+
+def check_moving(msg: schema.Moving) -> None:
+    """Raise ``schema.SchemaError`` if a Moving cannot be clustered: a moving point's beam index outside
+    [0, n) of its n-beam scan (the schema types ``beams`` as any int32; clustering and the features index
+    ``ranges`` with it). The service runs this at decode (invalid input) and the stage at its entry, before
+    the scan ordering and the forgetting tick."""
+    beams = np.asarray(msg.beams)
+    n = len(msg.ranges)
+    if beams.size and (int(beams.min()) < 0 or int(beams.max()) >= n):
+        bad = beams[(beams < 0) | (beams >= n)]
+        raise schema.SchemaError(f"beams: {bad.size} of {beams.size} moving points name a beam outside the "
+                                 f"scan's {n} (first {int(bad[0])})")
 
 
 def origin_groups(origins: list[str]) -> NDArray[np.int64]:
@@ -180,6 +195,7 @@ class ClassifierStage:
 
     def on_moving(self, msg: schema.Moving) -> schema.Clusters | None:
         schema.check_bounds(msg, self.params.limits)  # LimitError before any work
+        check_moving(msg)  # SchemaError before any work: nothing admitted, no forgetting tick
         verdict = self.order.admit(msg.scan_seq, msg.stamp)
         if verdict in DROPPED:
             return None  # a duplicated or late scan: its features and the forgetting tick are not done again

@@ -38,7 +38,7 @@ from common.runtime import (
     service_from_args,
 )
 from services.classifier.model import ModelFileError, ModelStore, new_epoch
-from services.classifier.pipeline import ClassifierStage
+from services.classifier.pipeline import ClassifierStage, check_moving
 
 MODEL_PERIOD_S = 0.5  # publish and save the model at most at 2 Hz
 MAX_PENDING = 100  # scans waiting beyond this are processed without waiting for the tracker
@@ -289,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
         store = ModelStore(model_path(args), service.robot, service.limits.max_message_bytes)
         node = ClassifierService(service, store, args.feedback_wait_ms / 1e3)
         node.restore()
-        service.subscribe(service.key(keys.MOVING), schema.Moving, node.on_moving)
+        service.subscribe(service.key(keys.MOVING), schema.Moving, node.on_moving, check=check_moving)
         service.subscribe(service.key(keys.VERIFIED), schema.Verified, node.on_verified)
         service.subscribe(keys.fleet_model_selector(service.fleet), schema.Model,
                           node.on_fleet_sample,  # type: ignore[arg-type]  # with_key: (key, msg)

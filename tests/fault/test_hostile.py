@@ -47,6 +47,7 @@ from services.sim.scenario import ScenarioError, load_scenario
 from services.tracker.pipeline import TrackerStage
 from tests.conftest import ROOT, Router, artrack_cmd, stop_process
 from tests.fault import wait_for
+from tests.test_classifier_model import arc_scan, verified
 
 LIMITS = Params().limits
 
@@ -171,6 +172,71 @@ def test_classifier_at_the_bound_stays_bounded_and_fits_the_tracker() -> None:
     assert out.cog.shape[0] == LIMITS.max_clusters
     assert stage.clusters_over_limit > 0
     schema.decode(schema.encode(out), schema.Clusters, LIMITS)  # the next service takes it
+
+
+def _beams_moved(msg: schema.Moving, by: int) -> schema.Moving:
+    m = wire(msg)
+    m.beams = m.beams + by  # type: ignore[attr-defined]
+    return m  # type: ignore[return-value]
+
+
+def test_classifier_moving_with_beams_outside_its_scan_is_refused_before_any_state() -> None:
+    """A Moving whose beam indices lie outside its 361-beam scan (+10,000; −1, which numpy would have read
+    as the last beam): refused with a SchemaError at the entry, before the scan ordering and the forgetting
+    tick (before: IndexError after both, the votes one tick lower than a run that lost the frame, and the
+    same scan sent again intact dropped as a duplicate). The intact scan sent after it gives the clusters of
+    a run that never saw the bad one, and so do the scans after it."""
+    ref, hit = ClassifierStage(robot="r"), ClassifierStage(robot="r")
+    for k in range(45):
+        good = arc_scan(k, (2.0, 0.3 + 0.01 * k))
+        if k == 40:
+            iteration, stats, history = hit.voting.iteration, dict(hit.order.stats), list(hit._history)
+            for by in (10_000, -int(good.beams.max()) - 1):
+                with pytest.raises(schema.SchemaError, match="beam outside the scan's 361"):
+                    hit.on_moving(_beams_moved(good, by))
+            assert (hit.voting.iteration, hit.order.stats, list(hit._history)) == (iteration, stats, history)
+        a, b = ref.on_moving(good), hit.on_moving(wire(good))  # type: ignore[arg-type]
+        assert a is not None and b is not None and b.scan_seq == k
+        for f in ("category", "dominant", "evidence", "votes", "features"):
+            assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes(), (k, f)
+        for st in (ref, hit):
+            st.on_verified(verified(k, [0], [1]))
+    assert hit.voting.iteration == ref.voting.iteration == 45
+    assert hit.order.stats == {"dropped_duplicate": 0, "dropped_late": 0, "sequence_restarts": 0}
+
+
+def test_running_classifier_counts_a_moving_with_beams_outside_its_scan_as_invalid(
+        router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
+    """Through a real classifier: the Moving of scan 3 with its beams 10,000 off is dropped at decode,
+    counted ``invalid`` (not ``errors``) and logged with the reason; the intact scan 3 sent after it gives
+    its clusters (before: an IndexError counted in ``errors``, then the intact scan dropped as a
+    duplicate)."""
+    router.start("classifier-r5", "classifier", "--robot", "r5", "--model-file", str(tmp_path / "m.msgpack"),
+                 "--fleet-query-s", "0.5")  # JSON log lines: the reason is a field
+    stats: list[schema.Stats] = []
+    clusters: list[int] = []
+    subs = [zenoh_client.declare_subscriber("artrack/r5/classifier/stats", lambda s: stats.append(
+                schema.decode(s.payload.to_bytes(), schema.Stats))),
+            zenoh_client.declare_subscriber("artrack/r5/classifier/clusters", lambda s: clusters.append(
+                schema.decode(s.payload.to_bytes(), schema.Clusters).scan_seq))]
+    try:
+        wait_for(lambda: bool(stats), 30, "the classifier's stats")
+        pub = zenoh_client.declare_publisher("artrack/r5/background/moving")
+        wait_for(lambda: pub.matching_status.matching, 10, "the classifier's subscriber")
+        for k in range(3):
+            pub.put(schema.encode(arc_scan(k, (2.0, 0.3))))
+        pub.put(schema.encode(_beams_moved(arc_scan(3, (2.0, 0.3)), 10_000)))
+        pub.put(schema.encode(arc_scan(3, (2.0, 0.3))))
+        wait_for(lambda: clusters == [0, 1, 2, 3], 10, "the clusters of scans 0-3")
+        wait_for(lambda: stats[-1].invalid == 1 and stats[-1].frames_in == 4, 10, "the bad Moving counted invalid")
+        assert stats[-1].extra["errors"] == 0 and stats[-1].extra["dropped_duplicate"] == 0
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        router.stop("classifier-r5")
+    dropped = [json.loads(x) for x in router.log("classifier-r5").read_text().splitlines()
+               if "invalid message dropped" in x]
+    assert len(dropped) == 1 and "beam outside the scan's 361 (first 10" in json.dumps(dropped[0]), dropped
 
 
 def test_background_4_million_beams_refused_and_the_bound_fits_the_next_service() -> None:
