@@ -7,9 +7,13 @@ import math
 import numpy as np
 import pytest
 
+from common import schema
+from common.config import Params
 from common.geometry import relative
 from services.background.attenuation import beam_bearings, moving_points, propagate_background
 from services.background.deskew import beam_ages, beam_poses, beam_time_s, bin_motion
+from services.background.pipeline import BackgroundStage
+from services.driver.beams import beam_indices
 from tests.test_sim_effects import ranges_of, scans
 
 # test_sim_effects' S300 turning on the spot at 45°/s between two thin pillars 1 m to its right and left,
@@ -66,3 +70,22 @@ def test_a_target_seen_while_turning_is_placed_from_the_pose_of_its_own_beams() 
     off_at_once = np.hypot(*(at_once.mean(axis=0) - truth))
     off_own = np.hypot(*(own.mean(axis=0) - truth))
     assert off_at_once > 0.05 and off_own < 0.04, (off_at_once, off_own)  # 0.04 m of 2.7° at 1 m, and 0.03
+
+
+def test_upside_down_beams_are_aged_in_the_order_they_were_measured() -> None:
+    """``scanner.upside_down``: the driver publishes the 361 central readings of 541 in reverse, so published
+    beam 0 is reading 450, the last measured, and beam 360 (reading 90) was measured 40 ms before it. The ages
+    the background gives the beams are those of their readings, upside down or not (before: the ages of the
+    upright scan, 40 ms wrong at both ends)."""
+    for upside in (False, True):
+        params = Params().with_overrides({"scanner.upside_down": upside, "scanner.deskew": True})
+        idx, angle_min, inc = beam_indices(541, params.scanner)
+        true = (idx.max() - idx) * beam_time_s(inc, 12.5)  # reading k is measured k beam times after reading 0
+        assert true[-1 if upside else 0] == pytest.approx(0.040)
+        stage = BackgroundStage(params)
+        stage._dt = 0.08  # a previous scan one period before
+        scan = schema.Scan(robot="r", seq=1, stamp=0.08, ranges=np.ones(idx.size, np.float32), angle_min=angle_min,
+                           angle_increment=inc, range_max=30.0)
+        timing = stage._timing(scan, idx.size)
+        assert timing is not None
+        assert np.abs(timing[1] - true).max() < 1e-12, (upside, timing[1][[0, -1]])

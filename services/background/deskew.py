@@ -3,7 +3,9 @@
 A scanner's mirror sweeps its span once per revolution, so the beams of one scan are measured over part of
 the scan period while the robot moves: an S300 at 12.5 Hz measures its 270° over 60 ms, and while the
 robot turns at 45°/s the first beam is taken from a laser heading 2.7° away from the last one's. Beam i is
-measured ``τ_i = (n - 1 - i) · beam_time_s`` before the last beam, which the scan's pose belongs to.
+measured ``τ_i = (n - 1 - i) · beam_time_s`` before the last beam, which the scan's pose belongs to; with
+``scanner.upside_down`` the driver publishes the beams in the reverse of the order measured, so beam 0 is the
+last measured and ``τ_i = i · beam_time_s``.
 
 The background (eq. 2–6) keeps each bin's range as it was measured, so two consecutive scans share their
 distortion while the robot's velocity stays the same: the motion from bin j of scan k-1 to the same bin of
@@ -33,9 +35,12 @@ def beam_time_s(angle_increment: float, rate_hz: float) -> float:
     return abs(float(angle_increment)) / (2.0 * math.pi) / float(rate_hz)
 
 
-def beam_ages(n: int, beam_time: float, dt_s: float) -> F64:
-    """τ_i (n,): how long before the scan's last beam each beam was measured (at most the frame, ``dt_s``)."""
-    return np.minimum((n - 1 - np.arange(n)) * float(beam_time), max(float(dt_s), 0.0))
+def beam_ages(n: int, beam_time: float, dt_s: float, reversed_order: bool = False) -> F64:
+    """τ_i (n,): how long before the scan's last measured beam each beam was measured (at most the frame,
+    ``dt_s``). The beams are published in the order measured, or with ``reversed_order`` (``scanner.upside_down``:
+    the driver reverses the beam order, services/driver/beams.py) in the reverse of it, beam 0 measured last."""
+    i = np.arange(n) if reversed_order else n - 1 - np.arange(n)
+    return np.minimum(i * float(beam_time), max(float(dt_s), 0.0))
 
 
 def bin_motion(delta: F64, dt_s: float, prev_delta: F64, prev_dt_s: float, tau: F64) -> F64:

@@ -509,7 +509,7 @@ class BackgroundStage:
         dt = self._dt
         if not sc.deskew or not (dt > 0.0 and math.isfinite(dt)):
             return None
-        return dt, beam_ages(n, beam_time_s(msg.angle_increment, sc.rate_hz), dt)
+        return dt, beam_ages(n, beam_time_s(msg.angle_increment, sc.rate_hz), dt, reversed_order=sc.upside_down)
 
     def _skew(self, delta: F64, timing: tuple[float, F64] | None) -> tuple[F64 | None, F64] | None:
         """Where the beams of a scan are measured over the sweep (``timing``, :meth:`_timing`): eq. 2's
