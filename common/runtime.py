@@ -42,6 +42,7 @@ import zenoh
 
 from common import jsonio, keys, schema
 from common.config import Params, add_params_arguments, params_from_args
+from common.scan_order import ScanOrder
 from common.zconfig import LOWLATENCY_MAX_MESSAGE_BYTES, ZenohSettings, open_session
 
 M = TypeVar("M", bound=schema.Message)
@@ -590,13 +591,21 @@ class FeedbackGate:
     tracker's ``Verified`` of an earlier scan has come (docs/architecture.md, "Determinism between the
     two"). It only says to wait while the tracker is alive (its liveliness token) and has sent a Verified
     since it came up, so a pipeline without a tracker, or with one that restarts, never stalls. Runs in the
-    service's dispatch thread; ``on_change`` is called when the tracker comes or goes."""
+    service's dispatch thread; ``on_change`` is called when the tracker comes or goes.
 
-    def __init__(self, service: Service, on_change: Callable[[], None]) -> None:
-        self.service, self.on_change = service, on_change
+    ``order`` is the stage's :class:`common.scan_order.ScanOrder`. When it follows a new sequence (the driver
+    restarted, or a scan seq jumped far ahead and the numbering came back: RESTART), the last scan verified
+    is renumbered with the stage's history (by the same shift), so the gate goes on waiting for the
+    Verified of each new scan; a Verified of a scan beyond the last one the stage has taken belongs to a
+    numbering left behind (one late across the restart) and is not counted. Without ``order`` seqs are
+    taken as they come, and the highest verified counts."""
+
+    def __init__(self, service: Service, on_change: Callable[[], None], order: ScanOrder | None = None) -> None:
+        self.service, self.on_change, self.order = service, on_change, order
         self.tracker_alive = False
         self.verified_seen = False
         self.last_verified = -1
+        self._shift_followed = 0  # the order's total_shift that last_verified is numbered in
 
     def subscribe(self) -> None:
         """Follow the tracker's liveliness token (with its present state)."""
@@ -613,12 +622,23 @@ class FeedbackGate:
             self.verified_seen = False
         self.on_change()
 
+    def _follow_restarts(self) -> None:
+        """Renumber ``last_verified`` as the stage renumbered its scans (scan_order.py, RESTART)."""
+        if self.order is not None and self.order.total_shift != self._shift_followed:
+            self.last_verified += self.order.total_shift - self._shift_followed
+            self._shift_followed = self.order.total_shift
+
     def verified(self, scan_seq: int) -> None:
         """The tracker's Verified of scan ``scan_seq`` has arrived (a late one of an older scan changes nothing)."""
-        self.last_verified = max(self.last_verified, int(scan_seq))
+        self._follow_restarts()
+        seq = int(scan_seq)
+        if self.order is not None and self.order.last_seq is not None and seq > self.order.last_seq:
+            return  # not a scan of the stage's present numbering: one from before a restart
+        self.last_verified = max(self.last_verified, seq)
         self.verified_seen = True
 
     def waiting_for(self, scan_seq: int | None) -> bool:
         """Whether the Verified of scan ``scan_seq`` is still to come and worth waiting for."""
+        self._follow_restarts()
         return (scan_seq is not None and self.tracker_alive and self.verified_seen
                 and self.last_verified < scan_seq)

@@ -44,6 +44,7 @@ class ScanOrder:
         self.dropped_late = 0
         self.sequence_restarts = 0
         self.shift = 0  # after a RESTART: add to a seq of the old numbering to renumber it
+        self.total_shift = 0  # the sum of every RESTART's shift: renumbers a seq of the first numbering
 
     def admit(self, seq: int, stamp: float) -> str:
         """TAKEN or RESTART if the frame is to be processed (it becomes the last taken), else DUPLICATE or
@@ -60,6 +61,7 @@ class ScanOrder:
                 return LATE
             self.sequence_restarts += 1
             self.shift = seq - (self.last_seq + 1)
+            self.total_shift += self.shift
             verdict = RESTART
         self.last_seq = seq
         if math.isfinite(stamp):

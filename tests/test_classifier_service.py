@@ -173,6 +173,39 @@ def test_waits_for_feedback_of_the_previous_scan(router: Router, zenoh_client: z
         router.stop("classifier-r4")
 
 
+def test_goes_on_waiting_for_feedback_after_a_driver_restart(router: Router, zenoh_client: zenoh.Session,
+                                                            tmp_path: Path) -> None:
+    """The driver restarts after scan 501 (seqs from 0 again, stamps go on): scan 1 of the new numbering is
+    still classified only after Verified 0, so it sees what scan 0 taught, as in the in-process chain
+    (before: the gate kept 501 as the highest scan verified and never waited again until the new seqs
+    passed it; scan 1 was classified at once, category −1)."""
+    start_classifier(router, "r6", tmp_path / "m.msgpack", "--feedback-wait-ms", "5000")
+    token: Any = zenoh_client.liveliness().declare_token("artrack/r6/tracker/alive")
+    try:
+        bus = Bus(zenoh_client, "r6")
+        bus.scan(arc_scan(500, (2.0, 0.3)))
+        bus.verified.put(schema.encode(verified(500, [], [])))  # the tracker has spoken: gating on
+        time.sleep(0.3)
+        bus.moving.put(schema.encode(arc_scan(501, (2.0, 0.3))))
+        assert bus.clusters.get(timeout=5).scan_seq == 501
+        bus.verified.put(schema.encode(verified(501, [], [])))
+        restart = arc_scan(0, (2.0, 0.3))
+        restart.stamp = 502 * 0.08  # time goes on
+        bus.moving.put(schema.encode(restart))
+        assert bus.clusters.get(timeout=5).scan_seq == 0
+        after = arc_scan(1, (2.0, 0.31))
+        after.stamp = 503 * 0.08
+        bus.moving.put(schema.encode(after))  # must wait for Verified 0
+        time.sleep(0.5)
+        assert bus.clusters.empty()
+        bus.verified.put(schema.encode(verified(0, [0], [5])))
+        c1 = bus.clusters.get(timeout=5)
+        assert c1.scan_seq == 1 and c1.category.tolist() == [0]
+    finally:
+        token.undeclare()
+        router.stop("classifier-r6")
+
+
 def test_model_saved_at_shutdown(router: Router, zenoh_client: zenoh.Session, tmp_path: Path) -> None:
     path = tmp_path / "model.msgpack"
     start_classifier(router, "r5", path, "--feedback-wait-ms", "5000")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+from common.runtime import FeedbackGate
 from common.scan_order import DUPLICATE, LATE, RESTART, TAKEN, ScanOrder
 
 
@@ -34,3 +35,42 @@ def test_a_restarted_or_wrapped_counter_is_followed_with_the_shift() -> None:
     assert o3.admit(14, 14.0) == LATE and o3.admit(13, 0.0) == RESTART
     # a clock set back with the seq going on is no late frame (the stage meets it as a time fault)
     assert o3.admit(14, -100.0) == TAKEN
+
+
+def _stage_frame(gate: FeedbackGate, order: ScanOrder, seq: int, stamp: float) -> bool:
+    """A stage's service asks the gate about the Verified of the last scan taken, then the stage takes the
+    frame: whether the gate said to wait."""
+    wait = gate.waiting_for(order.last_seq)
+    order.admit(seq, stamp)
+    return wait
+
+
+def test_the_feedback_gate_follows_a_driver_restart() -> None:
+    """The driver restarts after scan 504 (seqs 0, 1, 2 … again, stamps go on): the gate goes on waiting for
+    the Verified of each new scan (before: the highest seq verified, 504, stayed, and it never waited again
+    until the new seqs passed 504); a Verified of the old numbering late across the restart does not switch
+    it off; the same after one bit-flipped seq of 2^62."""
+    order = ScanOrder(late_window=100)
+    gate = FeedbackGate(None, lambda: None, order)  # type: ignore[arg-type]
+    gate.set_tracker_alive(True)
+    for k in range(500, 505):
+        _stage_frame(gate, order, k, 0.08 * k)
+        gate.verified(k)
+    waits = []
+    for k in range(3):  # scans 0, 1, 2 of the new numbering, each waiting for the Verified of the one before
+        waits.append(_stage_frame(gate, order, k, 0.08 * (505 + k)))
+        assert gate.waiting_for(order.last_seq)  # its own Verified is still to come
+        if k == 0:
+            gate.verified(505)  # a straggler of the old numbering (a scan the stage has not taken): not counted
+            assert gate.waiting_for(0)
+        gate.verified(k)
+        assert not gate.waiting_for(order.last_seq)
+    assert waits == [False, False, False] and order.sequence_restarts == 1
+    # one bit flip in a seq: 2^62, then the numbering comes back
+    _stage_frame(gate, order, 2**62, 0.08 * 508)
+    assert gate.waiting_for(2**62)
+    gate.verified(2**62)
+    _stage_frame(gate, order, 3, 0.08 * 509)  # RESTART back
+    assert gate.waiting_for(order.last_seq)
+    gate.verified(3)
+    assert not gate.waiting_for(3) and gate.waiting_for(4)

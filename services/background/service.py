@@ -49,7 +49,7 @@ class BackgroundService:
         self.pending: deque[tuple[schema.Scan, float]] = deque()
         self.last_processed: int | None = None
         self.last_done = -math.inf  # monotonic time the last scan was published
-        self.feedback = FeedbackGate(service, self.drain)
+        self.feedback = FeedbackGate(service, self.drain, stage.order)  # follows the stage's restarts
         self.last_odom_wall = -math.inf
         self.latest_odom_stamp = -math.inf
         self._timer_due = math.inf

@@ -11,9 +11,9 @@ and kept aside, and a failing save is logged while the service keeps running. Sa
 a writer thread of its own, so that a slow disk never holds a scan up in the dispatch thread; the writer
 is handed the encoded model, and only the newest one waiting is written.
 
-Determinism with ``artrack eval``: scan k is processed only after the Verified of scan k−1 arrived, waiting
-at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a Verified before
-(``common.runtime.FeedbackGate``).
+Determinism with ``artrack eval``: scan k is processed only after the Verified of the scan taken before it
+(k−1) arrived, waiting at most ``--feedback-wait-ms``, and only while the tracker is alive and has sent a
+Verified before (``common.runtime.FeedbackGate``, which follows a driver restart as the stage does).
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ class ClassifierService:
         self.publish_model = service.publisher(keys.MODEL)
         self.pending: deque[tuple[schema.Moving, float]] = deque()
         self._timer_armed = False
-        self.feedback = FeedbackGate(service, self.drain)
+        self.feedback = FeedbackGate(service, self.drain, self.stage.order)  # follows the stage's restarts
         self.published_version = -1
         self.submitted_version = -1  # handed to the writer (saved, or being saved)
         self.writer = ModelWriter(store, service.counters.extra, service.rlog)
@@ -175,7 +175,9 @@ class ClassifierService:
         self.drain()
 
     def _must_wait(self) -> bool:
-        return bool(self.pending) and self.feedback.waiting_for(self.pending[0][0].scan_seq - 1)
+        # the Verified of the last scan taken, which the in-process chain learns before the next scan (so
+        # also the first scan after a driver restart, and after a scan lost on the way)
+        return bool(self.pending) and self.feedback.waiting_for(self.stage.order.last_seq)
 
     def _wake_in(self, delay: float) -> None:
         """One timer at a time (a flood of scans must not start a thread each) drains again after ``delay``."""
