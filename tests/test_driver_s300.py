@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.driver import s300
+from services.driver.serial_reader import SerialReader
 from tests.conftest import ROOT, artrack_cmd
 
 VEC_PATH = ROOT.parent / "shared" / "tools" / "s300vec.py"
@@ -190,6 +191,60 @@ def test_oversized_size_word_is_not_waited_for() -> None:
     dec = s300.TelegramDecoder()
     assert [t.scan for t in dec.feed(bytes(fake) + tel)] == [5]  # without flush: nothing waited on
     assert dec.pending < 4
+
+
+def _size_word_hit(seed: int) -> list[bytes]:
+    """Eight S300 telegrams of 541 readings made by the independent encoder (s300vec, the published layout);
+    a bit error in the size word of the third announces 4,106 bytes (2,040 readings) instead of 1,108."""
+    vec = _s300vec()
+    rng = random.Random(seed)
+    tels = [vec.telegram("1.03", k, k, [rng.randrange(0, 0x2000) for _ in range(541)]) for k in range(8)]
+    bad = bytearray(tels[2])
+    struct.pack_into(">H", bad, 6, (24 + 2 * 2040 + 2 - 14) // 2)
+    tels[2] = bytes(bad)
+    return tels
+
+
+def test_a_fake_size_word_holds_no_telegram_back() -> None:
+    """Fed one telegram at a time, as a scanner sends them: the telegram after the one with the hit size word
+    comes out of the very feed that completes it (before: scans 3 and 4 were held until the fake 4,106 bytes
+    had arrived, with scan 5), and the counters are those of the whole stream decoded at once."""
+    tels = _size_word_hit(0)
+    dec = s300.TelegramDecoder()
+    out = [[t.scan for t in dec.feed(t)] for t in tels]
+    assert out == [[0], [1], [], [3], [4], [5], [6], [7]]
+    _, whole = s300.decode_bytes(b"".join(tels))
+    assert dec.counters() == whole == {"telegrams": 7, "crc_errors": 1, "skipped_bytes": len(tels[2])}
+    # byte by byte too: each telegram with its own last byte
+    dec = s300.TelegramDecoder()
+    done = [(i, t.scan) for i, b in enumerate(b"".join(tels)) for t in dec.feed(bytes([b]))]
+    ends = np.cumsum([len(t) for t in tels]) - 1
+    assert done == [(int(ends[k]), k) for k in (0, 1, 3, 4, 5, 6, 7)]
+    assert dec.counters() == whole
+
+
+def test_serial_reader_stamps_the_telegrams_after_a_fake_size_word_by_their_own_arrival() -> None:
+    """``--clock host``: each telegram is stamped when its first byte was sent, from the arrival of its last
+    byte (SerialReader.process with the arrival times of a scanner sending every 80 ms at 500 kBd). Error
+    0.00 ms on every scan (before: scans 3 and 4 +115.68 and +57.84 ms, both counted stale)."""
+    tels = _size_word_hit(0)
+    got: list[tuple[int, float]] = []
+    reader = SerialReader("/dev/null-not-opened", lambda t, stamp: got.append((t.scan, stamp)))
+    for k, t in enumerate(tels):
+        reader.process(t, k * 0.080 + len(t) * 10 / 500_000)
+    assert [k for k, _ in got] == [0, 1, 3, 4, 5, 6, 7]
+    errors_ms = [abs(stamp - k * 0.080) * 1e3 for k, stamp in got]
+    assert max(errors_ms) < 1e-6, errors_ms
+    assert reader.stale == 0 and reader.decoder.crc_errors == 1
+    # two telegrams in one read with 500 bytes of line noise between them: the first is stamped by its own
+    # last byte, the noise counted after it (before: chained back from the second, 10 ms late)
+    got.clear()
+    t8, t9 = (s300.encode_telegram(np.zeros(541, np.uint16), scan=k) for k in (8, 9))
+    reader.process(t8 + bytes(range(250)) * 2 + t9, 1.0)
+    tau = 10 / 500_000
+    assert [k for k, _ in got] == [8, 9]
+    assert abs(got[0][1] - (1.0 - (len(t8) + 500 + len(t9)) * tau)) < 1e-9
+    assert abs(got[1][1] - (1.0 - len(t9) * tau)) < 1e-9
 
 
 # --------------------------------------------------------------------------- properties

@@ -27,7 +27,13 @@ S3000: 381 or 761), nothing is hard-coded.
 
 Resynchronisation: the decoder searches for the start pattern and steps one byte past any candidate that
 fails (bad flag, bad version, implausible size, CRC mismatch), so every intact telegram after garbage, a
-truncated telegram or a corrupted one is recovered. The CRC is ``binascii.crc_hqx`` (the same polynomial
+truncated telegram or a corrupted one is recovered. A candidate whose announced length has not arrived yet
+(a bit error in its size word can announce up to 4 kB: 80 ms of the line, the next telegrams) is fake as
+soon as a later start pattern inside it begins a complete telegram with a valid CRC: it is dropped then and
+counted as a CRC error (its CRC could not hold either), and the telegram found is decoded at once, not
+after the fake length has arrived. (Only a valid telegram embedded in the readings of a genuine one, a
+one-in-2^16 CRC match on a crafted header, could be taken for it.) The counters and telegrams are the same
+however the bytes are cut into feeds. The CRC is ``binascii.crc_hqx`` (the same polynomial
 0x1021, non-reflected, computed in C) started at 0xFFFF, which is exactly CRC-16/CCITT-FALSE.
 """
 
@@ -86,6 +92,9 @@ class S300Telegram:
     words: NDArray[np.uint16] = field(repr=False)
     #: Length on the wire in bytes (sync to CRC), used to correct arrival stamps for transmission time.
     length: int = 0
+    #: Where it starts in the decoder's input: bytes fed before its first byte (the reader stamps it by the
+    #: arrival of its own last byte, ``TelegramDecoder.fed`` - ``offset`` - ``length`` bytes before the end).
+    offset: int = 0
 
     @property
     def n(self) -> int:
@@ -136,6 +145,12 @@ class TelegramDecoder:
         self._buf = bytearray()
         self._need = 0  # bytes the buffer must hold before a pending candidate can be checked
         self._pending_total = 0
+        self._consumed = 0  # stream offset of buf[0]: bytes decoded or skipped so far
+        # the look-ahead inside the candidate waiting for its length (stream offsets; _telegram_inside)
+        self._inside_of = -1  # the candidate's offset
+        self._inside_from = 0  # later start patterns from here on are still to be looked at
+        self._inside_waiting: list[int] = []  # start patterns inside it that wait for bytes themselves
+        self._inside_found = False
         self.telegrams = 0
         self.crc_errors = 0
         self.skipped_bytes = 0
@@ -145,6 +160,11 @@ class TelegramDecoder:
         """Bytes held back waiting for more input."""
         return len(self._buf)
 
+    @property
+    def fed(self) -> int:
+        """Bytes fed so far (the stream offset just past the last byte fed)."""
+        return self._consumed + len(self._buf)
+
     def counters(self) -> dict[str, int]:
         return {"telegrams": self.telegrams, "crc_errors": self.crc_errors,
                 "skipped_bytes": self.skipped_bytes}
@@ -152,8 +172,10 @@ class TelegramDecoder:
     def reset(self) -> None:
         """Forget the held-back bytes (e.g. after the port was reopened); they count as skipped."""
         self.skipped_bytes += len(self._buf)
+        self._consumed += len(self._buf)
         self._buf.clear()
         self._need = 0
+        self._inside_of = -1
 
     def flush(self) -> list[S300Telegram]:
         """End of input: decode what the held-back bytes still contain, with no more bytes to come (a
@@ -164,8 +186,8 @@ class TelegramDecoder:
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[S300Telegram]:
         self._buf += data
-        if len(self._buf) < self._need:  # a telegram is under way: nothing to decide before it is complete
-            return []
+        if len(self._buf) < self._need and not self._telegram_inside(self._buf, 0, len(self._buf)):
+            return []  # a telegram is under way: nothing to decide before it is complete, or shown fake
         return self._scan(final=False)
 
     def _scan(self, final: bool) -> list[S300Telegram]:
@@ -190,7 +212,10 @@ class TelegramDecoder:
                     pos = end
                 break  # wait for the rest of the header
             result = self._try_decode(buf, start, end)
-            if result is None and not final:  # need more bytes for a plausible candidate
+            if result is None and self._telegram_inside(buf, start, end):
+                self.crc_errors += 1  # a fake length (module docstring): its CRC could not hold
+                result = False
+            elif result is None and not final:  # need more bytes for a plausible candidate
                 self._need = self._pending_total  # the shortest candidate; buf will start at `start`
                 break
             if isinstance(result, S300Telegram):  # None here only when final: treated as no telegram
@@ -202,10 +227,45 @@ class TelegramDecoder:
                 pos = start + 1
         if pos:
             del buf[:pos]
+            self._consumed += pos
         return out
 
-    def _try_decode(self, buf: bytearray, start: int, end: int) -> S300Telegram | bool | None:
-        """A telegram at ``start``; False when there is none; None when more bytes are needed."""
+    def _telegram_inside(self, buf: bytearray, start: int, end: int) -> bool:
+        """Whether a later start pattern inside the candidate at ``start`` (waiting for its length) begins a
+        complete telegram with a valid CRC in ``buf[:end]``. Incremental: while the same candidate waits,
+        each call looks only at the bytes that came since, and again at the start patterns that were
+        waiting for bytes themselves."""
+        base = self._consumed
+        if self._inside_of != base + start:
+            self._inside_of, self._inside_from = base + start, base + start + 1
+            self._inside_waiting, self._inside_found = [], False
+        if self._inside_found:
+            return True
+        still = []
+        for q in self._inside_waiting:
+            r = self._try_decode(buf, q - base, end, count=False)
+            if isinstance(r, S300Telegram):
+                self._inside_found = True
+                return True
+            if r is None:
+                still.append(q)
+        self._inside_waiting = still
+        p = buf.find(SYNC, self._inside_from - base, end)
+        while p >= 0 and p + HEADER_BYTES <= end:
+            r = self._try_decode(buf, p, end, count=False)
+            if isinstance(r, S300Telegram):
+                self._inside_found = True
+                return True
+            if r is None:
+                self._inside_waiting.append(base + p)
+            p = buf.find(SYNC, p + 1, end)
+        # from a start pattern whose header is not complete yet, else from the last 3 bytes (a pattern's start)
+        self._inside_from = base + (p if p >= 0 else max(self._inside_from - base, end - (len(SYNC) - 1)))
+        return False
+
+    def _try_decode(self, buf: bytearray, start: int, end: int, count: bool = True) -> S300Telegram | bool | None:
+        """A telegram at ``start``; False when there is none; None when more bytes are needed. ``count``
+        False: a look only (no counter or pending length changes)."""
         block, size, flag, address, version, _, _, _, block_id, field_id = _HEADER.unpack_from(buf, start + 4)
         if flag != COORDINATION_FLAG or block_id != BLOCK_ID or field_id != FIELD_ID:
             return False
@@ -219,7 +279,8 @@ class TelegramDecoder:
             if n2 < 0 or n2 % 2 or n2 // 2 > self.max_readings:
                 continue
             if start + total > end:
-                self._pending_total = total if not waiting else min(total, self._pending_total)
+                if count:
+                    self._pending_total = total if not waiting else min(total, self._pending_total)
                 waiting = True
                 continue
             crc_end = start + total - CRC_BYTES
@@ -231,10 +292,10 @@ class TelegramDecoder:
             words = np.frombuffer(buf, dtype="<u2", count=n2 // 2, offset=start + HEADER_BYTES)
             return S300Telegram(protocol=protocol, block=block, size_words=size, address=address,
                                 status=status, scan=scan, telegram=tele,
-                                words=words.astype(np.uint16), length=total)
+                                words=words.astype(np.uint16), length=total, offset=self._consumed + start)
         if waiting:
             return None
-        if crc_failed:
+        if crc_failed and count:
             self.crc_errors += 1
         return False
 

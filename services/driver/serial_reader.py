@@ -3,8 +3,8 @@
 The reader opens the port with pyserial (500 kBd 8N1 by default), feeds every byte to a
 :class:`~services.driver.s300.TelegramDecoder` and calls ``callback(telegram, host_stamp)`` for each
 intact telegram. ``host_stamp`` is the host clock (``time.time()``) at which the telegram's last byte
-arrived, minus its transmission time (bytes · bits per character / baud), i.e. when the scanner started
-sending it.
+arrived (the read's arrival less the bytes that came after it in the stream), minus its transmission time
+(bytes · bits per character / baud), i.e. when the scanner started sending it.
 
 When the port vanishes or errors (cable pulled, USB adapter re-enumerated, pty closed) the reader closes
 it, decodes what is complete, drops the partial telegram and reopens it with exponential backoff, forever, counting
@@ -203,14 +203,10 @@ class SerialReader:
         if not telegrams:
             return
         tau = self.bits_per_byte / self.baud  # seconds per byte on the line
-        # the last telegram ended before the bytes still held back by the decoder arrived
-        end = arrival - self.decoder.pending * tau
-        stamps = []
-        for tel in reversed(telegrams):
-            start = end - tel.length * tau
-            stamps.append(start)
-            end = start
-        stamps.reverse()
+        # each telegram by its own last byte: every byte fed after it (noise, the next telegrams, what the
+        # decoder holds back) came after it, before ``arrival``
+        fed = self.decoder.fed
+        stamps = [arrival - (fed - tel.offset) * tau for tel in telegrams]
         if len(telegrams) > 1:
             self.stale += len(telegrams) - 1
             now = time.monotonic()

@@ -11,6 +11,7 @@ corruption is at least one CRC error and every byte of noise is a skipped byte.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,6 +179,49 @@ def test_serial_reader_recovers_every_intact_telegram_through_faults(tmp_path: P
     assert c["reconnects"] == 2 and c["telegrams"] == len(fs.intact)
     assert {k: c[k] for k in exp.counters} == exp.counters
     assert c["crc_errors"] >= fs.data_flips and c["skipped_bytes"] >= fs.noise_bytes
+
+
+def test_serial_reader_on_a_pty_does_not_hold_telegrams_back_behind_a_fake_size_word(tmp_path: Path) -> None:
+    """A bit error in the size word of scan 2 (it announces 4,106 bytes): through a real pty and pyserial,
+    scan 3 is delivered as soon as it is written, before anything more comes (before: held until the fake
+    length had arrived, i.e. with scan 5, 160 ms late at 12.5 Hz, and stamped +116 ms with the host clock),
+    and stamped after scan 1 by at least the 160 ms that passed between the two writes."""
+    rng = np.random.default_rng(5)
+    tels = [s300.encode_telegram(_words(rng), scan=k, telegram=k) for k in range(6)]
+    bad = bytearray(tels[2])
+    bad[6:8] = (2046).to_bytes(2, "big")
+    tels[2] = bytes(bad)
+    link = tmp_path / "ttyS300"
+    port = Pty(link)
+    got: list[tuple[int, float, float]] = []  # scan, stamp, when delivered
+
+    def on_telegram(tel: s300.S300Telegram, stamp: float) -> None:
+        got.append((tel.scan, stamp, time.time()))
+
+    reader = SerialReader(str(link), on_telegram, min_backoff_s=0.02, max_backoff_s=0.2).start()
+    try:
+        wait_for(lambda: reader.connected, 10, "the connection")
+        written = {}
+        for k in range(4):  # scans 0 .. 3, 80 ms apart, then nothing
+            written[k] = time.time()
+            port.write(tels[k])
+            if k == 1:
+                wait_for(lambda: len(got) == 2, 10, "scans 0 and 1")
+                time.sleep(0.16)  # scan 2 (the bad one) and 3 follow 160 ms after scan 1
+        wait_for(lambda: [k for k, _, _ in got] == [0, 1, 3], 5, "scan 3 without more bytes behind it")
+        assert reader.decoder.crc_errors == 1 and reader.decoder.pending == 0
+        for k in (4, 5):
+            port.write(tels[k])
+        wait_for(lambda: [k for k, _, _ in got] == [0, 1, 3, 4, 5], 10, "scans 4 and 5")
+    finally:
+        reader.stop()
+        port.close()
+    stamps = {k: stamp for k, stamp, _ in got}
+    assert stamps[3] - stamps[1] >= 0.16 - 0.005  # each stamped by its own bytes, not chained back
+    assert written[3] - 0.03 < stamps[3] < written[3] + 1.0
+    c = reader.counters()
+    assert c["telegrams"] == 5 and c["crc_errors"] == 1
+    assert c["skipped_bytes"] == len(tels[2])
 
 
 # --------------------------------------------------------------------------- the driver process
