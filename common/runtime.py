@@ -597,11 +597,14 @@ class FeedbackGate:
     restarted, or a scan seq jumped far ahead and the numbering came back: RESTART), the last scan verified
     is renumbered with the stage's history (by the same shift), so the gate goes on waiting for the
     Verified of each new scan; a Verified of a scan beyond the last one the stage has taken belongs to a
-    numbering left behind (one late across the restart) and is not counted. Without ``order`` seqs are
-    taken as they come, and the highest verified counts."""
+    numbering left behind (one late across the restart) and is not counted. Without ``order`` the highest
+    seq verified counts, until a scan asked about falls more than ``late_window`` (``limits.max_late_frames``)
+    behind it: a new numbering, in which nothing is verified yet."""
 
-    def __init__(self, service: Service, on_change: Callable[[], None], order: ScanOrder | None = None) -> None:
+    def __init__(self, service: Service, on_change: Callable[[], None], order: ScanOrder | None = None,
+                 late_window: int = 100) -> None:
         self.service, self.on_change, self.order = service, on_change, order
+        self.late_window = int(late_window)
         self.tracker_alive = False
         self.verified_seen = False
         self.last_verified = -1
@@ -640,5 +643,7 @@ class FeedbackGate:
     def waiting_for(self, scan_seq: int | None) -> bool:
         """Whether the Verified of scan ``scan_seq`` is still to come and worth waiting for."""
         self._follow_restarts()
+        if self.order is None and scan_seq is not None and self.last_verified - scan_seq > self.late_window:
+            self.last_verified = int(scan_seq) - 1  # the numbering restarted: the one before counts as seen
         return (scan_seq is not None and self.tracker_alive and self.verified_seen
                 and self.last_verified < scan_seq)

@@ -74,3 +74,20 @@ def test_the_feedback_gate_follows_a_driver_restart() -> None:
     assert gate.waiting_for(order.last_seq)
     gate.verified(3)
     assert not gate.waiting_for(3) and gate.waiting_for(4)
+
+
+def test_the_feedback_gate_without_the_stages_order_takes_a_seq_far_behind_as_a_restart() -> None:
+    """Without the stage's order (the review's check): after Verified 500 … 504, scan 0's Verified is waited
+    for (before: never, until the new seqs passed 504); a straggler Verified 504 is undone by the next
+    question; a scan a few seqs behind (within the late window) is not a restart."""
+    gate = FeedbackGate(None, lambda: None)  # type: ignore[arg-type]
+    gate.set_tracker_alive(True)
+    for k in range(500, 505):
+        gate.verified(k)
+    assert not gate.waiting_for(450)  # 54 behind: a late question, already verified
+    for k in range(3):
+        assert gate.waiting_for(k)
+        gate.verified(k)
+        assert not gate.waiting_for(k)
+    gate.verified(504)  # late, from the old numbering
+    assert gate.waiting_for(3)
