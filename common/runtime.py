@@ -2,11 +2,12 @@
 
 A :class:`Service` opens one Zenoh session, declares the liveliness token ``…/<node>/alive``, publishes
 ``…/<node>/stats`` about once a second, and shuts down cleanly on SIGTERM and SIGINT. Subscriptions
-decode through :mod:`common.schema` within the parameter tree's ``limits``; a payload that fails to decode
-or is over a bound is dropped, counted as ``invalid`` (``extra.over_limit`` for a bound) and logged (rate
-limited). All work runs in one dispatch thread, in arrival order, so pure cores need no locks; every piece
-of it (a message handler, work deferred with :meth:`Service.call_soon`, a periodic task, the stats) runs
-under one guard: an exception is counted in ``extra.errors`` and logged, and the service goes on.
+decode through :mod:`common.schema` within the parameter tree's ``limits``; a payload that fails to decode,
+is over a bound or fails the subscription's own ``check`` is dropped, counted as ``invalid``
+(``extra.over_limit`` for a bound) and logged (rate limited). All work runs in one dispatch thread, in
+arrival order, so pure cores need no locks; every piece of it (a message handler, work deferred with
+:meth:`Service.call_soon`, a periodic task, the stats) runs under one guard: an exception is counted in
+``extra.errors`` and logged, and the service goes on.
 
 Backlog: each subscription has its own bounded inbox (``limits.max_queued_messages`` and
 ``limits.max_queued_bytes``); when a subscription cannot be kept up with, its oldest waiting message is
@@ -41,6 +42,7 @@ import zenoh
 
 from common import jsonio, keys, schema
 from common.config import Params, add_params_arguments, params_from_args
+from common.scan_order import ScanOrder
 from common.zconfig import LOWLATENCY_MAX_MESSAGE_BYTES, ZenohSettings, open_session
 
 M = TypeVar("M", bound=schema.Message)
@@ -311,13 +313,17 @@ class Service:
     # ---- subscribing
 
     def subscribe(self, key_expr: str, cls: type[M], handler: Callable[[M], None], *,
-                  counts_as_frame: bool = True, with_key: bool = False) -> None:
-        """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread."""
+                  counts_as_frame: bool = True, with_key: bool = False,
+                  check: Callable[[M], None] | None = None) -> None:
+        """Decode samples on ``key_expr`` as ``cls`` and hand them to ``handler`` in the dispatch thread.
+        ``check`` (optional) checks a decoded message further (what the schema cannot say, e.g. that an index
+        lies inside an array of the same message); a ``schema.SchemaError`` it raises drops the message as
+        invalid, exactly as one that failed to decode, before the handler sees it."""
 
         timer = f"handle_{cls.__name__.lower()}"  # this input's handler time in stats, apart from the others
 
         def deliver(kp: tuple[str, bytes, float]) -> None:
-            self._deliver(kp, cls, handler, counts_as_frame, with_key, timer)
+            self._deliver(kp, cls, handler, counts_as_frame, with_key, timer, check)
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
             item = (str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
@@ -334,10 +340,13 @@ class Service:
             key_expr, zenoh.handlers.Callback(on_sample, indirect=False)))
 
     def _deliver(self, item: tuple[str, bytes, float], cls: type[M], handler: Callable[..., None],
-                 counts_as_frame: bool, with_key: bool, timer: str) -> None:
+                 counts_as_frame: bool, with_key: bool, timer: str,
+                 check: Callable[[M], None] | None = None) -> None:
         key_expr, payload, arrived = item
         try:
             msg = schema.decode(payload, cls, self.limits)
+            if check is not None:
+                check(msg)
         except schema.SchemaError as exc:
             self.counters.invalid += 1
             if isinstance(exc, schema.LimitError):
@@ -582,13 +591,24 @@ class FeedbackGate:
     tracker's ``Verified`` of an earlier scan has come (docs/architecture.md, "Determinism between the
     two"). It only says to wait while the tracker is alive (its liveliness token) and has sent a Verified
     since it came up, so a pipeline without a tracker, or with one that restarts, never stalls. Runs in the
-    service's dispatch thread; ``on_change`` is called when the tracker comes or goes."""
+    service's dispatch thread; ``on_change`` is called when the tracker comes or goes.
 
-    def __init__(self, service: Service, on_change: Callable[[], None]) -> None:
-        self.service, self.on_change = service, on_change
+    ``order`` is the stage's :class:`common.scan_order.ScanOrder`. When it follows a new sequence (the driver
+    restarted, or a scan seq jumped far ahead and the numbering came back: RESTART), the last scan verified
+    is renumbered with the stage's history (by the same shift), so the gate goes on waiting for the
+    Verified of each new scan; a Verified of a scan beyond the last one the stage has taken belongs to a
+    numbering left behind (one late across the restart) and is not counted. Without ``order`` the highest
+    seq verified counts, until a scan asked about falls more than ``late_window`` (``limits.max_late_frames``)
+    behind it: a new numbering, in which nothing is verified yet."""
+
+    def __init__(self, service: Service, on_change: Callable[[], None], order: ScanOrder | None = None,
+                 late_window: int = 100) -> None:
+        self.service, self.on_change, self.order = service, on_change, order
+        self.late_window = int(late_window)
         self.tracker_alive = False
         self.verified_seen = False
         self.last_verified = -1
+        self._shift_followed = 0  # the order's total_shift that last_verified is numbered in
 
     def subscribe(self) -> None:
         """Follow the tracker's liveliness token (with its present state)."""
@@ -605,12 +625,25 @@ class FeedbackGate:
             self.verified_seen = False
         self.on_change()
 
+    def _follow_restarts(self) -> None:
+        """Renumber ``last_verified`` as the stage renumbered its scans (scan_order.py, RESTART)."""
+        if self.order is not None and self.order.total_shift != self._shift_followed:
+            self.last_verified += self.order.total_shift - self._shift_followed
+            self._shift_followed = self.order.total_shift
+
     def verified(self, scan_seq: int) -> None:
         """The tracker's Verified of scan ``scan_seq`` has arrived (a late one of an older scan changes nothing)."""
-        self.last_verified = max(self.last_verified, int(scan_seq))
+        self._follow_restarts()
+        seq = int(scan_seq)
+        if self.order is not None and self.order.last_seq is not None and seq > self.order.last_seq:
+            return  # not a scan of the stage's present numbering: one from before a restart
+        self.last_verified = max(self.last_verified, seq)
         self.verified_seen = True
 
     def waiting_for(self, scan_seq: int | None) -> bool:
         """Whether the Verified of scan ``scan_seq`` is still to come and worth waiting for."""
+        self._follow_restarts()
+        if self.order is None and scan_seq is not None and self.last_verified - scan_seq > self.late_window:
+            self.last_verified = int(scan_seq) - 1  # the numbering restarted: the one before counts as seen
         return (scan_seq is not None and self.tracker_alive and self.verified_seen
                 and self.last_verified < scan_seq)
