@@ -184,6 +184,10 @@ class Moving(Message):
     diagnostics: dict[str, Any] = scalar("map", {})
     #: one σ of this frame's motion estimate: translation (m), rotation (rad) (background/pipeline.py)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
+    #: per beam, moving and on structure that the recent scans held static in the world frame
+    #: (``background.static_memory`` with ``veto = "births"``): the tracker starts and confirms no track on it;
+    #: absent: none is
+    on_structure: np.ndarray | None = array("|b1", ("n",), optional=True)
 
 
 #: ``Clusters.evidence``: what the classifier's votes say of a cluster (services/classifier/voting.py); a
@@ -214,6 +218,9 @@ class Clusters(Message):
     evidence: np.ndarray | None = array("|i1", ("q",), optional=True)
     #: the scan's ``Moving.pose_sigma`` (absent: no pose uncertainty known)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
+    #: per cluster, whether it lies on remembered static structure (``Moving.on_structure``, at least
+    #: ``background.static_memory.cluster_fraction`` of its points); absent: none does
+    on_structure: np.ndarray | None = array("|b1", ("q",), optional=True)
 
 
 @dataclass
@@ -248,6 +255,13 @@ class Verified(Message):
     #: background remembers the place of a target that proved it moves (attenuation.py, "Verified targets");
     #: absent: unknown, as if none had
     travelled: np.ndarray | None = array("<f4", ("v",), optional=True)
+    #: the position (absolute frame, m) of every track the tracker holds after this scan, tentative and
+    #: confirmed, then of the confirmed tracks it lost lately (re-acquisition; as many as fit in
+    #: ``limits.max_tracks``): the background's memory of static structure keeps their returns out
+    #: (static_memory.py); absent: none known
+    tracked: np.ndarray | None = array("<f8", ("k", 2), optional=True, bound=("max_tracks", None))
+    #: per ``tracked`` entry, whether it is a tentative track (absent with ``tracked``)
+    tracked_tentative: np.ndarray | None = array("|b1", ("k",), optional=True)
 
 
 @dataclass

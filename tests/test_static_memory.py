@@ -83,7 +83,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     mem = _memory(min_scans=2, verified_margin_m=0.03)
     still = np.zeros(n, bool)
     for k in range(2):  # two scans of a static surface, nothing verified: every beam remembered
-        out, vetoed = veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+        out, _, vetoed = veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
         assert vetoed == 0 and not out.any()
     assert mem.points == 2 * n
     moving = np.zeros(n, bool)
@@ -92,7 +92,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     frozen[20] = True  # a verified target's bin; beams 19 and 21 are 2.6 cm from it (within the margin)
     never = np.zeros(n, bool)
     never[35] = True  # a veiling point
-    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, frozen, never, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, frozen, never, np.zeros(2), 0.2, GAP)
     assert vetoed == 2 and np.flatnonzero(out).tolist() == [20, 21]
     # this scan remembered its static beams only: not the moving (vetoed) ones, the verified ones nor the
     # veiling point; a target's trail does not become "structure"
@@ -100,7 +100,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     # only one scan of that place: not yet structure
     mem = _memory(min_scans=2)
     veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.0, GAP)
-    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
     assert vetoed == 0 and out.tolist() == moving.tolist()
 
 
@@ -112,12 +112,12 @@ def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
     veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
     moving = np.ones(n, bool)
     shifted = np.array([0.08, 0.0, 0.0])  # the whole scan 8 cm off (a pose error)
-    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.zeros(2), 0.1, GAP)
     assert vetoed == 0
     mem.clear()
     veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
     sigma = np.array([0.03, 0.0])
-    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, sigma, 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, sigma, 0.1, GAP)
     assert vetoed == n  # r = 0.03 + 2 × 0.03 = 0.09 m
 
 
@@ -138,16 +138,16 @@ def test_a_cluster_goes_whole_when_half_of_it_lies_on_structure_else_none_of_it(
     r[[12, 13]] = 2.7
     moving = np.zeros(r.shape[0], bool)
     moving[10:14] = True
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
     assert vetoed == 4 and not out.any()
     # three of four in front: the cluster stays, the one beam on the wall with it
     r[11] = 2.7
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3, GAP)
     assert vetoed == 0 and np.flatnonzero(out).tolist() == [10, 11, 12, 13]
     # judged beam by beam, the cluster loses its beam on the wall (its centre of gravity jumps)
     mem = _memory()
     _remember_wall(mem)
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
     assert vetoed == 1 and np.flatnonzero(out).tolist() == [11, 12, 13]
 
 
@@ -178,7 +178,7 @@ def test_where_a_verified_target_was_lately_is_neither_remembered_nor_vetoed() -
         veto_static(mem, ranges, bearings, np.zeros(3), still, valid, frozen, None, np.zeros(2), 0.0, GAP)
         for k in (1, 2):  # it stands there, not verified: remembered without the hold
             veto_static(mem, ranges, bearings, np.zeros(3), still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
-        out, vetoed = veto_static(mem, ranges, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3,
+        out, _, vetoed = veto_static(mem, ranges, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3,
                                   GAP)
         assert vetoed == vetoes and bool(out[20]) == (vetoes == 0)
 

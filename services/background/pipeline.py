@@ -17,7 +17,9 @@ Per scan k (paper section I.B–C):
    ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
    frame and put back into beams by the current heading, so the freeze follows a turning observer; with
    ``background.static_memory.enabled``, moving beams on structure that recent scans held static in the
-   world frame are not moving (static_memory.py);
+   world frame are not moving (static_memory.py; with ``veto = "births"`` they stay moving and are marked,
+   ``Moving.on_structure``, for the tracker; the returns of the tracker's tracks, ``Verified.tracked``, are
+   not remembered);
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
    ICP refinement of each frame-to-frame motion. ``pose_0`` (and the pose right after a map reset) is the
    odometry pose of that scan, or, with no odometry, the last pose (the origin at start). ``Moving.pose`` is
@@ -202,6 +204,9 @@ class BackgroundStage:
         self._register_static = self.config.registration.static_only  # this scan registers static beams only
         self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
         self.static_memory = StaticMemory(self.config.static_memory)  # static_memory.py (used when enabled)
+        #: the latest Verified's track positions (``Verified.tracked``, tentative ones only with
+        #: ``static_memory.track_tentative``); None: none known
+        self._tracked: F64 | None = None
 
     # ---- inputs
 
@@ -214,6 +219,7 @@ class BackgroundStage:
         schema.check_bounds(msg, self.params.limits)
         spans = np.asarray(msg.occluded, dtype=np.int32).reshape(-1, 2)
         self._verified = (int(msg.scan_seq), spans)
+        self._tracked = self._tracked_of(msg)
         theta = self._headings.get(int(msg.scan_seq))
         if theta is not None and self.map is not None and spans.shape[0]:
             bearings = self.map.angle_min + self.map.angle_increment * spans.astype(np.float64) + theta
@@ -222,6 +228,18 @@ class BackgroundStage:
                       else np.zeros(spans.shape[0], dtype=bool))
             self._occluded = [o for o in self._occluded if o[0] != int(msg.scan_seq)]
             self._occluded.append((int(msg.scan_seq), bearings, proved))
+
+    def _tracked_of(self, msg: schema.Verified) -> F64 | None:
+        """``Verified.tracked`` as the static memory takes it (None: absent, an old-form message)."""
+        if msg.tracked is None:
+            return None
+        xy = np.asarray(msg.tracked, dtype=np.float64).reshape(-1, 2)
+        tentative = msg.tracked_tentative
+        if not self.config.static_memory.track_tentative and tentative is not None:
+            flag = np.asarray(tentative, dtype=bool).reshape(-1)
+            if flag.shape[0] == xy.shape[0]:
+                xy = xy[~flag]
+        return xy
 
     def _frozen_mask(self, n: int, theta: float, proved: bool = False) -> NDArray[np.bool_] | None:
         """Bins of this scan (heading ``theta``) occluded by the verified targets of the last
@@ -270,6 +288,7 @@ class BackgroundStage:
         self._headings = {}
         self._recent, self._recent_motion, self._attached_range = [], [], None
         self.static_memory.clear()
+        self._tracked = None
 
     def _renumber(self, d: int) -> None:
         """The driver numbers scans anew (restart, wrap): what is kept by scan seq follows (scan_order.py)."""
@@ -299,6 +318,7 @@ class BackgroundStage:
                                 "icp_reason": "", "valid": int(scan.valid.sum())}
         reason = self._reset_reason(msg, scan.n, scan.max_range)
         beam_pose = None
+        on_structure = None  # the static memory's marks (veto "births")
         if reason:
             moving, reg, pose_sigma = self._start_map(msg, scan, odom, reason), None, np.zeros(2)
             diag["reset"] = reason
@@ -322,9 +342,12 @@ class BackgroundStage:
             beam_pose = None if skew is None else skew[1]
             if sm.enabled:  # moving beams on structure seen static lately are not
                 own = proved_frozen if sm.proved_only else frozen
-                moving, diag["static_memory"] = veto_static(self.static_memory, scan.clean, scan.bearings, new_pose,
-                                                            moving, scan.valid, own, never, pose_sigma, msg.stamp,
-                                                            self.params.classifier.clustering.break_distance_m)
+                moving, marked, diag["static_memory"] = veto_static(
+                    self.static_memory, scan.clean, scan.bearings, new_pose, moving, scan.valid, own, never,
+                    pose_sigma, msg.stamp, self.params.classifier.clustering.break_distance_m,
+                    self._tracked if sm.track_margin_m > 0.0 else None)
+                if sm.veto == "births":
+                    on_structure = marked
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose
             self._last_delta = delta
@@ -345,7 +368,7 @@ class BackgroundStage:
             ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
             angle_increment=msg.angle_increment, moving=moving, points=pts, beams=beams,
             pose=self.pose.copy(), icp_used=bool(reg and reg.icp_used), icp_fallback=bool(reg and reg.fallback),
-            diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma,
+            diagnostics={k: _plain(v) for k, v in diag.items()}, pose_sigma=pose_sigma, on_structure=on_structure,
         )
 
     def _read(self, msg: schema.Scan) -> ScanReading | None:

@@ -184,11 +184,27 @@ def moving_clusters(world: F64, moving: B, break_m: float) -> I64:
     return np.concatenate([[0], np.cumsum(step > break_m)]).astype(np.int64)
 
 
+def near_points(world: F64, valid: B, centres: F64, margin_m: float) -> B:
+    """Valid returns (n,) within ``margin_m`` of one of ``centres`` (k, 2)."""
+    near = np.zeros(world.shape[0], dtype=bool)
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    c = c[np.isfinite(c).all(axis=1)]
+    if margin_m <= 0.0 or not c.shape[0] or not valid.any():
+        return near
+    idx = np.flatnonzero(valid)
+    d2 = np.min(np.sum((world[idx][:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
+    near[idx[d2 <= margin_m * margin_m]] = True
+    return near
+
+
 def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, moving: B, valid: B,
-                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float) -> tuple[B, int]:
-    """One frame (module docstring): the moving beams (n,) without those on remembered static structure, and
-    how many were vetoed; then this scan's static returns are remembered (not the vetoed beams, not those on or
-    near verified targets, not the beams that cannot be moving: veiling points, returns attached to the robot).
+                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float,
+                tracked: F64 | None = None) -> tuple[B, B, int]:
+    """One frame (module docstring): the moving beams (n,) without those on remembered static structure
+    (``veto = "births"``: all of them), the moving beams on structure (n,) and how many they are; then this
+    scan's static returns are remembered (not the vetoed beams, not those on or near verified targets or
+    within ``track_margin_m`` of ``tracked``, the positions (k, 2) of the tracks the tracker holds, not the
+    beams that cannot be moving: veiling points, returns attached to the robot).
     With ``cluster_fraction`` > 0 the veto takes whole clusters (:func:`moving_clusters` with ``break_m``,
     the classifier's break distance): a cluster is vetoed when that fraction of its beams lie on structure and
     none is on a verified target, else none of its beams is, so that the veto does not cut a cluster in parts
@@ -204,6 +220,8 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         if valid.any():
             idx = np.flatnonzero(valid & ~verified)
             verified[idx] = memory.targets.distinct_scans(world[idx], c.verified_margin_m) > 0
+    if tracked is not None:  # the tracker's tracks, tentative ones too: a person who stands is not structure
+        verified |= near_points(world, valid, tracked, c.track_margin_m)
     moving = moving & valid
     ask = moving & ~verified
     static = np.zeros(r.shape[0], dtype=bool)
@@ -218,11 +236,11 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
             on = np.bincount(cluster, static[moving], minlength=size.size) / size
             own = np.bincount(cluster, verified[moving], minlength=size.size) > 0
             static[moving] = ((on >= c.cluster_fraction) & ~own)[cluster]
-    out = moving & ~static
-    keep = valid & ~(out if c.remember_vetoed else moving) & ~verified
+    out = moving if c.veto == "births" else moving & ~static
+    keep = valid & ~(moving & ~static if c.remember_vetoed else moving) & ~verified
     if c.moving_margin_m > 0.0:  # what eq. 4 held static beside a moving beam may be the rest of that target
         keep &= ~near_verified(world, valid, moving, c.moving_margin_m)
     if never is not None:
         keep &= ~never
     memory.remember(stamp, world[keep])
-    return out, int(static.sum())
+    return out, static, int(static.sum())

@@ -74,6 +74,21 @@ def origin_groups(origins: list[str]) -> NDArray[np.int64]:
     return np.array([index[o] for o in origins], dtype=np.int64)
 
 
+def marked_clusters(marked: NDArray[np.bool_], beams: NDArray[np.int64], offsets: NDArray[np.int64],
+                    fraction: float) -> NDArray[np.bool_]:
+    """Per cluster (q,): at least ``fraction`` (and some) of its points are on beams ``marked`` (n,)
+    (``Moving.on_structure``); a beam beyond ``marked`` is not."""
+    q = offsets.shape[0] - 1
+    if q <= 0:
+        return np.zeros(0, dtype=bool)
+    hit = np.zeros(beams.shape[0], dtype=np.float64)
+    inside = (beams >= 0) & (beams < marked.shape[0])
+    hit[inside] = marked[beams[inside]]
+    size = np.diff(offsets)
+    count = np.add.reduceat(np.append(hit, 0.0), offsets[:-1])[:q] * (size > 0)
+    return (count > 0) & (count >= fraction * np.maximum(size, 1))
+
+
 class ClassifierStage:
     def __init__(self, params: Params | None = None, robot: str = "robot") -> None:
         self.params = params or Params()
@@ -232,12 +247,16 @@ class ClassifierStage:
             old, _ = self._history.popitem(last=False)
             self._learned.discard(old)
         self._seq += 1
+        on_structure = (None if msg.on_structure is None else
+                        marked_clusters(np.asarray(msg.on_structure, dtype=bool), cs.beams, cs.offsets,
+                                        self.params.background.static_memory.cluster_fraction))
         return schema.Clusters(
             robot=self.robot, seq=self._seq, stamp=float(msg.stamp), scan_seq=int(msg.scan_seq),
             pose=np.asarray(msg.pose, dtype=float), points=cs.points, offsets=cs.offsets.astype(np.int32),
             cog=cs.cog, features=x, category=category, dominant=dominant,
             beam_span=cs.beam_span.astype(np.int32), votes=view.votes.copy(), evidence=evidence,
             pose_sigma=None if msg.pose_sigma is None else np.asarray(msg.pose_sigma, dtype=float),
+            on_structure=on_structure,
         )
 
     def on_verified(self, msg: schema.Verified) -> None:

@@ -44,6 +44,10 @@ confirmation rules):
      pipeline's (services/tracker/measurement.py): with R = σ_z² I, plus the change of the cluster's extent
      since the track's previous cluster (``tracker.measurement.sigma_dextent``: a leg that hides behind the
      other moves the centre of gravity with the person standing still).
+- **Structure** (``Clusters.on_structure``, sent only with ``background.static_memory.veto = "births"``):
+  a cluster on static structure that the background saw static in the world frame over the last scans
+  starts no tentative track, and a tentative track is not confirmed in a frame whose cluster is one
+  (:func:`off_structure`); a confirmed track keeps taking them.
 - **Re-acquisition** (``reacquire``; ``reacquire.within_s = 0`` switches it off): a confirmed track that was
   deleted (its target lost in a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from
   its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
@@ -342,6 +346,19 @@ def _rule_table(conf: ConfirmationParams) -> tuple[B1, I64, I64, F64]:
         _RULE_TABLES.clear()
     _RULE_TABLES[id(conf)] = (conf, (enabled, m, n, displacement))
     return enabled, m, n, displacement
+
+
+def off_structure(cluster: I64, on_structure: B1) -> B1:
+    """Per entry of ``cluster`` (indices of this frame's clusters): not on remembered static structure
+    (``Clusters.on_structure``, the background's static memory). A cluster on structure starts no tentative
+    track and confirms none (a depth edge or a wall end seen static a scan before, flickering "moving" from
+    a turning robot), while a confirmed track keeps taking it: a target is not cut out of its own track."""
+    cluster = np.asarray(cluster, dtype=np.int64).reshape(-1)
+    on = np.asarray(on_structure, dtype=bool).reshape(-1)
+    inside = (cluster >= 0) & (cluster < on.size)
+    out = np.ones(cluster.size, bool)
+    out[inside] = ~on[cluster[inside]]
+    return out
 
 
 def _distances(x: F64, y: F64, cols: I64) -> F64:

@@ -53,6 +53,7 @@ class Measurements:
     var: F64  # (M,) σ² per axis of each centre of gravity (measurement.cog_variance)
     pose_sigma: F64  # (2,) σ of the scan's motion estimate (m, rad); zeros when unknown
     extent: F64  # (M,) extent of each cluster (measurement.cluster_geometry; NaN when R is constant)
+    on_structure: B1  # (M,) on remembered static structure (Clusters.on_structure): starts and confirms no track
 
 
 @dataclass
@@ -159,7 +160,9 @@ class TrackerStage:
         laser = np.asarray(msg.pose, dtype=float).reshape(3)
         sigma = np.where(np.isfinite(sigma), sigma, 0.0)
         var, extent = self.cog_variance(msg, cog, laser, sigma)
-        return Measurements(z, keep, cat, ev, n, laser, var[keep], sigma, extent[keep])
+        on_all = np.asarray(msg.on_structure if msg.on_structure is not None else (), dtype=bool).reshape(-1)
+        on = on_all[keep] if on_all.size == n else np.zeros(z.shape[0], bool)
+        return Measurements(z, keep, cat, ev, n, laser, var[keep], sigma, extent[keep], on)
 
     def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64, pose_sigma: F64) -> tuple[F64, F64]:
         """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py) and its extent,
@@ -320,6 +323,7 @@ class TrackerStage:
                                 meas.extent[best] if M else None)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
         new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
+        new &= management.off_structure(best, meas.on_structure)
         resumed = new & (near >= 0)
         if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
             idx = np.flatnonzero(resumed)
@@ -382,6 +386,7 @@ class TrackerStage:
         mc, z = self.config.management, meas.z
         assigned = assoc.beta[:, 1:].sum(axis=0) if assoc.beta.shape[0] else np.zeros(z.shape[0])
         new_idx = management.initiation_candidates(z, assigned, xbar[:, [models.IX, models.IY]], mc)
+        new_idx = new_idx[management.off_structure(new_idx, meas.on_structure)]
         room = max(mc.max_tracks - self.tracks.count, 0)
         if new_idx.size > room:
             self._stats["initiation_refused"] += int(new_idx.size - room)
@@ -400,6 +405,17 @@ class TrackerStage:
             xbar, Pbar = np.concatenate([xbar, born.x[:, 0]]), np.concatenate([Pbar, born.P[:, 0]])  # modes equal
         return xbar, Pbar
 
+    def tracked(self, xbar: F64) -> tuple[F64, B1]:
+        """``Verified.tracked``: the position of every track held after this frame, then of the confirmed
+        tracks lost lately (as many as fit in ``limits.max_tracks``), and which of them are tentative."""
+        held = xbar[:, [models.IX, models.IY]].reshape(-1, 2)
+        room = max(self.params.limits.max_tracks - held.shape[0], 0)
+        lost = self._lost.xy[-room:] if room else np.zeros((0, 2))
+        xy = np.concatenate([held[: self.params.limits.max_tracks], lost]).astype(np.float64)
+        tentative = np.concatenate([~self.tracks.confirmed[: self.params.limits.max_tracks],
+                                    np.zeros(lost.shape[0], bool)])
+        return xy, tentative
+
     def _messages(self, msg: schema.Clusters, stamp: float, xbar: F64, Pbar: F64, rms: float, nis: float,
                   nis_lower: float, nis_upper: float,
                   verified: tuple[NDArray[np.int32], NDArray[np.int32], I64, NDArray[np.float32]]
@@ -415,7 +431,8 @@ class TrackerStage:
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
+        tracked, tentative = self.tracked(xbar)
         verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=stamp, scan_seq=msg.scan_seq,
                                        clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32),
-                                       travelled=travel)
+                                       travelled=travel, tracked=tracked, tracked_tentative=tentative)
         return tracks_msg, verified_msg
