@@ -6,16 +6,22 @@ from __future__ import annotations
 
 import functools
 import math
+import queue
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from common import schema
 from common.config import Params, ParamsError, StaticMemoryParams
 from services.background.static_memory import StaticMemory, cell_keys, veto_static
+from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
 from services.eval.sources import open_source
+from services.tracker.pipeline import TrackerStage
 from tests.conftest import recording_steps
 
 ON = ("background.static_memory.enabled=true",)
@@ -25,11 +31,11 @@ FRAMES = 300
 CONFIRMED_BEFORE, CONFIRMED_AFTER = 5, 2  # measured: 5 -> 2, moving beams a scan 12.59 -> 9.92
 
 
-def _memory(**kw: float) -> StaticMemory:
+def _memory(**kw: float | str) -> StaticMemory:
     """A memory that judges each beam by itself (the cluster veto, the moving margin and the verified hold off
     unless asked for)."""
-    base: dict[str, float] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
-    return StaticMemory(StaticMemoryParams(enabled=True, **(base | kw)))
+    base: dict[str, float | str] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
+    return StaticMemory(StaticMemoryParams.model_validate({"enabled": True} | base | kw))
 
 
 def test_a_place_counts_the_distinct_scans_that_hit_it_not_their_points() -> None:
@@ -183,6 +189,47 @@ def test_where_a_verified_target_was_lately_is_neither_remembered_nor_vetoed() -
         assert vetoed == vetoes and bool(out[20]) == (vetoes == 0)
 
 
+def test_with_the_birth_veto_a_beam_on_structure_stays_moving_and_is_marked() -> None:
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.array([1.0, -2.0, 0.3])
+    mem = _memory(veto="births")
+    for k in range(2):  # a wall end seen static in two scans
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+    moving = np.zeros(n, bool)
+    moving[[5, 6]] = True
+    out, marked, count = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    assert out.tolist() == moving.tolist()  # the beams a confirmed track may take stay moving
+    assert count == 2 and np.flatnonzero(marked).tolist() == [5, 6]
+    assert mem.points == 3 * n - 2  # the marked beams are not remembered: a mark never feeds itself
+
+
+def test_the_returns_of_the_trackers_tracks_are_neither_remembered_nor_marked() -> None:
+    """A person who stands (or walks with the robot), tracked but never verified: eq. 4 holds their returns
+    static; within ``track_margin_m`` of a track the tracker holds (Verified.tracked) they are not
+    structure."""
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.zeros(3)
+    person = np.array([[3.0, 0.0]])  # beam 20 at 3 m (bearing 0)
+    mem = _memory(veto="births", track_margin_m=0.05)
+    for k in range(3):
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP, tracked=person)
+    # beams 19–21 lie within 5 cm of the track (2.6 cm apart at 3 m): never remembered
+    assert mem.points == 3 * (n - 3)
+    moving = np.zeros(n, bool)
+    moving[[5, 19, 20]] = True
+    out, marked, _ = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.3, GAP,
+                                 tracked=person)
+    assert out.tolist() == moving.tolist() and np.flatnonzero(marked).tolist() == [5]
+    # without the tracker's word the person is structure, like any wall
+    mem = _memory(veto="births", track_margin_m=0.05)
+    for k in range(3):
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+    _, marked, _ = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.3, GAP)
+    assert np.flatnonzero(marked).tolist() == [5, 19, 20]
+
+
 def test_the_radius_cannot_exceed_the_grid_cell() -> None:
     with pytest.raises(ParamsError, match="radius_m"):
         Params().with_overrides({"background.static_memory.radius_m": 0.2})
@@ -277,3 +324,145 @@ def test_a_person_walking_past_posts_and_walls_stays_moving_and_tracked(tmp_path
     assert vetoed >= 40  # the memory is at work in this scene (the posts and walls a turning robot sees)
     assert m_on >= 0.9 and m_on >= m_off - 0.01
     assert t_on >= 0.45 and t_on >= t_off - 0.02
+
+
+# ---- the tracker's side: no birth nor confirmation on structure, and the extended feedback
+
+RATE_DT = 0.08
+
+
+def _clusters(k: int, cog: np.ndarray, on_structure: list[bool] | None) -> schema.Clusters:
+    z = np.asarray(cog, dtype=float).reshape(-1, 2)
+    q = z.shape[0]
+    return schema.Clusters(
+        robot="t", seq=k, stamp=k * RATE_DT, scan_seq=k, pose=np.zeros(3), points=z.copy(),
+        offsets=np.arange(q + 1, dtype=np.int32), cog=z, features=np.zeros((q, 14)),
+        category=np.full(q, -1, np.int32), dominant=np.zeros(q, bool),
+        beam_span=np.tile(np.array([[100, 110]], np.int32), (q, 1)), votes=np.zeros(0),
+        on_structure=None if on_structure is None else np.asarray(on_structure, dtype=bool))
+
+
+def _walk(marks: Callable[[int], bool | None], frames: int = 40) -> tuple[int | None, int]:
+    """A target walking at 1 m/s, 2 m from the laser, its cluster marked on structure in the frames
+    ``marks`` says (None: the message carries no marks): the frame it is confirmed in (None: never) and how
+    many tracks were started."""
+    stage = TrackerStage()
+    rng = np.random.default_rng(4)
+    confirmed_at = None
+    for k in range(frames):
+        z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5]) + rng.normal(0.0, 0.03, 2)
+        mark = marks(k)
+        out = stage.on_clusters(_clusters(k, z, None if mark is None else [mark]))
+        assert out is not None
+        if confirmed_at is None and out[0].confirmed.any():
+            confirmed_at = k
+    return confirmed_at, int(stage.stats["initiated"])
+
+
+def test_a_tentative_track_on_remembered_structure_is_not_confirmed_and_none_is_born_there() -> None:
+    free, born = _walk(lambda k: None)
+    assert free is not None and free <= 10 and born == 1  # the plain walker: confirmed within 10 frames
+    assert _walk(lambda k: False) == (free, 1)  # marks that say "not on structure" change nothing
+    # born off structure, then on a remembered wall end in every frame: tentative for good
+    on_wall, born = _walk(lambda k: k > 0)
+    assert on_wall is None and born == 1
+    # on structure from the first frame: no track is started at all
+    assert _walk(lambda k: True) == (None, 0)
+    # a confirmed track keeps taking clusters on structure: the target is not cut out of its own track
+    stage = TrackerStage()
+    for k in range(40):
+        z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5])
+        tracks, verified = stage.on_clusters(_clusters(k, z, [k > 20]))  # type: ignore[misc]
+    assert tracks.confirmed.tolist() == [True] and verified.clusters.tolist() == [0]
+
+
+def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes() -> None:
+    stage = TrackerStage()
+    for k in range(15):  # a walker (confirmed) and a static object (tentative)
+        z = np.array([[2.0 + 1.0 * k * RATE_DT, 0.5], [0.0, -3.0]])
+        tracks, verified = stage.on_clusters(_clusters(k, z, [False, False]))  # type: ignore[misc]
+    assert tracks.confirmed.tolist() == [True, False]
+    back = schema.decode(schema.encode(verified), schema.Verified)
+    assert back.tracked is not None and back.tracked_tentative is not None
+    np.testing.assert_allclose(back.tracked, tracks.state[:, [0, 2]])  # every track held, tentative ones too
+    assert back.tracked_tentative.tolist() == [False, True]
+    # the marks of the background and of the classifier
+    moving = schema.Moving(robot="t", seq=0, stamp=0.0, scan_seq=0, ranges=np.ones(4, np.float32), angle_min=0.0,
+                           angle_increment=0.01, moving=np.array([1, 1, 0, 1], bool), points=np.zeros((3, 2)),
+                           beams=np.array([0, 1, 3], np.int32), pose=np.zeros(3),
+                           on_structure=np.array([1, 0, 0, 0], bool))
+    m = schema.decode(schema.encode(moving), schema.Moving)
+    assert m.on_structure is not None and m.on_structure.tolist() == [True, False, False, False]
+    c = schema.decode(schema.encode(_clusters(0, np.zeros((2, 2)), [True, False])), schema.Clusters)
+    assert c.on_structure is not None and c.on_structure.tolist() == [True, False]
+    # the old form (no track positions, no marks) decodes with None, and the stages take it
+    old = schema.Verified(robot="t", seq=1, stamp=0.0, scan_seq=0, clusters=np.zeros(0, np.int32),
+                          track_ids=np.zeros(0, np.int32), occluded=np.zeros((0, 2), np.int32))
+    old_back = schema.decode(schema.encode(old), schema.Verified)
+    assert old_back.tracked is None and old_back.tracked_tentative is None
+    chain = Chain("t", Params().with_overrides({"background.static_memory.enabled": True,
+                                                "background.static_memory.veto": "births",
+                                                "background.static_memory.track_margin_m": 0.5}))
+    chain.background.on_verified(old_back)
+    assert chain.background._tracked is None
+    chain.background.on_verified(back)
+    assert chain.background._tracked is not None and chain.background._tracked.shape == (2, 2)
+    # a tentative flag that does not fit its positions is a bad message, refused with the field named
+    verified.tracked_tentative = np.zeros(3, bool)
+    with pytest.raises(schema.SchemaError, match="tracked"):
+        schema.encode(verified)
+
+
+def test_the_classifier_marks_a_cluster_when_that_fraction_of_its_points_is_marked() -> None:
+    marked = np.array([1, 1, 0, 0, 1, 0, 0, 0], bool)
+    beams = np.array([0, 1, 2, 3, 4, 5, 6], np.int64)
+    offsets = np.array([0, 2, 4, 7, 7], np.int64)  # four clusters, the last one empty
+    assert marked_clusters(marked, beams, offsets, 0.5).tolist() == [True, False, False, False]
+    assert marked_clusters(marked, beams, offsets, 0.3).tolist() == [True, False, True, False]
+
+
+def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_one(router, zenoh_client) -> None:
+    """``artrack background`` on a real router, the memory on with the birth veto and the tracks' margin: an
+    old-form Verified (no track positions), a new one and a payload that is no message; every scan still gives
+    its Moving, with the marks."""
+    fleet, robot = "smtest", "r1"
+    n, inc = 361, math.pi / 360
+
+    def key(node: str, topic: str) -> str:
+        return f"{fleet}/{robot}/{node}/{topic}"
+
+    proc = router.start("background-sm", "background", "--robot", robot, "--fleet", fleet,
+                        "--set", "background.static_memory.enabled=true",
+                        "--set", "background.static_memory.veto=births",
+                        "--set", "background.static_memory.track_margin_m=0.5")
+    got: queue.Queue[schema.Moving] = queue.Queue()
+    sub = zenoh_client.declare_subscriber(key("background", "moving"),
+                                          lambda s: got.put(schema.decode(s.payload.to_bytes(), schema.Moving)))
+    ready: queue.Queue[bool] = queue.Queue()
+    stats = zenoh_client.declare_subscriber(key("background", "stats"), lambda s: ready.put(True))
+    ready.get(timeout=20.0)
+    stats.undeclare()
+    time.sleep(0.3)
+    pub_scan = zenoh_client.declare_publisher(key("driver", "scan"))
+    pub_ver = zenoh_client.declare_publisher(key("tracker", "verified"))
+    empty = {"clusters": np.zeros(0, np.int32), "track_ids": np.zeros(0, np.int32),
+             "occluded": np.zeros((0, 2), np.int32)}
+    feedback = [
+        schema.encode(schema.Verified(robot=robot, seq=0, stamp=0.0, scan_seq=0, **empty)),  # old form
+        b"\x92\x01not a message",
+        schema.encode(schema.Verified(robot=robot, seq=2, stamp=0.16, scan_seq=2, tracked=np.array([[2.0, 0.0]]),
+                                      tracked_tentative=np.array([True]), **empty)),
+    ]
+    ranges = np.full(n, 6.0, dtype=np.float32)
+    for k in range(4):
+        pub_scan.put(schema.encode(schema.Scan(robot=robot, seq=k, stamp=k * 0.08, ranges=ranges,
+                                               angle_min=-math.pi / 2, angle_increment=inc, range_max=9.6)))
+        m = got.get(timeout=10.0)
+        assert m.scan_seq == k
+        if k:  # the map's first scan is its reset: the memory starts on the second
+            assert m.on_structure is not None and m.on_structure.shape == (n,) and not m.on_structure.any()
+        if k < len(feedback):
+            pub_ver.put(feedback[k])
+            time.sleep(0.2)
+    assert proc.poll() is None
+    sub.undeclare()
