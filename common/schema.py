@@ -260,8 +260,15 @@ class Verified(Message):
     #: ``limits.max_tracks``): the background's memory of static structure keeps their returns out
     #: (static_memory.py); absent: none known
     tracked: np.ndarray | None = array("<f8", ("k", 2), optional=True, bound=("max_tracks", None))
-    #: per ``tracked`` entry, whether it is a tentative track (absent with ``tracked``)
-    tracked_tentative: np.ndarray | None = array("|b1", ("k",), optional=True)
+    #: per ``tracked`` entry, what the tracker knows of it: TRACK_TENTATIVE … TRACK_LOST (below; absent with
+    #: ``tracked``: every entry TRACK_TENTATIVE)
+    tracked_kind: np.ndarray | None = array("|i1", ("k",), optional=True)
+
+
+#: ``Verified.tracked_kind``: a tentative track; a tentative one born near a confirmed track lost lately (it
+#: may resume it); a confirmed track; a confirmed one that proved it moves (travelled
+#: ``tracker.management.reacquire.min_travel_m``, or resumed a lost track that had); a confirmed track lost lately
+TRACK_TENTATIVE, TRACK_RESUMING, TRACK_CONFIRMED, TRACK_PROVED, TRACK_LOST = 0, 1, 2, 3, 4
 
 
 @dataclass

@@ -383,9 +383,9 @@ def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes
         tracks, verified = stage.on_clusters(_clusters(k, z, [False, False]))  # type: ignore[misc]
     assert tracks.confirmed.tolist() == [True, False]
     back = schema.decode(schema.encode(verified), schema.Verified)
-    assert back.tracked is not None and back.tracked_tentative is not None
+    assert back.tracked is not None and back.tracked_kind is not None
     np.testing.assert_allclose(back.tracked, tracks.state[:, [0, 2]])  # every track held, tentative ones too
-    assert back.tracked_tentative.tolist() == [False, True]
+    assert back.tracked_kind.tolist() == [schema.TRACK_PROVED, schema.TRACK_TENTATIVE]  # it travelled 1.1 m
     # the marks of the background and of the classifier
     moving = schema.Moving(robot="t", seq=0, stamp=0.0, scan_seq=0, ranges=np.ones(4, np.float32), angle_min=0.0,
                            angle_increment=0.01, moving=np.array([1, 1, 0, 1], bool), points=np.zeros((3, 2)),
@@ -399,7 +399,7 @@ def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes
     old = schema.Verified(robot="t", seq=1, stamp=0.0, scan_seq=0, clusters=np.zeros(0, np.int32),
                           track_ids=np.zeros(0, np.int32), occluded=np.zeros((0, 2), np.int32))
     old_back = schema.decode(schema.encode(old), schema.Verified)
-    assert old_back.tracked is None and old_back.tracked_tentative is None
+    assert old_back.tracked is None and old_back.tracked_kind is None
     chain = Chain("t", Params().with_overrides({"background.static_memory.enabled": True,
                                                 "background.static_memory.veto": "births",
                                                 "background.static_memory.track_margin_m": 0.5}))
@@ -408,7 +408,7 @@ def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes
     chain.background.on_verified(back)
     assert chain.background._tracked is not None and chain.background._tracked.shape == (2, 2)
     # a tentative flag that does not fit its positions is a bad message, refused with the field named
-    verified.tracked_tentative = np.zeros(3, bool)
+    verified.tracked_kind = np.zeros(3, np.int8)
     with pytest.raises(schema.SchemaError, match="tracked"):
         schema.encode(verified)
 
@@ -451,7 +451,7 @@ def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_on
         schema.encode(schema.Verified(robot=robot, seq=0, stamp=0.0, scan_seq=0, **empty)),  # old form
         b"\x92\x01not a message",
         schema.encode(schema.Verified(robot=robot, seq=2, stamp=0.16, scan_seq=2, tracked=np.array([[2.0, 0.0]]),
-                                      tracked_tentative=np.array([True]), **empty)),
+                                      tracked_kind=np.array([schema.TRACK_TENTATIVE], np.int8), **empty)),
     ]
     ranges = np.full(n, 6.0, dtype=np.float32)
     for k in range(4):

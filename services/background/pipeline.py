@@ -230,16 +230,17 @@ class BackgroundStage:
             self._occluded.append((int(msg.scan_seq), bearings, proved))
 
     def _tracked_of(self, msg: schema.Verified) -> F64 | None:
-        """``Verified.tracked`` as the static memory takes it (None: absent, an old-form message)."""
+        """``Verified.tracked`` as the static memory takes it, the kinds that ``static_memory.track_tentative``
+        and ``.track_unproved`` leave out dropped (None: absent, an old-form message)."""
         if msg.tracked is None:
             return None
+        sm = self.config.static_memory
         xy = np.asarray(msg.tracked, dtype=np.float64).reshape(-1, 2)
-        tentative = msg.tracked_tentative
-        if not self.config.static_memory.track_tentative and tentative is not None:
-            flag = np.asarray(tentative, dtype=bool).reshape(-1)
-            if flag.shape[0] == xy.shape[0]:
-                xy = xy[~flag]
-        return xy
+        kind = (np.full(xy.shape[0], schema.TRACK_TENTATIVE, np.int8) if msg.tracked_kind is None
+                else np.asarray(msg.tracked_kind, dtype=np.int8).reshape(-1))
+        left_out = [k for k, keep in ((schema.TRACK_TENTATIVE, sm.track_tentative),
+                                      (schema.TRACK_CONFIRMED, sm.track_unproved)) if not keep]
+        return xy[~np.isin(kind, left_out)] if kind.shape[0] == xy.shape[0] else xy
 
     def _frozen_mask(self, n: int, theta: float, proved: bool = False) -> NDArray[np.bool_] | None:
         """Bins of this scan (heading ``theta``) occluded by the verified targets of the last

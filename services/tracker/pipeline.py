@@ -82,6 +82,7 @@ class TrackerStage:
         self.tracks = management.empty_table(imm.N_MODES, self.config.management.confirmation.window)
         self._next_id = 1
         self._lost = management.LostTracks.empty()  # confirmed tracks deleted recently (re-acquisition)
+        self._resumed: set[int] = set()  # ids of held tracks that resumed a lost one (Verified.tracked_kind)
         #: ids below this may be issued (None: any; the service sets it to what its state file reserved)
         self.id_stop: int | None = None
         self._last_stamp: float | None = None
@@ -337,6 +338,7 @@ class TrackerStage:
             gone = np.isin(np.arange(self._lost.ids.size), near[resumed])
             self._lost = self._lost.select(~gone)
             self._stats["resumed"] += int(resumed.sum())
+            self._resumed |= set(table.ids[resumed].tolist())
         table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
         if mc.reacquire.within_s > 0.0:
@@ -405,16 +407,21 @@ class TrackerStage:
             xbar, Pbar = np.concatenate([xbar, born.x[:, 0]]), np.concatenate([Pbar, born.P[:, 0]])  # modes equal
         return xbar, Pbar
 
-    def tracked(self, xbar: F64) -> tuple[F64, B1]:
+    def tracked(self, xbar: F64, stamp: float) -> tuple[F64, NDArray[np.int8]]:
         """``Verified.tracked``: the position of every track held after this frame, then of the confirmed
-        tracks lost lately (as many as fit in ``limits.max_tracks``), and which of them are tentative."""
-        held = xbar[:, [models.IX, models.IY]].reshape(-1, 2)
-        room = max(self.params.limits.max_tracks - held.shape[0], 0)
+        tracks lost lately (as many as fit in ``limits.max_tracks``), and what is known of each
+        (``Verified.tracked_kind``)."""
+        table, mc, cap = self.tracks, self.config.management, self.params.limits.max_tracks
+        self._resumed &= set(table.ids.tolist())
+        proved = (management.travelled(table) >= mc.reacquire.min_travel_m) | np.isin(table.ids, list(self._resumed))
+        resuming = management.lost_track_nearby(table, self._lost, stamp, mc) >= 0
+        kind = np.where(table.confirmed, np.where(proved, schema.TRACK_PROVED, schema.TRACK_CONFIRMED),
+                        np.where(resuming, schema.TRACK_RESUMING, schema.TRACK_TENTATIVE))[:cap]
+        held = xbar[:cap, [models.IX, models.IY]].reshape(-1, 2)
+        room = max(cap - held.shape[0], 0)
         lost = self._lost.xy[-room:] if room else np.zeros((0, 2))
-        xy = np.concatenate([held[: self.params.limits.max_tracks], lost]).astype(np.float64)
-        tentative = np.concatenate([~self.tracks.confirmed[: self.params.limits.max_tracks],
-                                    np.zeros(lost.shape[0], bool)])
-        return xy, tentative
+        xy = np.concatenate([held, lost]).astype(np.float64)
+        return xy, np.concatenate([kind, np.full(lost.shape[0], schema.TRACK_LOST)]).astype(np.int8)
 
     def _messages(self, msg: schema.Clusters, stamp: float, xbar: F64, Pbar: F64, rms: float, nis: float,
                   nis_lower: float, nis_upper: float,
@@ -431,8 +438,8 @@ class TrackerStage:
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
-        tracked, tentative = self.tracked(xbar)
+        tracked, kind = self.tracked(xbar, stamp)
         verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=stamp, scan_seq=msg.scan_seq,
                                        clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32),
-                                       travelled=travel, tracked=tracked, tracked_tentative=tentative)
+                                       travelled=travel, tracked=tracked, tracked_kind=kind)
         return tracks_msg, verified_msg
