@@ -378,10 +378,11 @@ class StaticMemoryParams(_Table):
     track_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a track the tracker holds "
                                                                 "or lost lately (Verified.tracked) are neither "
                                                                 "remembered nor vetoed (0 = off)")
-    track_tentative: bool = Field(True, description="... tentative tracks count too (False: only those born near "
-                                                    "a track lost lately, Verified.tracked_kind)")
-    track_unproved: bool = Field(True, description="... confirmed tracks that have not travelled tracker."
-                                                   "management.reacquire.min_travel_m count too")
+    track_min_travel_m: float = Field(0.0, ge=0, le=1000, description="... of the tentative tracks and the "
+                                                                      "confirmed ones that did not travel tracker."
+                                                                      "management.reacquire.min_travel_m, only "
+                                                                      "those that travelled this far (0: all; "
+                                                                      "Verified.tracked_kind, .tracked_travelled)")
 
     @model_validator(mode="after")
     def _radius_fits(self) -> StaticMemoryParams:

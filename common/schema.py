@@ -263,6 +263,9 @@ class Verified(Message):
     #: per ``tracked`` entry, what the tracker knows of it: TRACK_TENTATIVE … TRACK_LOST (below; absent with
     #: ``tracked``: every entry TRACK_TENTATIVE)
     tracked_kind: np.ndarray | None = array("|i1", ("k",), optional=True)
+    #: per ``tracked`` entry, how far that track travelled from its birth cluster (m; management.travelled; a
+    #: lost track: NaN); absent with ``tracked``
+    tracked_travelled: np.ndarray | None = array("<f4", ("k",), optional=True)
 
 
 #: ``Verified.tracked_kind``: a tentative track; a tentative one born near a confirmed track lost lately (it

@@ -386,6 +386,8 @@ def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes
     assert back.tracked is not None and back.tracked_kind is not None
     np.testing.assert_allclose(back.tracked, tracks.state[:, [0, 2]])  # every track held, tentative ones too
     assert back.tracked_kind.tolist() == [schema.TRACK_PROVED, schema.TRACK_TENTATIVE]  # it travelled 1.1 m
+    assert back.tracked_travelled is not None
+    np.testing.assert_allclose(back.tracked_travelled, [14 * RATE_DT, 0.0], atol=1e-6)
     # the marks of the background and of the classifier
     moving = schema.Moving(robot="t", seq=0, stamp=0.0, scan_seq=0, ranges=np.ones(4, np.float32), angle_min=0.0,
                            angle_increment=0.01, moving=np.array([1, 1, 0, 1], bool), points=np.zeros((3, 2)),
@@ -466,3 +468,72 @@ def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_on
             time.sleep(0.2)
     assert proc.poll() is None
     sub.undeclare()
+
+
+STAND_THEN_WALK = """
+name = "stand_then_walk"
+duration_s = 30.0
+seed = 5
+
+[world]
+# a 4 m wide corridor with two wall stubs and a box; the person stands 0.6 m before the left wall, then walks
+# slowly along it
+walls = [[-1.0, -2.0, 14.0, -2.0], [-1.0, 2.0, 14.0, 2.0], [-1.0, -2.0, -1.0, 2.0], [14.0, -2.0, 14.0, 2.0],
+         [5.0, 2.0, 5.0, 1.2], [9.0, -2.0, 9.0, -1.2]]
+boxes = [[7.0, 1.6, 0.3, 0.3, 0.0]]
+
+[observer]
+start = [0.0, 0.0, 0.0]
+waypoints = [[1.5, 0.3], [3.0, -0.3], [4.0, 0.0]]
+max_speed_mps = 0.15
+max_turn_dps = 15.0
+odom_noise = [0.02, 0.01]
+
+[[targets]]
+kind = "person"
+waypoints = [[3.0, 1.4], [12.5, 1.4], [3.0, 1.4]]
+dwell_s = [8.0, 0.0, 0.0]
+speed_mps = 0.2
+loop = true
+"""
+#: the memory's variant B (docs/evaluation.md): the cluster veto on verified targets that travelled only
+VARIANT_B = ON + ("background.static_memory.moving_margin_m=0", "background.static_memory.verified_hold_s=0")
+#: ... with the returns of the tracker's tracks that travelled 0.3 m, and of those resuming a lost one, the proved
+#: and the lost ones kept out
+TRACKS_OUT = VARIANT_B + ("background.static_memory.track_margin_m=0.5",
+                          "background.static_memory.track_min_travel_m=0.3")
+
+
+def _tracked_while_walking(path: Path, sets: tuple[str, ...], stands_s: float) -> float:
+    """The fraction of the frames after the person starts walking (and is seen on ≥ 3 beams) with a confirmed
+    track within 0.5 m of them."""
+    src = open_source(str(path), robot="t")
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    t0, seen, tracked = None, 0, 0
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        t0 = float(f.scan.stamp) if t0 is None else t0
+        if out is None or f.beam_hit is None or f.targets is None or float(f.scan.stamp) - t0 < stands_s:
+            continue
+        if int((np.asarray(f.beam_hit) > 0).sum()) < 3:
+            continue
+        seen += 1
+        state, confirmed = np.asarray(out.tracks.state), np.asarray(out.tracks.confirmed, bool)
+        x, y = f.targets.xy[0]
+        tracked += bool(confirmed.any() and np.min(np.hypot(state[confirmed, 0] - x, state[confirmed, 2] - y)) < 0.5)
+    return tracked / max(seen, 1)
+
+
+def test_a_person_who_stood_before_a_wall_then_walks_slowly_is_still_tracked(tmp_path: Path) -> None:
+    """Standing, the person is held static by eq. 4 and remembered; walking at 0.2 m/s their moving beams stay
+    near what was remembered of them a scan before. With only verified targets kept out (variant B) their
+    track is lost and they are vetoed out of the next; with the tracker's tracks kept out they are tracked as
+    with the memory off."""
+    path = tmp_path / "stand_then_walk.toml"
+    path.write_text(STAND_THEN_WALK)
+    off = _tracked_while_walking(path, OFF, 8.0)
+    b = _tracked_while_walking(path, VARIANT_B, 8.0)
+    out = _tracked_while_walking(path, TRACKS_OUT, 8.0)
+    print(f"stood, then walks: frames tracked off {off:.3f}, variant B {b:.3f}, the tracks kept out {out:.3f}")
+    assert b <= off - 0.2  # the failure this guards against
+    assert out >= off - 0.05

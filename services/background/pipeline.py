@@ -230,17 +230,20 @@ class BackgroundStage:
             self._occluded.append((int(msg.scan_seq), bearings, proved))
 
     def _tracked_of(self, msg: schema.Verified) -> F64 | None:
-        """``Verified.tracked`` as the static memory takes it, the kinds that ``static_memory.track_tentative``
-        and ``.track_unproved`` leave out dropped (None: absent, an old-form message)."""
+        """``Verified.tracked`` as the static memory takes it: the tracks resuming a lost one, the proved and
+        the lost ones, and the others once they travelled ``static_memory.track_min_travel_m`` (None: absent,
+        an old-form message)."""
         if msg.tracked is None:
             return None
-        sm = self.config.static_memory
         xy = np.asarray(msg.tracked, dtype=np.float64).reshape(-1, 2)
-        kind = (np.full(xy.shape[0], schema.TRACK_TENTATIVE, np.int8) if msg.tracked_kind is None
-                else np.asarray(msg.tracked_kind, dtype=np.int8).reshape(-1))
-        left_out = [k for k, keep in ((schema.TRACK_TENTATIVE, sm.track_tentative),
-                                      (schema.TRACK_CONFIRMED, sm.track_unproved)) if not keep]
-        return xy[~np.isin(kind, left_out)] if kind.shape[0] == xy.shape[0] else xy
+        k = xy.shape[0]
+        kind = np.asarray(msg.tracked_kind if msg.tracked_kind is not None else (), dtype=np.int8).reshape(-1)
+        travel = np.asarray(msg.tracked_travelled if msg.tracked_travelled is not None else (),
+                            dtype=np.float64).reshape(-1)
+        kind = kind if kind.shape[0] == k else np.full(k, schema.TRACK_TENTATIVE, np.int8)
+        travel = travel if travel.shape[0] == k else np.zeros(k)
+        surely = np.isin(kind, (schema.TRACK_RESUMING, schema.TRACK_PROVED, schema.TRACK_LOST))
+        return xy[surely | (travel >= self.config.static_memory.track_min_travel_m)]
 
     def _frozen_mask(self, n: int, theta: float, proved: bool = False) -> NDArray[np.bool_] | None:
         """Bins of this scan (heading ``theta``) occluded by the verified targets of the last

@@ -407,13 +407,14 @@ class TrackerStage:
             xbar, Pbar = np.concatenate([xbar, born.x[:, 0]]), np.concatenate([Pbar, born.P[:, 0]])  # modes equal
         return xbar, Pbar
 
-    def tracked(self, xbar: F64, stamp: float) -> tuple[F64, NDArray[np.int8]]:
+    def tracked(self, xbar: F64, stamp: float) -> tuple[F64, NDArray[np.int8], NDArray[np.float32]]:
         """``Verified.tracked``: the position of every track held after this frame, then of the confirmed
         tracks lost lately (as many as fit in ``limits.max_tracks``), and what is known of each
-        (``Verified.tracked_kind``)."""
+        (``Verified.tracked_kind``, ``.tracked_travelled``)."""
         table, mc, cap = self.tracks, self.config.management, self.params.limits.max_tracks
         self._resumed &= set(table.ids.tolist())
-        proved = (management.travelled(table) >= mc.reacquire.min_travel_m) | np.isin(table.ids, list(self._resumed))
+        travel = management.travelled(table)
+        proved = (travel >= mc.reacquire.min_travel_m) | np.isin(table.ids, list(self._resumed))
         resuming = management.lost_track_nearby(table, self._lost, stamp, mc) >= 0
         kind = np.where(table.confirmed, np.where(proved, schema.TRACK_PROVED, schema.TRACK_CONFIRMED),
                         np.where(resuming, schema.TRACK_RESUMING, schema.TRACK_TENTATIVE))[:cap]
@@ -421,7 +422,8 @@ class TrackerStage:
         room = max(cap - held.shape[0], 0)
         lost = self._lost.xy[-room:] if room else np.zeros((0, 2))
         xy = np.concatenate([held, lost]).astype(np.float64)
-        return xy, np.concatenate([kind, np.full(lost.shape[0], schema.TRACK_LOST)]).astype(np.int8)
+        return (xy, np.concatenate([kind, np.full(lost.shape[0], schema.TRACK_LOST)]).astype(np.int8),
+                np.concatenate([travel[:cap], np.full(lost.shape[0], np.nan)]).astype(np.float32))
 
     def _messages(self, msg: schema.Clusters, stamp: float, xbar: F64, Pbar: F64, rms: float, nis: float,
                   nis_lower: float, nis_upper: float,
@@ -438,8 +440,9 @@ class TrackerStage:
             pose=np.asarray(msg.pose, dtype=float), ids=table.ids.astype(np.int32), state=xbar, cov=Pbar,
             mu=table.mu.copy(), category=management.frequent_category(table.categories).astype(np.int32),
             confirmed=table.confirmed.copy(), rms=rms, nis=nis, nis_lower=nis_lower, nis_upper=nis_upper)
-        tracked, kind = self.tracked(xbar, stamp)
+        tracked, kind, tracked_travel = self.tracked(xbar, stamp)
         verified_msg = schema.Verified(robot=msg.robot, seq=seq, stamp=stamp, scan_seq=msg.scan_seq,
                                        clusters=clusters, track_ids=ids, occluded=occ.astype(np.int32),
-                                       travelled=travel, tracked=tracked, tracked_kind=kind)
+                                       travelled=travel, tracked=tracked, tracked_kind=kind,
+                                       tracked_travelled=tracked_travel)
         return tracks_msg, verified_msg
