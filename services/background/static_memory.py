@@ -20,6 +20,13 @@ What a target must not lose to it:
   ``background.verified.free_range_min_travel_m`` (``Verified.travelled``): a false track confirmed on a
   depth edge hops within its extent, and when every verified target is kept out, such a track holds its own
   place out of the memory, keeps its bins frozen and the completion of its surface (surfaces.py) going;
+- a person the tracker holds, verified or not: a person who stands, or walks with the robot, is held static
+  by eq. 4, and the memory would take them for structure and, once their track is lost, veto their few
+  moving beams. With ``track_margin_m`` the returns within that of a track the tracker holds or lost lately
+  (``Verified.tracked``, the tracker's feedback) are neither remembered nor vetoed: the tracks resuming a
+  lost one, the proved and the lost ones always, the others (tentative, confirmed without travel) once
+  they travelled ``track_min_travel_m`` (a tentative track on a depth edge hops within its extent, and
+  kept out it would hold its own place out of the memory);
 - a person who stood, then walks: what the background absorbed of them is remembered for at most
   ``scans`` / ``window_s``, and a leg leaves a radius of a few centimetres within a step;
 - a person walking along a wall, or a leg passing a chair leg: only beams within r (a few centimetres) of
@@ -29,6 +36,12 @@ What a target must not lose to it:
   motion (the confirmation against pose error is passed by exactly that). With ``cluster_fraction`` the veto
   takes the clusters the classifier will make (the moving beams in beam order, broken at
   ``classifier.clustering.break_distance_m``) whole or not at all.
+
+Where the decision is made (``veto``): "beams" takes the beams on structure out of the moving ones here;
+"births" leaves them moving and marks them (``Moving.on_structure``; the classifier marks a cluster when
+``cluster_fraction`` of its points are, ``Clusters.on_structure``), and the tracker starts and confirms no
+track on a marked cluster while a confirmed track keeps taking them (tracker/management.py,
+``off_structure``).
 
 Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
