@@ -29,7 +29,7 @@ import os
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -370,11 +370,10 @@ class StaticMemoryParams(_Table):
                                                                  "classifier's break_distance_m) are vetoed "
                                                                  "together when this fraction of them lie on "
                                                                  "structure, else none (0: each beam by itself)")
-    veto: Literal["beams", "births"] = Field("beams", description="beams: a moving beam on structure is not "
-                                                                  "moving; births: it stays moving, marked "
-                                                                  "(Moving.on_structure), and the tracker starts "
-                                                                  "and confirms no track on it, while a "
-                                                                  "confirmed track keeps taking it")
+    veto_births: bool = Field(False, description="False: a moving beam on structure is not moving; True: it "
+                                                 "stays moving, marked (Moving.on_structure), and the tracker "
+                                                 "starts and confirms no track on it, while a confirmed track "
+                                                 "keeps taking it")
     track_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a track the tracker holds "
                                                                 "or lost lately (Verified.tracked) are neither "
                                                                 "remembered nor vetoed (0 = off)")

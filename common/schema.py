@@ -185,7 +185,7 @@ class Moving(Message):
     #: one σ of this frame's motion estimate: translation (m), rotation (rad) (background/pipeline.py)
     pose_sigma: np.ndarray | None = array("<f8", (2,), optional=True)
     #: per beam, moving and on structure that the recent scans held static in the world frame
-    #: (``background.static_memory`` with ``veto = "births"``): the tracker starts and confirms no track on it;
+    #: (``background.static_memory`` with ``veto_births``): the tracker starts and confirms no track on it;
     #: absent: none is
     on_structure: np.ndarray | None = array("|b1", ("n",), optional=True)
 

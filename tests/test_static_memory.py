@@ -31,10 +31,10 @@ FRAMES = 300
 CONFIRMED_BEFORE, CONFIRMED_AFTER = 5, 2  # measured: 5 -> 2, moving beams a scan 12.59 -> 9.92
 
 
-def _memory(**kw: float | str) -> StaticMemory:
+def _memory(**kw: float | bool) -> StaticMemory:
     """A memory that judges each beam by itself (the cluster veto, the moving margin and the verified hold off
     unless asked for)."""
-    base: dict[str, float | str] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
+    base: dict[str, float | bool] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
     return StaticMemory(StaticMemoryParams.model_validate({"enabled": True} | base | kw))
 
 
@@ -193,7 +193,7 @@ def test_with_the_birth_veto_a_beam_on_structure_stays_moving_and_is_marked() ->
     bearings, ranges = _beams()
     n = ranges.shape[0]
     valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.array([1.0, -2.0, 0.3])
-    mem = _memory(veto="births")
+    mem = _memory(veto_births=True)
     for k in range(2):  # a wall end seen static in two scans
         veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
     moving = np.zeros(n, bool)
@@ -212,7 +212,7 @@ def test_the_returns_of_the_trackers_tracks_are_neither_remembered_nor_marked() 
     n = ranges.shape[0]
     valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.zeros(3)
     person = np.array([[3.0, 0.0]])  # beam 20 at 3 m (bearing 0)
-    mem = _memory(veto="births", track_margin_m=0.05)
+    mem = _memory(veto_births=True, track_margin_m=0.05)
     for k in range(3):
         veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP, tracked=person)
     # beams 19–21 lie within 5 cm of the track (2.6 cm apart at 3 m): never remembered
@@ -223,7 +223,7 @@ def test_the_returns_of_the_trackers_tracks_are_neither_remembered_nor_marked() 
                                  tracked=person)
     assert out.tolist() == moving.tolist() and np.flatnonzero(marked).tolist() == [5]
     # without the tracker's word the person is structure, like any wall
-    mem = _memory(veto="births", track_margin_m=0.05)
+    mem = _memory(veto_births=True, track_margin_m=0.05)
     for k in range(3):
         veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
     _, marked, _ = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.3, GAP)
@@ -403,7 +403,7 @@ def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes
     old_back = schema.decode(schema.encode(old), schema.Verified)
     assert old_back.tracked is None and old_back.tracked_kind is None
     chain = Chain("t", Params().with_overrides({"background.static_memory.enabled": True,
-                                                "background.static_memory.veto": "births",
+                                                "background.static_memory.veto_births": True,
                                                 "background.static_memory.track_margin_m": 0.5}))
     chain.background.on_verified(old_back)
     assert chain.background._tracked is None
@@ -435,7 +435,7 @@ def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_on
 
     proc = router.start("background-sm", "background", "--robot", robot, "--fleet", fleet,
                         "--set", "background.static_memory.enabled=true",
-                        "--set", "background.static_memory.veto=births",
+                        "--set", "background.static_memory.veto_births=true",
                         "--set", "background.static_memory.track_margin_m=0.5")
     got: queue.Queue[schema.Moving] = queue.Queue()
     sub = zenoh_client.declare_subscriber(key("background", "moving"),

@@ -17,7 +17,7 @@ Per scan k (paper section I.B–C):
    ``freeze_hold_frames``); the occluded spans are kept as bearings in the odometry
    frame and put back into beams by the current heading, so the freeze follows a turning observer; with
    ``background.static_memory.enabled``, moving beams on structure that recent scans held static in the
-   world frame are not moving (static_memory.py; with ``veto = "births"`` they stay moving and are marked,
+   world frame are not moving (static_memory.py; with ``veto_births`` they stay moving and are marked,
    ``Moving.on_structure``, for the tracker; the returns of the tracker's tracks, ``Verified.tracked``, are
    not remembered);
 4. the pose of eq. 5: ``pose_k = pose_{k-1} ⊕ Δ_k`` — the odometry pose corrected, step by step, by the
@@ -322,7 +322,7 @@ class BackgroundStage:
                                 "icp_reason": "", "valid": int(scan.valid.sum())}
         reason = self._reset_reason(msg, scan.n, scan.max_range)
         beam_pose = None
-        on_structure = None  # the static memory's marks (veto "births")
+        on_structure = None  # the static memory's marks (veto_births)
         if reason:
             moving, reg, pose_sigma = self._start_map(msg, scan, odom, reason), None, np.zeros(2)
             diag["reset"] = reason
@@ -350,7 +350,7 @@ class BackgroundStage:
                     self.static_memory, scan.clean, scan.bearings, new_pose, moving, scan.valid, own, never,
                     pose_sigma, msg.stamp, self.params.classifier.clustering.break_distance_m,
                     self._tracked if sm.track_margin_m > 0.0 else None)
-                if sm.veto == "births":
+                if sm.veto_births:
                     on_structure = marked
             self._keep_keyframe(new_pose, reg.inliers, scan.points, scan.registered, moving, frozen)
             self.pose = new_pose

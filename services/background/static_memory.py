@@ -37,8 +37,8 @@ What a target must not lose to it:
   takes the clusters the classifier will make (the moving beams in beam order, broken at
   ``classifier.clustering.break_distance_m``) whole or not at all.
 
-Where the decision is made (``veto``): "beams" takes the beams on structure out of the moving ones here;
-"births" leaves them moving and marks them (``Moving.on_structure``; the classifier marks a cluster when
+Where the decision is made (``veto_births``): off, the beams on structure are taken out of the moving ones
+here; on, they are left moving and marks them (``Moving.on_structure``; the classifier marks a cluster when
 ``cluster_fraction`` of its points are, ``Clusters.on_structure``), and the tracker starts and confirms no
 track on a marked cluster while a confirmed track keeps taking them (tracker/management.py,
 ``off_structure``).
@@ -214,7 +214,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
                 frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float,
                 tracked: F64 | None = None) -> tuple[B, B, int]:
     """One frame (module docstring): the moving beams (n,) without those on remembered static structure
-    (``veto = "births"``: all of them), the moving beams on structure (n,) and how many they are; then this
+    (``veto_births``: all of them), the moving beams on structure (n,) and how many they are; then this
     scan's static returns are remembered (not the vetoed beams, not those on or near verified targets or
     within ``track_margin_m`` of ``tracked``, the positions (k, 2) of the tracks the tracker holds, not the
     beams that cannot be moving: veiling points, returns attached to the robot).
@@ -249,7 +249,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
             on = np.bincount(cluster, static[moving], minlength=size.size) / size
             own = np.bincount(cluster, verified[moving], minlength=size.size) > 0
             static[moving] = ((on >= c.cluster_fraction) & ~own)[cluster]
-    out = moving if c.veto == "births" else moving & ~static
+    out = moving if c.veto_births else moving & ~static
     keep = valid & ~(moving & ~static if c.remember_vetoed else moving) & ~verified
     if c.moving_margin_m > 0.0:  # what eq. 4 held static beside a moving beam may be the rest of that target
         keep &= ~near_verified(world, valid, moving, c.moving_margin_m)

@@ -44,7 +44,7 @@ confirmation rules):
      pipeline's (services/tracker/measurement.py): with R = σ_z² I, plus the change of the cluster's extent
      since the track's previous cluster (``tracker.measurement.sigma_dextent``: a leg that hides behind the
      other moves the centre of gravity with the person standing still).
-- **Structure** (``Clusters.on_structure``, sent only with ``background.static_memory.veto = "births"``):
+- **Structure** (``Clusters.on_structure``, sent only with ``background.static_memory.veto_births``):
   a cluster on static structure that the background saw static in the world frame over the last scans
   starts no tentative track, and a tentative track is not confirmed in a frame whose cluster is one
   (:func:`off_structure`); a confirmed track keeps taking them.
