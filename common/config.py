@@ -370,6 +370,18 @@ class StaticMemoryParams(_Table):
                                                                  "classifier's break_distance_m) are vetoed "
                                                                  "together when this fraction of them lie on "
                                                                  "structure, else none (0: each beam by itself)")
+    veto_births: bool = Field(False, description="False: a moving beam on structure is not moving; True: it "
+                                                 "stays moving, marked (Moving.on_structure), and the tracker "
+                                                 "starts and confirms no track on it, while a confirmed track "
+                                                 "keeps taking it")
+    track_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a track the tracker holds "
+                                                                "or lost lately (Verified.tracked) are neither "
+                                                                "remembered nor vetoed (0 = off)")
+    track_min_travel_m: float = Field(0.0, ge=0, le=1000, description="... of the tentative tracks and the "
+                                                                      "confirmed ones that did not travel tracker."
+                                                                      "management.reacquire.min_travel_m, only "
+                                                                      "those that travelled this far (0: all; "
+                                                                      "Verified.tracked_kind, .tracked_travelled)")
 
     @model_validator(mode="after")
     def _radius_fits(self) -> StaticMemoryParams:

@@ -6,16 +6,22 @@ from __future__ import annotations
 
 import functools
 import math
+import queue
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from common import schema
 from common.config import Params, ParamsError, StaticMemoryParams
 from services.background.static_memory import StaticMemory, cell_keys, veto_static
+from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
 from services.eval.sources import open_source
+from services.tracker.pipeline import TrackerStage
 from tests.conftest import recording_steps
 
 ON = ("background.static_memory.enabled=true",)
@@ -25,11 +31,11 @@ FRAMES = 300
 CONFIRMED_BEFORE, CONFIRMED_AFTER = 5, 2  # measured: 5 -> 2, moving beams a scan 12.59 -> 9.92
 
 
-def _memory(**kw: float) -> StaticMemory:
+def _memory(**kw: float | bool) -> StaticMemory:
     """A memory that judges each beam by itself (the cluster veto, the moving margin and the verified hold off
     unless asked for)."""
-    base: dict[str, float] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
-    return StaticMemory(StaticMemoryParams(enabled=True, **(base | kw)))
+    base: dict[str, float | bool] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
+    return StaticMemory(StaticMemoryParams.model_validate({"enabled": True} | base | kw))
 
 
 def test_a_place_counts_the_distinct_scans_that_hit_it_not_their_points() -> None:
@@ -83,7 +89,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     mem = _memory(min_scans=2, verified_margin_m=0.03)
     still = np.zeros(n, bool)
     for k in range(2):  # two scans of a static surface, nothing verified: every beam remembered
-        out, vetoed = veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+        out, _, vetoed = veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
         assert vetoed == 0 and not out.any()
     assert mem.points == 2 * n
     moving = np.zeros(n, bool)
@@ -92,7 +98,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     frozen[20] = True  # a verified target's bin; beams 19 and 21 are 2.6 cm from it (within the margin)
     never = np.zeros(n, bool)
     never[35] = True  # a veiling point
-    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, frozen, never, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, frozen, never, np.zeros(2), 0.2, GAP)
     assert vetoed == 2 and np.flatnonzero(out).tolist() == [20, 21]
     # this scan remembered its static beams only: not the moving (vetoed) ones, the verified ones nor the
     # veiling point; a target's trail does not become "structure"
@@ -100,7 +106,7 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     # only one scan of that place: not yet structure
     mem = _memory(min_scans=2)
     veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.0, GAP)
-    out, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
     assert vetoed == 0 and out.tolist() == moving.tolist()
 
 
@@ -112,12 +118,12 @@ def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
     veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
     moving = np.ones(n, bool)
     shifted = np.array([0.08, 0.0, 0.0])  # the whole scan 8 cm off (a pose error)
-    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.zeros(2), 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, np.zeros(2), 0.1, GAP)
     assert vetoed == 0
     mem.clear()
     veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), 0.0, GAP)
     sigma = np.array([0.03, 0.0])
-    out, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, sigma, 0.1, GAP)
+    out, _, vetoed = veto_static(mem, ranges, bearings, shifted, moving, valid, None, None, sigma, 0.1, GAP)
     assert vetoed == n  # r = 0.03 + 2 × 0.03 = 0.09 m
 
 
@@ -138,16 +144,16 @@ def test_a_cluster_goes_whole_when_half_of_it_lies_on_structure_else_none_of_it(
     r[[12, 13]] = 2.7
     moving = np.zeros(r.shape[0], bool)
     moving[10:14] = True
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
     assert vetoed == 4 and not out.any()
     # three of four in front: the cluster stays, the one beam on the wall with it
     r[11] = 2.7
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3, GAP)
     assert vetoed == 0 and np.flatnonzero(out).tolist() == [10, 11, 12, 13]
     # judged beam by beam, the cluster loses its beam on the wall (its centre of gravity jumps)
     mem = _memory()
     _remember_wall(mem)
-    out, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    out, _, vetoed = veto_static(mem, r, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.2, GAP)
     assert vetoed == 1 and np.flatnonzero(out).tolist() == [11, 12, 13]
 
 
@@ -178,9 +184,50 @@ def test_where_a_verified_target_was_lately_is_neither_remembered_nor_vetoed() -
         veto_static(mem, ranges, bearings, np.zeros(3), still, valid, frozen, None, np.zeros(2), 0.0, GAP)
         for k in (1, 2):  # it stands there, not verified: remembered without the hold
             veto_static(mem, ranges, bearings, np.zeros(3), still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
-        out, vetoed = veto_static(mem, ranges, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3,
+        out, _, vetoed = veto_static(mem, ranges, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2), 0.3,
                                   GAP)
         assert vetoed == vetoes and bool(out[20]) == (vetoes == 0)
+
+
+def test_with_the_birth_veto_a_beam_on_structure_stays_moving_and_is_marked() -> None:
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.array([1.0, -2.0, 0.3])
+    mem = _memory(veto_births=True)
+    for k in range(2):  # a wall end seen static in two scans
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+    moving = np.zeros(n, bool)
+    moving[[5, 6]] = True
+    out, marked, count = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.2, GAP)
+    assert out.tolist() == moving.tolist()  # the beams a confirmed track may take stay moving
+    assert count == 2 and np.flatnonzero(marked).tolist() == [5, 6]
+    assert mem.points == 3 * n - 2  # the marked beams are not remembered: a mark never feeds itself
+
+
+def test_the_returns_of_the_trackers_tracks_are_neither_remembered_nor_marked() -> None:
+    """A person who stands (or walks with the robot), tracked but never verified: eq. 4 holds their returns
+    static; within ``track_margin_m`` of a track the tracker holds (Verified.tracked) they are not
+    structure."""
+    bearings, ranges = _beams()
+    n = ranges.shape[0]
+    valid, still, pose = np.ones(n, bool), np.zeros(n, bool), np.zeros(3)
+    person = np.array([[3.0, 0.0]])  # beam 20 at 3 m (bearing 0)
+    mem = _memory(veto_births=True, track_margin_m=0.05)
+    for k in range(3):
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP, tracked=person)
+    # beams 19–21 lie within 5 cm of the track (2.6 cm apart at 3 m): never remembered
+    assert mem.points == 3 * (n - 3)
+    moving = np.zeros(n, bool)
+    moving[[5, 19, 20]] = True
+    out, marked, _ = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.3, GAP,
+                                 tracked=person)
+    assert out.tolist() == moving.tolist() and np.flatnonzero(marked).tolist() == [5]
+    # without the tracker's word the person is structure, like any wall
+    mem = _memory(veto_births=True, track_margin_m=0.05)
+    for k in range(3):
+        veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.1 * k, GAP)
+    _, marked, _ = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.3, GAP)
+    assert np.flatnonzero(marked).tolist() == [5, 19, 20]
 
 
 def test_the_radius_cannot_exceed_the_grid_cell() -> None:
@@ -277,3 +324,216 @@ def test_a_person_walking_past_posts_and_walls_stays_moving_and_tracked(tmp_path
     assert vetoed >= 40  # the memory is at work in this scene (the posts and walls a turning robot sees)
     assert m_on >= 0.9 and m_on >= m_off - 0.01
     assert t_on >= 0.45 and t_on >= t_off - 0.02
+
+
+# ---- the tracker's side: no birth nor confirmation on structure, and the extended feedback
+
+RATE_DT = 0.08
+
+
+def _clusters(k: int, cog: np.ndarray, on_structure: list[bool] | None) -> schema.Clusters:
+    z = np.asarray(cog, dtype=float).reshape(-1, 2)
+    q = z.shape[0]
+    return schema.Clusters(
+        robot="t", seq=k, stamp=k * RATE_DT, scan_seq=k, pose=np.zeros(3), points=z.copy(),
+        offsets=np.arange(q + 1, dtype=np.int32), cog=z, features=np.zeros((q, 14)),
+        category=np.full(q, -1, np.int32), dominant=np.zeros(q, bool),
+        beam_span=np.tile(np.array([[100, 110]], np.int32), (q, 1)), votes=np.zeros(0),
+        on_structure=None if on_structure is None else np.asarray(on_structure, dtype=bool))
+
+
+def _walk(marks: Callable[[int], bool | None], frames: int = 40) -> tuple[int | None, int]:
+    """A target walking at 1 m/s, 2 m from the laser, its cluster marked on structure in the frames
+    ``marks`` says (None: the message carries no marks): the frame it is confirmed in (None: never) and how
+    many tracks were started."""
+    stage = TrackerStage()
+    rng = np.random.default_rng(4)
+    confirmed_at = None
+    for k in range(frames):
+        z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5]) + rng.normal(0.0, 0.03, 2)
+        mark = marks(k)
+        out = stage.on_clusters(_clusters(k, z, None if mark is None else [mark]))
+        assert out is not None
+        if confirmed_at is None and out[0].confirmed.any():
+            confirmed_at = k
+    return confirmed_at, int(stage.stats["initiated"])
+
+
+def test_a_tentative_track_on_remembered_structure_is_not_confirmed_and_none_is_born_there() -> None:
+    free, born = _walk(lambda k: None)
+    assert free is not None and free <= 10 and born == 1  # the plain walker: confirmed within 10 frames
+    assert _walk(lambda k: False) == (free, 1)  # marks that say "not on structure" change nothing
+    # born off structure, then on a remembered wall end in every frame: tentative for good
+    on_wall, born = _walk(lambda k: k > 0)
+    assert on_wall is None and born == 1
+    # on structure from the first frame: no track is started at all
+    assert _walk(lambda k: True) == (None, 0)
+    # a confirmed track keeps taking clusters on structure: the target is not cut out of its own track
+    stage = TrackerStage()
+    for k in range(40):
+        z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5])
+        tracks, verified = stage.on_clusters(_clusters(k, z, [k > 20]))  # type: ignore[misc]
+    assert tracks.confirmed.tolist() == [True] and verified.clusters.tolist() == [0]
+
+
+def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes() -> None:
+    stage = TrackerStage()
+    for k in range(15):  # a walker (confirmed) and a static object (tentative)
+        z = np.array([[2.0 + 1.0 * k * RATE_DT, 0.5], [0.0, -3.0]])
+        tracks, verified = stage.on_clusters(_clusters(k, z, [False, False]))  # type: ignore[misc]
+    assert tracks.confirmed.tolist() == [True, False]
+    back = schema.decode(schema.encode(verified), schema.Verified)
+    assert back.tracked is not None and back.tracked_kind is not None
+    np.testing.assert_allclose(back.tracked, tracks.state[:, [0, 2]])  # every track held, tentative ones too
+    assert back.tracked_kind.tolist() == [schema.TRACK_PROVED, schema.TRACK_TENTATIVE]  # it travelled 1.1 m
+    assert back.tracked_travelled is not None
+    np.testing.assert_allclose(back.tracked_travelled, [14 * RATE_DT, 0.0], atol=1e-6)
+    # the marks of the background and of the classifier
+    moving = schema.Moving(robot="t", seq=0, stamp=0.0, scan_seq=0, ranges=np.ones(4, np.float32), angle_min=0.0,
+                           angle_increment=0.01, moving=np.array([1, 1, 0, 1], bool), points=np.zeros((3, 2)),
+                           beams=np.array([0, 1, 3], np.int32), pose=np.zeros(3),
+                           on_structure=np.array([1, 0, 0, 0], bool))
+    m = schema.decode(schema.encode(moving), schema.Moving)
+    assert m.on_structure is not None and m.on_structure.tolist() == [True, False, False, False]
+    c = schema.decode(schema.encode(_clusters(0, np.zeros((2, 2)), [True, False])), schema.Clusters)
+    assert c.on_structure is not None and c.on_structure.tolist() == [True, False]
+    # the old form (no track positions, no marks) decodes with None, and the stages take it
+    old = schema.Verified(robot="t", seq=1, stamp=0.0, scan_seq=0, clusters=np.zeros(0, np.int32),
+                          track_ids=np.zeros(0, np.int32), occluded=np.zeros((0, 2), np.int32))
+    old_back = schema.decode(schema.encode(old), schema.Verified)
+    assert old_back.tracked is None and old_back.tracked_kind is None
+    chain = Chain("t", Params().with_overrides({"background.static_memory.enabled": True,
+                                                "background.static_memory.veto_births": True,
+                                                "background.static_memory.track_margin_m": 0.5}))
+    chain.background.on_verified(old_back)
+    assert chain.background._tracked is None
+    chain.background.on_verified(back)
+    assert chain.background._tracked is not None and chain.background._tracked.shape == (2, 2)
+    # a tentative flag that does not fit its positions is a bad message, refused with the field named
+    verified.tracked_kind = np.zeros(3, np.int8)
+    with pytest.raises(schema.SchemaError, match="tracked"):
+        schema.encode(verified)
+
+
+def test_the_classifier_marks_a_cluster_when_that_fraction_of_its_points_is_marked() -> None:
+    marked = np.array([1, 1, 0, 0, 1, 0, 0, 0], bool)
+    beams = np.array([0, 1, 2, 3, 4, 5, 6], np.int64)
+    offsets = np.array([0, 2, 4, 7, 7], np.int64)  # four clusters, the last one empty
+    assert marked_clusters(marked, beams, offsets, 0.5).tolist() == [True, False, False, False]
+    assert marked_clusters(marked, beams, offsets, 0.3).tolist() == [True, False, True, False]
+
+
+def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_one(router, zenoh_client) -> None:
+    """``artrack background`` on a real router, the memory on with the birth veto and the tracks' margin: an
+    old-form Verified (no track positions), a new one and a payload that is no message; every scan still gives
+    its Moving, with the marks."""
+    fleet, robot = "smtest", "r1"
+    n, inc = 361, math.pi / 360
+
+    def key(node: str, topic: str) -> str:
+        return f"{fleet}/{robot}/{node}/{topic}"
+
+    proc = router.start("background-sm", "background", "--robot", robot, "--fleet", fleet,
+                        "--set", "background.static_memory.enabled=true",
+                        "--set", "background.static_memory.veto_births=true",
+                        "--set", "background.static_memory.track_margin_m=0.5")
+    got: queue.Queue[schema.Moving] = queue.Queue()
+    sub = zenoh_client.declare_subscriber(key("background", "moving"),
+                                          lambda s: got.put(schema.decode(s.payload.to_bytes(), schema.Moving)))
+    ready: queue.Queue[bool] = queue.Queue()
+    stats = zenoh_client.declare_subscriber(key("background", "stats"), lambda s: ready.put(True))
+    ready.get(timeout=20.0)
+    stats.undeclare()
+    time.sleep(0.3)
+    pub_scan = zenoh_client.declare_publisher(key("driver", "scan"))
+    pub_ver = zenoh_client.declare_publisher(key("tracker", "verified"))
+    empty = {"clusters": np.zeros(0, np.int32), "track_ids": np.zeros(0, np.int32),
+             "occluded": np.zeros((0, 2), np.int32)}
+    feedback = [
+        schema.encode(schema.Verified(robot=robot, seq=0, stamp=0.0, scan_seq=0, **empty)),  # old form
+        b"\x92\x01not a message",
+        schema.encode(schema.Verified(robot=robot, seq=2, stamp=0.16, scan_seq=2, tracked=np.array([[2.0, 0.0]]),
+                                      tracked_kind=np.array([schema.TRACK_TENTATIVE], np.int8), **empty)),
+    ]
+    ranges = np.full(n, 6.0, dtype=np.float32)
+    for k in range(4):
+        pub_scan.put(schema.encode(schema.Scan(robot=robot, seq=k, stamp=k * 0.08, ranges=ranges,
+                                               angle_min=-math.pi / 2, angle_increment=inc, range_max=9.6)))
+        m = got.get(timeout=10.0)
+        assert m.scan_seq == k
+        if k:  # the map's first scan is its reset: the memory starts on the second
+            assert m.on_structure is not None and m.on_structure.shape == (n,) and not m.on_structure.any()
+        if k < len(feedback):
+            pub_ver.put(feedback[k])
+            time.sleep(0.2)
+    assert proc.poll() is None
+    sub.undeclare()
+
+
+STAND_THEN_WALK = """
+name = "stand_then_walk"
+duration_s = 30.0
+seed = 5
+
+[world]
+# a 4 m wide corridor with two wall stubs and a box; the person stands 0.6 m before the left wall, then walks
+# slowly along it
+walls = [[-1.0, -2.0, 14.0, -2.0], [-1.0, 2.0, 14.0, 2.0], [-1.0, -2.0, -1.0, 2.0], [14.0, -2.0, 14.0, 2.0],
+         [5.0, 2.0, 5.0, 1.2], [9.0, -2.0, 9.0, -1.2]]
+boxes = [[7.0, 1.6, 0.3, 0.3, 0.0]]
+
+[observer]
+start = [0.0, 0.0, 0.0]
+waypoints = [[1.5, 0.3], [3.0, -0.3], [4.0, 0.0]]
+max_speed_mps = 0.15
+max_turn_dps = 15.0
+odom_noise = [0.02, 0.01]
+
+[[targets]]
+kind = "person"
+waypoints = [[3.0, 1.4], [12.5, 1.4], [3.0, 1.4]]
+dwell_s = [8.0, 0.0, 0.0]
+speed_mps = 0.2
+loop = true
+"""
+#: the memory's variant B (docs/evaluation.md): the cluster veto on verified targets that travelled only
+VARIANT_B = ON + ("background.static_memory.moving_margin_m=0", "background.static_memory.verified_hold_s=0")
+#: ... with the returns of the tracker's tracks that travelled 0.3 m, and of those resuming a lost one, the proved
+#: and the lost ones kept out
+TRACKS_OUT = VARIANT_B + ("background.static_memory.track_margin_m=0.5",
+                          "background.static_memory.track_min_travel_m=0.3")
+
+
+def _tracked_while_walking(path: Path, sets: tuple[str, ...], stands_s: float) -> float:
+    """The fraction of the frames after the person starts walking (and is seen on ≥ 3 beams) with a confirmed
+    track within 0.5 m of them."""
+    src = open_source(str(path), robot="t")
+    chain = Chain("t", source_params(src, sets=sets), through_wire=False)
+    t0, seen, tracked = None, 0, 0
+    for f in src.frames:
+        out = chain.step(f.scan, f.odom)
+        t0 = float(f.scan.stamp) if t0 is None else t0
+        if out is None or f.beam_hit is None or f.targets is None or float(f.scan.stamp) - t0 < stands_s:
+            continue
+        if int((np.asarray(f.beam_hit) > 0).sum()) < 3:
+            continue
+        seen += 1
+        state, confirmed = np.asarray(out.tracks.state), np.asarray(out.tracks.confirmed, bool)
+        x, y = f.targets.xy[0]
+        tracked += bool(confirmed.any() and np.min(np.hypot(state[confirmed, 0] - x, state[confirmed, 2] - y)) < 0.5)
+    return tracked / max(seen, 1)
+
+
+def test_a_person_who_stood_before_a_wall_then_walks_slowly_is_still_tracked(tmp_path: Path) -> None:
+    """Standing, the person is held static by eq. 4 and remembered; walking at 0.2 m/s their moving beams stay
+    near what was remembered of them a scan before. With only verified targets kept out (variant B) their
+    track is lost and they are vetoed out of the next; with the tracker's tracks kept out they are tracked as
+    with the memory off."""
+    path = tmp_path / "stand_then_walk.toml"
+    path.write_text(STAND_THEN_WALK)
+    off = _tracked_while_walking(path, OFF, 8.0)
+    b = _tracked_while_walking(path, VARIANT_B, 8.0)
+    out = _tracked_while_walking(path, TRACKS_OUT, 8.0)
+    print(f"stood, then walks: frames tracked off {off:.3f}, variant B {b:.3f}, the tracks kept out {out:.3f}")
+    assert b <= off - 0.2  # the failure this guards against
+    assert out >= off - 0.05

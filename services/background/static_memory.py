@@ -20,6 +20,13 @@ What a target must not lose to it:
   ``background.verified.free_range_min_travel_m`` (``Verified.travelled``): a false track confirmed on a
   depth edge hops within its extent, and when every verified target is kept out, such a track holds its own
   place out of the memory, keeps its bins frozen and the completion of its surface (surfaces.py) going;
+- a person the tracker holds, verified or not: a person who stands, or walks with the robot, is held static
+  by eq. 4, and the memory would take them for structure and, once their track is lost, veto their few
+  moving beams. With ``track_margin_m`` the returns within that of a track the tracker holds or lost lately
+  (``Verified.tracked``, the tracker's feedback) are neither remembered nor vetoed: the tracks resuming a
+  lost one, the proved and the lost ones always, the others (tentative, confirmed without travel) once
+  they travelled ``track_min_travel_m`` (a tentative track on a depth edge hops within its extent, and
+  kept out it would hold its own place out of the memory);
 - a person who stood, then walks: what the background absorbed of them is remembered for at most
   ``scans`` / ``window_s``, and a leg leaves a radius of a few centimetres within a step;
 - a person walking along a wall, or a leg passing a chair leg: only beams within r (a few centimetres) of
@@ -29,6 +36,12 @@ What a target must not lose to it:
   motion (the confirmation against pose error is passed by exactly that). With ``cluster_fraction`` the veto
   takes the clusters the classifier will make (the moving beams in beam order, broken at
   ``classifier.clustering.break_distance_m``) whole or not at all.
+
+Where the decision is made (``veto_births``): off, the beams on structure are taken out of the moving ones
+here; on, they are left moving and marks them (``Moving.on_structure``; the classifier marks a cluster when
+``cluster_fraction`` of its points are, ``Clusters.on_structure``), and the tracker starts and confirms no
+track on a marked cluster while a confirmed track keeps taking them (tracker/management.py,
+``off_structure``).
 
 Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
@@ -184,11 +197,27 @@ def moving_clusters(world: F64, moving: B, break_m: float) -> I64:
     return np.concatenate([[0], np.cumsum(step > break_m)]).astype(np.int64)
 
 
+def near_points(world: F64, valid: B, centres: F64, margin_m: float) -> B:
+    """Valid returns (n,) within ``margin_m`` of one of ``centres`` (k, 2)."""
+    near = np.zeros(world.shape[0], dtype=bool)
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    c = c[np.isfinite(c).all(axis=1)]
+    if margin_m <= 0.0 or not c.shape[0] or not valid.any():
+        return near
+    idx = np.flatnonzero(valid)
+    d2 = np.min(np.sum((world[idx][:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
+    near[idx[d2 <= margin_m * margin_m]] = True
+    return near
+
+
 def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, moving: B, valid: B,
-                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float) -> tuple[B, int]:
-    """One frame (module docstring): the moving beams (n,) without those on remembered static structure, and
-    how many were vetoed; then this scan's static returns are remembered (not the vetoed beams, not those on or
-    near verified targets, not the beams that cannot be moving: veiling points, returns attached to the robot).
+                frozen: B | None, never: B | None, pose_sigma: F64, stamp: float, break_m: float,
+                tracked: F64 | None = None) -> tuple[B, B, int]:
+    """One frame (module docstring): the moving beams (n,) without those on remembered static structure
+    (``veto_births``: all of them), the moving beams on structure (n,) and how many they are; then this
+    scan's static returns are remembered (not the vetoed beams, not those on or near verified targets or
+    within ``track_margin_m`` of ``tracked``, the positions (k, 2) of the tracks the tracker holds, not the
+    beams that cannot be moving: veiling points, returns attached to the robot).
     With ``cluster_fraction`` > 0 the veto takes whole clusters (:func:`moving_clusters` with ``break_m``,
     the classifier's break distance): a cluster is vetoed when that fraction of its beams lie on structure and
     none is on a verified target, else none of its beams is, so that the veto does not cut a cluster in parts
@@ -204,6 +233,8 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         if valid.any():
             idx = np.flatnonzero(valid & ~verified)
             verified[idx] = memory.targets.distinct_scans(world[idx], c.verified_margin_m) > 0
+    if tracked is not None:  # the tracker's tracks, tentative ones too: a person who stands is not structure
+        verified |= near_points(world, valid, tracked, c.track_margin_m)
     moving = moving & valid
     ask = moving & ~verified
     static = np.zeros(r.shape[0], dtype=bool)
@@ -218,11 +249,11 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
             on = np.bincount(cluster, static[moving], minlength=size.size) / size
             own = np.bincount(cluster, verified[moving], minlength=size.size) > 0
             static[moving] = ((on >= c.cluster_fraction) & ~own)[cluster]
-    out = moving & ~static
-    keep = valid & ~(out if c.remember_vetoed else moving) & ~verified
+    out = moving if c.veto_births else moving & ~static
+    keep = valid & ~(moving & ~static if c.remember_vetoed else moving) & ~verified
     if c.moving_margin_m > 0.0:  # what eq. 4 held static beside a moving beam may be the rest of that target
         keep &= ~near_verified(world, valid, moving, c.moving_margin_m)
     if never is not None:
         keep &= ~never
     memory.remember(stamp, world[keep])
-    return out, int(static.sum())
+    return out, static, int(static.sum())
