@@ -741,6 +741,12 @@ class ReacquireParams(_Table):
                                                                 "static structure a false track hopped on)")
     keep_birth: bool = Field(True, description="a resumed track keeps the lost track's birth cluster (its proof "
                                                "that it moved, management.travelled); false: born where resumed")
+    predicted: bool = Field(False, description="a tentative track born near the lost track's prediction (its "
+                                               "estimate at deletion at constant velocity) resumes it too: a "
+                                               "target that walked on behind an occluder")
+    predicted_growth_mps: float = Field(0.5, ge=0, le=100, description="the prediction's gate: radius_m plus this "
+                                                                       "per second between deletion and birth (m/s)")
+    predicted_max_m: float = Field(2.0, ge=0, le=100, description="the prediction's gate at most (m)")
 
 
 class ManagementParams(_Table):

@@ -334,6 +334,34 @@ def test_a_target_lost_while_it_stands_is_resumed_with_its_id() -> None:
     assert not tracks.confirmed.any() and stage.stats["resumed"] == 0
 
 
+def _walk_behind_a_box(params: Params, hidden: int, stranger: bool = False) -> tuple[list[int], list[int]]:
+    """A target walks 30 frames (about 1.2 m), is unseen for ``hidden`` frames (behind a box) and comes out
+    where it walked to, walking on; ``stranger``: what comes out is another target, 3 m aside of that. The
+    confirmed ids before the box and 15 frames after it."""
+    stage = TrackerStage(params)
+    for k in range(30):
+        tracks, _ = stage.on_clusters(clusters(k, walker(k)))
+    before = tracks.ids[tracks.confirmed].tolist()
+    for k in range(30, 30 + hidden):
+        stage.on_clusters(clusters(k, np.zeros((0, 2))))
+    aside = np.array([-0.9, 3.0]) if stranger else np.zeros(2)
+    for k in range(30 + hidden, 45 + hidden):
+        tracks, _ = stage.on_clusters(clusters(k, walker(k) + aside))
+    return before, tracks.ids[tracks.confirmed].tolist()
+
+
+def test_a_target_that_walked_on_behind_a_box_resumes_its_id_where_it_comes_out() -> None:
+    """Lost for 2 s (25 frames, deleted after 10 misses) while it walks at 1.04 m/s, the target comes out
+    2.1 m on from its last cluster: outside ``reacquire.radius_m`` of it, inside the gate of its prediction
+    (``reacquire.predicted``), and it keeps its id."""
+    predicted = Params().with_overrides({"tracker.management.reacquire.predicted": True})
+    assert _walk_behind_a_box(predicted, 25) == ([1], [1])
+    # gated by the last cluster alone (the default) it comes out as a new track
+    assert _walk_behind_a_box(Params(), 25) == ([1], [2])
+    # another target that comes out 3 m from the prediction does not take the lost track's id
+    assert _walk_behind_a_box(predicted, 25, stranger=True) == ([1], [2])
+
+
 def _stand_and_drop_out_twice(params: Params) -> tuple[list[int], list[int], list[float]]:
     """A target walks 30 frames (about 1 m), stands, and is unseen for 30 frames twice (a person passing in
     front, then another): the confirmed ids after each return and the ``Verified.travelled`` at the end."""

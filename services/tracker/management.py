@@ -57,7 +57,11 @@ confirmation rules):
   of motion, ``travelled``, so that a second loss is remembered and resumed again, and the standing rule and
   the background's last free range, which ask for it, hold it as they held the first;
   ``reacquire.keep_birth``). Without it a target lost while it stands is never confirmed again, and the
-  background, no longer told that it is a target (eq. 6), absorbs it.
+  background, no longer told that it is a target (eq. 6), absorbs it. With ``reacquire.predicted`` a
+  tentative track is also near a lost track when it was born near the lost track's prediction: its
+  estimate at deletion propagated at constant velocity to the tentative track's birth, within a gate of
+  ``radius_m`` plus ``predicted_growth_mps`` per second between the two, at most ``predicted_max_m`` (a
+  target that walked on behind an occluder comes out where it walked to, not where it was last seen).
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
   ``standing_speed`` and its latest cluster is at least ``standing_min_travel_m`` from its first (a target
@@ -246,24 +250,35 @@ def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
 
 @dataclass
 class LostTracks:
-    """Confirmed tracks deleted recently (module docstring, "Re-acquisition"): id, last cluster, when, and
-    the cluster it was born on (a resumed track keeps it: its proof that it moved, ``travelled``)."""
+    """Confirmed tracks deleted recently (module docstring, "Re-acquisition"): id, last cluster, when, the
+    cluster it was born on (a resumed track keeps it: its proof that it moved, ``travelled``), and its
+    estimated position and velocity when deleted (``reacquire.predicted``)."""
 
     ids: I64
     xy: F64
     stamp: F64
     birth: F64
+    pos: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    vel: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        for name in ("pos", "vel"):  # not known (a table built without them): the last cluster, standing
+            if getattr(self, name).shape != (self.ids.size, 2):
+                setattr(self, name, self.xy.copy() if name == "pos" else np.zeros((self.ids.size, 2)))
 
     @staticmethod
     def empty() -> LostTracks:
         return LostTracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
 
     def select(self, keep: B1) -> LostTracks:
-        return LostTracks(self.ids[keep], self.xy[keep], self.stamp[keep], self.birth[keep])
+        return LostTracks(self.ids[keep], self.xy[keep], self.stamp[keep], self.birth[keep], self.pos[keep],
+                          self.vel[keep])
 
 
-def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float, cfg: ManagementParams) -> LostTracks:
-    """``lost`` with the confirmed tracks deleted this frame for their misses added, and those older than
+def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float, cfg: ManagementParams,
+                  xbar: F64 | None = None) -> LostTracks:
+    """``lost`` with the confirmed tracks deleted this frame for their misses added (with their combined
+    estimates ``xbar`` (T, 5) when given: the prediction of ``reacquire.predicted``), and those older than
     ``reacquire.within_s`` dropped. A confirmed track deleted without misses (a duplicate of a target that
     keeps its older track), or whose last cluster was less than ``reacquire.min_travel_m`` from its first (a
     false track on static structure hops within its extent), is not lost."""
@@ -273,21 +288,35 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
         gone &= travelled(table) >= cfg.reacquire.min_travel_m
     if not gone.any():  # the usual frame: nobody lost, nothing or little forgotten
         return lost if keep.all() else lost.select(keep)
+    pos = table.last_z[gone] if xbar is None else xbar[gone][:, [models.IX, models.IY]]
+    vel = np.zeros_like(pos) if xbar is None else xbar[gone][:, [models.IVX, models.IVY]]
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
                       np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]),
-                      np.concatenate([lost.birth[keep], table.birth[gone]]))
+                      np.concatenate([lost.birth[keep], table.birth[gone]]),
+                      np.concatenate([lost.pos[keep], pos]), np.concatenate([lost.vel[keep], vel]))
 
 
 def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: ManagementParams) -> I64:
     """For each track (T,), the index in ``lost`` of the nearest lost track within ``reacquire.radius_m`` of
-    its birth that was lost after the track was born or at most ``reacquire.within_s`` before (−1: none)."""
+    its birth that was lost after the track was born or at most ``reacquire.within_s`` before (−1: none).
+    With ``reacquire.predicted`` the lost track's prediction at the track's birth counts too, in its growing
+    gate (module docstring, "Re-acquisition"); the nearer of the two, each relative to its gate, is taken."""
     out = np.full(table.count, -1, np.int64)
-    fresh = lost.stamp >= stamp - cfg.reacquire.within_s
-    if cfg.reacquire.within_s <= 0.0 or table.count == 0 or not fresh.any():
+    rc = cfg.reacquire
+    fresh = lost.stamp >= stamp - rc.within_s
+    if rc.within_s <= 0.0 or table.count == 0 or not fresh.any():
         return out
     d = np.hypot(table.birth[:, None, 0] - lost.xy[None, :, 0], table.birth[:, None, 1] - lost.xy[None, :, 1])
-    d = np.where(fresh[None, :] & (d <= cfg.reacquire.radius_m), d, np.inf)
+    d = np.where(d <= rc.radius_m, d / max(rc.radius_m, 1e-9), np.inf)  # relative to its gate
+    if rc.predicted:
+        dt = table.birth_stamp[:, None] - lost.stamp[None, :]  # < 0: born while the lost track still coasted
+        px = lost.pos[None, :, 0] + lost.vel[None, :, 0] * dt
+        py = lost.pos[None, :, 1] + lost.vel[None, :, 1] * dt
+        gate = np.minimum(rc.radius_m + rc.predicted_growth_mps * np.abs(dt), rc.predicted_max_m)
+        dp = np.hypot(table.birth[:, None, 0] - px, table.birth[:, None, 1] - py)
+        d = np.minimum(d, np.where(dp <= gate, dp / np.maximum(gate, 1e-9), np.inf))
+    d = np.where(fresh[None, :], d, np.inf)
     near = np.isfinite(d).any(axis=1)
     out[near] = d[near].argmin(axis=1)
     return out

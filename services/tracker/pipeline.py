@@ -342,7 +342,7 @@ class TrackerStage:
         table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
         if mc.reacquire.within_s > 0.0:
-            self._lost = management.remember_lost(self._lost, table, delete, stamp, mc)
+            self._lost = management.remember_lost(self._lost, table, delete, stamp, mc, xbar)
         if delete.any():
             self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
         return delete
