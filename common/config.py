@@ -747,6 +747,9 @@ class ReacquireParams(_Table):
     predicted_growth_mps: float = Field(0.5, ge=0, le=100, description="the prediction's gate: radius_m plus this "
                                                                        "per second between deletion and birth (m/s)")
     predicted_max_m: float = Field(2.0, ge=0, le=100, description="the prediction's gate at most (m)")
+    predicted_standing: bool = Field(False, description="a track born near the prediction alone is confirmed "
+                                                        "without the motion rules too (false: it must move, "
+                                                        "then takes the id)")
 
 
 class ManagementParams(_Table):

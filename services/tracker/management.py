@@ -61,7 +61,10 @@ confirmation rules):
   tentative track is also near a lost track when it was born near the lost track's prediction: its
   estimate at deletion propagated at constant velocity to the tentative track's birth, within a gate of
   ``radius_m`` plus ``predicted_growth_mps`` per second between the two, at most ``predicted_max_m`` (a
-  target that walked on behind an occluder comes out where it walked to, not where it was last seen).
+  target that walked on behind an occluder comes out where it walked to, not where it was last seen). Such a
+  track, born near the prediction and not near the last cluster, takes the lost track's id only once the
+  full rules (3–4 too) confirm it, unless ``reacquire.predicted_standing`` (clutter and static structure
+  where a walker was predicted must not be confirmed unmoving).
 - **Deletion**: a tentative track after ``tentative_max_misses`` consecutive misses, a confirmed one after
   ``confirmed_max_misses``, or after ``standing_max_misses`` while its estimated speed is below
   ``standing_speed`` and its latest cluster is at least ``standing_min_travel_m`` from its first (a target
@@ -297,11 +300,13 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
                       np.concatenate([lost.pos[keep], pos]), np.concatenate([lost.vel[keep], vel]))
 
 
-def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: ManagementParams) -> I64:
+def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: ManagementParams,
+                      predicted: bool | None = None) -> I64:
     """For each track (T,), the index in ``lost`` of the nearest lost track within ``reacquire.radius_m`` of
     its birth that was lost after the track was born or at most ``reacquire.within_s`` before (−1: none).
     With ``reacquire.predicted`` the lost track's prediction at the track's birth counts too, in its growing
-    gate (module docstring, "Re-acquisition"); the nearer of the two, each relative to its gate, is taken."""
+    gate (module docstring, "Re-acquisition"); the nearer of the two, each relative to its gate, is taken.
+    ``predicted`` (not None) overrides ``reacquire.predicted``."""
     out = np.full(table.count, -1, np.int64)
     rc = cfg.reacquire
     fresh = lost.stamp >= stamp - rc.within_s
@@ -309,7 +314,7 @@ def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: Ma
         return out
     d = np.hypot(table.birth[:, None, 0] - lost.xy[None, :, 0], table.birth[:, None, 1] - lost.xy[None, :, 1])
     d = np.where(d <= rc.radius_m, d / max(rc.radius_m, 1e-9), np.inf)  # relative to its gate
-    if rc.predicted:
+    if rc.predicted if predicted is None else predicted:
         dt = table.birth_stamp[:, None] - lost.stamp[None, :]  # < 0: born while the lost track still coasted
         px = lost.pos[None, :, 0] + lost.vel[None, :, 0] * dt
         py = lost.pos[None, :, 1] + lost.vel[None, :, 1] * dt

@@ -323,7 +323,10 @@ class TrackerStage:
                                 assoc.var_best if M else None, assoc.d2_best,
                                 meas.extent[best] if M else None)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
-        new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
+        unmoving = near >= 0  # confirmed without the motion rules (management.py, "Re-acquisition")
+        if mc.reacquire.predicted and not mc.reacquire.predicted_standing:
+            unmoving = management.lost_track_nearby(table, self._lost, stamp, mc, predicted=False) >= 0
+        new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, unmoving)
         new &= management.off_structure(best, meas.on_structure)
         resumed = new & (near >= 0)
         if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
