@@ -243,3 +243,23 @@ def test_track_kinds_and_confirmation_rules_by_table_lookup_equal_the_rule_by_ru
             confirmed += int(new.sum())
     assert kinds_seen == {FAMILIAR, UNFAMILIAR, OUTLIER, NOVEL, STATIC, FLEET_MOVING, FLEET_STATIC, FLEET_NOVEL}
     assert confirmed > 20  # the cases confirm some tracks, not only refuse all
+
+
+def test_the_prediction_gate_of_re_acquisition_grows_with_the_time_lost_and_is_bounded() -> None:
+    """A track lost at (0, 0) walking at 1 m/s along x: a tentative track born t s later near (t, 0) resumes it
+    within radius_m + predicted_growth_mps·t (0.5 + 0.5 t), at most predicted_max_m (2 m); gated by the last
+    cluster alone (predicted off) only within radius_m of (0, 0)."""
+    cfg = ManagementParams().model_copy(update={"reacquire": ManagementParams().reacquire.model_copy(
+        update={"predicted": True})})
+    lost = management.LostTracks(np.array([7]), np.zeros((1, 2)), np.zeros(1), np.zeros((1, 2)),
+                                 np.zeros((1, 2)), np.array([[1.0, 0.0]]))
+
+    def near(born_at: tuple[float, float], t: float, predicted: bool = True) -> int:
+        table = _table([born_at], [False], [0])
+        table.birth_stamp = np.array([t])
+        return int(management.lost_track_nearby(table, lost, t, cfg, predicted)[0])
+
+    assert near((2.0, 0.9), 2.0) == 0  # 0.9 m off the prediction, gate 1.5 m
+    assert near((2.0, 1.6), 2.0) == -1  # 1.6 m off: outside
+    assert near((4.0, 1.9), 4.0) == 0 and near((4.0, 2.1), 4.0) == -1  # gate 2.5 m bounded to 2 m
+    assert near((2.0, 0.0), 2.0, predicted=False) == -1 and near((0.3, 0.0), 2.0, predicted=False) == 0
