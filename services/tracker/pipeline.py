@@ -323,7 +323,10 @@ class TrackerStage:
                                 assoc.var_best if M else None, assoc.d2_best,
                                 meas.extent[best] if M else None)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
-        new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, near >= 0)
+        unmoving = near >= 0  # confirmed without the motion rules (management.py, "Re-acquisition")
+        if mc.reacquire.predicted and not mc.reacquire.predicted_standing:
+            unmoving = management.lost_track_nearby(table, self._lost, stamp, mc, predicted=False) >= 0
+        new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, unmoving)
         new &= management.off_structure(best, meas.on_structure)
         resumed = new & (near >= 0)
         if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
@@ -342,7 +345,7 @@ class TrackerStage:
         table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
         if mc.reacquire.within_s > 0.0:
-            self._lost = management.remember_lost(self._lost, table, delete, stamp, mc)
+            self._lost = management.remember_lost(self._lost, table, delete, stamp, mc, xbar)
         if delete.any():
             self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
         return delete
