@@ -791,6 +791,11 @@ class ManagementParams(_Table):
     init_min_separation: float = Field(0.4, ge=0, le=100, description="m")
     init_velocity_std: float = Field(1.0, gt=0, le=100, description="m/s")
     init_omega_std: float = Field(0.5, gt=0, le=100, description="rad/s")
+    structure_fraction: float = Field(1.0, ge=0, le=1, description="a tentative track more than this fraction "
+                                                                  "of whose hits in the window were clusters on "
+                                                                  "remembered static structure "
+                                                                  "(Clusters.on_structure) is neither confirmed "
+                                                                  "nor kept (1 = off)")
     # a flood of clutter must not stall the tracker
     max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
 

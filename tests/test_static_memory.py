@@ -342,11 +342,12 @@ def _clusters(k: int, cog: np.ndarray, on_structure: list[bool] | None) -> schem
         on_structure=None if on_structure is None else np.asarray(on_structure, dtype=bool))
 
 
-def _walk(marks: Callable[[int], bool | None], frames: int = 40) -> tuple[int | None, int]:
+def _walk(marks: Callable[[int], bool | None], frames: int = 40, params: Params | None = None
+          ) -> tuple[int | None, int]:
     """A target walking at 1 m/s, 2 m from the laser, its cluster marked on structure in the frames
     ``marks`` says (None: the message carries no marks): the frame it is confirmed in (None: never) and how
     many tracks were started."""
-    stage = TrackerStage()
+    stage = TrackerStage(params)
     rng = np.random.default_rng(4)
     confirmed_at = None
     for k in range(frames):
@@ -374,6 +375,30 @@ def test_a_tentative_track_on_remembered_structure_is_not_confirmed_and_none_is_
         z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5])
         tracks, verified = stage.on_clusters(_clusters(k, z, [k > 20]))  # type: ignore[misc]
     assert tracks.confirmed.tolist() == [True] and verified.clusters.tolist() == [0]
+
+
+def test_a_tentative_track_mostly_on_structure_is_not_confirmed_with_the_window_rule() -> None:
+    window = Params().tracker.management.confirmation.window
+    assert window == 6  # the marks below put 4 of every 6 frames on structure
+    def four_of_six(k: int) -> bool:
+        return k % 3 != 0  # the birth frame and every third one off structure
+    # the frame rule alone: the track confirms in a frame whose cluster is not marked
+    plain, _ = _walk(four_of_six)
+    assert plain is not None and plain % 3 == 0
+    # with the window rule: 4 of 6 hits on structure is more than half, so never confirmed (and deleted: each
+    # unmarked frame starts a new tentative track, which goes the same way)
+    frac = Params().with_overrides({"tracker.management.structure_fraction": 0.5})
+    never, born = _walk(four_of_six, params=frac)
+    assert never is None and born > 1
+    # a track marked in fewer than half its frames is confirmed as before
+    assert _walk(lambda k: k % 3 == 1, params=frac)[0] == _walk(lambda k: k % 3 == 1)[0] is not None
+    # a confirmed track keeps its marked clusters, whatever the fraction
+    stage = TrackerStage(frac)
+    for k in range(40):
+        z = np.array([2.0 + 1.0 * k * RATE_DT, 0.5])
+        tracks, verified = stage.on_clusters(_clusters(k, z, [k > 20]))  # type: ignore[misc]
+    assert tracks.confirmed.tolist() == [True] and verified.clusters.tolist() == [0]
+    assert stage.tracks.structure.tolist() == [[True] * window] and stage.stats["initiated"] == 1
 
 
 def test_the_extended_feedback_round_trips_and_an_old_form_message_still_decodes() -> None:

@@ -47,7 +47,9 @@ confirmation rules):
 - **Structure** (``Clusters.on_structure``, sent only with ``background.static_memory.veto_births``):
   a cluster on static structure that the background saw static in the world frame over the last scans
   starts no tentative track, and a tentative track is not confirmed in a frame whose cluster is one
-  (:func:`off_structure`); a confirmed track keeps taking them.
+  (:func:`off_structure`); with ``structure_fraction`` below 1, a tentative track more than that fraction of
+  whose hits in the window were such clusters is neither confirmed nor kept (:func:`mostly_on_structure`);
+  a confirmed track keeps taking them.
 - **Re-acquisition** (``reacquire``; ``reacquire.within_s = 0`` switches it off): a confirmed track that was
   deleted (its target lost in a dropout or an occlusion) after it travelled ``reacquire.min_travel_m`` from
   its birth is remembered for ``reacquire.within_s`` with its last cluster. A tentative track born within
@@ -125,11 +127,16 @@ class TrackTable:
     # known: the default, a table built without them)
     extent: F64 = field(default_factory=lambda: np.zeros(0))
     extent_change: F64 = field(default_factory=lambda: np.zeros(0))
+    # (T, N) that frame's cluster lay on remembered static structure (Clusters.on_structure); False without a
+    # hit, and everywhere in a table built without it
+    structure: B1 = field(default_factory=lambda: np.zeros((0, 0), bool))
 
     def __post_init__(self) -> None:
         for name in ("extent", "extent_change"):
             if getattr(self, name).shape != (self.count,):
                 setattr(self, name, np.full(self.count, np.nan))
+        if self.structure.shape != self.hits.shape:
+            self.structure = np.zeros(self.hits.shape, bool)
 
     @property
     def count(self) -> int:
@@ -139,7 +146,8 @@ class TrackTable:
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.d2[keep], self.extent[keep], self.extent_change[keep])
+                          self.meas_var[keep], self.d2[keep], self.extent[keep], self.extent_change[keep],
+                          self.structure[keep])
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate
@@ -150,7 +158,7 @@ class TrackTable:
                           c([self.birth_stamp, other.birth_stamp]), c([self.last_z, other.last_z]),
                           c([self.pose_var, other.pose_var]), c([self.meas_var, other.meas_var]),
                           c([self.d2, other.d2]), c([self.extent, other.extent]),
-                          c([self.extent_change, other.extent_change]))
+                          c([self.extent_change, other.extent_change]), c([self.structure, other.structure]))
 
 
 def empty_table(n_modes: int, window: int) -> TrackTable:
@@ -202,10 +210,11 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
 
 def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np.int8], z: F64,
                  pose_sigma: F64, meas_var: F64 | None = None, d2: F64 | None = None,
-                 extent: F64 | None = None) -> None:
+                 extent: F64 | None = None, structure: B1 | None = None) -> None:
     """Shift the windows by one frame and record this frame's hits, their clusters z (T, 2) (and their
-    measurement variances ``meas_var``, squared Mahalanobis distances ``d2`` and extents ``extent``) and the
-    σ of the robot's motion estimate (2,) (in place)."""
+    measurement variances ``meas_var``, squared Mahalanobis distances ``d2``, extents ``extent`` and whether
+    they lie on remembered structure, ``structure``) and the σ of the robot's motion estimate (2,) (in
+    place)."""
     d2_now = np.full(table.count, np.nan) if d2 is None else np.where(hit, d2, np.nan)
     table.d2 = np.concatenate([table.d2[:, 1:], d2_now[:, None]], axis=1)
     table.pose_var = table.pose_var + np.asarray(pose_sigma, dtype=float) ** 2
@@ -216,6 +225,8 @@ def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np
         table.extent = np.where(hit, extent, table.extent)
     table.last_z = np.where(hit[:, None], z, table.last_z)
     table.hits = np.concatenate([table.hits[:, 1:], hit[:, None]], axis=1)
+    on_now = np.zeros(table.count, bool) if structure is None else hit & np.asarray(structure, dtype=bool)
+    table.structure = np.concatenate([table.structure[:, 1:], on_now[:, None]], axis=1)
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],
                                       axis=1)
     table.evidence = np.concatenate([table.evidence[:, 1:], np.where(hit, evidence, NO_CLUSTER)[:, None]],
@@ -395,6 +406,18 @@ def off_structure(cluster: I64, on_structure: B1) -> B1:
     return out
 
 
+def mostly_on_structure(table: TrackTable, fraction: float) -> B1:
+    """Per track: tentative, and more than ``fraction`` of its hits in the window were clusters on remembered
+    static structure (``TrackTable.structure``). Such a track is not confirmed and is deleted: a depth edge
+    that flickers "moving" from a turning robot lands on the wall end seen static a scan before in most of
+    its frames, while :func:`off_structure` alone judges only the frame's cluster and lets it confirm in the
+    frame it is not marked. A confirmed track keeps its marked clusters. ``fraction`` ≥ 1 is off."""
+    if fraction >= 1.0 or not table.count:
+        return np.zeros(table.count, bool)
+    hits = table.hits.sum(axis=1)
+    return ~table.confirmed & (table.structure.sum(axis=1) > fraction * np.maximum(hits, 1))
+
+
 def _distances(x: F64, y: F64, cols: I64) -> F64:
     """Euclidean distances (n, c) from every point (x, y) to the points of the indices ``cols``:
     √(dx² + dy²), the value ``sqrt(((p − q) ** 2).sum(axis=-1))`` gives (a sum of two terms has one order)."""
@@ -416,6 +439,7 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     limit = np.where(table.confirmed, np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses),
                      cfg.tentative_max_misses)
     delete = (table.misses >= limit) | ~finite | ~(largest <= cfg.max_position_std**2)
+    delete |= mostly_on_structure(table, cfg.structure_fraction)
     ci = np.flatnonzero(table.confirmed)
     if ci.size:
         dist = _distances(xbar[:, models.IX], xbar[:, models.IY], ci)  # (T, C): every track to every confirmed one

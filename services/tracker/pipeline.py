@@ -317,17 +317,18 @@ class TrackerStage:
         evidence, speed) and return the tracks to delete (management.py)."""
         table, mc, M, T = self.tracks, self.config.management, meas.z.shape[0], self.tracks.count
         best = assoc.best
+        on_structure = ~management.off_structure(best, meas.on_structure)  # (T,) its best cluster is marked
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
                                 assoc.var_best if M else None, assoc.d2_best,
-                                meas.extent[best] if M else None)
+                                meas.extent[best] if M else None, on_structure)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
         unmoving = near >= 0  # confirmed without the motion rules (management.py, "Re-acquisition")
         if mc.reacquire.predicted and not mc.reacquire.predicted_standing:
             unmoving = management.lost_track_nearby(table, self._lost, stamp, mc, predicted=False) >= 0
         new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, unmoving)
-        new &= management.off_structure(best, meas.on_structure)
+        new &= ~on_structure & ~management.mostly_on_structure(table, mc.structure_fraction)
         resumed = new & (near >= 0)
         if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
             idx = np.flatnonzero(resumed)
