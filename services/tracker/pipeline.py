@@ -265,7 +265,7 @@ class TrackerStage:
         cfg = self.config.measurement
         if cfg.sigma_dextent > 0.0:
             return measurement.extent_change_variance(meas.extent, self.tracks.extent, cfg)
-        return np.zeros((self.tracks.count, meas.z.shape[0]))
+        return np.broadcast_to(0.0, (self.tracks.count, meas.z.shape[0]))  # read-only, nothing allocated
 
     def _d2_confirmation(self, pred: imm.Prediction, v: F64, d2: F64, best: I64, change: F64) -> F64:
         """d² of each track's best cluster (the mode it fits best) for confirmation's ``max_mean_d2``
