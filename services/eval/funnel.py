@@ -288,16 +288,24 @@ def print_table(s: dict[str, Any], file: Any = sys.stdout) -> None:
           + ", ".join(f"{k} {v}" for k, v in s["absorbed_since_tracked"].items()), file=file)
 
 
+def diagnostic_arguments(prog: str, doc: str, json_help: str, argv: list[str] | None
+                         ) -> tuple[argparse.Namespace, tuple[str, ...]]:
+    """The command line of a suite diagnostic (this one, track_ends): SOURCE, --gate, --json and the parameter
+    tree's options; the arguments and the ``--set`` overrides."""
+    p = argparse.ArgumentParser(prog=prog, description=doc.split("\n")[0])
+    p.add_argument("source", help="a scenario, a folder of them, a list file or a comma-separated list")
+    p.add_argument("--gate", type=float, default=0.5)
+    p.add_argument("--json", default=None, help=json_help)
+    add_params_arguments(p)
+    a = p.parse_args(argv)
+    return a, tuple(a.set_params or ())
+
+
 def main(argv: list[str] | None = None) -> int:
     from services.eval.suite import suite_sources
 
-    p = argparse.ArgumentParser(prog="python -m services.eval.funnel", description=__doc__.split("\n")[0])
-    p.add_argument("source", help="a scenario, a folder of them, a list file or a comma-separated list")
-    p.add_argument("--gate", type=float, default=0.5)
-    p.add_argument("--json", default=None, help="write the per-source rows and the summary here")
-    add_params_arguments(p)
-    a = p.parse_args(argv)
-    sets = tuple(a.set_params or ())
+    a, sets = diagnostic_arguments("python -m services.eval.funnel", __doc__ or "",
+                                   "write the per-source rows and the summary here", argv)
     rows = []
     for src in suite_sources(a.source):
         r = diagnose_source(src, sets, a.gate)

@@ -21,7 +21,6 @@ Diagnostic only: it wraps the tracker stage's ``delete`` to see what it deletes,
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import sys
@@ -31,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import Params, add_params_arguments, load_params
+from common.config import Params, load_params
 from services.eval import funnel
 from services.eval.scoring import RunLog, clear_mot
 from services.tracker import management, models
@@ -177,13 +176,8 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
 def main(argv: list[str] | None = None) -> int:
     from services.eval.suite import suite_sources
 
-    p = argparse.ArgumentParser(prog="python -m services.eval.track_ends", description=__doc__.split("\n")[0])
-    p.add_argument("source", help="a scenario, a folder of them, a list file or a comma-separated list")
-    p.add_argument("--gate", type=float, default=0.5)
-    p.add_argument("--json", default=None, help="write the per-source rows and the totals here")
-    add_params_arguments(p)
-    a = p.parse_args(argv)
-    sets = tuple(a.set_params or ())
+    a, sets = funnel.diagnostic_arguments("python -m services.eval.track_ends", __doc__ or "",
+                                          "write the per-source rows and the totals here", argv)
     rows, total = [], Counter[str]()
     by_miss: dict[str, Counter[str]] = {c: Counter() for c in STANDING}
     for src in suite_sources(a.source):
