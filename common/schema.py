@@ -91,11 +91,10 @@ def _check_scalar(name: str, value: Any, kind: str) -> Any:
             raise SchemaError(f"{name}: expected a number, got {type(value).__name__}")
         return float(value)
     if kind == "time":  # a stamp: NaN or ±inf would reset every stage's clock as a time fault
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise SchemaError(f"{name}: expected a number, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise SchemaError(f"{name}: {value} is not a finite time")
-        return float(value)
+        t = _check_scalar(name, value, "float")
+        if not math.isfinite(t):
+            raise SchemaError(f"{name}: {t} is not a finite time")
+        return t
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise SchemaError(f"{name}: expected an int, got {type(value).__name__}")
