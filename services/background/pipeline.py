@@ -204,8 +204,8 @@ class BackgroundStage:
         self._register_static = self.config.registration.static_only  # this scan registers static beams only
         self._attached_range: F64 | None = None  # per beam: the range it was found attached at (NaN: not)
         self.static_memory = StaticMemory(self.config.static_memory)  # static_memory.py (used when enabled)
-        #: the latest Verified's track positions (``Verified.tracked``, tentative ones only with
-        #: ``static_memory.track_tentative``); None: none known
+        #: the latest Verified's track positions that the static memory leaves out (``_tracked_of``); None:
+        #: none known
         self._tracked: F64 | None = None
 
     # ---- inputs
