@@ -382,6 +382,18 @@ class StaticMemoryParams(_Table):
                                                                       "management.reacquire.min_travel_m, only "
                                                                       "those that travelled this far (0: all; "
                                                                       "Verified.tracked_kind, .tracked_travelled)")
+    free_window_s: float = Field(0.0, ge=0, le=3600, description="a moving beam whose place a scan of this long "
+                                                                 "before saw free (its beam and those within "
+                                                                 "free_width_m went farther) is not vetoed: what "
+                                                                 "stands where the robot saw free space came "
+                                                                 "there, structure was always there (0 = off)")
+    free_every_s: float = Field(0.2, gt=0, le=60, description="... of the scans, one every this long is kept")
+    free_margin_m: float = Field(0.3, ge=0, le=10, description="... farther by at least this")
+    free_width_m: float = Field(0.15, ge=0, le=5, description="... and so did every beam within this of the place "
+                                                              "across the line of sight, either side (a thin leg "
+                                                              "between two beams, or a wall end with the pose a "
+                                                              "few centimetres off, is not free space)")
+    free_min_scans: int = Field(1, ge=1, le=1000, description="... in at least this many of the kept scans")
 
     @model_validator(mode="after")
     def _radius_fits(self) -> StaticMemoryParams:

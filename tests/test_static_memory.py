@@ -16,7 +16,7 @@ import pytest
 
 from common import schema
 from common.config import Params, ParamsError, StaticMemoryParams
-from services.background.static_memory import StaticMemory, cell_keys, veto_static
+from services.background.static_memory import FreeSpace, StaticMemory, cell_keys, veto_static
 from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
@@ -134,6 +134,66 @@ def _remember_wall(mem: StaticMemory, scans: int = 2) -> tuple[np.ndarray, np.nd
         veto_static(mem, ranges, bearings, np.zeros(3), np.zeros(ranges.shape[0], bool), valid, None, None,
                     np.zeros(2), 0.1 * k, GAP)
     return bearings, ranges, valid
+
+
+def test_a_place_is_seen_free_when_its_beam_and_the_beams_beside_went_farther() -> None:
+    cfg = StaticMemoryParams.model_validate({"enabled": True, "free_window_s": 5.0, "free_margin_m": 0.3,
+                                             "free_width_m": 0.015, "free_every_s": 0.2})
+    free = FreeSpace(cfg)
+    bearings, _ = _beams()  # 40 beams of 0.5° about the laser's heading; at 2-3.7 m the 1.5 cm width is 1 beam
+    ranges = np.full(40, 4.0)
+    ranges[25] = 2.0  # a thin leg on one beam
+    ranges[30] = np.nan  # no return
+    pose = np.array([1.0, 2.0, math.pi / 2])  # the laser at (1, 2) looking along +y
+    free.remember(0.0, pose, ranges, bearings)
+
+    def at(beam: int, rho: float) -> list[float]:
+        a = bearings[beam] + pose[2]
+        return [pose[0] + rho * math.cos(a), pose[1] + rho * math.sin(a)]
+
+    q = np.array([at(20, 2.0), at(20, 3.69), at(20, 3.71), at(20, 5.0),  # free short of 3.7 m, not beyond
+                  at(24, 2.0), at(26, 2.0), at(27, 2.0),  # beside the leg: its beam is in the window
+                  at(30, 1.0), at(0, 1.0),  # no return; the first beam (no beam beside it on one side)
+                  [3.0, 2.0]])  # behind the laser's field of view
+    assert free.seen_free(q, 0.1).tolist() == [1, 1, 0, 0, 0, 0, 1, 0, 0, 0]
+    assert free.seen_free(q[:1], 0.0).tolist() == [0]  # only scans before the one asking
+    narrow = FreeSpace(cfg.model_copy(update={"free_width_m": 0.0}))  # the point's own beam only
+    narrow.remember(0.0, pose, ranges, bearings)
+    assert narrow.seen_free(q[4:8], 0.1).tolist() == [1, 1, 1, 0]
+    wide = FreeSpace(cfg.model_copy(update={"free_width_m": 0.05}))  # 3 beams either side at 2 m
+    wide.remember(0.0, pose, ranges, bearings)
+    beside = np.array([at(22, 2.0), at(27, 2.0), at(20, 2.0)])  # the leg at 3 and 2 beams, or farther
+    assert free.seen_free(beside, 0.1).tolist() == [1, 1, 1]
+    assert wide.seen_free(beside, 0.1).tolist() == [0, 0, 1]
+    free.remember(0.1, pose, ranges, bearings)  # within free_every_s of the kept one: not kept
+    free.remember(0.3, pose, ranges, bearings)
+    assert free.seen_free(q[:1], 1.0).tolist() == [2]
+    assert free.seen_free(q[:1], 5.2).tolist() == [1]  # the scan at 0.0 is more than 5 s before
+    free.remember(0.35, pose, ranges[:39], bearings[:39])  # other bearings: the scans before do not fit
+    assert free.seen_free(q[:1], 1.0).tolist() == [1]  # only the new one is kept
+
+
+def test_what_stands_where_the_robot_saw_free_space_is_not_vetoed_a_wall_end_is() -> None:
+    bearings, _ = _beams()
+    n = bearings.shape[0]
+    valid = np.ones(n, bool)
+    before = np.full(n, 5.0)  # the far wall
+    before[:10] = 3.0  # a near wall that ends at beam 9: the depth edge
+    now = before.copy()
+    now[30:35] = 2.5  # a person who walked in and stopped, held static by eq. 4 (remembered)
+    moving = np.zeros(n, bool)
+    moving[[8, 9]] = True  # the wall's end: "nearer" than the far wall in its rebinned history
+    moving[30:35] = True  # the person moves again: eq. 4 finds the beams moving
+    marked = {}
+    for window in (0.0, 5.0):
+        mem = _memory(min_scans=2, cluster_fraction=0.5, free_window_s=window)
+        for t, r in [(0.0, before), (1.0, now), (1.1, now)]:
+            veto_static(mem, r, bearings, np.zeros(3), np.zeros(n, bool), valid, None, None, np.zeros(2), t, GAP)
+        out, static, _ = veto_static(mem, now, bearings, np.zeros(3), moving, valid, None, None, np.zeros(2),
+                                     1.2, GAP)
+        marked[window] = np.flatnonzero(static).tolist()
+    assert marked[0.0] == [8, 9, 30, 31, 32, 33, 34]  # without the free-space rule the person is structure
+    assert marked[5.0] == [8, 9]
 
 
 def test_a_cluster_goes_whole_when_half_of_it_lies_on_structure_else_none_of_it() -> None:

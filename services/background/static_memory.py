@@ -43,6 +43,12 @@ here; on, they are left moving and marks them (``Moving.on_structure``; the clas
 track on a marked cluster while a confirmed track keeps taking them (tracker/management.py,
 ``off_structure``).
 
+Free space (``free_window_s``): structure was always where it stands, a person who stopped came there. A moving
+beam whose world point an earlier scan of the last ``free_window_s`` saw free (that scan's beam at its bearing and
+every beam within ``free_width_m`` of the point across the line of sight went at least ``free_margin_m`` farther;
+no return is not free) is not vetoed, whatever the memory holds there (:class:`FreeSpace`). Depth edges and thin
+legs are not seen free: every scan of them hits them or the wall they end, at one beam of the window at least.
+
 Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
 (``Moving.pose_sigma``: σ_t + range · σ_θ), at most ``radius_max_m``.
@@ -92,6 +98,8 @@ class StaticMemory:
     _indexed: float = math.inf  # the index holds the scans stamped at or before this
     #: where verified targets were over the last ``verified_hold_s`` (the same ring, of their returns)
     targets: StaticMemory | None = None
+    #: where the last scans saw free space (``free_window_s``)
+    free: FreeSpace | None = None
 
     def __post_init__(self) -> None:
         c = self.config
@@ -99,6 +107,8 @@ class StaticMemory:
             self.targets = StaticMemory(c.model_copy(update={
                 "window_s": c.verified_hold_s, "scans": 1_000_000, "verified_hold_s": 0.0,
                 "radius_max_m": max(c.verified_margin_m, 1e-3)}))
+        if c.free_window_s > 0.0 and self.free is None:
+            self.free = FreeSpace(c)
 
     def clear(self) -> None:
         """Forget everything (the background map starts again)."""
@@ -106,6 +116,8 @@ class StaticMemory:
         self._index = None
         if self.targets is not None:
             self.targets.clear()
+        if self.free is not None:
+            self.free.clear()
 
     @property
     def points(self) -> int:
@@ -169,6 +181,67 @@ class StaticMemory:
         near = d2 <= r[owner] ** 2
         pairs = np.unique(owner[near] * (self._count + 1) + scan[cand[near]])  # distinct (query, scan)
         return np.bincount(pairs // (self._count + 1), minlength=nq).astype(np.int64)
+
+
+@dataclass
+class FreeSpace:
+    """The scans of the last ``free_window_s``, one every ``free_every_s``, as laser poses and ranges, to ask
+    whether a world point was seen free (module docstring)."""
+
+    config: StaticMemoryParams
+    _stamps: list[float] = field(default_factory=list)
+    _poses: list[F64] = field(default_factory=list)  # the laser poses (x, y, θ) of eq. 5
+    _ranges: list[F64] = field(default_factory=list)  # (n,) NaN: no return
+    _geometry: tuple[float, float, int] | None = None  # first bearing, increment, beams of the kept scans
+
+    def clear(self) -> None:
+        self._stamps.clear()
+        self._poses.clear()
+        self._ranges.clear()
+
+    def remember(self, stamp: float, pose: F64, ranges: F64, bearings: F64) -> None:
+        """Keep this scan if ``free_every_s`` passed since the last kept one; forget scans older than
+        ``free_window_s`` (a stamp going back, or other bearings: everything)."""
+        c = self.config
+        n = int(bearings.shape[0])
+        geometry = (float(bearings[0]), float(bearings[1] - bearings[0]) if n > 1 else 1.0, n)
+        if geometry != self._geometry or (self._stamps and stamp < self._stamps[-1]):
+            self.clear()
+            self._geometry = geometry
+        if self._stamps and stamp - self._stamps[-1] < c.free_every_s:
+            return
+        self._stamps.append(float(stamp))
+        self._poses.append(np.asarray(pose, dtype=np.float64).reshape(3).copy())
+        self._ranges.append(np.asarray(ranges, dtype=np.float64).copy())
+        old = sum(1 for t in self._stamps if stamp - t > c.free_window_s)
+        del self._stamps[:old], self._poses[:old], self._ranges[:old]
+
+    def seen_free(self, query: F64, stamp: float) -> I64:
+        """Per world point (q, 2): in how many kept scans stamped before ``stamp`` its beam and every beam
+        within ``free_width_m`` of it across the line of sight returned at least ``free_margin_m`` beyond it."""
+        c = self.config
+        q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
+        past = [j for j, t in enumerate(self._stamps) if t < stamp and stamp - t <= c.free_window_s]
+        if not past or not q.shape[0] or self._geometry is None:
+            return np.zeros(q.shape[0], dtype=np.int64)
+        a0, inc, n = self._geometry
+        pose = np.stack([self._poses[j] for j in past])  # (J, 3)
+        ranges = np.stack([self._ranges[j] for j in past])  # (J, n)
+        d = q[None, :, :] - pose[:, None, :2]  # (J, q, 2)
+        rho = np.hypot(d[..., 0], d[..., 1])
+        mid = a0 + 0.5 * inc * (n - 1)  # the field of view's centre: bearings relative to it wrap once
+        phi = np.mod(np.arctan2(d[..., 1], d[..., 0]) - pose[:, 2:3] - mid + np.pi, 2 * np.pi) - np.pi + mid
+        k = np.rint((phi - a0) / inc).astype(np.int64)  # (J, q) the beam at the point's bearing
+        # the beams either side within free_width_m across the line of sight (n at most: a point at the laser)
+        w = np.minimum(np.ceil(c.free_width_m / (np.maximum(rho, 1e-9) * abs(inc))), n).astype(np.int64)
+        inside = (k - w >= 0) & (k + w < n)
+        wide = int(w[inside].max()) if inside.any() else 0
+        offsets = np.arange(-wide, wide + 1)
+        rows = np.arange(len(past))[:, None, None]
+        beams = np.clip(k[..., None] + offsets, 0, n - 1)  # (J, q, 2·wide + 1)
+        farther = ranges[rows, beams] >= (rho + c.free_margin_m)[..., None]  # NaN (no return): not free
+        farther |= np.abs(offsets) > w[..., None]  # beyond this point's width: not asked
+        return np.sum(inside & farther.all(axis=-1), axis=0).astype(np.int64)
 
 
 def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
@@ -237,6 +310,9 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         verified |= near_points(world, valid, tracked, c.track_margin_m)
     moving = moving & valid
     ask = moving & ~verified
+    if memory.free is not None and ask.any():  # what stands where the robot saw free space came there
+        idx = np.flatnonzero(ask)
+        ask[idx[memory.free.seen_free(world[idx], stamp) >= c.free_min_scans]] = False
     static = np.zeros(r.shape[0], dtype=bool)
     if ask.any():
         sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
@@ -256,4 +332,6 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
     if never is not None:
         keep &= ~never
     memory.remember(stamp, world[keep])
+    if memory.free is not None:
+        memory.free.remember(stamp, pose, np.where(valid, ranges, np.nan), bearings)
     return out, static, int(static.sum())
