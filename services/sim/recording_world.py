@@ -2,17 +2,20 @@
 no I/O). Shared by the augmented scenarios (targets ray-cast into real scans) and by the scoring of recordings
 (``static_tracks_per_min``); the pipeline stages never import it.
 
-**Trajectory** (:func:`register_trajectory`): every scan registered against a local map of the scans before it,
-as kiss-icp's own pipeline does (``kiss_icp/kiss_icp.py``: voxelize, register, update the map), with kiss-icp's
+**Trajectory** (:func:`register_trajectory`): every scan registered against a local map of the scans before it, as
+kiss-icp's own pipeline does (``kiss_icp/kiss_icp.py``: voxelize, register, update the map), with kiss-icp's
 ``Registration``, ``VoxelHashMap`` and ``voxel_down_sample`` on the 2D points (z = 0). Scan-to-local-map rather
-than frame-to-frame: each scan meets many earlier ones, so errors do not add up frame by frame. The initial
-guess of scan k is the previous pose composed with the odometry motion ``odom_{k-1}⁻¹ ⊕ odom_k`` where the file
-has odometry, else with the previous step (kiss-icp's constant velocity model). kiss-icp never says it failed,
-so a result is refused (the guess is kept, the scan is not added to the map, and without odometry the velocity
-model is reset to rest) when the step it implies is faster than ``max_speed_mps`` / ``max_turn_rps`` or when
-fewer than ``min_inlier_fraction`` of the scan's points lie within the correspondence distance of the last
-``INLIER_SCANS`` accepted scans. There is no loop closure: on a revisit after a long loop the map may show a
-wall twice (kiss-icp is odometry, not SLAM).
+than frame-to-frame: each scan meets many earlier ones, so errors do not add up frame by frame. The initial guess
+of scan k is the previous pose composed with the odometry motion ``odom_{k-1}⁻¹ ⊕ odom_k`` where the file has
+odometry, else with the previous step (kiss-icp's constant velocity model), refined first against the previous scan
+alone (``frame_to_frame``): in a fast turn a log's odometry can be several degrees off for a scan (its rotation
+lands a scan early or late), and from such a guess the alignment to the local map, whose many scans offer many near
+minima, stops near the guess; the previous scan alone has one (docs/evaluation.md, "The offline trajectory in fast
+turns"). kiss-icp never says it failed, so a result is refused (the guess is kept, the scan is not added to the
+map, and without odometry the velocity model is reset to rest) when the step it implies is faster than
+``max_speed_mps`` / ``max_turn_rps`` or when fewer than ``min_inlier_fraction`` of the scan's points lie within the
+correspondence distance of the last ``INLIER_SCANS`` accepted scans. There is no loop closure: on a revisit after a
+long loop the map may show a wall twice (kiss-icp is odometry, not SLAM).
 
 **Occupancy grid** (:func:`build_grid`): square cells of ``resolution_m``; each beam adds a *hit* to the cell of
 its end point and a *pass* to every cell it crosses before it (sampled one cell apart, stopping one cell short
@@ -107,6 +110,7 @@ class RegistrationConfig:
     convergence: float = 1e-4
     max_points_per_voxel: int = 20
     threads: int = 1
+    frame_to_frame: bool = True  # the guess aligned to the previous scan first (module docstring)
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,7 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
     pose = np.asarray(start, dtype=float).copy()
     recent: list[F64] = []  # the last accepted scans, world frame, for the inlier test
     step = np.zeros(3)  # the last accepted motion (constant velocity model without odometry)
+    previous = np.zeros((0, 3))  # the previous scan (its laser frame), for the frame-to-frame refinement
     for k in range(n):
         pts = np.asarray(points[k], dtype=float).reshape(-1, 2)
         pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= c.max_range_m]
@@ -147,6 +152,8 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
         ok = k > 0 and len(frame) >= c.min_points and not local_map.empty()
         if ok:
             source = voxel_down_sample(frame, 1.5 * c.voxel_size_m)
+            if c.frame_to_frame and len(previous) >= c.min_points:
+                guess = compose(pose, _align_to_scan(registration, source, previous, guess_step, c))
             m = registration.align_points_to_map(points=source, voxel_map=local_map,
                                                  initial_guess=pose_to_matrix(guess),
                                                  max_correspondance_distance=3.0 * c.sigma_m,
@@ -168,7 +175,21 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
         if (k == 0 or ok) and len(frame):
             local_map.update(frame, pose_to_matrix(pose))  # kiss-icp moves the points by the pose itself
             recent = [*recent[1 - INLIER_SCANS:], transform_points(pose, frame[:, :2])]
+        previous = frame
     return Trajectory(poses, refused)
+
+
+def _align_to_scan(registration: Registration, source: F64, previous: F64, guess: F64,
+                   c: RegistrationConfig) -> F64:
+    """The motion from the previous scan's laser frame to this one's: ``source`` (this scan, 3D, downsampled)
+    aligned to ``previous`` alone from ``guess``."""
+    scan_map = VoxelHashMap(voxel_size=c.voxel_size_m, max_distance=c.max_range_m,
+                            max_points_per_voxel=c.max_points_per_voxel)
+    scan_map.update(previous, np.eye(4))
+    m = registration.align_points_to_map(points=source, voxel_map=scan_map, initial_guess=pose_to_matrix(guess),
+                                         max_correspondance_distance=3.0 * c.sigma_m, kernel=c.sigma_m / 3.0)
+    step = matrix_to_pose(np.asarray(m))
+    return step if np.all(np.isfinite(step)) else guess
 
 
 def _inlier_fraction(recent: list[F64], source: F64, pose: F64, distance: float) -> float:
