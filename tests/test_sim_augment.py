@@ -9,12 +9,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
-from common.geometry import inverse, transform_points
+from common.geometry import inverse, relative, transform_points
 from services.driver.recordings import read_recording
 from services.eval.sources import open_source
 from services.sim.augment import UNKNOWN_BEAM, inject_targets, scans_within
-from services.sim.recording_world import beam_background, traffic_mask
+from services.sim.recording_world import (
+    RegistrationConfig,
+    beam_background,
+    register_trajectory,
+    scan_points,
+    traffic_mask,
+)
 from services.sim.scenario import ScenarioError, load_scenario, parse_scenario
 from services.sim.world import Targets
 from tests.conftest import need_data
@@ -108,6 +115,35 @@ def test_truth_is_exact_in_the_laser_frame_of_a_moving_robot(tmp_path: Path) -> 
         np.testing.assert_allclose(np.hypot(*(ends - centre).T), 0.25, atol=2e-5)
         hits += len(on)
     assert hits > 100
+
+
+def _overlap(points: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
+    """Per scan after the first: the fraction of its points within 0.1 m of the previous scan's, placed with
+    the registered poses."""
+    out = []
+    for k in range(1, len(points)):
+        d = relative(poses[k - 1], poses[k])
+        c, s = math.cos(d[2]), math.sin(d[2])
+        near, _ = cKDTree(points[k - 1]).query(points[k] @ np.array([[c, s], [-s, c]]) + d[:2])
+        out.append(np.mean(near < 0.1))
+    return np.array(out)
+
+
+def test_the_offline_trajectory_follows_fast_turns_where_the_odometry_guess_is_off() -> None:
+    """mit-csail's first 200 scans (fast turns at 4.7 Hz, where the log's odometry puts a turn a scan early):
+    aligned to the local map from the odometry guess, some consecutive scans overlap by a third; aligned to
+    the previous scan first, nearly every scan overlaps the one before by more than half."""
+    rec = read_recording(need_data("mit-csail.clf.gz"), None)
+    scans = rec.scans[:200]
+    points = [scan_points(np.asarray(s.ranges, np.float32), s.angle_min, s.angle_increment,
+                          np.ones(len(s.ranges), bool)) for s in scans]
+    stamps = np.array([s.stamp for s in scans])
+    odom = np.array([s.odom for s in scans])
+    overlap = {f2f: _overlap(points, register_trajectory(points, stamps, odom, config=RegistrationConfig(
+        frame_to_frame=f2f)).poses) for f2f in (False, True)}
+    assert (overlap[False] < 0.5).sum() >= 12  # measured 17 of 199
+    assert (overlap[True] < 0.5).sum() <= 6  # measured 4
+    assert np.percentile(overlap[True], 5) > 0.7 > np.percentile(overlap[False], 5)  # measured 0.837, 0.264
 
 
 def test_a_path_through_a_wall_is_refused(tmp_path: Path) -> None:
