@@ -152,13 +152,15 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
         ok = k > 0 and len(frame) >= c.min_points and not local_map.empty()
         if ok:
             source = voxel_down_sample(frame, 1.5 * c.voxel_size_m)
+            starts = [guess]
             if c.frame_to_frame and len(previous) >= c.min_points:
-                guess = compose(pose, _align_to_scan(registration, source, previous, guess_step, c))
-            m = registration.align_points_to_map(points=source, voxel_map=local_map,
-                                                 initial_guess=pose_to_matrix(guess),
-                                                 max_correspondance_distance=3.0 * c.sigma_m,
-                                                 kernel=c.sigma_m / 3.0)
-            new = matrix_to_pose(np.asarray(m))
+                starts.append(compose(pose, _align_to_scan(registration, source, previous, guess_step, c)))
+            ends = [matrix_to_pose(np.asarray(registration.align_points_to_map(
+                points=source, voxel_map=local_map, initial_guess=pose_to_matrix(s),
+                max_correspondance_distance=3.0 * c.sigma_m, kernel=c.sigma_m / 3.0))) for s in starts]
+            # the end that fits the recent scans best (within the kernel's scale); the guess's on a tie
+            fit = [_inlier_fraction(recent, source, e, c.sigma_m / 3.0) for e in ends]
+            new = ends[int(np.argmax(fit))]
             moved = relative(pose, new)
             slack = max(dt, 0.05)
             ok = (bool(np.all(np.isfinite(new)))
