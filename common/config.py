@@ -281,6 +281,10 @@ class RegistrationParams(_Table):
                                                              "fraction than the guess")
     max_correction_m: float = Field(0.5, ge=0, le=100, description="largest ICP change of the odometry motion")
     max_correction_deg: float = Field(10.0, ge=0, le=180, description="... and of its rotation")
+    retry_from_velocity: bool = Field(False, description="when ICP from the odometry motion fails its checks, "
+                                                        "once more from the last motion (kept if it passes "
+                                                        "them against that guess and fits better than the "
+                                                        "odometry motion)")
     max_speed_mps: float = Field(0.0, ge=0, le=100, description="without odometry, an ICP motion faster than this "
                                                                 "over the scan interval falls back (0 = no bound)")
     max_turn_dps: float = Field(0.0, ge=0, le=10_000, description="... or turning faster than this (°/s)")

@@ -178,6 +178,7 @@ class BackgroundStage:
         self.pose = np.zeros(3)
         self.resets = 0
         self.icp_fallbacks = 0
+        self.icp_retries = 0  # scans registered from the last motion after ICP from odometry failed
         self.odometry_jumps = 0  # odometry steps beyond registration.odometry_max_*, registered without odometry
         self.odom_sources: Counter[str] = Counter()
         self._last_stamp = -math.inf
@@ -366,7 +367,8 @@ class BackgroundStage:
         if len(self._headings) > max(self.config.verified.freeze_hold_frames, 1) + 4:
             del self._headings[min(self._headings)]
         pts, beams = moving_points(scan.ranges, scan.bearings, moving, self.pose, beam_pose)
-        diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks)
+        diag.update(moving=int(beams.size), resets=self.resets, icp_fallbacks=self.icp_fallbacks,
+                    icp_retries=self.icp_retries)
         return schema.Moving(
             robot=msg.robot, seq=msg.seq, stamp=msg.stamp, scan_seq=msg.seq,
             ranges=np.asarray(msg.ranges, dtype=np.float32), angle_min=msg.angle_min,
@@ -443,6 +445,15 @@ class BackgroundStage:
         kf = self._keyframe_pose if self._keyframe_age > 0 else None
         guess_ref = guess if kf is None else relative(kf, compose(self.pose, guess))
         reg = self.registration.align(src, guess_ref, guess_from_odometry=from_odom)
+        if from_odom and reg.fallback and rc.retry_from_velocity and reg.reason != "too_few_points":
+            # odometry that lumps two scans' turn into one (or lags) leaves ICP from it beyond its checks: once
+            # more from the last motion, kept if it passes the same checks against that guess and fits the
+            # reference better than the odometry motion does
+            last = relative(kf, compose(self.pose, self._last_delta)) if kf is not None else self._last_delta
+            again = self.registration.align(src, last, guess_from_odometry=True)
+            if again.icp_used and again.inliers > reg.inliers_guess + rc.inlier_loss:
+                reg = replace(again, inliers_guess=reg.inliers_guess, reason="from_last_motion")
+                self.icp_retries += 1
         delta = reg.delta if kf is None else relative(self.pose, compose(kf, reg.delta))
         if not from_odom and reg.icp_used and not self._plausible(delta, rc.max_speed_mps, rc.max_turn_dps):
             # without odometry nothing else bounds ICP: a motion faster than the robot can move is a wrong match
