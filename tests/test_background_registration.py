@@ -168,3 +168,40 @@ def test_people_walking_past_a_standing_robot_do_not_drag_its_registration():
     assert wall_all >= 3000, wall_all  # 6167
     assert wall_static * 5 < wall_all, (wall_static, wall_all)  # 444
     assert turned_static < 0.7 * turned_all, (turned_static, turned_all)  # 63° against 117°
+
+
+def test_guess_inliers_from_the_icp_distances_equal_a_query_of_every_point() -> None:
+    """``_guess_inliers`` looks up only the points the triangle inequality does not decide: its fraction is
+    the straightforward one (every point moved by the guess and looked up, ``_inlier_stats``), on random
+    surfaces, noise and motions from equal to far apart, with some points placed at the bound at the guess."""
+    rng = np.random.default_rng(21)
+    bound = RegistrationParams().inlier_distance_m
+    fractions, near_bound, skipped = [], 0, 0
+    for case in range(300):
+        t = rng.uniform(0.0, 1.0, 300)
+        corner = rng.uniform(-5.0, 5.0, 2)
+        ref = np.concatenate([corner + np.stack([6.0 * t, 0.0 * t], 1), corner + np.stack([0.0 * t, 4.0 * t], 1)])
+        reg = FrameRegistration()
+        reg.set_reference(ref)
+        pts = ref[rng.integers(0, ref.shape[0], 200)] + rng.normal(0.0, rng.choice([0.005, 0.03, 0.2]), (200, 2))
+        icp = rng.normal(0.0, 0.05, 3)
+        guess = icp + rng.normal(0.0, rng.choice([0.0, 1e-4, 0.01, 0.3]), 3) * np.array([1.0, 1.0, 0.2])
+        if case % 3 == 0:  # 20 points at the bound (± rounding) from the wall x = corner_x, at the guess
+            wall = ref[300:][(t > 0.15) & (t < 0.85)][:20]  # beside points of the wall, none nearer
+            target = wall - np.stack([bound + rng.choice([-1e-12, 0.0, 1e-12], wall.shape[0]), 0.0 * wall[:, 0]], 1)
+            c, s = math.cos(guess[2]), math.sin(guess[2])
+            pts[rng.choice(200, wall.shape[0], replace=False)] = (target - guess[:2]) @ np.array([[c, -s], [s, c]])
+            d_guess = reg._distances(pts @ np.array([[c, s], [-s, c]]) + guess[:2])
+            near_bound += int(np.count_nonzero(np.abs(d_guess - bound) < 1e-9))
+        c, s = math.cos(icp[2]), math.sin(icp[2])
+        moved = pts @ np.array([[c, s], [-s, c]]) + icp[:2]
+        d = reg._distances(moved)
+        looked_up: list[int] = []
+        reg._distances = lambda q, f=reg._distances, n=looked_up: n.append(q.shape[0]) or f(q)  # type: ignore[method-assign]
+        fraction = reg._guess_inliers(pts, guess, moved, d)
+        del reg._distances
+        assert fraction == reg._inlier_stats(pts, guess)[0][0]
+        fractions.append(fraction)
+        skipped += 200 - sum(looked_up)
+    assert near_bound > 500 and min(fractions) < 0.5 < max(fractions) == 1.0
+    assert skipped > 300 * 200 * 0.2  # the lookups it saves

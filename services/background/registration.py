@@ -47,6 +47,27 @@ def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
     return np.concatenate([pts, pts[rep] + t[:, None] * seg[rep]])
 
 
+#: Far more than the rounding of a distance of points some metres from the laser (≈ 1e-15 m): the margin of
+#: :meth:`FrameRegistration._guess_inliers`'s triangle inequality.
+_ROUNDING_M = 1e-9
+
+
+def _moved(pts: F64, delta: F64) -> F64:
+    """Points (m, 2) of the current laser frame in the frame of the reference, for the motion ``delta``."""
+    c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
+    return pts @ np.array([[c, s], [-s, c]]) + delta[:2]
+
+
+def _fraction_and_rms(d: F64) -> tuple[float, float]:
+    """Inlier fraction and RMS inlier distance of nearest-neighbour distances ``d`` (inf: no inlier)."""
+    n = d.shape[0]
+    inl = np.isfinite(d)
+    count = int(np.count_nonzero(inl))
+    frac = count / n if n else 0.0  # = inl.mean(): an exact integer count over n
+    rms = float(np.sqrt(np.mean(d[inl] ** 2))) if count else math.inf
+    return frac, rms
+
+
 def _as_3d(points: F64) -> F64:
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     out = np.zeros((pts.shape[0], 3))
@@ -134,26 +155,34 @@ class FrameRegistration:
             vmap._add_points(kiss_icp_pybind._Vector3dVector(_as_3d(ref)))
             self._prev_map = vmap
 
+    def _distances(self, moved: F64) -> F64:
+        """The nearest-neighbour distance of each point (laser frame of the reference) to the reference, inf
+        beyond ``inlier_distance_m``."""
+        assert self._prev_tree is not None
+        d, _ = self._prev_tree.query(moved, k=1, distance_upper_bound=self.config.inlier_distance_m)
+        return np.asarray(d)
+
     def _inlier_stats(self, pts: F64, *deltas: F64) -> list[tuple[float, float]]:
         """Inlier fraction and RMS inlier distance of ``pts`` moved by each delta into the previous frame
         (one tree query for all of them)."""
-        assert self._prev_tree is not None
-        moved = []
-        for delta in deltas:
-            c, s = math.cos(float(delta[2])), math.sin(float(delta[2]))
-            moved.append(pts @ np.array([[c, s], [-s, c]]) + delta[:2])
-        d_all, _ = self._prev_tree.query(np.concatenate(moved), k=1,
-                                         distance_upper_bound=self.config.inlier_distance_m)
-        out = []
+        d_all = self._distances(np.concatenate([_moved(pts, delta) for delta in deltas]))
         n = pts.shape[0]
-        for k in range(len(deltas)):
-            d = d_all[k * n:(k + 1) * n]
-            inl = np.isfinite(d)
-            count = int(np.count_nonzero(inl))
-            frac = count / n if n else 0.0  # = inl.mean(): an exact integer count over n
-            rms = float(np.sqrt(np.mean(d[inl] ** 2))) if count else math.inf
-            out.append((frac, rms))
-        return out
+        return [_fraction_and_rms(d_all[k * n:(k + 1) * n]) for k in range(len(deltas))]
+
+    def _guess_inliers(self, pts: F64, guess: F64, moved: F64, d: F64) -> float:
+        """The inlier fraction of ``pts`` moved by ``guess``, given ``moved``, the same points moved by another
+        delta, and their distances ``d``: what :meth:`_inlier_stats` says for ``guess``. A point's distance to
+        the reference changes by at most how far the point moved (triangle inequality), so a point whose
+        distance plus that shift is inside the bound (by far more than rounding) is an inlier at the guess
+        too; only the others are looked up in the tree (after a good ICP, a few in a hundred)."""
+        at_guess = _moved(pts, guess)
+        shift = np.hypot(at_guess[:, 0] - moved[:, 0], at_guess[:, 1] - moved[:, 1])
+        sure = d + shift < self.config.inlier_distance_m - _ROUNDING_M
+        rest = ~sure
+        count = pts.shape[0] - int(np.count_nonzero(rest))
+        if count < pts.shape[0]:
+            count += int(np.count_nonzero(np.isfinite(self._distances(at_guess[rest]))))
+        return count / pts.shape[0] if pts.shape[0] else 0.0
 
     def register(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
         """Align ``points`` (the current frame) to the previous frame, starting from ``guess``, and make them
@@ -195,7 +224,10 @@ class FrameRegistration:
         icp = matrix_to_pose(np.asarray(out))
         if not np.all(np.isfinite(icp)):
             return fallback("not_finite")
-        (inl, res), (inl_g, _) = self._inlier_stats(pts, icp, guess)
+        moved = _moved(pts, icp)
+        d = self._distances(moved)
+        inl, res = _fraction_and_rms(d)
+        inl_g = self._guess_inliers(pts, guess, moved, d)  # what _inlier_stats(pts, guess) says
         corr = relative(guess, icp)
         if inl < c.min_inlier_fraction:
             return fallback("few_inliers", icp, inl, inl_g, res)
