@@ -263,3 +263,56 @@ def test_the_prediction_gate_of_re_acquisition_grows_with_the_time_lost_and_is_b
     assert near((2.0, 1.6), 2.0) == -1  # 1.6 m off: outside
     assert near((4.0, 1.9), 4.0) == 0 and near((4.0, 2.1), 4.0) == -1  # gate 2.5 m bounded to 2 m
     assert near((2.0, 0.0), 2.0, predicted=False) == -1 and near((0.3, 0.0), 2.0, predicted=False) == 0
+
+
+def test_off_structure_with_nothing_marked_equals_the_masked_lookup() -> None:
+    """``off_structure``'s return for a frame with no cluster marked (all True) is the lookup's own answer,
+    on random cluster indices (in range, −1 for no cluster, beyond the frame's clusters) and random marks."""
+    rng = np.random.default_rng(8)
+
+    def lookup(cluster: np.ndarray, on: np.ndarray) -> np.ndarray:  # the straightforward form
+        out = np.ones(cluster.size, bool)
+        inside = (cluster >= 0) & (cluster < on.size)
+        out[inside] = ~on[cluster[inside]]
+        return out
+
+    marked_frames = 0
+    for _ in range(400):
+        m = int(rng.integers(0, 12))
+        on = rng.random(m) < rng.choice([0.0, 0.2, 0.7])
+        cluster = rng.integers(-1, m + 3, int(rng.integers(0, 25)))
+        got = management.off_structure(cluster, on)
+        assert got.dtype == bool and np.array_equal(got, lookup(cluster, on))
+        marked_frames += int(on.any())
+    assert 50 < marked_frames < 350
+
+
+def test_verified_tracked_kind_of_resumed_tracks_is_the_isin_answer() -> None:
+    """``TrackerStage.tracked`` takes which held tracks resumed a lost one from its set of ids (a Python
+    membership test), as ``np.isin`` says: kinds of random resumed sets (with ids no longer held) on the
+    bench's 10 targets in clutter."""
+    from common import schema
+    from services.tracker import bench_support
+    from services.tracker.pipeline import TrackerStage
+
+    # proof by travel out of reach: whether a track resumed decides its kind
+    stage = TrackerStage(bench_support.tracker_params().with_overrides(
+        {"tracker.management.reacquire.min_travel_m": 1000.0}))
+    for m in bench_support.clusters_messages(bench_support.make_scene(10, 120, 0)):
+        stage.on_clusters(m)
+    table, mc = stage.tracks, stage.config.management
+    xbar = imm.combine(table.x, table.P, table.mu)[0]
+    rng = np.random.default_rng(4)
+    proved_by_travel = management.travelled(table) >= mc.reacquire.min_travel_m
+    decided_by_resumed = 0
+    for _ in range(30):
+        resumed = set(rng.choice(table.ids, int(rng.integers(0, table.count + 1)), replace=False).tolist())
+        stage._resumed = resumed | {int(table.ids.max()) + 7}  # one id that is no longer held
+        _, kind, _ = stage.tracked(xbar, float(120 / bench_support.RATE_HZ))
+        proved = proved_by_travel | np.isin(table.ids, list(resumed))
+        expected = np.where(table.confirmed, np.where(proved, schema.TRACK_PROVED, schema.TRACK_CONFIRMED), -99)
+        held = kind[:table.count]
+        assert np.array_equal(np.where(table.confirmed, held, -99), expected)
+        assert stage._resumed == resumed
+        decided_by_resumed += int((table.confirmed & ~proved_by_travel & np.isin(table.ids, list(resumed))).sum())
+    assert table.confirmed.sum() >= 5 and decided_by_resumed > 10

@@ -400,6 +400,8 @@ def off_structure(cluster: I64, on_structure: B1) -> B1:
     a turning robot), while a confirmed track keeps taking it: a target is not cut out of its own track."""
     cluster = np.asarray(cluster, dtype=np.int64).reshape(-1)
     on = np.asarray(on_structure, dtype=bool).reshape(-1)
+    if not on.any():  # nothing marked (the usual frame; the field is not sent without veto_births)
+        return np.ones(cluster.size, bool)
     inside = (cluster >= 0) & (cluster < on.size)
     out = np.ones(cluster.size, bool)
     out[inside] = ~on[cluster[inside]]

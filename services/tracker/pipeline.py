@@ -416,9 +416,11 @@ class TrackerStage:
         tracks lost lately (as many as fit in ``limits.max_tracks``), and what is known of each
         (``Verified.tracked_kind``, ``.tracked_travelled``)."""
         table, mc, cap = self.tracks, self.config.management, self.params.limits.max_tracks
-        self._resumed &= set(table.ids.tolist())
+        ids = table.ids.tolist()
+        self._resumed &= set(ids)
         travel = management.travelled(table)
-        proved = (travel >= mc.reacquire.min_travel_m) | np.isin(table.ids, list(self._resumed))
+        resumed = np.array([i in self._resumed for i in ids], dtype=bool)  # np.isin's answer, by the set
+        proved = (travel >= mc.reacquire.min_travel_m) | resumed
         resuming = management.lost_track_nearby(table, self._lost, stamp, mc) >= 0
         kind = np.where(table.confirmed, np.where(proved, schema.TRACK_PROVED, schema.TRACK_CONFIRMED),
                         np.where(resuming, schema.TRACK_RESUMING, schema.TRACK_TENTATIVE))[:cap]
