@@ -316,3 +316,26 @@ def test_verified_tracked_kind_of_resumed_tracks_is_the_isin_answer() -> None:
         assert stage._resumed == resumed
         decided_by_resumed += int((table.confirmed & ~proved_by_travel & np.isin(table.ids, list(resumed))).sum())
     assert table.confirmed.sum() >= 5 and decided_by_resumed > 10
+
+
+def test_select_by_a_mask_takes_the_rows_boolean_indexing_takes() -> None:
+    """``TrackTable.select`` turns a mask into row indices once: every array of the table is the array
+    indexed by the mask (values, dtype, shape), for random masks (none, all, some) on the bench's tracks."""
+    import dataclasses
+
+    from services.tracker import bench_support
+    from services.tracker.pipeline import TrackerStage
+
+    stage = TrackerStage(bench_support.tracker_params())
+    for m in bench_support.clusters_messages(bench_support.make_scene(10, 60, 1)):
+        stage.on_clusters(m)
+    table = stage.tracks
+    rng = np.random.default_rng(5)
+    for fraction in (0.0, 1.0, 0.3, 0.5, 0.8):
+        keep = rng.random(table.count) < fraction
+        got = table.select(keep)
+        for f in dataclasses.fields(table):
+            want = getattr(table, f.name)[keep]
+            have = getattr(got, f.name)
+            assert have.dtype == want.dtype and have.shape == want.shape and np.array_equal(have, want, equal_nan=True)
+    assert table.count >= 10

@@ -143,6 +143,8 @@ class TrackTable:
         return int(self.ids.size)
 
     def select(self, keep: B1 | I64) -> TrackTable:
+        if keep.dtype == bool:  # the rows once, for the 18 arrays (integer indexing is the cheaper)
+            keep = np.flatnonzero(keep)
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],

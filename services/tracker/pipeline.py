@@ -379,7 +379,7 @@ class TrackerStage:
     def delete(self, delete: B1, xbar: F64, Pbar: F64) -> tuple[F64, F64]:
         """Drop the tracks management marked (their estimates with them)."""
         if delete.any():
-            survivors = ~delete
+            survivors = np.flatnonzero(~delete)  # the rows once, for the table and both estimates
             self._stats["deleted"] += int(delete.sum())
             self.tracks = self.tracks.select(survivors)
             xbar, Pbar = xbar[survivors], Pbar[survivors]
