@@ -607,3 +607,30 @@ def test_a_remembered_target_is_moving_whatever_the_background_learned_since():
     counts, bg = lose(moving, 5)
     bg, res = attenuate_background(bg, np.full(40, 6.0), np.zeros(3), moving)  # it walks away
     assert not res.moving.any() and bg.free_range is not None and np.isnan(bg.free_range).all()
+
+
+def test_the_cached_trigonometry_of_a_geometry_is_the_computed_one_and_read_only() -> None:
+    """``beam_trig`` gives the bearings of ``beam_bearings`` and their cos and sin bit for bit, shared
+    (one computation per geometry) and read-only; ``complete_verified`` with it gives what it gives
+    computing them, on random scans, targets and the 361- and 1081-beam geometries."""
+    from services.background.attenuation import beam_bearings, beam_trig
+
+    rng = np.random.default_rng(11)
+    completed = 0
+    for n, a0, inc in ((361, -np.pi / 2, np.pi / 360), (1081, -3 * np.pi / 4, np.radians(0.25))):
+        b, c, s = beam_trig(n, a0, inc)
+        assert beam_trig(n, a0, inc)[1] is c and not (b.flags.writeable or c.flags.writeable or s.flags.writeable)
+        ref = beam_bearings(n, a0, inc)
+        assert b.tobytes() == ref.tobytes() and c.tobytes() == np.cos(ref).tobytes()
+        assert s.tobytes() == np.sin(ref).tobytes()
+        for _ in range(100):
+            r = np.where(rng.random(n) < 0.1, np.nan, rng.uniform(0.5, 8.0, n))
+            r[n // 3:n // 3 + 40] = rng.uniform(1.9, 2.1)  # a target in front
+            frozen = np.zeros(n, bool)
+            frozen[n // 3 - 5:n // 3 + 45] = rng.random(50) < 0.9
+            moving = frozen & (rng.random(n) < 0.3)
+            args = (moving, r, b, frozen, 0.2, 0.5, 1.0, 0.3)
+            got, want = complete_verified(*args, trig=(c, s)), complete_verified(*args)
+            assert np.array_equal(got, want)
+            completed += int(want.sum() > moving.sum())
+    assert completed > 20

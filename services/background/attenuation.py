@@ -91,6 +91,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -164,6 +165,21 @@ class FrameResult:
 def beam_bearings(n: int, angle_min: float, angle_increment: float) -> F64:
     """φ_l of beam l in the laser frame."""
     return angle_min + angle_increment * np.arange(n, dtype=np.float64)
+
+
+def beam_trig(n: int, angle_min: float, angle_increment: float) -> tuple[F64, F64, F64]:
+    """φ_l, cos φ_l and sin φ_l of a scan geometry (:func:`beam_bearings`), read-only and cached: a scanner's
+    geometry repeats scan after scan, so its bearings and their trigonometry are computed once."""
+    return _beam_trig(int(n), float(angle_min), float(angle_increment))
+
+
+@lru_cache(maxsize=8)
+def _beam_trig(n: int, angle_min: float, angle_increment: float) -> tuple[F64, F64, F64]:
+    b = beam_bearings(n, angle_min, angle_increment)
+    out = (b, np.cos(b), np.sin(b))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 def returns_mask(ranges: NDArray[np.floating], max_range_m: float) -> B:

@@ -53,7 +53,7 @@ from services.background.attenuation import (
     BackgroundMap,
     FrameResult,
     attenuate_background,
-    beam_bearings,
+    beam_trig,
     initialise_background,
     moving_points,
     occlusion_mask,
@@ -163,6 +163,7 @@ class ScanReading:
     registered: NDArray[np.bool_]  # the beams ICP registers
     points: F64  # (m, 2) their points in the laser frame
     clean: F64  # (n,) ranges, NaN for no return
+    trig: tuple[F64, F64]  # cos and sin of the bearings (read-only, shared by the scans of one geometry)
 
 
 class BackgroundStage:
@@ -393,12 +394,11 @@ class BackgroundStage:
         veil = (veiling_points(clean, msg.angle_increment, c.veil.min_angle_deg, c.veil.window,
                                c.veil.surface_min_points, c.veil.surface_tolerance_m)
                 if c.veil.enabled else None)
-        bearings = beam_bearings(n, msg.angle_min, msg.angle_increment)
+        bearings, cos_b, sin_b = beam_trig(n, msg.angle_min, msg.angle_increment)
         # ICP registers surfaces: a veiling point, strung between two of them, is on neither
         registered = valid if veil is None else valid & ~veil
-        points = np.stack([ranges[registered] * np.cos(bearings[registered]),
-                           ranges[registered] * np.sin(bearings[registered])], axis=-1)
-        return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean)
+        points = np.stack([ranges[registered] * cos_b[registered], ranges[registered] * sin_b[registered]], axis=-1)
+        return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean, (cos_b, sin_b))
 
     def _start_map(self, msg: schema.Scan, scan: ScanReading, odom: F64 | None, reason: str) -> NDArray[np.bool_]:
         """A new map from this scan (first scan, new geometry, time going back); nothing is moving."""
@@ -563,7 +563,8 @@ class BackgroundStage:
         self.last_frame = result
         result.moving &= scan.valid  # a filled dropout is no return: nothing there can be moving
         moving = complete_verified(result.moving, scan.clean, scan.bearings, frozen, c.surface.gap_m,
-                                   c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m)
+                                   c.verified.completion_radius_m, c.surface.max_extent_m, c.surface.jump_m,
+                                   scan.trig)
         if never is not None:
             moving &= ~never
         diag["completed"] = int(moving.sum() - result.moving.sum())

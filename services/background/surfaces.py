@@ -95,19 +95,22 @@ def _free_standing(r: F64, x: F64, y: F64, segment: I64, max_extent_m: float, ju
 
 
 def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, gap_m: float,
-                      radius_m: float, max_extent_m: float = math.inf, jump_m: float = -math.inf) -> B:
+                      radius_m: float, max_extent_m: float = math.inf, jump_m: float = -math.inf,
+                      trig: tuple[F64, F64] | None = None) -> B:
     """eq. 5's moving beams with the verified targets' surfaces completed (module docstring, "Verified
     targets"): a frozen beam becomes moving when its scan segment (consecutive returns closer than
     ``gap_m``) holds an eq. 4 moving frozen beam within ``radius_m`` of it and is free-standing
     (:func:`free_standing` with ``max_extent_m`` and ``jump_m``; the defaults accept any segment): a target
-    against a wall or beside a nearer object is left as eq. 4 found it. ``ranges`` NaN for no return."""
+    against a wall or beside a nearer object is left as eq. 4 found it. ``ranges`` NaN for no return;
+    ``trig`` = (cos φ, sin φ) of the bearings if already known."""
     if frozen is None or radius_m <= 0.0:
         return moving
     seeds = moving & frozen
     if not seeds.any() or not (frozen & ~moving).any():
         return moving
     r = np.asarray(ranges, dtype=np.float64)
-    x, y = r * np.cos(bearings), r * np.sin(bearings)
+    cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
+    x, y = r * cos_b, r * sin_b
     segment = _segments_of(x, y, gap_m)
     free = _free_standing(r, x, y, segment, max_extent_m, jump_m)
     cand = np.flatnonzero(frozen & ~moving & free)
