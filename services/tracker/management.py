@@ -143,6 +143,8 @@ class TrackTable:
         return int(self.ids.size)
 
     def select(self, keep: B1 | I64) -> TrackTable:
+        if keep.dtype == bool:  # the rows once, for the 18 arrays (integer indexing is the cheaper)
+            keep = np.flatnonzero(keep)
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
@@ -400,6 +402,8 @@ def off_structure(cluster: I64, on_structure: B1) -> B1:
     a turning robot), while a confirmed track keeps taking it: a target is not cut out of its own track."""
     cluster = np.asarray(cluster, dtype=np.int64).reshape(-1)
     on = np.asarray(on_structure, dtype=bool).reshape(-1)
+    if not on.any():  # nothing marked (the usual frame; the field is not sent without veto_births)
+        return np.ones(cluster.size, bool)
     inside = (cluster >= 0) & (cluster < on.size)
     out = np.ones(cluster.size, bool)
     out[inside] = ~on[cluster[inside]]
