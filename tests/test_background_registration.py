@@ -205,3 +205,34 @@ def test_guess_inliers_from_the_icp_distances_equal_a_query_of_every_point() -> 
         skipped += 200 - sum(looked_up)
     assert near_bound > 500 and min(fractions) < 0.5 < max(fractions) == 1.0
     assert skipped > 300 * 200 * 0.2  # the lookups it saves
+
+
+def _overlap_with_previous(frames: list[tuple[object, object]]) -> list[tuple[bool, float]]:
+    """Per scan after the first: whether ICP registered it, and the fraction of its points within 0.1 m of the
+    previous scan's at the poses the background gave them."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    for (f0, o0), (f1, o1) in zip(frames[:-1], frames[1:], strict=True):
+        d = relative(np.asarray(o0.moving.pose), np.asarray(o1.moving.pose))
+        c, s = math.cos(d[2]), math.sin(d[2])
+        near, _ = cKDTree(_points(f0.scan)).query(_points(f1.scan) @ np.array([[c, s], [-s, c]]) + d[:2])
+        out.append((bool(o1.moving.icp_used), float(np.mean(near < 0.1))))
+    return out
+
+
+def test_a_turn_the_odometry_lumps_into_one_scan_is_registered_from_the_last_motion() -> None:
+    """mit-csail's first 200 scans: in fast turns the log's odometry now and then puts two scans' turn into
+    one (−46° where the scans say −22°). ICP from it corrects by more than ``max_correction_deg`` and falls
+    back to that odometry motion, and the scan overlaps its predecessor by a third or less. Once more from
+    the last motion (``retry_from_velocity``), ICP passes its checks there and every scan overlaps the one
+    before by more than half."""
+    from tests.conftest import recording_steps
+
+    runs = {retry: _overlap_with_previous(list(recording_steps(
+        "mit-csail.clf.gz", (f"background.registration.retry_from_velocity={str(retry).lower()}",), 200)))
+        for retry in (False, True)}
+    fallen = [ov for icp, ov in runs[False] if not icp]
+    assert len(fallen) >= 4 and max(fallen) < 0.5  # measured 6 fallbacks, overlaps 0.09-0.36
+    assert all(icp for icp, _ in runs[True])
+    assert min(ov for _, ov in runs[True]) > 0.7  # measured 0.81
