@@ -281,7 +281,7 @@ class RegistrationParams(_Table):
                                                              "fraction than the guess")
     max_correction_m: float = Field(0.5, ge=0, le=100, description="largest ICP change of the odometry motion")
     max_correction_deg: float = Field(10.0, ge=0, le=180, description="... and of its rotation")
-    retry_from_velocity: bool = Field(False, description="when ICP from the odometry motion fails its checks, "
+    retry_from_velocity: bool = Field(True, description="when ICP from the odometry motion fails its checks, "
                                                         "once more from the last motion (kept if it passes "
                                                         "them against that guess and fits better than the "
                                                         "odometry motion)")
