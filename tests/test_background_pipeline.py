@@ -142,8 +142,9 @@ def test_pose_is_odometry_corrected_by_icp():
 def test_an_odometry_jump_is_not_taken_as_the_robots_motion():
     """The base restarts at scan 40 and its odometry frame jumps by (−3 m, 1 m, 29°): that step, faster than
     ``registration.odometry_max_speed_mps``, is registered as a scan without odometry (ICP from the last
-    motion), and the scans after it see what they saw without the jump. With the bound off the jump was
-    the robot's motion for one scan: ICP's correction check fell back to it, and the room went moving."""
+    motion), and the scans after it see what they saw without the jump. With the bound off (and ICP's retry
+    from the last motion off) the jump was the robot's motion for one scan: ICP's correction check fell back
+    to it, and the room went moving."""
     offset = np.array([-3.0, 1.0, 0.5])
 
     def moving_after(params: Params, jump: tuple[int, np.ndarray] | None) -> tuple[int, int]:
@@ -151,14 +152,17 @@ def test_an_odometry_jump_is_not_taken_as_the_robots_motion():
         moving, _ = drive(stage, 80, jump=jump)
         return sum(int(m.moving.sum()) for m in moving[40:]), stage.odometry_jumps
 
+    off = {"background.registration.odometry_max_speed_mps": 0.0, "background.registration.odometry_max_turn_dps": 0.0}
     clean, _ = moving_after(Params(), None)
     bounded, jumps = moving_after(Params(), (40, offset))
-    unbounded, _ = moving_after(Params().with_overrides({"background.registration.odometry_max_speed_mps": 0.0,
-                                                         "background.registration.odometry_max_turn_dps": 0.0}),
+    unbounded, _ = moving_after(Params().with_overrides(off | {"background.registration.retry_from_velocity": False}),
                                 (40, offset))
+    # without the bound, ICP's retry from the last motion (on by default) catches the jump as well
+    retried, _ = moving_after(Params().with_overrides(off), (40, offset))
     assert jumps == 1
     assert bounded <= clean + 5, (bounded, clean)
     assert unbounded > 10 * max(clean, 10), (unbounded, clean)
+    assert retried <= clean + 5, (retried, clean)
 
 
 def test_nan_and_inf_ranges_are_no_return():

@@ -73,8 +73,10 @@ def test_static_structure_seen_from_a_turning_robot_is_not_confirmed(fix: tuple[
     turning_after = sum(rate >= TURNING_DEG_S for rate, _ in after.values())
     print(f"{fix}: confirmed {len(before)} -> {len(after)}, while turning {turning_before} -> {turning_after}, "
           f"moving beams a scan {moving_before:.2f} -> {moving_after:.2f}")
-    assert len(before) >= 15 and turning_before >= 8
-    assert len(after) <= 6 and turning_after <= 5
+    # measured: 9 (7 while turning) -> 3 (2) with the background fix, -> 2 (2) with the confirmation rule; before
+    # the registration's retry from the last motion (retry_from_velocity) 17 (14) -> 5 (4) and 5 (5)
+    assert len(before) >= 8 and turning_before >= 6
+    assert len(after) <= 4 and turning_after <= 3
 
 
 def test_a_blind_constant_velocity_guess_has_no_measured_pose_error() -> None:

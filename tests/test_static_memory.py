@@ -28,7 +28,8 @@ ON = ("background.static_memory.enabled=true",)
 OFF = ("background.static_memory.enabled=false",)
 GAP = 0.5  # classifier.clustering.break_distance_m
 FRAMES = 300
-CONFIRMED_BEFORE, CONFIRMED_AFTER = 5, 2  # measured: 5 -> 2, moving beams a scan 12.59 -> 9.92
+CONFIRMED_BEFORE, CONFIRMED_AFTER = 2, 0  # measured: 2 -> 0, moving beams a scan 6.80 -> 5.49 (before the
+# registration's retry from the last motion: 5 -> 2, 12.59 -> 9.92)
 
 
 def _memory(**kw: float | bool) -> StaticMemory:
@@ -318,7 +319,7 @@ def test_on_real_scans_the_memory_removes_moving_beams_and_confirmed_tracks_on_s
     print(f"mit-csail, first {FRAMES} scans: confirmed {before[0]} -> {after[0]}, moving beams a scan "
           f"{before[1]:.2f} -> {after[1]:.2f} (vetoed {after[2]:.2f})")
     assert before[2] == 0.0 and after[2] >= 1.0
-    assert before[1] >= 12.0 and after[1] <= 0.82 * before[1]
+    assert before[1] >= 6.0 and after[1] <= 0.85 * before[1]
     assert before[0] >= CONFIRMED_BEFORE and after[0] <= CONFIRMED_AFTER
 
 
