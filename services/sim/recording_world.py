@@ -7,11 +7,13 @@ kiss-icp's own pipeline does (``kiss_icp/kiss_icp.py``: voxelize, register, upda
 ``Registration``, ``VoxelHashMap`` and ``voxel_down_sample`` on the 2D points (z = 0). Scan-to-local-map rather
 than frame-to-frame: each scan meets many earlier ones, so errors do not add up frame by frame. The initial guess
 of scan k is the previous pose composed with the odometry motion ``odom_{k-1}⁻¹ ⊕ odom_k`` where the file has
-odometry, else with the previous step (kiss-icp's constant velocity model), refined first against the previous scan
-alone (``frame_to_frame``): in a fast turn a log's odometry can be several degrees off for a scan (its rotation
+odometry, else with the previous step (kiss-icp's constant velocity model). With ``frame_to_frame`` the map
+alignment starts from that guess and from the guess aligned to the previous scan alone, and the end that fits the
+recent scans best is kept: in a fast turn a log's odometry can be several degrees off for a scan (its rotation
 lands a scan early or late), and from such a guess the alignment to the local map, whose many scans offer many near
-minima, stops near the guess; the previous scan alone has one (docs/evaluation.md, "The offline trajectory in fast
-turns"). kiss-icp never says it failed, so a result is refused (the guess is kept, the scan is not added to the
+minima, stops near the guess, while the previous scan alone has one; that alone, though, can lead the map astray
+where the previous scan is poor (docs/evaluation.md, "The offline trajectory in fast turns"). kiss-icp never says
+it failed, so a result is refused (the guess is kept, the scan is not added to the
 map, and without odometry the velocity model is reset to rest) when the step it implies is faster than
 ``max_speed_mps`` / ``max_turn_rps`` or when fewer than ``min_inlier_fraction`` of the scan's points lie within the
 correspondence distance of the last ``INLIER_SCANS`` accepted scans. There is no loop closure: on a revisit after a
@@ -110,7 +112,7 @@ class RegistrationConfig:
     convergence: float = 1e-4
     max_points_per_voxel: int = 20
     threads: int = 1
-    frame_to_frame: bool = True  # the guess aligned to the previous scan first (module docstring)
+    frame_to_frame: bool = True  # also start from the guess aligned to the previous scan (module docstring)
 
 
 @dataclass(frozen=True)
@@ -159,14 +161,14 @@ def register_trajectory(points: Sequence[F64], stamps: F64, odom: F64 | None = N
                 points=source, voxel_map=local_map, initial_guess=pose_to_matrix(s),
                 max_correspondance_distance=3.0 * c.sigma_m, kernel=c.sigma_m / 3.0))) for s in starts]
             # the end that fits the recent scans best (within the kernel's scale); the guess's on a tie
-            fit = [_inlier_fraction(recent, source, e, c.sigma_m / 3.0) for e in ends]
-            new = ends[int(np.argmax(fit))]
+            near = _recent_tree(recent)
+            new = ends[int(np.argmax([_inlier_fraction(near, source, e, c.sigma_m / 3.0) for e in ends]))]
             moved = relative(pose, new)
             slack = max(dt, 0.05)
             ok = (bool(np.all(np.isfinite(new)))
                   and math.hypot(moved[0], moved[1]) <= c.max_speed_mps * slack
                   and abs(moved[2]) <= c.max_turn_rps * slack
-                  and _inlier_fraction(recent, source, new, 3.0 * c.sigma_m) >= c.min_inlier_fraction)
+                  and _inlier_fraction(near, source, new, 3.0 * c.sigma_m) >= c.min_inlier_fraction)
             if not ok:
                 new = guess
         refused[k] = k > 0 and not ok
@@ -194,13 +196,17 @@ def _align_to_scan(registration: Registration, source: F64, previous: F64, guess
     return step if np.all(np.isfinite(step)) else guess
 
 
-def _inlier_fraction(recent: list[F64], source: F64, pose: F64, distance: float) -> float:
+def _recent_tree(recent: list[F64]) -> cKDTree | None:
+    """A k-d tree of the recent accepted scans' points (world frame); None when there are none."""
+    return cKDTree(np.concatenate(recent), leafsize=32, balanced_tree=False) if recent else None
+
+
+def _inlier_fraction(recent: cKDTree | None, source: F64, pose: F64, distance: float) -> float:
     """Fraction of the source points (laser frame) at ``pose`` that have a point of the recent accepted
-    scans (world frame) within ``distance``."""
-    if not recent or len(source) == 0:
+    scans (their tree, :func:`_recent_tree`) within ``distance``."""
+    if recent is None or len(source) == 0:
         return 0.0
-    tree = cKDTree(np.concatenate(recent), leafsize=32, balanced_tree=False)
-    d, _ = tree.query(transform_points(pose, source[:, :2]), k=1, distance_upper_bound=distance)
+    d, _ = recent.query(transform_points(pose, source[:, :2]), k=1, distance_upper_bound=distance)
     return float(np.isfinite(d).mean())
 
 
