@@ -263,7 +263,7 @@ def mode_association_probabilities(beta: F64, cbar: F64, lik: F64, L: F64 | None
     β^j (T, r, M+1); ``L``: :func:`combined_likelihood`, when the caller has it."""
     if L is None:
         L = combined_likelihood(cbar, lik)
-    ratio = np.divide(beta[:, None, 1:], L[:, None, :], out=np.zeros_like(lik), where=L[:, None, :] > 0)
+    ratio = np.divide(beta[:, None, 1:], L[:, None, :], out=np.zeros(lik.shape), where=L[:, None, :] > 0)
     joint = np.empty((lik.shape[0], lik.shape[1], lik.shape[2] + 1))
     joint[:, :, 0] = beta[:, None, 0] * cbar
     joint[:, :, 1:] = cbar[:, :, None] * lik * ratio

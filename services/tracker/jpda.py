@@ -111,9 +111,9 @@ def _track_groups(gated: B1) -> tuple[I64, bool]:
     T = gated.shape[0]
     labels = np.arange(T, dtype=np.int64)
     shared = gated.sum(axis=0) > 1
-    if not shared.any():
+    if not np.count_nonzero(shared):
         return labels, True
-    rows = np.flatnonzero(gated[:, shared].any(axis=1))
+    rows = gated[:, shared].any(axis=1).nonzero()[0]
     sub_gated = gated[rows]
     if rows.size <= CLOSURE_MAX_TRACKS:
         sub = closure_groups(sub_gated)
@@ -185,7 +185,7 @@ def marginals_ehm(ell: F64, miss: F64, max_nodes: int | None = None) -> F64:
     β_i,c ∝ Σ_edges(i, c) F(parent) · w_ic · B(child), normalised by the total weight B_0(∅)."""
     n, m = ell.shape
     W = _normalised_weights(ell, miss)
-    gated = [[int(k) for k in np.flatnonzero(ell[i] > 0)] for i in range(n)]
+    gated = [[int(k) for k in (ell[i] > 0).nonzero()[0]] for i in range(n)]
     masks = [sum(1 << k for k in g) for g in gated]
     remaining = [0] * (n + 1)
     for i in range(n - 1, -1, -1):
@@ -250,7 +250,7 @@ def marginals_lbp(ell: F64, miss: F64, iterations: int = 500, tol: float = 1e-12
 def group_marginals(ell: F64, miss: F64, cfg: JPDAParams) -> tuple[F64, bool]:
     """Marginals of one group and whether they are exact: enumeration when the number of joint events is
     small, else EHM, and loopy belief propagation only beyond the EHM bound."""
-    bound = float(np.prod((ell > 0).sum(axis=1) + 1.0))
+    bound = float(((ell > 0).sum(axis=1) + 1.0).prod())
     if bound <= cfg.enumeration_max_events:
         return marginals_enumeration(ell, miss), True
     try:
@@ -274,7 +274,7 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
     beta[:, 1:] = ell
     denom = beta.sum(axis=1, keepdims=True)
     nothing = denom[:, 0] <= 0  # only with P_D P_G = 1 and nothing gated: certainly missed
-    if nothing.any():
+    if np.count_nonzero(nothing):
         beta /= np.where(nothing[:, None], 1.0, denom)
         beta[nothing, 0] = 1.0
     else:
@@ -285,9 +285,9 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
     sizes = np.bincount(track_group)  # tracks per group label (labels are < 2T), in label order
     approximate = 0
     # groups of several tracks: exact joint marginals
-    for g in np.flatnonzero(sizes > 1):
-        rows = np.flatnonzero(track_group == g)
-        cols = np.flatnonzero(gated[rows].any(axis=0))
+    for g in (sizes > 1).nonzero()[0]:
+        rows = (track_group == g).nonzero()[0]
+        cols = gated[rows].any(axis=0).nonzero()[0]
         sub, exact = group_marginals(ell[rows][:, cols], miss_t[rows], cfg)
         approximate += not exact
         beta[rows] = 0.0

@@ -144,7 +144,7 @@ class TrackTable:
 
     def select(self, keep: B1 | I64) -> TrackTable:
         if keep.dtype == bool:  # the rows once, for the 18 arrays (integer indexing is the cheaper)
-            keep = np.flatnonzero(keep)
+            keep = keep.nonzero()[0]
         return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
                           self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
                           self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
@@ -183,7 +183,7 @@ def _initial_covariance_one(position_std: float, velocity_std: float, omega_std:
 def initial_covariance(n: int, position_std: float, cfg: ManagementParams) -> F64:
     """P of a new (or reset) track, (n, 5, 5)."""
     P = _initial_covariance_one(float(position_std), float(cfg.init_velocity_std), float(cfg.init_omega_std))
-    return np.repeat(P[None], n, axis=0)
+    return P[None].repeat(n, axis=0)
 
 
 def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: float, category: I64,
@@ -202,8 +202,8 @@ def new_tracks(z: F64, first_id: int, stamp: float, mu0: F64, position_std: floa
     ev = np.full((n, N), NO_CLUSTER, np.int8)
     ev[:, -1] = evidence
     return TrackTable(np.arange(first_id, first_id + n, dtype=np.int64),
-                      np.repeat(x[:, None], r, axis=1), np.repeat(P[:, None], r, axis=1),
-                      np.repeat(np.asarray(mu0, dtype=float)[None], n, axis=0), np.zeros(n, bool), hits, cats, ev,
+                      x[:, None].repeat(r, axis=1), P[:, None].repeat(r, axis=1),
+                      np.asarray(mu0, dtype=float)[None].repeat(n, axis=0), np.zeros(n, bool), hits, cats, ev,
                       np.zeros(n, np.int64), z.copy(), np.full(n, stamp), z.copy(), np.zeros((n, 2)),
                       np.full(n, position_std**2) if meas_var is None else np.asarray(meas_var, dtype=float).copy(),
                       np.full((n, N), np.nan),
@@ -232,7 +232,7 @@ def record_frame(table: TrackTable, hit: B1, category: I64, evidence: NDArray[np
     table.categories = np.concatenate([table.categories[:, 1:], np.where(hit, category, NO_CLUSTER)[:, None]],
                                       axis=1)
     table.evidence = np.concatenate([table.evidence[:, 1:], np.where(hit, evidence, NO_CLUSTER)[:, None]],
-                                    axis=1).astype(np.int8)
+                                    axis=1, dtype=np.int8)
     table.misses = np.where(hit, 0, table.misses + 1)
 
 
@@ -246,14 +246,15 @@ def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     # that holds wins (the fleet's word after the robot's own, its static last): integer counts, so exactly
     # what one count and one comparison per kind gives
     holds = (table.evidence[:, :, None] == _KIND_ORDER).sum(axis=1) >= (min_fraction * hits)[:, None]
-    last = holds.shape[1] - 1 - np.argmax(holds[:, ::-1], axis=1)
+    last = holds.shape[1] - 1 - holds[:, ::-1].argmax(axis=1)
     return np.where(holds.any(axis=1), _KIND_ORDER[last], np.int8(UNFAMILIAR)).astype(np.int8)
 
 
 def travelled(table: TrackTable) -> F64:
     """The distance d (T,) between each track's birth cluster and the cluster of its latest hit (measured
     positions, not predictions): confirmation rules 3–4, the standing deletion and re-acquisition."""
-    return np.asarray(np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1]))
+    d = table.last_z - table.birth  # both axes in one subtraction, the same differences
+    return np.hypot(d[:, 0], d[:, 1])
 
 
 def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
@@ -300,15 +301,15 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
     false track on static structure hops within its extent), is not lost."""
     keep = lost.stamp >= stamp - cfg.reacquire.within_s
     gone = delete & table.confirmed & (table.misses > 0)
-    if gone.any():
+    if np.count_nonzero(gone):
         gone &= travelled(table) >= cfg.reacquire.min_travel_m
-    if not gone.any():  # the usual frame: nobody lost, nothing or little forgotten
+    if not np.count_nonzero(gone):  # the usual frame: nobody lost, nothing or little forgotten
         return lost if keep.all() else lost.select(keep)
     pos = table.last_z[gone] if xbar is None else xbar[gone][:, [models.IX, models.IY]]
     vel = np.zeros_like(pos) if xbar is None else xbar[gone][:, [models.IVX, models.IVY]]
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),
                       np.concatenate([lost.xy[keep], table.last_z[gone]]),
-                      np.concatenate([lost.stamp[keep], np.full(int(gone.sum()), stamp)]),
+                      np.concatenate([lost.stamp[keep], np.full(int(np.count_nonzero(gone)), stamp)]),
                       np.concatenate([lost.birth[keep], table.birth[gone]]),
                       np.concatenate([lost.pos[keep], pos]), np.concatenate([lost.vel[keep], vel]))
 
@@ -320,24 +321,23 @@ def lost_track_nearby(table: TrackTable, lost: LostTracks, stamp: float, cfg: Ma
     With ``reacquire.predicted`` the lost track's prediction at the track's birth counts too, in its growing
     gate (module docstring, "Re-acquisition"); the nearer of the two, each relative to its gate, is taken.
     ``predicted`` (not None) overrides ``reacquire.predicted``."""
-    out = np.full(table.count, -1, np.int64)
     rc = cfg.reacquire
     fresh = lost.stamp >= stamp - rc.within_s
-    if rc.within_s <= 0.0 or table.count == 0 or not fresh.any():
-        return out
-    d = np.hypot(table.birth[:, None, 0] - lost.xy[None, :, 0], table.birth[:, None, 1] - lost.xy[None, :, 1])
-    d = np.where(d <= rc.radius_m, d / max(rc.radius_m, 1e-9), np.inf)  # relative to its gate
+    if rc.within_s <= 0.0 or table.count == 0 or not np.count_nonzero(fresh):
+        return np.full(table.count, -1, np.int64)
+    # (T, L, 2) differences, both axes in one operation (the same numbers as axis by axis); a lost track
+    # that is not fresh is out of every gate
+    e = table.birth[:, None, :] - lost.xy[None, :, :]
+    d = np.hypot(e[..., 0], e[..., 1])
+    d = np.where((d <= rc.radius_m) & fresh, d / max(rc.radius_m, 1e-9), np.inf)  # relative to its gate
     if rc.predicted if predicted is None else predicted:
         dt = table.birth_stamp[:, None] - lost.stamp[None, :]  # < 0: born while the lost track still coasted
-        px = lost.pos[None, :, 0] + lost.vel[None, :, 0] * dt
-        py = lost.pos[None, :, 1] + lost.vel[None, :, 1] * dt
+        e = table.birth[:, None, :] - (lost.pos[None, :, :] + lost.vel[None, :, :] * dt[..., None])
         gate = np.minimum(rc.radius_m + rc.predicted_growth_mps * np.abs(dt), rc.predicted_max_m)
-        dp = np.hypot(table.birth[:, None, 0] - px, table.birth[:, None, 1] - py)
-        d = np.minimum(d, np.where(dp <= gate, dp / np.maximum(gate, 1e-9), np.inf))
-    d = np.where(fresh[None, :], d, np.inf)
-    near = np.isfinite(d).any(axis=1)
-    out[near] = d[near].argmin(axis=1)
-    return out
+        dp = np.hypot(e[..., 0], e[..., 1])
+        d = np.minimum(d, np.where((dp <= gate) & fresh, dp / np.maximum(gate, 1e-9), np.inf))
+    best = d.argmin(axis=1)  # the first nearest; a row with every entry inf has none
+    return np.where(d[np.arange(table.count), best] < np.inf, best, -1)
 
 
 def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: ManagementParams,
@@ -352,7 +352,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
         motion &= moved >= cfg.pose_error_sigmas * apparent_motion_sigma(table, laser_xy)
     resumes = np.zeros(table.count, bool) if resumes is None else resumes
     ok = table.hits[:, -1] & (motion | resumes) & ~table.confirmed
-    if not ok.any():  # the usual frame: no tentative track with a hit moves like a target; the rest is moot
+    if not np.count_nonzero(ok):  # the usual frame: no tentative track with a hit moves like a target; the rest is moot
         return ok
     if math.isfinite(cfg.max_mean_d2):
         seen = np.isfinite(table.d2)
@@ -363,7 +363,7 @@ def confirmable(table: TrackTable, xbar: F64, stamp: float, laser_xy: F64, cfg: 
     # each track's rule is that of its kind: the rule's fields looked up by kind, and the hits among the last
     # n frames read from the counts from the newest frame back (integers: what each slice's sum gives)
     enabled, m, n, displacement = _rule_table(conf)
-    back = np.cumsum(table.hits[:, ::-1], axis=1)
+    back = table.hits[:, ::-1].cumsum(axis=1)
     n_k = np.minimum(n[kind], table.hits.shape[1]) - 1
     hits = back[np.arange(table.count), n_k]
     passes = enabled[kind] & (hits >= m[kind]) & ((moved >= displacement[kind]) | resumes)
@@ -402,7 +402,7 @@ def off_structure(cluster: I64, on_structure: B1) -> B1:
     a turning robot), while a confirmed track keeps taking it: a target is not cut out of its own track."""
     cluster = np.asarray(cluster, dtype=np.int64).reshape(-1)
     on = np.asarray(on_structure, dtype=bool).reshape(-1)
-    if not on.any():  # nothing marked (the usual frame; the field is not sent without veto_births)
+    if not np.count_nonzero(on):  # nothing marked (the usual frame; the field is not sent without veto_births)
         return np.ones(cluster.size, bool)
     inside = (cluster >= 0) & (cluster < on.size)
     out = np.ones(cluster.size, bool)
@@ -442,9 +442,10 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
     # the misses that delete a track (integers: misses > limit − 1 is misses ≥ limit)
     limit = np.where(table.confirmed, np.where(standing, cfg.standing_max_misses, cfg.confirmed_max_misses),
                      cfg.tentative_max_misses)
-    delete = (table.misses >= limit) | ~finite | ~(largest <= cfg.max_position_std**2)
-    delete |= mostly_on_structure(table, cfg.structure_fraction)
-    ci = np.flatnonzero(table.confirmed)
+    delete = (table.misses >= limit) | ~(finite & (largest <= cfg.max_position_std**2))
+    if cfg.structure_fraction < 1.0:
+        delete |= mostly_on_structure(table, cfg.structure_fraction)
+    ci = table.confirmed.nonzero()[0]
     if ci.size:
         dist = _distances(xbar[:, models.IX], xbar[:, models.IY], ci)  # (T, C): every track to every confirmed one
         delete |= ~table.confirmed & (dist.min(axis=1) < cfg.merge_distance)
@@ -453,7 +454,7 @@ def to_delete(table: TrackTable, xbar: F64, Pbar: F64, cfg: ManagementParams) ->
         if ci.size > 1:
             close = dist[ci] < cfg.merge_distance
             np.fill_diagonal(close, False)  # a track is never better than itself
-            if close.any():
+            if np.count_nonzero(close):
                 m, ids = table.misses[ci], table.ids[ci]
                 better = (m[None, :] < m[:, None]) | ((m[None, :] == m[:, None]) & (ids[None, :] < ids[:, None]))
                 delete[ci] |= (close & better).any(axis=1)  # row j: some other track i is close and better
@@ -497,7 +498,7 @@ def close_pairs(zc: F64, r: float) -> I64:
 def initiation_candidates(z: F64, assigned: F64, track_pos: F64, cfg: ManagementParams) -> I64:
     """Indices of measurements that start tentative tracks: Σ_t β_tm < init_beta_max (``assigned`` (M,)),
     at least init_min_separation from every track position (T, 2) and from each other (greedy)."""
-    cand = np.flatnonzero(assigned < cfg.init_beta_max)
+    cand = (assigned < cfg.init_beta_max).nonzero()[0]
     if cand.size == 0:
         return cand
     if track_pos.shape[0]:
@@ -522,7 +523,7 @@ def frequent_category(categories: I64) -> I64:
     to the lowest category."""
     T = categories.shape[0]
     valid = categories >= 0
-    if T == 0 or not valid.any():
+    if T == 0 or not np.count_nonzero(valid):
         return np.full(T, -1, np.int64)
     n_cat = int(categories.max()) + 1
     rows = np.nonzero(valid)[0]  # the row of each valid entry, in the order of categories[valid]

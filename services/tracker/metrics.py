@@ -44,9 +44,9 @@ def innovation_weights(mu: F64, beta_mode: F64) -> F64:
     measurement)."""
     b = beta_mode[..., 1:]
     c = b.sum(axis=2, keepdims=True)
-    w = mu[:, :, None] * np.divide(b, c, out=np.zeros_like(b), where=c > 0)
+    w = mu[:, :, None] * np.divide(b, c, out=np.zeros(b.shape), where=c > 0)
     total = w.sum(axis=(1, 2), keepdims=True)
-    return np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+    return np.divide(w, total, out=np.zeros(w.shape), where=total > 0)
 
 
 def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float, F64]:
@@ -56,7 +56,8 @@ def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float
     T, r, M = beta_mode.shape[0], beta_mode.shape[1], beta_mode.shape[2] - 1
     w = innovation_weights(mu, beta_mode).reshape(T, 1, r * M)
     vf = v.reshape(T, r * M, 2)
-    rms = float(np.sqrt(np.mean(w[:, 0, :] * (vf * vf).sum(axis=-1)) * r * M))
+    terms = w[:, 0, :] * (vf * vf).sum(axis=-1)
+    rms = float(np.sqrt(terms.sum() / terms.size * r * M))  # the mean as np.mean takes it, without its wrapper
     if S is None:
         return rms, np.zeros(0)
     vbar = (w @ vf)[:, 0, :]
@@ -127,8 +128,9 @@ class NisWindow:
 
     def add(self, eps: F64) -> None:
         """Add the ε^n of one frame (any number of tracks, possibly none)."""
-        self.sums.append(float(np.sum(eps)))
-        self.counts.append(int(np.size(eps)))
+        eps = np.asarray(eps)
+        self.sums.append(float(eps.sum()))
+        self.counts.append(eps.size)
         while len(self.sums) > self.K:
             self.sums.popleft()
             self.counts.popleft()
