@@ -23,6 +23,7 @@ One frame, in the order of the paper, once the frame is taken: a duplicated or l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,17 +144,17 @@ class TrackerStage:
         else:
             finite = np.isfinite(cog).all(axis=1)
             valid = finite & (np.abs(cog) <= self.config.max_coordinate).all(axis=1)
-            self._stats["dropped_nan"] += int((~finite).sum())
-            self._stats["dropped_far"] += int((finite & ~valid).sum())
-            keep = np.flatnonzero(valid)
+            self._stats["dropped_nan"] += int(np.count_nonzero(~finite))
+            self._stats["dropped_far"] += int(np.count_nonzero(finite & ~valid))
+            keep = valid.nonzero()[0]
         z = cog if keep.size == n else cog[keep]
         cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
         cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
         # A category outside the fleet view's bound is no category (the track's category count is as wide as
         # the largest category: one corrupt 2^31 − 1 would ask for gigabytes)
         bad = (cat < -1) | (cat >= self.params.limits.max_categories)
-        if bad.any():
-            self._stats["category_out_of_range"] += int(bad.sum())
+        if np.count_nonzero(bad):
+            self._stats["category_out_of_range"] += int(np.count_nonzero(bad))
             cat = np.where(bad, -1, cat)
         ev_all = np.asarray(msg.evidence if msg.evidence is not None else (), dtype=np.int8).reshape(-1)
         ev = ev_all[keep] if ev_all.size == n else np.full(z.shape[0], schema.UNFAMILIAR, np.int8)
@@ -163,32 +164,33 @@ class TrackerStage:
         var, extent = self.cog_variance(msg, cog, laser, sigma)
         on_all = np.asarray(msg.on_structure if msg.on_structure is not None else (), dtype=bool).reshape(-1)
         on = on_all[keep] if on_all.size == n else np.zeros(z.shape[0], bool)
-        return Measurements(z, keep, cat, ev, n, laser, var[keep], sigma, extent[keep], on)
+        if keep.size != n:
+            var, extent = var[keep], extent[keep]
+        return Measurements(z, keep, cat, ev, n, laser, var, sigma, extent, on)
 
     def cog_variance(self, msg: schema.Clusters, cog: F64, laser: F64, pose_sigma: F64) -> tuple[F64, F64]:
         """σ² per axis of each cluster's centre of gravity (services/tracker/measurement.py) and its extent,
         (q,) each; σ_z² and NaN for all when the model is constant or the message's offsets do not fit its
         clusters."""
         cfg, n = self.config.measurement, cog.shape[0]
-        constant = np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
         if not cfg.per_cluster and cfg.sigma_dextent == 0.0:
-            return constant
+            return np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
         fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
                                                      and bool((np.diff(offsets) >= 0).all())))
         if not fits:
-            return constant
+            return np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
         if not cfg.per_cluster:
-            return constant[0], extent
+            return np.full(n, self.config.imm.sigma_z**2), extent
         var = measurement.cog_variance(count, extent, rng, cfg, pose_sigma)
         return np.where(np.isfinite(var), var, self.config.imm.sigma_z**2), extent
 
     def time_step(self, stamp: float) -> tuple[float, float | None]:
         """This scan's stamp (the last good one if it is not finite) and dt since the last scan (None on the
         first; NaN, which resets prediction, for a non-finite stamp)."""
-        stamp_ok = bool(np.isfinite(stamp))
+        stamp_ok = math.isfinite(stamp)
         dt: float | None = None
         if self._last_stamp is not None:
             dt = stamp - self._last_stamp if stamp_ok else float("nan")
@@ -231,8 +233,9 @@ class TrackerStage:
         T, M = table.count, z.shape[0]
         v, d2, lik = imm.innovations(pred, z)
         change = self._extent_change(meas)
-        var_tm = meas.var[None, :] + change if cfg.measurement.per_cluster else np.broadcast_to(meas.var, (T, M))
-        if cfg.measurement.per_cluster and cfg.measurement.from_best and M and T:
+        # σ²_tm (T, M) of every pair; with R = σ_z² I each cluster's own σ² (var_best reads it per track)
+        var_tm = meas.var[None, :] + change if cfg.measurement.per_cluster else None
+        if var_tm is not None and cfg.measurement.from_best and M and T:
             pred, (v, d2, lik) = self._noise_of_best(pred, z, var_tm)
         gated_pairs: B1 = np.asarray(np.asarray(d2 <= self._gamma).any(axis=1))  # (T, M): some mode gates it
         L = imm.combined_likelihood(pred.cbar, lik)  # Σ_j c̄_tj N_tjm
@@ -247,14 +250,18 @@ class TrackerStage:
         x, P = imm.update_pda(pred, v, beta_mode)
         table.x, table.P, table.mu = x, P, mu
         xbar, Pbar = imm.combine(x, P, mu)
+        rows = np.arange(T)
         best = beta[:, 1:].argmax(axis=1) if M else np.zeros(T, np.int64)
-        best_beta = beta[np.arange(T), best + 1] if M else np.zeros(T)
+        best_beta = beta[rows, best + 1] if M else np.zeros(T)
         hit = (1.0 - beta[:, 0]) >= cfg.management.hit_beta
         gated = np.asarray(gated_pairs.any(axis=1))
         if cfg.measurement.swing_only and M and T:
             change = np.where(measurement.reverses(meas.extent, table.extent, table.extent_change), change, 0.0)
         d2_best = self._d2_confirmation(pred, v, d2, best, change) if M else np.full(T, np.nan)
-        var_best = var_tm[np.arange(T), best] if M else np.full(T, cfg.imm.sigma_z**2)
+        if not M:
+            var_best = np.full(T, cfg.imm.sigma_z**2)
+        else:
+            var_best = meas.var[best] if var_tm is None else var_tm[rows, best]
         assoc = FrameAssociation(beta, best, best_beta, np.asarray(hit), gated, mu, beta_mode, v, pred.S, d2_best,
                                  var_best)
         return assoc, xbar, Pbar
@@ -265,7 +272,7 @@ class TrackerStage:
         cfg = self.config.measurement
         if cfg.sigma_dextent > 0.0:
             return measurement.extent_change_variance(meas.extent, self.tracks.extent, cfg)
-        return np.broadcast_to(0.0, (self.tracks.count, meas.z.shape[0]))  # read-only, nothing allocated
+        return np.zeros((self.tracks.count, meas.z.shape[0]))
 
     def _d2_confirmation(self, pred: imm.Prediction, v: F64, d2: F64, best: I64, change: F64) -> F64:
         """d² of each track's best cluster (the mode it fits best) for confirmation's ``max_mean_d2``
@@ -306,7 +313,7 @@ class TrackerStage:
         """RMS prediction error (eq. 9) and time-averaged NIS with its band (eq. 10–11) over the confirmed
         tracks with a gated measurement."""
         a = assoc
-        est = self.tracks.confirmed & a.gated
+        est = (self.tracks.confirmed & a.gated).nonzero()[0]  # the rows once, for the four arrays
         rms, eps = metrics.frame_metrics(a.mu[est], a.beta_mode[est], a.v[est], a.S[est])
         self._nis.add(eps[np.isfinite(eps)])
         nis, lower, upper = self._nis.value()
@@ -317,21 +324,24 @@ class TrackerStage:
         evidence, speed) and return the tracks to delete (management.py)."""
         table, mc, M, T = self.tracks, self.config.management, meas.z.shape[0], self.tracks.count
         best = assoc.best
-        on_structure = ~management.off_structure(best, meas.on_structure)  # (T,) its best cluster is marked
+        off_structure = management.off_structure(best, meas.on_structure)  # (T,) its best cluster is not marked
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
                                 meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
                                 assoc.var_best if M else None, assoc.d2_best,
-                                meas.extent[best] if M else None, on_structure)
+                                meas.extent[best] if M else None, ~off_structure)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
-        unmoving = near >= 0  # confirmed without the motion rules (management.py, "Re-acquisition")
+        near_lost = near >= 0
+        unmoving = near_lost  # confirmed without the motion rules (management.py, "Re-acquisition")
         if mc.reacquire.predicted and not mc.reacquire.predicted_standing:
             unmoving = management.lost_track_nearby(table, self._lost, stamp, mc, predicted=False) >= 0
         new = management.confirmable(table, xbar, stamp, meas.laser[:2], mc, unmoving)
-        new &= ~on_structure & ~management.mostly_on_structure(table, mc.structure_fraction)
-        resumed = new & (near >= 0)
-        if resumed.any():  # the same target again: the lost track's id and birth, and it is no longer lost
-            idx = np.flatnonzero(resumed)
+        new &= off_structure
+        if mc.structure_fraction < 1.0:
+            new &= ~management.mostly_on_structure(table, mc.structure_fraction)
+        resumed = new & near_lost
+        if np.count_nonzero(resumed):  # the same target again: the lost track's id and birth, and it is no longer lost
+            idx = resumed.nonzero()[0]
             _, first = np.unique(near[idx], return_index=True)
             later = np.setdiff1d(idx, idx[first])  # one lost track resumes once: the others wait a frame
             new[later] = resumed[later] = False
@@ -341,14 +351,14 @@ class TrackerStage:
                 table.birth = np.where(resumed[:, None], self._lost.birth[src], table.birth)
             gone = np.isin(np.arange(self._lost.ids.size), near[resumed])
             self._lost = self._lost.select(~gone)
-            self._stats["resumed"] += int(resumed.sum())
+            self._stats["resumed"] += int(np.count_nonzero(resumed))
             self._resumed |= set(table.ids[resumed].tolist())
         table.confirmed = table.confirmed | new
         delete = management.to_delete(table, xbar, Pbar, mc)
         if mc.reacquire.within_s > 0.0:
             self._lost = management.remember_lost(self._lost, table, delete, stamp, mc, xbar)
-        if delete.any():
-            self._stats["nonfinite_tracks"] += int((~np.isfinite(xbar).all(axis=1)).sum())
+        if np.count_nonzero(delete):
+            self._stats["nonfinite_tracks"] += int(np.count_nonzero(~np.isfinite(xbar).all(axis=1)))
         return delete
 
     def verify(self, assoc: FrameAssociation, meas: Measurements, delete: B1, span: I64
@@ -360,9 +370,9 @@ class TrackerStage:
         verifying = table.confirmed & assoc.hit & ~delete & (assoc.best_beta >= cfg.verify_beta_min)
         clusters, ids, occ = np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.int64)
         travel = np.zeros(0, np.float32)
-        if verifying.any():
-            tracks = np.flatnonzero(verifying)
-            order = tracks[np.argsort(-assoc.best_beta[tracks], kind="stable")]
+        if np.count_nonzero(verifying):
+            tracks = verifying.nonzero()[0]
+            order = tracks[(-assoc.best_beta[tracks]).argsort(kind="stable")]
             first: dict[int, int] = {}  # cluster → its most probable track (the first in that order)
             for t, c in zip(order.tolist(), assoc.best[order].tolist(), strict=True):
                 first.setdefault(c, t)
@@ -378,9 +388,9 @@ class TrackerStage:
 
     def delete(self, delete: B1, xbar: F64, Pbar: F64) -> tuple[F64, F64]:
         """Drop the tracks management marked (their estimates with them)."""
-        if delete.any():
-            survivors = np.flatnonzero(~delete)  # the rows once, for the table and both estimates
-            self._stats["deleted"] += int(delete.sum())
+        if np.count_nonzero(delete):
+            survivors = (~delete).nonzero()[0]  # the rows once, for the table and both estimates
+            self._stats["deleted"] += int(np.count_nonzero(delete))
             self.tracks = self.tracks.select(survivors)
             xbar, Pbar = xbar[survivors], Pbar[survivors]
         return xbar, Pbar
@@ -391,7 +401,8 @@ class TrackerStage:
         to ``max_tracks`` (a flood of clusters must not grow the table without bound)."""
         mc, z = self.config.management, meas.z
         assigned = assoc.beta[:, 1:].sum(axis=0) if assoc.beta.shape[0] else np.zeros(z.shape[0])
-        new_idx = management.initiation_candidates(z, assigned, xbar[:, [models.IX, models.IY]], mc)
+        new_idx = management.initiation_candidates(z, assigned, xbar[:, models.IX:models.IY + 1:models.IY - models.IX],
+                                                   mc)
         new_idx = new_idx[management.off_structure(new_idx, meas.on_structure)]
         room = max(mc.max_tracks - self.tracks.count, 0)
         if new_idx.size > room:
@@ -419,17 +430,19 @@ class TrackerStage:
         ids = table.ids.tolist()
         self._resumed &= set(ids)
         travel = management.travelled(table)
-        resumed = np.array([i in self._resumed for i in ids], dtype=bool)  # np.isin's answer, by the set
-        proved = (travel >= mc.reacquire.min_travel_m) | resumed
+        proved = travel >= mc.reacquire.min_travel_m
+        if self._resumed:
+            proved |= np.array([i in self._resumed for i in ids], dtype=bool)  # np.isin's answer, by the set
         resuming = management.lost_track_nearby(table, self._lost, stamp, mc) >= 0
         kind = np.where(table.confirmed, np.where(proved, schema.TRACK_PROVED, schema.TRACK_CONFIRMED),
                         np.where(resuming, schema.TRACK_RESUMING, schema.TRACK_TENTATIVE))[:cap]
-        held = xbar[:cap, [models.IX, models.IY]].reshape(-1, 2)
+        held = xbar[:cap, models.IX:models.IY + 1:models.IY - models.IX]
         room = max(cap - held.shape[0], 0)
         lost = self._lost.xy[-room:] if room else np.zeros((0, 2))
-        xy = np.concatenate([held, lost]).astype(np.float64)
-        return (xy, np.concatenate([kind, np.full(lost.shape[0], schema.TRACK_LOST)]).astype(np.int8),
-                np.concatenate([travel[:cap], np.full(lost.shape[0], np.nan)]).astype(np.float32))
+        # each concatenation casts as astype would (same-kind casts: the same values), into a new array
+        xy = np.concatenate([held, lost], dtype=np.float64)
+        return (xy, np.concatenate([kind, np.full(lost.shape[0], schema.TRACK_LOST)], dtype=np.int8),
+                np.concatenate([travel[:cap], np.full(lost.shape[0], np.nan)], dtype=np.float32))
 
     def _messages(self, msg: schema.Clusters, stamp: float, xbar: F64, Pbar: F64, rms: float, nis: float,
                   nis_lower: float, nis_upper: float,
@@ -437,7 +450,7 @@ class TrackerStage:
                   ) -> tuple[schema.Tracks, schema.Verified]:
         table = self.tracks
         self._stats["tracks"] = table.count
-        self._stats["confirmed"] = int(table.confirmed.sum())
+        self._stats["confirmed"] = int(np.count_nonzero(table.confirmed))
         seq = self._seq
         self._seq += 1
         clusters, ids, occ, travel = verified
