@@ -339,3 +339,77 @@ def test_select_by_a_mask_takes_the_rows_boolean_indexing_takes() -> None:
             have = getattr(got, f.name)
             assert have.dtype == want.dtype and have.shape == want.shape and np.array_equal(have, want, equal_nan=True)
     assert table.count >= 10
+
+
+def _tentative(z: np.ndarray) -> management.TrackTable:
+    """Tentative tracks born at z (T, 2), T ≥ 0."""
+    T = z.shape[0]
+    return management.new_tracks(z.reshape(T, 2), 1, 0.0, np.array([0.5, 0.5]), 0.06, np.zeros(T, np.int64),
+                                 np.full(T, UNFAMILIAR, np.int8), ManagementParams())
+
+
+def _lost_track_nearby_axis_by_axis(table: management.TrackTable, lost: management.LostTracks, stamp: float,
+                                    cfg: ManagementParams, predicted: bool | None = None) -> np.ndarray:
+    """The straightforward form of ``lost_track_nearby``: each axis apart, the fresh mask last."""
+    out = np.full(table.count, -1, np.int64)
+    rc = cfg.reacquire
+    fresh = lost.stamp >= stamp - rc.within_s
+    if rc.within_s <= 0.0 or table.count == 0 or not fresh.any():
+        return out
+    d = np.hypot(table.birth[:, None, 0] - lost.xy[None, :, 0], table.birth[:, None, 1] - lost.xy[None, :, 1])
+    d = np.where(d <= rc.radius_m, d / max(rc.radius_m, 1e-9), np.inf)
+    if rc.predicted if predicted is None else predicted:
+        dt = table.birth_stamp[:, None] - lost.stamp[None, :]
+        px = lost.pos[None, :, 0] + lost.vel[None, :, 0] * dt
+        py = lost.pos[None, :, 1] + lost.vel[None, :, 1] * dt
+        gate = np.minimum(rc.radius_m + rc.predicted_growth_mps * np.abs(dt), rc.predicted_max_m)
+        dp = np.hypot(table.birth[:, None, 0] - px, table.birth[:, None, 1] - py)
+        d = np.minimum(d, np.where(dp <= gate, dp / np.maximum(gate, 1e-9), np.inf))
+    d = np.where(fresh[None, :], d, np.inf)
+    near = np.isfinite(d).any(axis=1)
+    out[near] = d[near].argmin(axis=1)
+    return out
+
+
+def test_lost_track_nearby_equals_the_axis_by_axis_form() -> None:
+    """``lost_track_nearby`` on (T, L, 2) differences, with the fresh mask in its gate, gives the index the
+    axis-by-axis form gives, on random tables and lost tracks (stale ones, ties of two lost tracks at one
+    place, births on a gate's edge, none or every one near), with and without the predicted gate."""
+    base = ManagementParams()
+    rng = np.random.default_rng(21)
+    found = {False: 0, True: 0}
+    for k in range(400):
+        predicted = bool(k % 2)
+        cfg = base.model_copy(update={"reacquire": base.reacquire.model_copy(update={"predicted": predicted})})
+        T, L = int(rng.integers(0, 9)), int(rng.integers(0, 7))
+        spread = float(rng.choice([0.3, 1.0, 4.0]))
+        table = _tentative(rng.normal(0.0, spread, (T, 2)))
+        table.birth_stamp = rng.uniform(0.0, 10.0, T)
+        xy = rng.normal(0.0, spread, (L, 2))
+        if L >= 2:
+            xy[1] = xy[0]  # a tie: the first of the two is the nearest
+        if T and L:
+            xy[-1] = table.birth[0] + np.array([cfg.reacquire.radius_m, 0.0])  # on the gate's edge
+        lost = management.LostTracks(np.arange(L), xy, rng.uniform(0.0, 10.0, L), np.zeros((L, 2)),
+                                     xy + rng.normal(0.0, 0.2, (L, 2)), rng.normal(0.0, 1.0, (L, 2)))
+        stamp = float(rng.uniform(5.0, 16.0))
+        got = management.lost_track_nearby(table, lost, stamp, cfg)
+        want = _lost_track_nearby_axis_by_axis(table, lost, stamp, cfg)
+        assert got.dtype == np.int64 and np.array_equal(got, want)
+        for p in (False, True):
+            assert np.array_equal(management.lost_track_nearby(table, lost, stamp, cfg, p),
+                                  _lost_track_nearby_axis_by_axis(table, lost, stamp, cfg, p))
+        found[predicted] += int((want >= 0).sum())
+    assert found[False] > 100 and found[True] > 100
+
+
+def test_travelled_equals_the_axis_by_axis_distance() -> None:
+    """``travelled`` from one subtraction of the (T, 2) positions is √ of each axis's difference, bit for bit."""
+    rng = np.random.default_rng(22)
+    for _ in range(50):
+        T = int(rng.integers(0, 30))
+        table = _tentative(rng.normal(0.0, 5.0, (T, 2)))
+        table.last_z = table.birth + rng.normal(0.0, rng.choice([1e-6, 0.1, 3.0]), (T, 2))
+        want = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
+        got = management.travelled(table)
+        assert got.shape == (T,) and np.array_equal(got, want)

@@ -175,3 +175,19 @@ def test_bench_support_runs_for_the_benchmark_suite() -> None:
     hz = bench_support.tracker_updates_per_s(2, frames=8, seed=0, repeats=1)
     ratio = bench_support.stonesoup_ratio(2, frames=6, seed=0)
     assert np.isfinite(hz) and hz > 0 and np.isfinite(ratio) and ratio > 0
+
+
+def test_rms_of_eq_9_is_np_mean_of_its_terms_bit_for_bit() -> None:
+    """``frame_metrics``' σ_RMS takes the mean as a sum over the count (np.mean's own steps, without its
+    wrapper): the number is the one ``np.mean`` gives, bit for bit, on random weights and innovations."""
+    rng = np.random.default_rng(23)
+    for _ in range(200):
+        T, r, M = int(rng.integers(1, 12)), 2, int(rng.integers(1, 9))
+        mu = rng.dirichlet([1.0, 1.0], T)
+        beta_mode = rng.dirichlet(np.ones(M + 1), (T, r)) * (rng.random((T, r, 1)) < 0.9)
+        v = rng.normal(0.0, rng.choice([0.01, 1.0, 30.0]), (T, r, M, 2))
+        rms, _ = metrics.frame_metrics(mu, beta_mode, v, None)
+        w = metrics.innovation_weights(mu, beta_mode).reshape(T, 1, r * M)
+        vf = v.reshape(T, r * M, 2)
+        want = float(np.sqrt(np.mean(w[:, 0, :] * (vf * vf).sum(axis=-1)) * r * M))
+        assert rms == want or (np.isnan(rms) and np.isnan(want))

@@ -391,3 +391,42 @@ def test_a_resumed_track_keeps_its_proof_that_it_moved_and_is_resumed_again() ->
     off = Params().with_overrides({"tracker.management.reacquire.keep_birth": False})
     first, second, travelled = _stand_and_drop_out_twice(off)
     assert first == [1] and second == []
+
+
+def test_verified_tracked_equals_the_straightforward_concatenation() -> None:
+    """``TrackerStage.tracked``'s arrays (positions by a slice, each concatenation casting into its dtype)
+    are those of list indexing and ``astype`` after the concatenation, values, dtypes and shapes, on the
+    bench's 10 targets in clutter frame by frame, with the cap above and below the held tracks."""
+    from common import schema as sch
+    from services.tracker import bench_support, imm, management, models
+    from services.tracker.pipeline import TrackerStage
+
+    for cap in (200, 12):
+        params = bench_support.tracker_params().with_overrides({"limits.max_tracks": cap,
+                                                                "tracker.management.max_tracks": cap})
+        stage = TrackerStage(params)
+        lost_frames = 0
+        for k, m in enumerate(bench_support.clusters_messages(bench_support.make_scene(10, 150, 2))):
+            stage.on_clusters(m)
+            table, mc = stage.tracks, stage.config.management
+            xbar = imm.combine(table.x, table.P, table.mu)[0]
+            stamp = float(m.stamp)
+            resumed = set(stage._resumed)
+            xy, kind, travel = stage.tracked(xbar, stamp)
+            stage._resumed = resumed
+            moved = management.travelled(table)
+            proved = (moved >= mc.reacquire.min_travel_m) | np.isin(table.ids, list(resumed))
+            resuming = management.lost_track_nearby(table, stage._lost, stamp, mc) >= 0
+            want_kind = np.where(table.confirmed, np.where(proved, sch.TRACK_PROVED, sch.TRACK_CONFIRMED),
+                                 np.where(resuming, sch.TRACK_RESUMING, sch.TRACK_TENTATIVE))[:cap]
+            held = xbar[:cap, [models.IX, models.IY]].reshape(-1, 2)
+            room = max(cap - held.shape[0], 0)
+            lost = stage._lost.xy[-room:] if room else np.zeros((0, 2))
+            want = (np.concatenate([held, lost]).astype(np.float64),
+                    np.concatenate([want_kind, np.full(lost.shape[0], sch.TRACK_LOST)]).astype(np.int8),
+                    np.concatenate([moved[:cap], np.full(lost.shape[0], np.nan)]).astype(np.float32))
+            for have, w in zip((xy, kind, travel), want, strict=True):
+                assert have.dtype == w.dtype and have.shape == w.shape and np.array_equal(have, w, equal_nan=True)
+            lost_frames += int(lost.shape[0] > 0)
+            if k == 149:
+                assert lost_frames > 10 if cap == 200 else table.count >= cap - 2
