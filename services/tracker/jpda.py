@@ -113,7 +113,7 @@ def _track_groups(gated: B1) -> tuple[I64, bool]:
     shared = gated.sum(axis=0) > 1
     if not np.count_nonzero(shared):
         return labels, True
-    rows = gated[:, shared].any(axis=1).nonzero()[0]
+    rows = np.asarray(gated[:, shared].any(axis=1)).nonzero()[0]
     sub_gated = gated[rows]
     if rows.size <= CLOSURE_MAX_TRACKS:
         sub = closure_groups(sub_gated)
