@@ -535,8 +535,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     r = np.where(has_return, raw, max_range_m)
     no_return = ~has_return
     if bg.trig is None:
-        b = beam_bearings(n, bg.angle_min, bg.angle_increment)
-        bg.trig = (b, np.cos(b), np.sin(b))
+        bg.trig = beam_trig(n, bg.angle_min, bg.angle_increment)
     bearings, cos_b, sin_b = bg.trig
     trig = (cos_b, sin_b)
     # eq. 2 then eq. 3; weights travel with the background point they belong to
