@@ -247,16 +247,9 @@ class FreeSpace:
 def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
     """Beams of verified targets (``frozen``: the bins they occlude) and returns within ``margin_m`` of one of
     their returns."""
-    n = world.shape[0]
     if frozen is None or not frozen.any():
-        return np.zeros(n, dtype=bool)
-    near = frozen.copy()
-    own = world[frozen & valid]
-    if margin_m > 0.0 and own.shape[0]:
-        idx = np.flatnonzero(valid & ~frozen)
-        d2 = np.min(np.sum((world[idx][:, None, :] - own[None, :, :]) ** 2, axis=2), axis=1)
-        near[idx[d2 <= margin_m * margin_m]] = True
-    return near
+        return np.zeros(world.shape[0], dtype=bool)
+    return frozen | near_points(world, valid & ~frozen, world[frozen & valid], margin_m)
 
 
 def moving_clusters(world: F64, moving: B, break_m: float) -> I64:
