@@ -124,8 +124,13 @@ def target_speeds(log: RunLog) -> dict[tuple[int, int], float]:
     return out
 
 
-def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) -> dict[str, Any]:
-    """Run one scenario and classify each missed visible target-frame (module docstring)."""
+def watched_run(source: str, sets: tuple[str, ...], gate: float,
+                watch: contextlib.AbstractContextManager[Any] | None = None,
+                clock: list[float] | None = None) -> tuple[Any, RunLog, list[dict[str, Any]]]:
+    """Run one scenario through the in-process chain with the background's eq. 2–6 call watched (and ``watch``
+    around it too): the source, its RunLog and, per labelled frame (aligned with ``log.truth``), what the
+    classification reads. ``clock`` gets each scan's stamp while its step runs (kept for the scans that gave
+    an output)."""
     from services.eval.chain import Chain
     from services.eval.run import source_params
     from services.eval.sources import open_source
@@ -135,12 +140,16 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
     log = RunLog(funnel_gate_m=gate)
     rec = Recorder()
     chain = Chain("eval", params)
-    per_frame: list[dict[str, Any]] = []  # per labelled frame, aligned with log.truth
-    with rec.watching():
+    per_frame: list[dict[str, Any]] = []
+    with rec.watching(), watch if watch is not None else contextlib.nullcontext():
         for f in src.frames:
             n_before = len(rec.frames)
+            if clock is not None:
+                clock.append(float(f.stamp))
             out = chain.step(f.scan, f.odom)
             if out is None:
+                if clock is not None:
+                    clock.pop()
                 continue
             log.add(f.frame, f.stamp, tracks=out.tracks, moving=out.moving, clusters=out.clusters,
                     verified=out.verified, targets=f.targets, true_pose=f.true_pose, beam_hit=f.beam_hit)
@@ -148,6 +157,12 @@ def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) 
                 per_frame.append({"bf": rec.frames[-1] if len(rec.frames) > n_before else None,
                                   "moving": np.asarray(out.moving.moving, bool), "beam_hit": f.beam_hit,
                                   "spans": np.asarray(out.clusters.beam_span).reshape(-1, 2)})
+    return src, log, per_frame
+
+
+def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) -> dict[str, Any]:
+    """Run one scenario and classify each missed visible target-frame (module docstring)."""
+    src, log, per_frame = watched_run(source, sets, gate)
     cfg = ScoringConfig(gate_m=gate)
     vis = clear_mot(log.tracks, log.truth, gate, counting=log.visible)
     matched = {(f, o) for f, o, _ in vis.matches}

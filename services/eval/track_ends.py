@@ -30,9 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from common.config import Params, load_params
 from services.eval import funnel
-from services.eval.scoring import RunLog, clear_mot
+from services.eval.scoring import clear_mot
 from services.tracker import management, models
 
 #: a target slower than funnel.SLOW_MPS this long after its track's last hit was stopping when it was lost (s)
@@ -79,32 +78,9 @@ def watching_deletions(ends: dict[int, list[dict[str, Any]]], clock: list[float]
 
 def diagnose_source(source: str, sets: tuple[str, ...] = (), gate: float = 0.5) -> dict[str, Any]:
     """The end cause of the last track of every standing target missed after it was tracked."""
-    from services.eval.chain import Chain
-    from services.eval.run import source_params
-    from services.eval.sources import open_source
-
-    src = open_source(source, robot="eval", limits=load_params(sets=sets).limits)
-    params: Params = source_params(src, sets=sets)
-    log = RunLog(funnel_gate_m=gate)
-    rec = funnel.Recorder()
-    chain = Chain("eval", params)
-    per_frame: list[dict[str, Any]] = []
     ends: dict[int, list[dict[str, Any]]] = {}
     clock: list[float] = []
-    with rec.watching(), watching_deletions(ends, clock):
-        for f in src.frames:
-            n_before = len(rec.frames)
-            clock.append(float(f.stamp))
-            out = chain.step(f.scan, f.odom)
-            if out is None:
-                clock.pop()
-                continue
-            log.add(f.frame, f.stamp, tracks=out.tracks, moving=out.moving, clusters=out.clusters,
-                    verified=out.verified, targets=f.targets, true_pose=f.true_pose, beam_hit=f.beam_hit)
-            if f.targets is not None:
-                per_frame.append({"bf": rec.frames[-1] if len(rec.frames) > n_before else None,
-                                  "moving": np.asarray(out.moving.moving, bool), "beam_hit": f.beam_hit,
-                                  "spans": np.asarray(out.clusters.beam_span).reshape(-1, 2)})
+    src, log, per_frame = funnel.watched_run(source, sets, gate, watching_deletions(ends, clock), clock)
     vis = clear_mot(log.tracks, log.truth, gate, counting=log.visible)
     hyp = {(f, o): h for f, o, h in vis.matches}
     speeds = funnel.target_speeds(log)
