@@ -349,6 +349,11 @@ class StaticMemoryParams(_Table):
                                                              "still in the world for most of a stride, structure "
                                                              "stays")
     min_scans: int = Field(2, ge=1, le=1000, description="distinct scans with a static return within r: structure")
+    min_baseline_m: float = Field(0.0, ge=0, le=100, description="... counting only scans taken this far or farther "
+                                                                 "from where the laser is now: structure stays put "
+                                                                 "as the robot moves, what stands in front of a "
+                                                                 "standing robot or moves with it does not count "
+                                                                 "(0 = off)")
     radius_m: float = Field(0.05, gt=0, le=1, description="r (the radius of a place)")
     pose_sigmas: float = Field(0.0, ge=0, le=100, description="r grows by this many σ of the frame's motion "
                                                               "estimate (σ_t + range · σ_θ, Moving.pose_sigma)")

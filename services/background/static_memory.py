@@ -91,11 +91,11 @@ class StaticMemory:
     """The static returns of the last scans in the world frame (module docstring)."""
 
     config: StaticMemoryParams
-    #: per remembered scan: its number (counted here), stamp and world points (m, 2)
-    _scans: list[tuple[int, float, F64]] = field(default_factory=list)
+    #: per remembered scan: its number (counted here), stamp, world points (m, 2) and the laser's position
+    _scans: list[tuple[int, float, F64, F64]] = field(default_factory=list)
     _count: int = 0  # scans taken
     _index: tuple[F64, I64, I64] | None = None  # points, scan numbers, keys: sorted by key (None: stale)
-    _indexed: float = math.inf  # the index holds the scans stamped at or before this
+    _indexed: tuple[float, tuple[float, float] | None] = (math.inf, None)  # the index's ``before``, ``away_from``
     #: where verified targets were over the last ``verified_hold_s`` (the same ring, of their returns)
     targets: StaticMemory | None = None
     #: where the last scans saw free space (``free_window_s``)
@@ -122,11 +122,12 @@ class StaticMemory:
     @property
     def points(self) -> int:
         """How many points are remembered."""
-        return sum(p.shape[0] for _, _, p in self._scans)
+        return sum(p.shape[0] for _, _, p, _ in self._scans)
 
-    def remember(self, stamp: float, points: F64) -> None:
-        """Take the world points (m, 2) of one scan's static returns; forget scans older than ``scans`` scans or
-        ``window_s`` seconds before ``stamp`` (a stamp earlier than the newest kept: everything before)."""
+    def remember(self, stamp: float, points: F64, at: F64 | None = None) -> None:
+        """Take the world points (m, 2) of one scan's static returns, seen from the laser position ``at`` (x, y;
+        None: the origin); forget scans older than ``scans`` scans or ``window_s`` seconds before ``stamp`` (a
+        stamp earlier than the newest kept: everything before)."""
         c = self.config
         if self._scans and stamp < self._scans[-1][1]:
             self._scans.clear()
@@ -134,35 +135,44 @@ class StaticMemory:
         if c.voxel_m > 0.0 and pts.shape[0]:  # one point per voxel: a near wall holds many beams per cell
             _, first = np.unique(cell_keys(np.floor(pts / c.voxel_m).astype(np.int64)), return_index=True)
             pts = pts[np.sort(first)]
-        self._scans.append((self._count, float(stamp), pts))
+        xy = np.zeros(2) if at is None else np.asarray(at, dtype=np.float64).reshape(-1)[:2].copy()
+        self._scans.append((self._count, float(stamp), pts, xy))
         self._count += 1
         keep = [s for s in self._scans[-c.scans:] if stamp - s[1] <= c.window_s]
         self._scans[:] = keep
         self._index = None
 
-    def _build(self, before: float) -> tuple[F64, I64, I64]:
-        """The index of the scans stamped at or before ``before``."""
-        if self._index is None or self._indexed != before:
+    def _build(self, before: float, away_from: F64 | None = None) -> tuple[F64, I64, I64]:
+        """The index of the scans stamped at or before ``before`` and, with ``away_from`` (x, y), seen from at
+        least ``min_baseline_m`` from there."""
+        key = (before, None if away_from is None else (float(away_from[0]), float(away_from[1])))
+        if self._index is None or self._indexed != key:
             scans = [s for s in self._scans if s[1] <= before]
+            if away_from is not None and self.config.min_baseline_m > 0.0:
+                b2 = self.config.min_baseline_m ** 2
+                here = np.asarray(away_from, dtype=np.float64)[:2]
+                scans = [s for s in scans if float(np.sum((s[3] - here) ** 2)) >= b2]
             if scans:
-                pts = np.concatenate([p for _, _, p in scans])
-                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p in scans])
+                pts = np.concatenate([p for _, _, p, _ in scans])
+                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p, _ in scans])
             else:
                 pts, scan = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
             keys = cell_keys(np.floor(pts / self.config.radius_max_m).astype(np.int64))
             order = np.argsort(keys, kind="stable")
             self._index = (pts[order], scan[order], keys[order])
-            self._indexed = before
+            self._indexed = key
         return self._index
 
-    def distinct_scans(self, query: F64, radius: F64 | float, before: float = math.inf) -> I64:
-        """Per query point (q, 2): how many distinct remembered scans (stamped at or before ``before``) have a
-        point within ``radius`` of it (per point or one for all; clipped to ``radius_max_m``, the cell of the
-        grid)."""
+    def distinct_scans(self, query: F64, radius: F64 | float, before: float = math.inf,
+                       away_from: F64 | None = None) -> I64:
+        """Per query point (q, 2): how many distinct remembered scans (stamped at or before ``before``; with
+        ``away_from``, the laser position (x, y) of the asking scan, only those seen from ``min_baseline_m`` or
+        farther from it) have a point within ``radius`` of it (per point or one for all; clipped to
+        ``radius_max_m``, the cell of the grid)."""
         q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
         nq = q.shape[0]
         r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (nq,)), self.config.radius_max_m)
-        pts, scan, keys = self._build(before)
+        pts, scan, keys = self._build(before, away_from)
         if nq == 0 or keys.shape[0] == 0:
             return np.zeros(nq, dtype=np.int64)
         cell = np.floor(q / self.config.radius_max_m).astype(np.int64)
@@ -311,7 +321,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
         idx = np.flatnonzero(ask)
         radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[idx] * sigma[1])
-        static[idx] = memory.distinct_scans(world[idx], radius, stamp - c.min_age_s) >= c.min_scans
+        static[idx] = memory.distinct_scans(world[idx], radius, stamp - c.min_age_s, pose[:2]) >= c.min_scans
         if c.cluster_fraction > 0.0 and static.any():
             cluster = moving_clusters(world, moving, break_m)
             size = np.bincount(cluster)
@@ -324,7 +334,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         keep &= ~near_verified(world, valid, moving, c.moving_margin_m)
     if never is not None:
         keep &= ~never
-    memory.remember(stamp, world[keep])
+    memory.remember(stamp, world[keep], pose[:2])
     if memory.free is not None:
         memory.free.remember(stamp, pose, np.where(valid, ranges, np.nan), bearings)
     return out, static, int(static.sum())
