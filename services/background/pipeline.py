@@ -346,7 +346,11 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if sm.enabled:  # moving beams on structure seen static lately are not
+            if sm.enabled and sm.measured_only and not (reg.icp_used or diag["guess"] == "odom"):
+                # a guessed motion (no odometry, ICP refused) places this scan's points with the guess's error:
+                # what the memory holds of the world no longer lines up with it
+                self.static_memory.clear()
+            elif sm.enabled:  # moving beams on structure seen static lately are not
                 own = proved_frozen if sm.proved_only else frozen
                 moving, marked, diag["static_memory"] = veto_static(
                     self.static_memory, scan.clean, scan.bearings, new_pose, moving, scan.valid, own, never,
