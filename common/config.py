@@ -391,9 +391,9 @@ class StaticMemoryParams(_Table):
                                                                       "management.reacquire.min_travel_m, only "
                                                                       "those that travelled this far (0: all; "
                                                                       "Verified.tracked_kind, .tracked_travelled)")
-    measured_only: bool = Field(False, description="a frame whose motion neither odometry nor ICP measured (the "
-                                                   "constant-velocity guess) clears the memory and vetoes nothing: "
-                                                   "its points are placed with the guess's error")
+    odometry_only: bool = Field(False, description="a frame without odometry clears the memory and vetoes nothing: "
+                                                   "ICP alone registers what moves with the robot (a followed "
+                                                   "person) as static, and the memory would learn it as structure")
     free_window_s: float = Field(0.0, ge=0, le=3600, description="a moving beam whose place a scan of this long "
                                                                  "before saw free (its beam and those within "
                                                                  "free_width_m went farther) is not vetoed: what "

@@ -346,9 +346,9 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if sm.enabled and sm.measured_only and not (reg.icp_used or diag["guess"] == "odom"):
-                # a guessed motion (no odometry, ICP refused) places this scan's points with the guess's error:
-                # what the memory holds of the world no longer lines up with it
+            if sm.enabled and sm.odometry_only and diag["guess"] != "odom":
+                # without odometry nothing anchors the world frame: ICP alone registers what moves with the
+                # robot (a followed person) as static, the constant-velocity guess places the scan with its error
                 self.static_memory.clear()
             elif sm.enabled:  # moving beams on structure seen static lately are not
                 own = proved_frozen if sm.proved_only else frozen
