@@ -342,14 +342,14 @@ class StaticMemoryParams(_Table):
     """A world-frame memory of static structure (background/static_memory.py): a moving beam within r of the
     static returns of at least ``min_scans`` distinct recent scans is not moving."""
 
-    enabled: bool = Field(False, description="False: eq. 4's moving beams as they are")
+    enabled: bool = Field(True, description="False: eq. 4's moving beams as they are")
     scans: int = Field(10, ge=1, le=1000, description="the static returns of the last this many scans are kept ...")
     window_s: float = Field(1.0, gt=0, le=3600, description="... and of at most this long before the scan")
     min_age_s: float = Field(0.0, ge=0, le=3600, description="only scans at least this old count: a leg stands "
                                                              "still in the world for most of a stride, structure "
                                                              "stays")
     min_scans: int = Field(2, ge=1, le=1000, description="distinct scans with a static return within r: structure")
-    min_baseline_m: float = Field(0.0, ge=0, le=100, description="... counting only scans taken this far or farther "
+    min_baseline_m: float = Field(0.2, ge=0, le=100, description="... counting only scans taken this far or farther "
                                                                  "from where the laser is now: structure stays put "
                                                                  "as the robot moves, what stands in front of a "
                                                                  "standing robot or moves with it does not count "
@@ -362,14 +362,14 @@ class StaticMemoryParams(_Table):
                                                          "this size (0: all)")
     verified_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a verified target's "
                                                                    "are neither remembered nor vetoed")
-    verified_hold_s: float = Field(10.0, ge=0, le=3600, description="... nor returns within verified_margin_m of "
+    verified_hold_s: float = Field(0.0, ge=0, le=3600, description="... nor returns within verified_margin_m of "
                                                                    "where a verified target was over this long "
                                                                    "(a standing target whose track was lost; 0: "
                                                                    "the Verifieds' bins only)")
     proved_only: bool = Field(True, description="only verified targets whose track travelled background.verified."
                                                  "free_range_min_travel_m are kept out (a false track on static "
                                                  "structure hops within its extent; False: every verified target)")
-    moving_margin_m: float = Field(0.3, ge=0, le=10, description="returns this close to a moving beam of their "
+    moving_margin_m: float = Field(0.0, ge=0, le=10, description="returns this close to a moving beam of their "
                                                                  "scan are not remembered (a target the "
                                                                  "background half absorbed; 0 = off)")
     remember_vetoed: bool = Field(False, description="the beams it vetoes are remembered too (structure that stays "
@@ -391,7 +391,7 @@ class StaticMemoryParams(_Table):
                                                                       "management.reacquire.min_travel_m, only "
                                                                       "those that travelled this far (0: all; "
                                                                       "Verified.tracked_kind, .tracked_travelled)")
-    odometry_only: bool = Field(False, description="a frame without odometry clears the memory and vetoes nothing: "
+    odometry_only: bool = Field(True, description="a frame without odometry clears the memory and vetoes nothing: "
                                                    "ICP alone registers what moves with the robot (a followed "
                                                    "person) as static, and the memory would learn it as structure")
     free_window_s: float = Field(0.0, ge=0, le=3600, description="a moving beam whose place a scan of this long "

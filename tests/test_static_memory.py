@@ -28,14 +28,16 @@ ON = ("background.static_memory.enabled=true",)
 OFF = ("background.static_memory.enabled=false",)
 GAP = 0.5  # classifier.clustering.break_distance_m
 FRAMES = 300
-CONFIRMED_BEFORE, CONFIRMED_AFTER = 2, 0  # measured: 2 -> 0, moving beams a scan 6.80 -> 5.49 (before the
-# registration's retry from the last motion: 5 -> 2, 12.59 -> 9.92)
+CONFIRMED_BEFORE, CONFIRMED_AFTER = 2, 1  # measured with the defaults (the baseline of 0.2 m): 2 -> 1, moving beams
+# a scan 6.80 -> 5.05; without the baseline 2 -> 0 (6.80 -> 5.49); before the registration's retry from the last
+# motion 5 -> 2 (12.59 -> 9.92)
 
 
 def _memory(**kw: float | bool) -> StaticMemory:
-    """A memory that judges each beam by itself (the cluster veto, the moving margin and the verified hold off
-    unless asked for)."""
-    base: dict[str, float | bool] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0}
+    """A memory that judges each beam by itself (the cluster veto, the moving margin, the verified hold and the
+    baseline off unless asked for)."""
+    base: dict[str, float | bool] = {"cluster_fraction": 0.0, "moving_margin_m": 0.0, "verified_hold_s": 0.0,
+                                     "min_baseline_m": 0.0}
     return StaticMemory(StaticMemoryParams.model_validate({"enabled": True} | base | kw))
 
 
@@ -109,6 +111,42 @@ def test_a_moving_beam_on_a_place_of_two_scans_is_vetoed_but_not_on_a_verified_t
     veto_static(mem, ranges, bearings, pose, still, valid, None, None, np.zeros(2), 0.0, GAP)
     out, _, vetoed = veto_static(mem, ranges, bearings, pose, moving, valid, None, None, np.zeros(2), 0.1, GAP)
     assert vetoed == 0 and out.tolist() == moving.tolist()
+
+
+def _post_and_follower(x: float) -> tuple[np.ndarray, np.ndarray]:
+    """Laser-frame (bearings, ranges) from a laser at (x, 0) heading +x: a post at (3, 1) in the world (beams
+    0–4) and an arc 1.5 m ahead of the laser, across its line of travel (beams 5–9): what moves with the robot."""
+    world_post = np.stack([np.full(5, 3.0), 1.0 + 0.02 * np.arange(5)], axis=1)
+    follower = np.stack([np.full(5, x + 1.5), -0.1 + 0.05 * np.arange(5)], axis=1)
+    d = np.concatenate([world_post, follower]) - np.array([x, 0.0])
+    return np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1])
+
+
+def test_with_a_baseline_only_scans_from_elsewhere_count_so_what_moves_with_the_robot_is_not_structure() -> None:
+    """The robot drives 2 cm a scan; a post stands, an arc keeps 1.5 m ahead (a followed person). Eq. 4 held both
+    static for twenty scans, then finds both moving. Every recent scan counted, the arc is structure too (its
+    last scans' returns lie within r); with a baseline of 0.2 m only scans taken 0.2 m behind count, and there
+    the arc was 0.2 m back."""
+    vetoed: dict[float, list[int]] = {}
+    for baseline in (0.0, 0.2):
+        mem = _memory(min_scans=2, min_baseline_m=baseline, scans=40, window_s=5.0)
+        for k in range(21):
+            x = 0.02 * k
+            bearings, ranges = _post_and_follower(x)
+            moving = np.full(10, k == 20)
+            out, static, _ = veto_static(mem, ranges, bearings, np.array([x, 0.0, 0.0]), moving, np.ones(10, bool),
+                                         None, None, np.zeros(2), 0.08 * k, GAP)
+        vetoed[baseline] = np.flatnonzero(static).tolist()
+    assert vetoed[0.0] == list(range(10))  # the post and the follower
+    assert vetoed[0.2] == list(range(5))  # the post only
+    # the count itself: a place hit from where the laser is now does not count, from 0.3 m away it does
+    mem = _memory(min_baseline_m=0.2)
+    for k in range(2):
+        mem.remember(0.1 * k, np.array([[2.0, 0.0]]), np.zeros(2))
+    q = np.array([[2.0, 0.0]])
+    assert mem.distinct_scans(q, 0.05, away_from=np.zeros(2)).tolist() == [0]
+    assert mem.distinct_scans(q, 0.05, away_from=np.array([0.3, 0.0])).tolist() == [2]
+    assert mem.distinct_scans(q, 0.05).tolist() == [2]  # no position asked: every scan
 
 
 def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
@@ -323,6 +361,25 @@ def test_on_real_scans_the_memory_removes_moving_beams_and_confirmed_tracks_on_s
     assert before[0] >= CONFIRMED_BEFORE and after[0] <= CONFIRMED_AFTER
 
 
+def test_without_odometry_the_memory_stands_aside() -> None:
+    """leigh_person_following_outdoor_1 has no odometry: ICP alone (or the constant-velocity guess) places the
+    scans, and ICP holds the robot to the person it follows, who is then static in the world. With
+    ``odometry_only`` (the default) the memory clears on such a frame and vetoes nothing: the chain's moving
+    beams are those of the memory off, beam for beam; without it the memory vetoes the person's."""
+    def moving(sets: tuple[str, ...]) -> tuple[list[list[int]], int]:
+        masks, vetoed = [], 0
+        for _, out in recording_steps("leigh_person_following_outdoor_1.npz", sets, 400):
+            masks.append(np.flatnonzero(out.moving.moving).tolist())
+            vetoed += int(out.moving.diagnostics.get("static_memory", 0))
+        return masks, vetoed
+    off, _ = moving(OFF)
+    on, vetoed_on = moving(ON)
+    always, vetoed_always = moving(ON + ("background.static_memory.odometry_only=false",))
+    print(f"leigh, 400 scans: vetoed {vetoed_on} with odometry_only, {vetoed_always} without")
+    assert on == off and vetoed_on == 0
+    assert vetoed_always >= 50 and always != off
+
+
 PAST_STRUCTURE = """
 name = "past_structure"
 duration_s = 40.0
@@ -376,15 +433,19 @@ def _past_structure(path: Path, sets: tuple[str, ...]) -> tuple[float, float, in
 
 
 def test_a_person_walking_past_posts_and_walls_stays_moving_and_tracked(tmp_path: Path) -> None:
+    """With the memory at its strongest (no baseline: every recent scan counts, the robot's 0.3 m/s gives the
+    default 0.2 m within the window only now and then) and with the defaults."""
     path = tmp_path / "past_structure.toml"
     path.write_text(PAST_STRUCTURE)
     m_off, t_off, _ = _past_structure(path, OFF)
-    m_on, t_on, vetoed = _past_structure(path, ON)
+    m_on, t_on, vetoed = _past_structure(path, ON + ("background.static_memory.min_baseline_m=0",))
+    m_def, t_def, vetoed_def = _past_structure(path, ON)
     print(f"person past posts: beams moving {m_off:.3f} -> {m_on:.3f}, frames tracked {t_off:.3f} -> {t_on:.3f}, "
-          f"vetoed {vetoed}")
+          f"vetoed {vetoed}; defaults {m_def:.3f}, {t_def:.3f}, vetoed {vetoed_def}")
     assert vetoed >= 40  # the memory is at work in this scene (the posts and walls a turning robot sees)
     assert m_on >= 0.9 and m_on >= m_off - 0.01
     assert t_on >= 0.45 and t_on >= t_off - 0.02
+    assert vetoed_def > 0 and m_def >= m_off - 0.01 and t_def >= t_off - 0.02
 
 
 # ---- the tracker's side: no birth nor confirmation on structure, and the extended feedback
@@ -522,7 +583,8 @@ def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_on
     proc = router.start("background-sm", "background", "--robot", robot, "--fleet", fleet,
                         "--set", "background.static_memory.enabled=true",
                         "--set", "background.static_memory.veto_births=true",
-                        "--set", "background.static_memory.track_margin_m=0.5")
+                        "--set", "background.static_memory.track_margin_m=0.5",
+                        "--set", "background.static_memory.odometry_only=false")  # these scans come without
     got: queue.Queue[schema.Moving] = queue.Queue()
     sub = zenoh_client.declare_subscriber(key("background", "moving"),
                                           lambda s: got.put(schema.decode(s.payload.to_bytes(), schema.Moving)))
@@ -582,7 +644,8 @@ dwell_s = [8.0, 0.0, 0.0]
 speed_mps = 0.2
 loop = true
 """
-#: the memory's variant B (docs/evaluation.md): the cluster veto on verified targets that travelled only
+#: the memory's variant B (docs/evaluation.md): the cluster veto on verified targets that travelled only (the
+#: defaults but for the baseline)
 VARIANT_B = ON + ("background.static_memory.moving_margin_m=0", "background.static_memory.verified_hold_s=0")
 #: ... with the returns of the tracker's tracks that travelled 0.3 m, and of those resuming a lost one, the proved
 #: and the lost ones kept out
@@ -612,14 +675,18 @@ def _tracked_while_walking(path: Path, sets: tuple[str, ...], stands_s: float) -
 
 def test_a_person_who_stood_before_a_wall_then_walks_slowly_is_still_tracked(tmp_path: Path) -> None:
     """Standing, the person is held static by eq. 4 and remembered; walking at 0.2 m/s their moving beams stay
-    near what was remembered of them a scan before. With only verified targets kept out (variant B) their
-    track is lost and they are vetoed out of the next; with the tracker's tracks kept out they are tracked as
-    with the memory off."""
+    near what was remembered of them a scan before. With only verified targets kept out (variant B) and every
+    recent scan counted, their track is lost and they are vetoed out of the next; with the tracker's tracks kept
+    out, or with the baseline (the defaults: this robot drives at 0.15 m/s, so no scan of the last second was
+    taken 0.2 m away), they are tracked as with the memory off."""
     path = tmp_path / "stand_then_walk.toml"
     path.write_text(STAND_THEN_WALK)
+    no_baseline = ("background.static_memory.min_baseline_m=0",)
     off = _tracked_while_walking(path, OFF, 8.0)
-    b = _tracked_while_walking(path, VARIANT_B, 8.0)
-    out = _tracked_while_walking(path, TRACKS_OUT, 8.0)
-    print(f"stood, then walks: frames tracked off {off:.3f}, variant B {b:.3f}, the tracks kept out {out:.3f}")
+    b = _tracked_while_walking(path, VARIANT_B + no_baseline, 8.0)
+    out = _tracked_while_walking(path, TRACKS_OUT + no_baseline, 8.0)
+    default = _tracked_while_walking(path, ON, 8.0)
+    print(f"stood, then walks: frames tracked off {off:.3f}, variant B {b:.3f}, the tracks kept out {out:.3f}, "
+          f"the defaults {default:.3f}")
     assert b <= off - 0.2  # the failure this guards against
-    assert out >= off - 0.05
+    assert out >= off - 0.05 and default >= off - 0.05
