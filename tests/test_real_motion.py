@@ -22,7 +22,9 @@ FRAMES = 300
 TURNING_DEG_S = 10.0
 BACKGROUND_FIX = ("background.free_space.stable_sigma_max_turn_deg=0.5", "background.free_space.bearing_margin_deg=1")
 CONFIRMATION_FIX = ("background.pose_uncertainty.measured=true", "tracker.management.pose_error_sigmas=3")  # default
-WITHOUT = ("background.pose_uncertainty.measured=false", "tracker.management.pose_error_sigmas=0")  # neither fix
+MEMORY_FIX = ("background.static_memory.enabled=true",)  # default
+WITHOUT = ("background.pose_uncertainty.measured=false", "tracker.management.pose_error_sigmas=0",
+           "background.static_memory.enabled=false")  # none of the fixes
 
 
 @functools.lru_cache(maxsize=4)
@@ -65,7 +67,8 @@ def test_observed_free_allows_a_bearing_margin_at_a_depth_edge() -> None:
     assert bearing_margin_bins(cfg, math.radians(4.0), inc) == 6  # 1° + 0.5 × 4° = 3° = 6 bins of 0.5°
 
 
-@pytest.mark.parametrize("fix", [BACKGROUND_FIX, CONFIRMATION_FIX], ids=["background", "confirmation"])
+@pytest.mark.parametrize("fix", [BACKGROUND_FIX, CONFIRMATION_FIX, MEMORY_FIX],
+                         ids=["background", "confirmation", "static memory"])
 def test_static_structure_seen_from_a_turning_robot_is_not_confirmed(fix: tuple[str, ...]) -> None:
     before, moving_before = _run(WITHOUT)
     after, moving_after = _run(WITHOUT + fix)
@@ -73,7 +76,8 @@ def test_static_structure_seen_from_a_turning_robot_is_not_confirmed(fix: tuple[
     turning_after = sum(rate >= TURNING_DEG_S for rate, _ in after.values())
     print(f"{fix}: confirmed {len(before)} -> {len(after)}, while turning {turning_before} -> {turning_after}, "
           f"moving beams a scan {moving_before:.2f} -> {moving_after:.2f}")
-    # measured: 9 (7 while turning) -> 3 (2) with the background fix, -> 2 (2) with the confirmation rule; before
+    # measured: 9 (7 while turning) -> 3 (2) with the background fix, -> 2 (2) with the confirmation rule, -> 3 (3)
+    # with the static memory; before
     # the registration's retry from the last motion (retry_from_velocity) 17 (14) -> 5 (4) and 5 (5)
     assert len(before) >= 8 and turning_before >= 6
     assert len(after) <= 4 and turning_after <= 3
