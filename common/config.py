@@ -29,7 +29,7 @@ import os
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -391,9 +391,11 @@ class StaticMemoryParams(_Table):
                                                                       "management.reacquire.min_travel_m, only "
                                                                       "those that travelled this far (0: all; "
                                                                       "Verified.tracked_kind, .tracked_travelled)")
-    odometry_only: bool = Field(True, description="a frame without odometry clears the memory and vetoes nothing: "
-                                                   "ICP alone registers what moves with the robot (a followed "
-                                                   "person) as static, and the memory would learn it as structure")
+    requires: Literal["odometry", "registration", "any"] = Field(
+        "odometry", description="a frame without this clears the memory and vetoes nothing — odometry: ICP alone "
+                                "registers what moves with the robot (a followed person) as static, and the memory "
+                                "would learn it as structure; registration: odometry or an accepted ICP (not the "
+                                "constant-velocity guess); any: every frame")
     free_window_s: float = Field(0.0, ge=0, le=3600, description="a moving beam whose place a scan of this long "
                                                                  "before saw free (its beam and those within "
                                                                  "free_width_m went farther) is not vetoed: what "

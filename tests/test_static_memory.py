@@ -364,7 +364,7 @@ def test_on_real_scans_the_memory_removes_moving_beams_and_confirmed_tracks_on_s
 def test_without_odometry_the_memory_stands_aside() -> None:
     """leigh_person_following_outdoor_1 has no odometry: ICP alone (or the constant-velocity guess) places the
     scans, and ICP holds the robot to the person it follows, who is then static in the world. With
-    ``odometry_only`` (the default) the memory clears on such a frame and vetoes nothing: the chain's moving
+    ``requires = "odometry"`` (the default) the memory clears on such a frame and vetoes nothing: the chain's moving
     beams are those of the memory off, beam for beam; without it the memory vetoes the person's."""
     def moving(sets: tuple[str, ...]) -> tuple[list[list[int]], int]:
         masks, vetoed = [], 0
@@ -374,8 +374,8 @@ def test_without_odometry_the_memory_stands_aside() -> None:
         return masks, vetoed
     off, _ = moving(OFF)
     on, vetoed_on = moving(ON)
-    always, vetoed_always = moving(ON + ("background.static_memory.odometry_only=false",))
-    print(f"leigh, 400 scans: vetoed {vetoed_on} with odometry_only, {vetoed_always} without")
+    always, vetoed_always = moving(ON + ("background.static_memory.requires=any",))
+    print(f"leigh, 400 scans: vetoed {vetoed_on} requiring odometry, {vetoed_always} with any frame")
     assert on == off and vetoed_on == 0
     assert vetoed_always >= 50 and always != off
 
@@ -584,7 +584,7 @@ def test_the_background_service_takes_old_and_new_feedback_and_survives_a_bad_on
                         "--set", "background.static_memory.enabled=true",
                         "--set", "background.static_memory.veto_births=true",
                         "--set", "background.static_memory.track_margin_m=0.5",
-                        "--set", "background.static_memory.odometry_only=false")  # these scans come without
+                        "--set", "background.static_memory.requires=any")  # these scans come without
     got: queue.Queue[schema.Moving] = queue.Queue()
     sub = zenoh_client.declare_subscriber(key("background", "moving"),
                                           lambda s: got.put(schema.decode(s.payload.to_bytes(), schema.Moving)))

@@ -346,7 +346,7 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if sm.enabled and sm.odometry_only and diag["guess"] != "odom":
+            if sm.enabled and not _motion_meets(sm.requires, diag["guess"] == "odom", reg.icp_used):
                 # without odometry nothing anchors the world frame: ICP alone registers what moves with the
                 # robot (a followed person) as static, the constant-velocity guess places the scan with its error
                 self.static_memory.clear()
@@ -649,3 +649,9 @@ def _plain(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
     return v
+
+
+def _motion_meets(requires: str, from_odometry: bool, icp_used: bool) -> bool:
+    """Whether a frame's motion is measured as ``background.static_memory.requires`` asks."""
+    return (requires == "any" or from_odometry
+            or (requires == "registration" and icp_used))
