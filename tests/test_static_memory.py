@@ -16,7 +16,7 @@ import pytest
 
 from common import schema
 from common.config import Params, ParamsError, StaticMemoryParams
-from services.background.static_memory import FreeSpace, StaticMemory, cell_keys, veto_static
+from services.background.static_memory import FreeSpace, StaticMemory, cell_keys, near_points, veto_static
 from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
@@ -147,6 +147,19 @@ def test_with_a_baseline_only_scans_from_elsewhere_count_so_what_moves_with_the_
     assert mem.distinct_scans(q, 0.05, away_from=np.zeros(2)).tolist() == [0]
     assert mem.distinct_scans(q, 0.05, away_from=np.array([0.3, 0.0])).tolist() == [2]
     assert mem.distinct_scans(q, 0.05).tolist() == [2]  # no position asked: every scan
+
+
+def test_near_points_equals_the_distance_to_every_centre() -> None:
+    """The bounding-box shortcut leaves the answer as the plain nearest-centre distance test gives it."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        n, k = int(rng.integers(1, 80)), int(rng.integers(1, 6))
+        world = rng.uniform(-3.0, 3.0, (n, 2))
+        valid = rng.random(n) < 0.8
+        centres = rng.uniform(-3.0, 3.0, (k, 2))
+        margin = float(rng.uniform(0.05, 1.5))
+        d2 = np.min(np.sum((world[:, None, :] - centres[None, :, :]) ** 2, axis=2), axis=1)
+        assert near_points(world, valid, centres, margin).tolist() == (valid & (d2 <= margin * margin)).tolist()
 
 
 def test_pose_error_widens_the_radius_up_to_its_cap() -> None:

@@ -281,7 +281,11 @@ def near_points(world: F64, valid: B, centres: F64, margin_m: float) -> B:
     if margin_m <= 0.0 or not c.shape[0] or not valid.any():
         return near
     idx = np.flatnonzero(valid)
-    d2 = np.min(np.sum((world[idx][:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
+    p = world[idx]
+    # only returns inside the centres' bounding box grown by the margin can be near one (most of a scan is not)
+    box = np.all((p >= c.min(axis=0) - margin_m) & (p <= c.max(axis=0) + margin_m), axis=1)
+    idx, p = idx[box], p[box]
+    d2 = np.min(np.sum((p[:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
     near[idx[d2 <= margin_m * margin_m]] = True
     return near
 
