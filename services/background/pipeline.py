@@ -346,7 +346,7 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if sm.enabled and not _motion_meets(sm.requires, diag["guess"] == "odom", reg.icp_used):
+            if sm.enabled and not _motion_meets(sm.requires, diag.get("guess") == "odom", reg.icp_used):
                 # without odometry nothing anchors the world frame: ICP alone registers what moves with the
                 # robot (a followed person) as static, the constant-velocity guess places the scan with its error
                 self.static_memory.clear()
@@ -423,7 +423,8 @@ class BackgroundStage:
     def _register(self, scan: ScanReading, odom: F64 | None, diag: dict[str, Any]
                   ) -> tuple[F64, RegistrationResult, F64]:
         """Δ_k, the laser's motion since the previous scan: odometry (or the damped last motion) refined by
-        ICP against the previous scan or the keyframe; with its σ (``pose_uncertainty``)."""
+        ICP against the previous scan or the keyframe; with its σ (``pose_uncertainty``). Sets ``diag["guess"]``
+        ("odom" or "constant_velocity"), which ``static_memory.requires`` reads."""
         c = self.config
         rc = c.registration
         from_odom = odom is not None and self._last_odom is not None

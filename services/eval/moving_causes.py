@@ -81,6 +81,8 @@ class TrueMotionStage(BackgroundStage):
     def _register(self, scan: ScanReading, odom: F64 | None, diag: dict[str, Any]
                   ) -> tuple[F64, RegistrationResult, F64]:
         d = self.true_delta.copy()
+        # the true motion stands in for the measured one: the static memory acts where the chain's would
+        diag["guess"] = "odom" if odom is not None and self._last_odom is not None else "constant_velocity"
         reg = RegistrationResult(delta=d, icp_delta=d, icp_used=False, fallback=False, inliers=math.nan,
                                  inliers_guess=math.nan, residual=math.nan, n_points=int(scan.points.shape[0]),
                                  reason="truth")
