@@ -9,7 +9,7 @@ import math
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args, get_origin
 
 import numpy as np
 import pytest
@@ -59,8 +59,18 @@ def toml_value(v: Any) -> str:
     return json.dumps(v) if isinstance(v, list) else repr(v)
 
 
+def choices(key: str) -> list[Any]:
+    """The other values of a leaf whose field is a ``Literal`` (a choice among names), else none."""
+    model: Any = Params
+    *tables, leaf = key.split(".")
+    for t in tables:
+        model = model.model_fields[t].annotation
+    annotation = model.model_fields[leaf].annotation
+    return list(get_args(annotation)) if get_origin(annotation) is Literal else []
+
+
 def non_default(key: str, value: Any) -> tuple[Any, Params]:
-    for cand in other_values(value):
+    for cand in [c for c in choices(key) if c != value] + other_values(value):
         try:
             return cand, Params().with_overrides({key: cand})
         except ParamsError:
