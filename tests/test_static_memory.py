@@ -16,7 +16,7 @@ import pytest
 
 from common import schema
 from common.config import Params, ParamsError, StaticMemoryParams
-from services.background.static_memory import FreeSpace, StaticMemory, cell_keys, near_points, veto_static
+from services.background.static_memory import FreeSpace, StaticMemory, cell_keys, memory_acts, near_points, veto_static
 from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
@@ -391,6 +391,14 @@ def test_without_odometry_the_memory_stands_aside() -> None:
     print(f"leigh, 400 scans: vetoed {vetoed_on} requiring odometry, {vetoed_always} with any frame")
     assert on == off and vetoed_on == 0
     assert vetoed_always >= 50 and always != off
+
+
+def test_which_frames_the_memory_acts_on() -> None:
+    """``requires``: odometry — only frames with odometry; registration — odometry or an accepted ICP; any."""
+    frames = [(True, False), (True, True), (False, True), (False, False)]  # (from odometry, ICP used)
+    assert [memory_acts("odometry", o, i) for o, i in frames] == [True, True, False, False]
+    assert [memory_acts("registration", o, i) for o, i in frames] == [True, True, True, False]
+    assert [memory_acts("any", o, i) for o, i in frames] == [True, True, True, True]
 
 
 PAST_STRUCTURE = """

@@ -62,7 +62,7 @@ from services.background.attenuation import (
 from services.background.deskew import beam_ages, beam_poses, beam_time_s, bin_motion
 from services.background.registration import FrameRegistration, RegistrationResult
 from services.background.scan_filters import attached_returns, fill_dropouts, veiling_points
-from services.background.static_memory import StaticMemory, veto_static
+from services.background.static_memory import StaticMemory, memory_acts, veto_static
 from services.background.surfaces import complete_verified
 
 F64 = NDArray[np.float64]
@@ -346,7 +346,7 @@ class BackgroundStage:
             moving = self._attenuate(scan, delta, frozen, never, diag, proved,
                                      None if skew is None else skew[0])
             beam_pose = None if skew is None else skew[1]
-            if sm.enabled and not _motion_meets(sm.requires, diag.get("guess") == "odom", reg.icp_used):
+            if sm.enabled and not memory_acts(sm.requires, diag.get("guess") == "odom", reg.icp_used):
                 # without odometry nothing anchors the world frame: ICP alone registers what moves with the
                 # robot (a followed person) as static, the constant-velocity guess places the scan with its error
                 self.static_memory.clear()
@@ -650,9 +650,3 @@ def _plain(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
     return v
-
-
-def _motion_meets(requires: str, from_odometry: bool, icp_used: bool) -> bool:
-    """Whether a frame's motion is measured as ``background.static_memory.requires`` asks."""
-    return (requires == "any" or from_odometry
-            or (requires == "registration" and icp_used))

@@ -254,6 +254,12 @@ class FreeSpace:
         return np.sum(inside & farther.all(axis=-1), axis=0).astype(np.int64)
 
 
+def memory_acts(requires: str, from_odometry: bool, icp_used: bool) -> bool:
+    """Whether the memory acts on a frame whose motion came from odometry (refined or not) or from an accepted
+    ICP alone, as ``requires`` asks (``odometry``, ``registration``, ``any``)."""
+    return requires == "any" or from_odometry or (requires == "registration" and icp_used)
+
+
 def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
     """Beams of verified targets (``frozen``: the bins they occlude) and returns within ``margin_m`` of one of
     their returns."""
