@@ -49,6 +49,16 @@ every beam within ``free_width_m`` of the point across the line of sight went at
 no return is not free) is not vetoed, whatever the memory holds there (:class:`FreeSpace`). Depth edges and thin
 legs are not seen free: every scan of them hits them or the wall they end, at one beam of the window at least.
 
+From elsewhere (``min_baseline_m``): only the remembered scans taken at least that far from where the laser is
+now count. Structure stays put while the robot moves; what stands in front of a standing robot, or keeps its
+distance from a moving one (a followed person: its returns of the last scans lie within r of its returns now),
+does not count, since from that far back its returns were that far back too. A robot slower than that over the
+window has no scan that counts, and the memory does nothing.
+
+With a world frame (``requires``, :func:`memory_acts`): without odometry nothing anchors the world frame, and ICP
+alone registers what moves with the robot (a followed person) as static, so the memory would learn it as
+structure. A frame whose motion is not what ``requires`` asks clears the memory and vetoes nothing.
+
 Pose error: remembered points are placed with the poses of their own scans, so the error between two scans'
 poses shifts them. r is ``radius_m`` plus ``pose_sigmas`` times the σ of this frame's motion estimate
 (``Moving.pose_sigma``: σ_t + range · σ_θ), at most ``radius_max_m``.
