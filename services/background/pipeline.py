@@ -244,7 +244,8 @@ class BackgroundStage:
                             dtype=np.float64).reshape(-1)
         kind = kind if kind.shape[0] == k else np.full(k, schema.TRACK_TENTATIVE, np.int8)
         travel = travel if travel.shape[0] == k else np.zeros(k)
-        surely = np.isin(kind, (schema.TRACK_RESUMING, schema.TRACK_PROVED, schema.TRACK_LOST))
+        # np.isin(kind, (RESUMING, PROVED, LOST)) by one comparison each (isin sorts: several times slower)
+        surely = (kind == schema.TRACK_RESUMING) | (kind == schema.TRACK_PROVED) | (kind == schema.TRACK_LOST)
         return xy[surely | (travel >= self.config.static_memory.track_min_travel_m)]
 
     def _frozen_mask(self, n: int, theta: float, proved: bool = False) -> NDArray[np.bool_] | None:

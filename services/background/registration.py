@@ -41,10 +41,11 @@ def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
     extra = np.maximum(extra, 0)
     if not extra.any():
         return pts
-    rep = np.repeat(np.arange(seg.shape[0]), extra)
-    k = np.arange(rep.size) - np.repeat(np.cumsum(extra) - extra, extra) + 1
+    rep = np.arange(seg.shape[0]).repeat(extra)
+    k = np.arange(rep.size) - (extra.cumsum() - extra).repeat(extra) + 1
     t = k / (extra[rep] + 1.0)
-    return np.concatenate([pts, pts[rep] + t[:, None] * seg[rep]])
+    # rows by take: the copies pts[rep] and seg[rep] make, several times faster for rows of two
+    return np.concatenate([pts, pts.take(rep, axis=0) + t[:, None] * seg.take(rep, axis=0)])
 
 
 #: Far more than the rounding of a distance of points some metres from the laser (≈ 1e-15 m): the margin of
@@ -64,7 +65,8 @@ def _fraction_and_rms(d: F64) -> tuple[float, float]:
     inl = np.isfinite(d)
     count = int(np.count_nonzero(inl))
     frac = count / n if n else 0.0  # = inl.mean(): an exact integer count over n
-    rms = float(np.sqrt(np.mean(d[inl] ** 2))) if count else math.inf
+    sq = d[inl] ** 2
+    rms = float(np.sqrt(sq.sum() / sq.size)) if count else math.inf  # np.mean's own two steps
     return frac, rms
 
 
@@ -181,7 +183,7 @@ class FrameRegistration:
         rest = ~sure
         count = pts.shape[0] - int(np.count_nonzero(rest))
         if count < pts.shape[0]:
-            count += int(np.count_nonzero(np.isfinite(self._distances(at_guess[rest]))))
+            count += int(np.count_nonzero(np.isfinite(self._distances(at_guess.compress(rest, axis=0)))))
         return count / pts.shape[0] if pts.shape[0] else 0.0
 
     def register(self, points: F64, guess: F64, guess_from_odometry: bool = True) -> RegistrationResult:
@@ -222,7 +224,7 @@ class FrameRegistration:
                                              max_correspondance_distance=c.max_correspondence_m,
                                              kernel=c.kernel_m)
         icp = matrix_to_pose(np.asarray(out))
-        if not np.all(np.isfinite(icp)):
+        if not np.isfinite(icp).all():
             return fallback("not_finite")
         moved = _moved(pts, icp)
         d = self._distances(moved)

@@ -116,7 +116,7 @@ def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
     step = points[1:] - points[:-1]
     # np.linalg.norm(np.diff(points, axis=0), axis=1): the operations it runs, without its overheads
     jumps = np.sqrt(np.add.reduce(step * step, axis=1)) > break_distance_m
-    starts = np.flatnonzero(np.concatenate([[True], jumps]))
+    starts = np.concatenate([[True], jumps]).nonzero()[0]
     return np.concatenate([starts, [p]]).astype(np.int64)
 
 
@@ -138,13 +138,13 @@ def near_object_minimum(bm: I64, offsets: I64, ranges: F64, minima: B, angle_inc
     hypot(r_i·Δφ, r_i − r_j), Δφ = |i − j|·|angle_increment| (module docstring)."""
     n = len(ranges)
     q = len(offsets) - 1
-    m_idx = np.flatnonzero(minima)
+    m_idx = minima.nonzero()[0]
     if q == 0 or m_idx.size == 0 or n == 0:
         return np.zeros(q, dtype=bool)
     r = np.asarray(ranges, dtype=float)
     finite = np.isfinite(r)
     obj = scan_objects(r, break_distance_m)
-    b_all = np.clip(bm, 0, n - 1)
+    b_all = np.minimum(np.maximum(bm, 0), n - 1)  # np.clip's values, without its wrapper
     ok = np.zeros(b_all.size, dtype=bool)
     for rows in row_blocks(b_all.size, m_idx.size):  # (points, minima) in bounded blocks (common.blocks)
         b = b_all[rows]
@@ -201,13 +201,13 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     bm = np.asarray(beams, dtype=np.int64).reshape(-1)
     order = np.argsort(bm, kind="stable")
-    pts, bm = pts[order], bm[order]
+    pts, bm = pts.take(order, axis=0), bm[order]  # take: the rows that pts[order] copies, faster
     offsets = distance_clusters(pts, bm, cfg.break_distance_m)
-    counts = np.diff(offsets)
+    counts = offsets[1:] - offsets[:-1]
     keep = counts >= cfg.min_points
     if cfg.local_minima_filter and len(counts):
         minima = local_minima(smooth_scan(np.asarray(ranges, dtype=float), range_max, cfg.smoothing_beams))
-        at_min = minima[np.clip(bm, 0, len(minima) - 1)] & (bm >= 0) & (bm < len(minima))
+        at_min = minima[np.minimum(np.maximum(bm, 0), len(minima) - 1)] & (bm >= 0) & (bm < len(minima))
         passes = np.add.reduceat(at_min.astype(np.int64), offsets[:-1]) > 0  # eq. 7: c_t ∩ L*_min ≠ ∅
         if angle_increment is not None and cfg.minimum_search_m > 0 and not passes.all():
             passes |= near_object_minimum(bm, offsets, np.asarray(ranges, dtype=float), minima,
@@ -222,12 +222,12 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
 
 def select_clusters(points: F64, beams: I64, offsets: I64, keep: B) -> ClusterSet:
     """Keep the clusters of ``keep`` (q,) and compute their centres of gravity."""
-    counts = np.diff(offsets)
-    seg = np.repeat(np.arange(len(counts)), counts)
+    counts = offsets[1:] - offsets[:-1]
+    seg = np.arange(len(counts)).repeat(counts)
     point_keep = keep[seg] if len(seg) else np.zeros(0, dtype=bool)
     kept_counts = counts[keep]
     new_offsets = np.concatenate([[0], np.cumsum(kept_counts)]).astype(np.int64)
-    pts = points[point_keep]
+    pts = points.compress(point_keep, axis=0)  # the rows of points[point_keep], faster
     bm = beams[point_keep]
     if len(kept_counts):
         cog = np.add.reduceat(pts, new_offsets[:-1], axis=0) / kept_counts[:, None]

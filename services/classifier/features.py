@@ -48,6 +48,9 @@ difference are 0. Collinear clusters of ≥ 3 points (no finite circle) have rad
 equal to their linearity (the limit of the circle fit). A beam without a return in the previous scan does
 not count in the mean speed; no previous scan at all gives speed 0. Jumps with no valid raw return on that
 side are +inf.
+
+Rows of (n, k) arrays are gathered with ``take(…, axis=0)`` and ``compress(…, axis=0)``: the same copies as
+integer and boolean indexing, which numpy runs several times slower for rows of a few elements.
 """
 
 from __future__ import annotations
@@ -160,7 +163,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     out = np.zeros((q, N_FEATURES))
     if q == 0:
         return out
-    if np.any(counts < 1):
+    if np.count_nonzero(counts < 1):
         raise ValueError("every cluster needs at least one point")
     n = counts.astype(float)
     last = offsets[1:] - 1
@@ -170,7 +173,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     N = seg.shape[0]
     seg3 = np.concatenate([seg, seg + q, seg + 2 * q])
     mean = _segment_sums(pts.T.ravel(), seg3[:2 * N], q, 2).T / n[:, None]
-    d = pts - mean[seg]
+    d = pts - mean.take(seg, axis=0)
     dx, dy = d[:, 0], d[:, 1]
     sxx, syy, sxy = _segment_sums(np.concatenate([dx ** 2, dy ** 2, dx * dy]), seg3, q, 3)
     multi = counts > 1
@@ -181,7 +184,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     s_xy = pts.T.ravel()[np.lexsort((pts.T.ravel(), seg3[:2 * N]))]
     lo, hi = starts + (counts - 1) // 2, starts + counts // 2
     med = np.stack([0.5 * (s_xy[lo] + s_xy[hi]), 0.5 * (s_xy[N + lo] + s_xy[N + hi])], axis=1)
-    out[:, 2] = _segment_sum(_row_norm(pts - med[seg]), seg, q) / n
+    out[:, 2] = _segment_sum(_row_norm(pts - med.take(seg, axis=0)), seg, q) / n
 
     # 3, 4 jump distances to the neighbouring returns of the raw scan (laser frame)
     r = np.asarray(ranges, dtype=float)
@@ -192,10 +195,10 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     for col, b, nb in ((3, b_first, prev[b_first]), (4, b_last, nxt[b_last])):
         has = nb >= 0
         out[:, col] = np.inf
-        out[has, col] = _row_norm(raw[b[has]] - raw[nb[has]])
+        out[has, col] = _row_norm(raw.take(b[has], axis=0) - raw.take(nb[has], axis=0))
 
     # 5 width
-    out[:, 5] = _row_norm(pts[last] - pts[starts])
+    out[:, 5] = _row_norm(pts.take(last, axis=0) - pts.take(starts, axis=0))
 
     # 6 linearity: Σ squared orthogonal distances to the best line = smallest scatter eigenvalue
     half_tr = 0.5 * (sxx + syy)
@@ -209,10 +212,10 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     fit = three & ~degenerate
     out[three & degenerate, 7] = lam_min[three & degenerate]
     out[three & degenerate, 8] = np.inf
-    if np.any(fit):
+    nf = int(np.count_nonzero(fit))
+    if nf:
         z = dx ** 2 + dy ** 2
         suz, svz, sz = _segment_sums(np.concatenate([dx * z, dy * z, z]), seg3, q, 3)
-        nf = int(np.count_nonzero(fit))
         a = np.zeros((nf, 3, 3))  # [[sxx, sxy, 0], [sxy, syy, 0], [0, 0, n]] of each fitted cluster
         a[:, 0, 0], a[:, 1, 1], a[:, 2, 2] = sxx[fit], syy[fit], n[fit]
         a[:, 0, 1] = a[:, 1, 0] = sxy[fit]
@@ -224,14 +227,14 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         centre_all = np.zeros((q, 2))
         rad_all = np.zeros(q)
         centre_all[fit], rad_all[fit] = centre, rad
-        resid = (rad_all[seg] - _row_norm(d - centre_all[seg])) ** 2
+        resid = (rad_all[seg] - _row_norm(d - centre_all.take(seg, axis=0))) ** 2
         out[fit, 7] = _segment_sum(resid, seg, q)[fit]
         out[fit, 8] = rad
 
     # 9, 10 boundary length and regularity over the edges inside each cluster
     if len(pts) > 1:
         same = seg[1:] == seg[:-1]
-        e = (pts[1:] - pts[:-1])[same]
+        e = (pts[1:] - pts[:-1]).compress(same, axis=0)
         e_seg = seg[1:][same]
         length = _row_norm(e)
         out[:, 9] = _segment_sum(length, e_seg, q)
@@ -244,7 +247,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     # 11, 12 mean curvature and mean angular difference over consecutive triples
     if len(pts) > 2:
         inner = (seg[1:-1] == seg[:-2]) & (seg[1:-1] == seg[2:])
-        p0, p1, p2 = pts[:-2][inner], pts[1:-1][inner], pts[2:][inner]
+        p0, p1, p2 = (pts[k:k + len(inner)].compress(inner, axis=0) for k in range(3))
         t_seg = seg[1:-1][inner]
         e1, e2 = p1 - p0, p2 - p1
         cross = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])  # twice the triangle area
@@ -262,8 +265,8 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     if prev_ranges_aligned is not None:
         prev_r = np.asarray(prev_ranges_aligned, dtype=float)
         inb = (beams >= 0) & (beams < len(prev_r)) & (beams < len(r))
-        bi = np.clip(beams, 0, max(len(prev_r), 1) - 1)
-        v = np.abs(r[np.clip(beams, 0, max(len(r), 1) - 1)] - prev_r[bi]) / (dt if dt > 0 else 0.08)
+        bi = np.minimum(np.maximum(beams, 0), max(len(prev_r), 1) - 1)  # np.clip's values, without its wrapper
+        v = np.abs(r[np.minimum(np.maximum(beams, 0), max(len(r), 1) - 1)] - prev_r[bi]) / (dt if dt > 0 else 0.08)
         ok = inb & np.isfinite(v)
         cnt = np.bincount(seg[ok], minlength=q).astype(float)
         total = _segment_sum(v[ok], seg[ok], q)

@@ -20,10 +20,13 @@ cap is reached, it is assigned to the category with the highest match M_j (ties:
 weights are NOT changed, so a stable category is never stretched by an input it does not match. The caller
 may instead give the input the place of a category it no longer needs (:meth:`FuzzyART.recycle`: the
 classifier does so with a category whose belief has been forgotten), which keeps the network plastic.
-:attr:`FuzzyART.last_created` and :attr:`FuzzyART.last_resonated` tell what the last :meth:`learn` did.
+:attr:`FuzzyART.last_created`, :attr:`FuzzyART.last_resonated` and :attr:`FuzzyART.last_recycled` tell what the
+last :meth:`learn` did.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -90,6 +93,7 @@ class FuzzyART:
         self.n_categories = 0
         self.last_created = False
         self.last_resonated = False
+        self.last_recycled = False
 
     @classmethod
     def from_config(cls, cfg: FuzzyARTParams, dim: int = 14) -> FuzzyART:
@@ -137,11 +141,14 @@ class FuzzyART:
         t, m = self._tm(self._check(x))
         return resonant_category(t, m, self.rho)
 
-    def learn(self, x: F64) -> int:
-        """One on-line step: resonate and learn, or create a category, or (at the cap) assign only."""
+    def learn(self, x: F64, spare: Callable[[], int] | None = None) -> int:
+        """One on-line step: resonate and learn, or create a category, or at the cap give x the place of
+        category ``spare()`` when that names one (≥ 0: as :meth:`recycle`), else assign only. ``spare`` is
+        asked only then, after the search: the search is :meth:`classify`'s (the same T_j and M_j, bit for
+        bit), so this is ``classify(x) < 0`` and then :meth:`recycle` without searching twice."""
         i = self._check(x)
         c = self.n_categories
-        self.last_created = self.last_resonated = False
+        self.last_created = self.last_resonated = self.last_recycled = False
         if c == 0:
             return self._create(i)
         fuzzy_and = np.minimum(i[:, None], self._wT[:, :c])  # (2M, c): I ∧ w_j in column j
@@ -161,6 +168,8 @@ class FuzzyART:
             return j
         if c < self.max_categories:
             return self._create(i)
+        if spare is not None and (k := spare()) >= 0:
+            return self._place(k, i)
         return int(np.argmax(m))  # the cap binds: best match, lowest index on ties, weights unchanged
 
     def fit(self, x: F64, max_epochs: int = 100) -> NDArray[np.int64]:
@@ -185,11 +194,14 @@ class FuzzyART:
         """Category ``j`` starts again as the input x (w_j = I, as a new category would)."""
         if not 0 <= j < self.n_categories:
             raise ValueError(f"no category {j} to recycle ({self.n_categories} categories)")
-        i = self._check(x)
+        return self._place(j, self._check(x))
+
+    def _place(self, j: int, i: F64) -> int:
+        """Category ``j`` becomes the complement-coded input ``i`` (a recycled category)."""
         self._w[j] = i
         self._wT[:, j] = i
         self._w_norm[j] = l1_rows(i[None, :])[0]
-        self.last_created, self.last_resonated = True, False
+        self.last_created, self.last_resonated, self.last_recycled = True, False, True
         return j
 
     def _create(self, i: F64) -> int:

@@ -300,7 +300,9 @@ class ClassifierStage:
             self.voting.vote(c)
             self.motion.add(int(track), c, cog[int(idx)])
             changed = True
-            h = self._histograms.setdefault(int(track), np.zeros(self.config.fuzzy_art.max_categories))
+            h = self._histograms.get(int(track))
+            if h is None:
+                h = self._histograms[int(track)] = np.zeros(self.config.fuzzy_art.max_categories)
             h[c] += 1.0
             if len(self._histograms) > HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks:
                 del self._histograms[next(iter(self._histograms))]  # the oldest track's: memory stays bounded
@@ -322,13 +324,11 @@ class ClassifierStage:
     def _learn(self, x: F64) -> int:
         """Fuzzy ART learning of one verified cluster; at the cap, a shape that fits no category takes the
         place of a forgotten one (fuzzy_art.py, the cap)."""
-        if self.art.full and self.art.classify(x) < 0 and (j := self._recyclable()) >= 0:
-            self.art.recycle(j, x)
-            self.category_origins[j] = self.robot
-            self.motion.reset(j)
-            return j
-        c = self.art.learn(x)
-        if self.art.last_created:
+        c = self.art.learn(x, self._recyclable)
+        if self.art.last_recycled:
+            self.category_origins[c] = self.robot
+            self.motion.reset(c)
+        elif self.art.last_created:
             self.category_origins.append(self.robot)
         return c
 

@@ -145,11 +145,13 @@ class TrackTable:
     def select(self, keep: B1 | I64) -> TrackTable:
         if keep.dtype == bool:  # the rows once, for the 18 arrays (integer indexing is the cheaper)
             keep = keep.nonzero()[0]
-        return TrackTable(self.ids[keep], self.x[keep], self.P[keep], self.mu[keep], self.confirmed[keep],
-                          self.hits[keep], self.categories[keep], self.evidence[keep], self.misses[keep],
-                          self.birth[keep], self.birth_stamp[keep], self.last_z[keep], self.pose_var[keep],
-                          self.meas_var[keep], self.d2[keep], self.extent[keep], self.extent_change[keep],
-                          self.structure[keep])
+        # the arrays of several dimensions by take: the rows that indexing copies, several times faster
+        return TrackTable(self.ids[keep], self.x.take(keep, axis=0), self.P.take(keep, axis=0),
+                          self.mu.take(keep, axis=0), self.confirmed[keep], self.hits.take(keep, axis=0),
+                          self.categories.take(keep, axis=0), self.evidence.take(keep, axis=0), self.misses[keep],
+                          self.birth.take(keep, axis=0), self.birth_stamp[keep], self.last_z.take(keep, axis=0),
+                          self.pose_var.take(keep, axis=0), self.meas_var[keep], self.d2.take(keep, axis=0),
+                          self.extent[keep], self.extent_change[keep], self.structure.take(keep, axis=0))
 
     def extend(self, other: TrackTable) -> TrackTable:
         c = np.concatenate

@@ -147,7 +147,7 @@ class TrackerStage:
             self._stats["dropped_nan"] += int(np.count_nonzero(~finite))
             self._stats["dropped_far"] += int(np.count_nonzero(finite & ~valid))
             keep = valid.nonzero()[0]
-        z = cog if keep.size == n else cog[keep]
+        z = cog if keep.size == n else cog.take(keep, axis=0)
         cat_all = np.asarray(msg.category, dtype=np.int64).reshape(-1)
         cat = cat_all[keep] if cat_all.size == n else np.full(z.shape[0], -1, np.int64)
         # A category outside the fleet view's bound is no category (the track's category count is as wide as
@@ -327,7 +327,7 @@ class TrackerStage:
         off_structure = management.off_structure(best, meas.on_structure)  # (T,) its best cluster is not marked
         management.record_frame(table, assoc.hit, meas.category[best] if M else np.full(T, -1, np.int64),
                                 meas.evidence[best] if M else np.full(T, schema.UNFAMILIAR, np.int8),
-                                meas.z[best] if M else np.zeros((T, 2)), meas.pose_sigma,
+                                meas.z.take(best, axis=0) if M else np.zeros((T, 2)), meas.pose_sigma,
                                 assoc.var_best if M else None, assoc.d2_best,
                                 meas.extent[best] if M else None, ~off_structure)
         near = management.lost_track_nearby(table, self._lost, stamp, mc)
@@ -392,7 +392,7 @@ class TrackerStage:
             survivors = (~delete).nonzero()[0]  # the rows once, for the table and both estimates
             self._stats["deleted"] += int(np.count_nonzero(delete))
             self.tracks = self.tracks.select(survivors)
-            xbar, Pbar = xbar[survivors], Pbar[survivors]
+            xbar, Pbar = xbar.take(survivors, axis=0), Pbar.take(survivors, axis=0)
         return xbar, Pbar
 
     def initiate(self, assoc: FrameAssociation, meas: Measurements, xbar: F64, Pbar: F64, stamp: float
@@ -413,7 +413,7 @@ class TrackerStage:
             self._stats["ids_unreserved"] += int(new_idx.size - ids_left)
             new_idx = new_idx[:ids_left]
         if new_idx.size:
-            born = management.new_tracks(z[new_idx], self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
+            born = management.new_tracks(z.take(new_idx, axis=0), self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
                                          meas.category[new_idx], meas.evidence[new_idx], mc, meas.var[new_idx],
                                          meas.extent[new_idx])
             self._next_id += int(new_idx.size)
