@@ -405,12 +405,21 @@ def _check_bounds(f: _Field, lengths: tuple[int, ...] | list[int], limits: Any) 
             raise LimitError(f"{f.name}: {lengths[i]} over the bound limits.{attr} = {cap - extra}")
 
 
+_BOUNDED: dict[type, tuple[_Field, ...]] = {}
+
+
+def _bounded(cls: type[Message]) -> tuple[_Field, ...]:
+    """The fields of ``cls`` with a bound (:func:`_plan`'s, computed once per type)."""
+    plan = _BOUNDED.get(cls)
+    if plan is None:
+        plan = _BOUNDED[cls] = tuple(f for f in _plan(cls) if f.bounds)
+    return plan
+
+
 def check_bounds(msg: Message, limits: Any = DEFAULT_LIMITS) -> None:
     """Raise :class:`LimitError` if a decoded (or built) message is over a bound of ``limits`` (a stage's
     entry check; :func:`decode` makes the same check before it copies any array)."""
-    for f in _plan(type(msg)):
-        if not f.bounds:
-            continue
+    for f in _bounded(type(msg)):
         value = getattr(msg, f.name)
         if value is None:
             continue
@@ -433,8 +442,9 @@ def encode(msg: Message) -> bytes:
             _check_shape(f, arr.shape, dims)
             a = np.ascontiguousarray(arr, dtype=f.np_dtype)
             out[name] = {"dtype": spec.dtype, "shape": list(a.shape), "data": a.tobytes()}
-        elif type(value) is f.exact:
-            out[name] = value
+        elif (type(value) is f.exact or (spec.kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX)
+              or (spec.kind == "time" and type(value) is float and math.isfinite(value))):
+            out[name] = value  # what _check_scalar returns for it
         else:
             out[name] = _check_scalar(name, value, spec.kind)
     try:
@@ -529,7 +539,8 @@ def _decode_map(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
         elif bounds:  # a bounded list (strlist)
             _check_bounds(f, (len(value),) if type(value) is list else (0,), limits)
             scalars.append((name, value, kind))
-        elif type(value) is exact or (kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX):
+        elif (type(value) is exact or (kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX)
+              or (kind == "time" and type(value) is float and math.isfinite(value))):
             kwargs[name] = value  # what _check_scalar returns for it
         else:
             scalars.append((name, value, kind))

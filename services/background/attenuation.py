@@ -202,10 +202,9 @@ def occlusion_mask(spans: NDArray[np.integer] | None, n: int) -> B:
     s = np.asarray(spans, dtype=np.int64).reshape(-1, 2)
     first, last = np.maximum(s[:, 0], 0), np.minimum(s[:, 1], n - 1)
     ok = first <= last
-    edges = np.zeros(n + 1, dtype=np.int64)
-    np.add.at(edges, first[ok], 1)
-    np.add.at(edges, last[ok] + 1, -1)
-    return np.cumsum(edges[:n]) > 0
+    # +1 where a span starts, −1 after it ends (np.add.at's integer sums, by two bincounts)
+    edges = np.bincount(first[ok], minlength=n + 1) - np.bincount(last[ok] + 1, minlength=n + 1)
+    return edges[:n].cumsum() > 0
 
 
 def background_sigma(history: F64, count: int, sigma_max_m: float = math.inf) -> F64:

@@ -263,7 +263,8 @@ class BackgroundStage:
         mid = self.map.angle_min + 0.5 * inc * (n - 1)
         rel = np.asarray(wrap_angle(bearings - theta - mid)) + mid
         idx = np.rint((rel - self.map.angle_min) / inc).astype(np.int64)
-        return occlusion_mask(np.sort(idx, axis=1), n)
+        idx.sort(axis=1)  # in place: np.sort's copy, without it
+        return occlusion_mask(idx, n)
 
     # ---- the frame
 

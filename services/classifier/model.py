@@ -313,19 +313,22 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
         m = models[name]
         w = np.asarray(m.weights, dtype=float).reshape(-1, 2 * dim)
         rec, unv = motion_of(m), unverified_of(m)
+        # row j's key is its little-endian bytes: a slice of the whole array's, taken once
+        raw, size = np.ascontiguousarray(w, dtype="<f8").tobytes(), 16 * dim
+        vs, us = np.asarray(m.votes, dtype=float).tolist(), unv.tolist()  # float(m.votes[j]), float(unv[j])
         for j in range(len(w)):
-            k = np.ascontiguousarray(w[j], dtype="<f8").tobytes()
-            v = float(m.votes[j])
+            k = raw[j * size:(j + 1) * size]
+            v = vs[j]
             if k in index:
                 votes[index[k]] = max(votes[index[k]], v)
                 motion[index[k]] = np.maximum(motion[index[k]], rec[j])
-                unverified[index[k]] = max(unverified[index[k]], float(unv[j]))
+                unverified[index[k]] = max(unverified[index[k]], us[j])
                 continue
             index[k] = len(votes)
             weights.append(w[j])
             votes.append(v)
             motion.append(rec[j].copy())
-            unverified.append(float(unv[j]))
+            unverified.append(us[j])
             origins.append(m.origins[j] if j < len(m.origins) else m.origin)
     return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins,
                      np.array(motion, dtype=float).reshape(-1, 2), np.array(unverified, dtype=float))

@@ -133,7 +133,8 @@ class MotionRecord:
             if len(self._tracks) > self.max_tracks:
                 self._tracks.popitem(last=False)
         t.clusters += 1
-        moved = float(np.hypot(*(np.asarray(cog, dtype=float) - t.first))) >= self.cfg.moving_displacement_m
+        d = np.asarray(cog, dtype=float) - t.first
+        moved = float(np.hypot(d[0], d[1])) >= self.cfg.moving_displacement_m
         if t.kind != MOVING and moved:
             t.kind = MOVING
         elif t.kind == UNDECIDED and t.clusters >= self.cfg.static_after:
@@ -167,7 +168,7 @@ class MotionRecord:
         self.resize(category + 1)
         row = self.counts[category]
         row[kind] += 1.0
-        total = row.sum()
+        total = float(row[0]) + float(row[1])  # row.sum() of the two
         if total > self.cfg.count_max:
             self.unverified[category] *= self.cfg.count_max / total
             row *= self.cfg.count_max / total

@@ -291,22 +291,23 @@ class ClassifierStage:
         self._learned.add(seq)
         changed = False
         verified = np.zeros(len(x), bool)
-        for idx, track in zip(np.asarray(msg.clusters), np.asarray(msg.track_ids), strict=True):
-            if not 0 <= int(idx) < len(x):
+        # Python ints (tolist), the rows by compress: what int() of each entry and boolean indexing give
+        for idx, track in zip(np.asarray(msg.clusters).tolist(), np.asarray(msg.track_ids).tolist(), strict=True):
+            if not 0 <= idx < len(x):
                 continue
-            verified[int(idx)] = True
-            c = self._learn(x[int(idx)])
+            verified[idx] = True
+            c = self._learn(x[idx])
             self.voting.resize(self.art.n_categories)
             self.voting.vote(c)
-            self.motion.add(int(track), c, cog[int(idx)])
+            self.motion.add(track, c, cog[idx])
             changed = True
-            h = self._histograms.get(int(track))
+            h = self._histograms.get(track)
             if h is None:
-                h = self._histograms[int(track)] = np.zeros(self.config.fuzzy_art.max_categories)
+                h = self._histograms[track] = np.zeros(self.config.fuzzy_art.max_categories)
             h[c] += 1.0
             if len(self._histograms) > HISTOGRAMS_PER_TRACK_LIMIT * self.params.limits.max_tracks:
                 del self._histograms[next(iter(self._histograms))]  # the oldest track's: memory stays bounded
-        if self.motion.add_unverified(own[~verified], cog[~verified], cog[verified]):
+        if self.motion.add_unverified(own[~verified], cog.compress(~verified, axis=0), cog.compress(verified, axis=0)):
             changed = True
         if changed:
             self._changed()

@@ -114,7 +114,7 @@ def _track_groups(gated: B1) -> tuple[I64, bool]:
     if not np.count_nonzero(shared):
         return labels, True
     rows = np.asarray(gated[:, shared].any(axis=1)).nonzero()[0]
-    sub_gated = gated[rows]
+    sub_gated = gated.take(rows, axis=0)
     if rows.size <= CLOSURE_MAX_TRACKS:
         sub = closure_groups(sub_gated)
     else:
@@ -287,8 +287,8 @@ def associate(ell: F64, gated: B1, miss: float | F64, cfg: JPDAParams, *, split:
     # groups of several tracks: exact joint marginals
     for g in (sizes > 1).nonzero()[0]:
         rows = (track_group == g).nonzero()[0]
-        cols = gated[rows].any(axis=0).nonzero()[0]
-        sub, exact = group_marginals(ell[rows][:, cols], miss_t[rows], cfg)
+        cols = gated.take(rows, axis=0).any(axis=0).nonzero()[0]  # take: the rows indexing copies, faster
+        sub, exact = group_marginals(ell.take(rows, axis=0)[:, cols], miss_t[rows], cfg)
         approximate += not exact
         beta[rows] = 0.0
         beta[rows, 0] = sub[:, 0]

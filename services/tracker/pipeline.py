@@ -314,7 +314,8 @@ class TrackerStage:
         tracks with a gated measurement."""
         a = assoc
         est = (self.tracks.confirmed & a.gated).nonzero()[0]  # the rows once, for the four arrays
-        rms, eps = metrics.frame_metrics(a.mu[est], a.beta_mode[est], a.v[est], a.S[est])
+        rms, eps = metrics.frame_metrics(a.mu.take(est, axis=0), a.beta_mode.take(est, axis=0), a.v.take(est, axis=0),
+                                         a.S.take(est, axis=0))
         self._nis.add(eps[np.isfinite(eps)])
         nis, lower, upper = self._nis.value()
         return rms, nis, lower, upper
@@ -381,7 +382,7 @@ class TrackerStage:
             ids = table.ids[chosen].astype(np.int32)
             travel = management.travelled(table)[chosen].astype(np.float32)
             if span.shape[0] == meas.n_message:
-                occ = span[clusters]
+                occ = span.take(clusters, axis=0)
                 occ[:, 0] = np.maximum(occ[:, 0] - cfg.occlusion_margin_beams, 0)
                 occ[:, 1] = occ[:, 1] + cfg.occlusion_margin_beams
         return clusters, ids, occ, travel
