@@ -40,6 +40,13 @@ def relative(a: F64, b: F64) -> F64:
     return compose(inverse(a), b)
 
 
+def row_norms(v: F64) -> F64:
+    """‖v_i‖ of each row of v (n, 2): √(x² + y²), the value ``np.linalg.norm(v, axis=1)`` gives (the sum of two
+    squares has one order), by columns: numpy reduces a last axis of two elements several times slower."""
+    x, y = v[:, 0], v[:, 1]
+    return np.sqrt(x * x + y * y)
+
+
 def transform_points(pose: F64, pts: F64) -> F64:
     """Points (n, 2) given in the frame of ``pose`` into its parent frame."""
     pts = np.asarray(pts, dtype=float).reshape(-1, 2)

@@ -438,10 +438,12 @@ def encode(msg: Message) -> bytes:
                 raise SchemaError(f"{name}: missing")
             continue
         if f.is_array:
-            arr = np.asarray(value)
+            arr = value if type(value) is np.ndarray else np.asarray(value)
             _check_shape(f, arr.shape, dims)
-            a = np.ascontiguousarray(arr, dtype=f.np_dtype)
-            out[name] = {"dtype": spec.dtype, "shape": list(a.shape), "data": a.tobytes()}
+            if arr.dtype != f.np_dtype:
+                arr = arr.astype(f.np_dtype)  # the cast np.ascontiguousarray(arr, dtype=…) makes
+            # tobytes gives the C-order bytes of any layout: those of the contiguous copy
+            out[name] = {"dtype": spec.dtype, "shape": list(arr.shape), "data": arr.tobytes()}
         elif (type(value) is f.exact or (spec.kind == "int" and type(value) is int and INT64_MIN <= value <= INT64_MAX)
               or (spec.kind == "time" and type(value) is float and math.isfinite(value))):
             out[name] = value  # what _check_scalar returns for it
@@ -547,7 +549,11 @@ def _decode_map(obj: dict[str, Any], cls: type[M], limits: Any) -> M:
     for name, value, kind in scalars:
         kwargs[name] = _check_scalar(name, value, kind)
     for name, np_dtype, value in arrays:
-        kwargs[name] = np.frombuffer(value["data"], dtype=np_dtype).reshape(value["shape"]).copy()
+        # a new array of the shape, filled with the bytes: what frombuffer(…).reshape(…).copy() gives (owning,
+        # writable, C order), in one numpy call instead of three (a zero-size view cannot be cast: nothing to copy)
+        a = kwargs[name] = np.empty(value["shape"], dtype=np_dtype)
+        if a.size:
+            a.data.cast("B")[:] = value["data"]
     return cls(**kwargs)
 
 

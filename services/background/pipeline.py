@@ -37,6 +37,7 @@ seq (a clock set back). ``diagnostics["reset"]`` names the reason.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -126,8 +127,8 @@ class OdometryBuffer:
             self._paired = stamp
         if not self._stamps:
             return None, "icp_only"
-        t = np.asarray(self._stamps)
-        i = int(np.searchsorted(t, stamp))
+        t = self._stamps  # finite and increasing (add): a binary search of the list is np.searchsorted's index,
+        i = bisect.bisect_left(t, stamp) if not math.isnan(stamp) else len(t)  # NaN sorting after all of it
         for j in (i - 1, i):
             if 0 <= j < len(t) and abs(t[j] - stamp) <= self.config.match_s:
                 return self._poses[j].copy(), "odom"
@@ -141,7 +142,7 @@ class OdometryBuffer:
             return None, "icp_only"
         # the velocity over at least EXTRAPOLATION_BASELINE_S: two Odoms of a 50 Hz stream 20 ms apart carry
         # their noise into the velocity, multiplied by how far past them the scan is
-        j = max(int(np.searchsorted(t, t[-1] - EXTRAPOLATION_BASELINE_S, side="right")) - 1, 0)
+        j = max(bisect.bisect_right(t, t[-1] - EXTRAPOLATION_BASELINE_S) - 1, 0)
         if not 0.0 < t[-1] - t[j] <= self.config.max_gap_s:
             return None, "icp_only"
         f = (stamp - t[-1]) / (t[-1] - t[j])

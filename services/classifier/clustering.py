@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.blocks import row_blocks
+from common.geometry import row_norms
 from common.config import ClusteringParams
 
 F64 = NDArray[np.float64]
@@ -114,8 +115,7 @@ def distance_clusters(points: F64, beams: I64, break_distance_m: float) -> I64:
     if p == 0:
         return np.zeros(1, dtype=np.int64)
     step = points[1:] - points[:-1]
-    # np.linalg.norm(np.diff(points, axis=0), axis=1): the operations it runs, without its overheads
-    jumps = np.sqrt(np.add.reduce(step * step, axis=1)) > break_distance_m
+    jumps = row_norms(step) > break_distance_m  # np.linalg.norm(np.diff(points, axis=0), axis=1)
     starts = np.concatenate([[True], jumps]).nonzero()[0]
     return np.concatenate([starts, [p]]).astype(np.int64)
 

@@ -80,12 +80,6 @@ def _segments(offsets: I64) -> tuple[I64, I64, I64]:
     return counts, seg, offsets[:-1].astype(np.int64)
 
 
-def _row_norm(v: F64) -> F64:
-    """``np.linalg.norm(v, axis=1)`` for real (n, k) arrays: the very operations it runs (sqrt of the
-    add-reduced squares), without its argument handling."""
-    return np.sqrt(np.add.reduce(v * v, axis=1))
-
-
 def _segment_sum(values: F64, seg: I64, q: int) -> F64:
     return cast(F64, np.bincount(seg, weights=values, minlength=q))  # float64 already (weights)
 
@@ -184,7 +178,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     s_xy = pts.T.ravel()[np.lexsort((pts.T.ravel(), seg3[:2 * N]))]
     lo, hi = starts + (counts - 1) // 2, starts + counts // 2
     med = np.stack([0.5 * (s_xy[lo] + s_xy[hi]), 0.5 * (s_xy[N + lo] + s_xy[N + hi])], axis=1)
-    out[:, 2] = _segment_sum(_row_norm(pts - med.take(seg, axis=0)), seg, q) / n
+    out[:, 2] = _segment_sum(geometry.row_norms(pts - med.take(seg, axis=0)), seg, q) / n
 
     # 3, 4 jump distances to the neighbouring returns of the raw scan (laser frame)
     r = np.asarray(ranges, dtype=float)
@@ -195,10 +189,10 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     for col, b, nb in ((3, b_first, prev[b_first]), (4, b_last, nxt[b_last])):
         has = nb >= 0
         out[:, col] = np.inf
-        out[has, col] = _row_norm(raw.take(b[has], axis=0) - raw.take(nb[has], axis=0))
+        out[has, col] = geometry.row_norms(raw.take(b[has], axis=0) - raw.take(nb[has], axis=0))
 
     # 5 width
-    out[:, 5] = _row_norm(pts.take(last, axis=0) - pts.take(starts, axis=0))
+    out[:, 5] = geometry.row_norms(pts.take(last, axis=0) - pts.take(starts, axis=0))
 
     # 6 linearity: Σ squared orthogonal distances to the best line = smallest scatter eigenvalue
     half_tr = 0.5 * (sxx + syy)
@@ -227,7 +221,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         centre_all = np.zeros((q, 2))
         rad_all = np.zeros(q)
         centre_all[fit], rad_all[fit] = centre, rad
-        resid = (rad_all[seg] - _row_norm(d - centre_all.take(seg, axis=0))) ** 2
+        resid = (rad_all[seg] - geometry.row_norms(d - centre_all.take(seg, axis=0))) ** 2
         out[fit, 7] = _segment_sum(resid, seg, q)[fit]
         out[fit, 8] = rad
 
@@ -236,7 +230,7 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         same = seg[1:] == seg[:-1]
         e = (pts[1:] - pts[:-1]).compress(same, axis=0)
         e_seg = seg[1:][same]
-        length = _row_norm(e)
+        length = geometry.row_norms(e)
         out[:, 9] = _segment_sum(length, e_seg, q)
         m = (counts - 1).astype(float)
         mean_len = np.divide(out[:, 9], m, out=np.zeros(q), where=m > 0)
@@ -251,8 +245,8 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
         t_seg = seg[1:-1][inner]
         e1, e2 = p1 - p0, p2 - p1
         cross = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])  # twice the triangle area
-        da, db = _row_norm(e1), _row_norm(e2)
-        dc = _row_norm(p2 - p0)
+        da, db = geometry.row_norms(e1), geometry.row_norms(e2)
+        dc = geometry.row_norms(p2 - p0)
         denom = da * db * dc
         kappa = np.divide(2.0 * cross, denom, out=np.zeros(len(denom)), where=denom > 0)  # 4A/(abc)
         beta = np.where((da > 0) & (db > 0), np.arctan2(cross, np.einsum("ij,ij->i", e1, e2)), 0.0)

@@ -263,7 +263,8 @@ def apparent_motion_sigma(table: TrackTable, laser_xy: F64) -> F64:
     """σ of the motion that the robot's pose errors since each track's birth would give a static object at
     the track's place (T,): √(Σ σ_t² + r² Σ σ_θ²), r its distance from the laser (a heading error moves what
     is seen by r·δθ)."""
-    r2 = ((table.last_z - np.asarray(laser_xy, dtype=float)) ** 2).sum(axis=1)
+    d = table.last_z - np.asarray(laser_xy, dtype=float)
+    r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]  # ((…) ** 2).sum(axis=1) of the two axes, by columns
     return np.asarray(np.sqrt(table.pose_var[:, 0] + r2 * table.pose_var[:, 1]))
 
 

@@ -56,7 +56,9 @@ def frame_metrics(mu: F64, beta_mode: F64, v: F64, S: F64 | None) -> tuple[float
     T, r, M = beta_mode.shape[0], beta_mode.shape[1], beta_mode.shape[2] - 1
     w = innovation_weights(mu, beta_mode).reshape(T, 1, r * M)
     vf = v.reshape(T, r * M, 2)
-    terms = w[:, 0, :] * (vf * vf).sum(axis=-1)
+    # |v|² = vx·vx + vy·vy by columns: the value of (vf * vf).sum(axis=-1), whose last axis of two numpy
+    # reduces several times slower
+    terms = w[:, 0, :] * (vf[:, :, 0] * vf[:, :, 0] + vf[:, :, 1] * vf[:, :, 1])
     rms = float(np.sqrt(terms.sum() / terms.size * r * M))  # the mean as np.mean takes it, without its wrapper
     if S is None:
         return rms, np.zeros(0)
