@@ -22,17 +22,13 @@ def rot(theta: float) -> F64:
 
 def compose(a: F64, b: F64) -> F64:
     """Pose a ⊕ b: b expressed in a's frame, returned in a's parent frame."""
-    # numpy's cos and sin; the products and sums in Python floats: the same IEEE operations in the same
-    # order as on numpy's float64 scalars, without their per-operation overhead
-    c, s = float(np.cos(a[2])), float(np.sin(a[2]))
-    ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
-    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, float(wrap_angle(a[2] + b[2]))])
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))])
 
 
 def inverse(a: F64) -> F64:
-    c, s = float(np.cos(a[2])), float(np.sin(a[2]))  # as in compose
-    ax, ay = float(a[0]), float(a[1])
-    return np.array([-c * ax - s * ay, s * ax - c * ay, float(wrap_angle(-a[2]))])
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2]))])
 
 
 def relative(a: F64, b: F64) -> F64:

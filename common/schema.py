@@ -113,8 +113,8 @@ def _check_scalar(name: str, value: Any, kind: str) -> Any:
         if not isinstance(value, list) or not all(isinstance(s, str) for s in value):
             raise SchemaError(f"{name}: expected a list of strings")
         return list(value)
-    if kind == "map":
-        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+    if kind == "map":  # the keys' distinct types, not each key: a map's keys are all str but for a bad message
+        if not isinstance(value, dict) or not all(issubclass(t, str) for t in set(map(type, value))):
             raise SchemaError(f"{name}: expected a map with string keys")
         return dict(value)
     raise AssertionError(kind)
@@ -423,7 +423,8 @@ def check_bounds(msg: Message, limits: Any = DEFAULT_LIMITS) -> None:
         value = getattr(msg, f.name)
         if value is None:
             continue
-        _check_bounds(f, np.shape(value) if f.is_array else (len(value),), limits)
+        shape = (value.shape if type(value) is np.ndarray else np.shape(value)) if f.is_array else (len(value),)
+        _check_bounds(f, shape, limits)
 
 
 def encode(msg: Message) -> bytes:

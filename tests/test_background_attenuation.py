@@ -634,3 +634,22 @@ def test_the_cached_trigonometry_of_a_geometry_is_the_computed_one_and_read_only
             assert np.array_equal(got, want)
             completed += int(want.sum() > moving.sum())
     assert completed > 20
+
+
+def test_occlusion_mask_by_bincount_equals_the_add_at_form() -> None:
+    """occlusion_mask's +1/−1 edges by two bincounts against np.add.at of the same edges, on random spans
+    (reversed, empty, beyond either end of the scan, overlapping), and no spans."""
+    from services.background.attenuation import occlusion_mask
+
+    rng = np.random.default_rng(29)
+    for _ in range(300):
+        n = int(rng.integers(1, 400))
+        spans = np.sort(rng.integers(-20, n + 20, (int(rng.integers(0, 12)), 2)), axis=1)
+        spans[: len(spans) // 4] = spans[: len(spans) // 4, ::-1]  # some reversed: ignored
+        s = spans.reshape(-1, 2)
+        first, last = np.maximum(s[:, 0], 0), np.minimum(s[:, 1], n - 1)
+        ok = first <= last
+        edges = np.zeros(n + 1, dtype=np.int64)
+        np.add.at(edges, first[ok], 1)
+        np.add.at(edges, last[ok] + 1, -1)
+        assert np.array_equal(occlusion_mask(spans, n), np.cumsum(edges[:n]) > 0)

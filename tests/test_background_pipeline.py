@@ -442,3 +442,80 @@ def test_a_verified_target_that_travelled_keeps_its_free_range_through_a_lost_tr
     assert out[(125, 2.0)] == [n] * 100
     for key in ((125, 0.5), (0, 2.0)):
         assert out[key][:5] == [n] * 5 and out[key][30:] == [0] * 70
+
+
+def _pose_at_searchsorted(buf, stamp: float):  # type: ignore[no-untyped-def]
+    """OdometryBuffer.pose_at as it read the stamps before: np.searchsorted on their array, numpy scalars."""
+    from services.background.pipeline import EXTRAPOLATION_BASELINE_S
+
+    if math.isfinite(stamp):
+        buf._paired = stamp
+    if not buf._stamps:
+        return None, "icp_only"
+    t = np.asarray(buf._stamps)
+    i = int(np.searchsorted(t, stamp))
+    for j in (i - 1, i):
+        if 0 <= j < len(t) and abs(t[j] - stamp) <= buf.config.match_s:
+            return buf._poses[j].copy(), "odom"
+    if 0 < i < len(t) and t[i] - t[i - 1] <= buf.config.max_gap_s:
+        a, b = buf._poses[i - 1], buf._poses[i]
+        f = (stamp - t[i - 1]) / (t[i] - t[i - 1])
+        dth = float(wrap_angle(b[2] - a[2]))
+        return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
+                         float(wrap_angle(a[2] + f * dth))]), "interpolated"
+    if i < len(t) or not stamp - t[-1] <= buf.config.extrapolate_s:
+        return None, "icp_only"
+    j = max(int(np.searchsorted(t, t[-1] - EXTRAPOLATION_BASELINE_S, side="right")) - 1, 0)
+    if not 0.0 < t[-1] - t[j] <= buf.config.max_gap_s:
+        return None, "icp_only"
+    f = (stamp - t[-1]) / (t[-1] - t[j])
+    return compose(buf._poses[-1], f * relative(buf._poses[j], buf._poses[-1])), "extrapolated"
+
+
+def test_pose_at_by_bisect_equals_the_searchsorted_form() -> None:
+    """The odometry pose of a scan stamp, found by bisect on the stamps' list, against np.searchsorted on their
+    array (the form before) on random odometry streams and stamps: exact hits, gaps, interpolation,
+    extrapolation, before the first, NaN and ±inf, stamps as float32 too; the same pose bit for bit, the same
+    way found."""
+    from common.config import OdometryParams
+    from services.background.pipeline import OdometryBuffer
+
+    rng = np.random.default_rng(8)
+    ways = set()
+    for _ in range(40):
+        buf = OdometryBuffer(OdometryParams(extrapolate_s=0.2, max_gap_s=0.3, match_s=0.002))
+        stamps = np.cumsum(rng.choice([0.02, 0.02, 0.05, 0.4], 60)) + rng.uniform(0, 100)
+        for s in stamps:
+            buf.add(float(s), rng.normal(0.0, [5.0, 5.0, 3.0]))
+        probes = np.concatenate([stamps[rng.integers(0, 60, 10)],  # exact hits
+                                 stamps[rng.integers(0, 60, 10)] + rng.uniform(-0.03, 0.03, 10),
+                                 stamps[-1] + rng.uniform(0.0, 0.3, 5), [stamps[0] - 1.0, np.nan, np.inf, -np.inf]])
+        for stamp in [*probes.tolist(), *probes[:6].astype(np.float32)]:
+            got, how = buf.pose_at(stamp)
+            want, how_then = _pose_at_searchsorted(buf, stamp)
+            assert how == how_then
+            assert (got is None and want is None) or got.tobytes() == want.tobytes()
+            ways.add(how)
+    assert ways == {"odom", "interpolated", "extrapolated", "icp_only"}
+
+
+def test_tracked_of_by_comparisons_equals_the_isin_form() -> None:
+    """The static memory's tracked positions of a Verified: the sure kinds by one comparison each, against
+    np.isin of (RESUMING, PROVED, LOST), on random kinds and travels (and absent kinds or travels)."""
+    stage = BackgroundStage(Params())
+    rng = np.random.default_rng(31)
+    for trial in range(200):
+        k = int(rng.integers(0, 20))
+        xy = rng.normal(size=(k, 2))
+        kind = rng.integers(0, 5, k).astype(np.int8)
+        travel = rng.random(k).astype(np.float32) * 2
+        msg = schema.Verified(robot="r", seq=0, stamp=0.0, scan_seq=0, clusters=np.zeros(0, np.int32),
+                              track_ids=np.zeros(0, np.int32), occluded=np.zeros((0, 2), np.int32),
+                              tracked=xy, tracked_kind=None if trial % 7 == 0 else kind,
+                              tracked_travelled=None if trial % 5 == 0 else travel)
+        kinds = kind if trial % 7 else np.full(k, schema.TRACK_TENTATIVE, np.int8)
+        travels = travel.astype(np.float64) if trial % 5 else np.zeros(k)
+        sure = np.isin(kinds, (schema.TRACK_RESUMING, schema.TRACK_PROVED, schema.TRACK_LOST))
+        want = xy[sure | (travels >= stage.config.static_memory.track_min_travel_m)]
+        got = stage._tracked_of(msg)
+        assert got is not None and got.tobytes() == want.tobytes()

@@ -236,3 +236,23 @@ def test_a_turn_the_odometry_lumps_into_one_scan_is_registered_from_the_last_mot
     assert len(fallen) >= 4 and max(fallen) < 0.5  # measured 6 fallbacks, overlaps 0.09-0.36
     assert all(icp for icp, _ in runs[True])
     assert min(ov for _, ov in runs[True]) > 0.7  # measured 0.81
+
+
+def test_densify_equals_the_interpolation_segment_by_segment() -> None:
+    """densify's extra points (gathered by take) against the same interpolation written segment by segment in
+    Python floats (p_i + k/(e_i + 1) · (p_{i+1} − p_i), k = 1 … e_i), bit for bit, on random scans with gaps."""
+    from services.background.registration import densify
+
+    rng = np.random.default_rng(19)
+    for _ in range(100):
+        m = int(rng.integers(0, 80))
+        pts = np.cumsum(rng.normal(0.0, 0.1, (m, 2)) * rng.choice([0.2, 1.0, 8.0], (m, 1)), axis=0)
+        got = densify(pts, 0.5, 0.03)
+        extra = []
+        for a, b in zip(pts[:-1].tolist(), pts[1:].tolist(), strict=False):
+            dx, dy = b[0] - a[0], b[1] - a[1]
+            gap = float(np.hypot(dx, dy))
+            e = max(int(np.ceil(gap / 0.03)) - 1, 0) if gap < 0.5 else 0
+            extra += [[a[0] + (k / (e + 1.0)) * dx, a[1] + (k / (e + 1.0)) * dy] for k in range(1, e + 1)]
+        want = np.concatenate([pts, np.array(extra).reshape(-1, 2)]) if extra else pts
+        assert got.tobytes() == np.asarray(want, dtype=float).reshape(-1, 2).tobytes()

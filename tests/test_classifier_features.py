@@ -310,3 +310,93 @@ def test_a_cart_moving_along_its_side_is_kept_by_its_compact_object_and_a_wall_e
                                                         angle_increment=INC).beam_span, [[60, 61], [131, 134]])
     wide = ClusteringParams(compact_object_m=6.0)
     assert cluster_moving_points(pts, moving, ranges, 9.6, wide, angle_increment=INC).count == 2  # + the wall
+
+
+def _features_by_definition(p: np.ndarray, b: np.ndarray, r: np.ndarray, a0: float, inc: float) -> dict[int, float]:
+    """Features 2–5 and 7–12 of one cluster (points p (n, 2), beams b) straight from the module table, one
+    cluster at a time, without the batched gathers."""
+    n = len(p)
+    out = {2: float(np.mean(np.linalg.norm(p - np.median(p, axis=0), axis=1)))}
+    valid = np.flatnonzero(np.isfinite(r) & (r > 0))
+    raw = np.stack([r * np.cos(a0 + inc * np.arange(len(r))), r * np.sin(a0 + inc * np.arange(len(r)))], axis=1)
+    before, after = valid[valid < b[0]], valid[valid > b[-1]]
+    out[3] = float(np.linalg.norm(raw[b[0]] - raw[before[-1]])) if before.size else np.inf
+    out[4] = float(np.linalg.norm(raw[b[-1]] - raw[after[0]])) if after.size else np.inf
+    out[5] = float(np.linalg.norm(p[-1] - p[0]))
+    d = p - p.mean(axis=0)
+    if n >= 3:
+        sxx, syy, sxy = (d[:, 0] ** 2).sum(), (d[:, 1] ** 2).sum(), (d[:, 0] * d[:, 1]).sum()
+        z = (d ** 2).sum(axis=1)
+        sol = np.linalg.solve([[sxx, sxy, 0.0], [sxy, syy, 0.0], [0.0, 0.0, n]],
+                              -np.array([(d[:, 0] * z).sum(), (d[:, 1] * z).sum(), z.sum()]))
+        rad = np.sqrt(max((sol[0] ** 2 + sol[1] ** 2) / 4.0 - sol[2], 0.0))
+        out[7] = float(((rad - np.linalg.norm(d + 0.5 * sol[:2], axis=1)) ** 2).sum())
+        out[8] = float(rad)
+    edges = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    out[9] = float(edges.sum())
+    out[10] = float(np.std(edges, ddof=1)) if len(edges) >= 2 else 0.0
+    if n >= 3:
+        e1, e2 = p[1:-1] - p[:-2], p[2:] - p[1:-1]
+        cross = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        abc = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(p[2:] - p[:-2], axis=1)
+        out[11] = float(np.mean(2.0 * cross / abc))
+        out[12] = float(np.mean(np.arctan2(cross, (e1 * e2).sum(axis=1))))
+    return out
+
+
+def test_batched_gathers_equal_the_features_by_definition() -> None:
+    """compute_features gathers the clusters' rows by take/compress (and the neighbouring returns by index):
+    on random scans and clusters of 1–30 points (beams in order, gaps, no-return beams, clusters at the scan's
+    edges), each feature of the table equals its definition computed cluster by cluster."""
+    rng = np.random.default_rng(17)
+    a0, inc = -np.pi / 2, np.deg2rad(0.5)
+    checked = 0
+    for _ in range(60):
+        r = rng.uniform(0.5, 8.0, 361)
+        r[rng.random(361) < 0.15] = np.nan
+        sizes = rng.integers(1, 31, rng.integers(1, 8))
+        starts = np.sort(rng.choice(np.arange(0, 361 - 31), len(sizes), replace=False))
+        beams = np.concatenate([s + np.sort(rng.choice(31, k, replace=False))
+                                for s, k in zip(starts, sizes, strict=True)])
+        keep = np.concatenate([[True], np.diff(beams) > 0])  # clusters may touch: beams strictly increasing
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        seg = np.repeat(np.arange(len(sizes)), sizes)
+        beams, seg = beams[keep], seg[keep]
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(seg, minlength=len(sizes)))])
+        offsets = np.unique(offsets)
+        rb = np.where(np.isfinite(r[beams]), r[beams], 3.0)
+        ang = a0 + inc * beams
+        pts = np.stack([rb * np.cos(ang), rb * np.sin(ang)], axis=1) + rng.normal(0, 0.01, (len(beams), 2))
+        got = compute_features(pts, offsets, beams, r, a0, inc)
+        for k in range(len(offsets) - 1):
+            sl = slice(offsets[k], offsets[k + 1])
+            for col, want in _features_by_definition(pts[sl], beams[sl], r, a0, inc).items():
+                np.testing.assert_allclose(got[k, col], want, rtol=1e-9, atol=1e-12, err_msg=f"feature {col}")
+                checked += 1
+    assert checked > 2000
+
+
+def test_cluster_selection_by_compress_and_take_equals_boolean_indexing() -> None:
+    """select_clusters (the kept clusters' points by compress) and the beam-order sort by take, against
+    boolean and integer indexing of the same arrays, on random point sets (some clusters dropped, none kept,
+    all kept)."""
+    from services.classifier.clustering import distance_clusters, select_clusters
+
+    rng = np.random.default_rng(18)
+    for trial in range(200):
+        m = int(rng.integers(0, 60))
+        bm = rng.permutation(m) * 2
+        pts = rng.normal(0.0, 2.0, (m, 2))
+        order = np.argsort(bm, kind="stable")
+        cs = cluster_moving_points(pts, bm, np.full(200, 5.0), 10.0, ClusteringParams(min_points=1,
+                                                                                       local_minima_filter=False))
+        assert cs.points.tobytes() == pts[order].tobytes() and np.array_equal(cs.beams, bm[order])
+        offsets = distance_clusters(pts[order], bm[order], 0.8)
+        steps = np.linalg.norm(np.diff(pts[order], axis=0), axis=1)
+        assert np.array_equal(offsets, np.concatenate([[0], np.flatnonzero(steps > 0.8) + 1, [m]]) if m else [0])
+        keep = rng.random(len(offsets) - 1) < [0.0, 0.5, 1.0][trial % 3]
+        sel = select_clusters(pts[order], bm[order], offsets, keep)
+        point_keep = np.repeat(keep, np.diff(offsets))
+        assert sel.points.tobytes() == pts[order][point_keep].tobytes()
+        assert np.array_equal(sel.beams, bm[order][point_keep])
+        assert np.array_equal(np.diff(sel.offsets), np.diff(offsets)[keep])

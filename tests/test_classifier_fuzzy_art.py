@@ -155,3 +155,39 @@ def test_equal_to_artlib_with_the_cap_on_real_legs_recording() -> None:
     assert len(w) == 10
     np.testing.assert_array_equal(np.array(labels), art_labels)
     np.testing.assert_allclose(ours.weights, np.array(w), rtol=0, atol=1e-12)
+
+
+def test_learn_with_a_spare_category_is_classify_then_recycle_or_learn() -> None:
+    """``learn(x, spare)`` searches once where the classifier searched twice: at the cap, an input no category
+    resonates with takes the place ``spare()`` names (≥ 0), else it is learned as :meth:`learn` alone does;
+    against that two-call form on random inputs, labels, weights and the flags bit for bit, with the spare
+    asked exactly when the two-call form would ask it."""
+    rng = np.random.default_rng(21)
+    recycles = 0
+    for trial in range(60):
+        rho = float(rng.uniform(0.6, 0.95))
+        fast, slow = FuzzyART(rho=rho, max_categories=6), FuzzyART(rho=rho, max_categories=6)
+        asked_fast: list[int] = []
+        asked_slow: list[int] = []
+        for k, x in enumerate(rng.random((80, 14)) ** rng.uniform(0.5, 3.0)):
+            spare = (k * 7 + trial) % 9 - 2  # −2 … 6: none, or a category (some beyond the table: never asked)
+            spare = spare if spare < fast.n_categories else -1
+
+            def ask_fast(s: int = spare, k: int = k, asked: list[int] = asked_fast) -> int:
+                asked.append(k)
+                return s
+
+            got = fast.learn(x, ask_fast)
+            # the two-call form (the classifier's before): classify at the cap, recycle, else learn
+            if slow.full and slow.classify(x) < 0 and (asked_slow.append(k) or spare) >= 0:
+                want = slow.recycle(spare, x)
+                recycled = True
+            else:
+                want, recycled = slow.learn(x), False
+            assert got == want
+            assert fast.last_recycled == recycled
+            recycles += recycled
+            assert (fast.last_created, fast.last_resonated) == (slow.last_created, slow.last_resonated)
+            assert fast.weights.tobytes() == slow.weights.tobytes()
+        assert asked_fast == asked_slow
+    assert recycles >= 20  # the case the single search changes is exercised

@@ -547,3 +547,27 @@ def test_a_second_opinion_makes_an_own_category_of_a_shape_the_fleet_saw_on_stat
         assert clusters.category.tolist() == [0]  # b's own category
         got[second] = (int(alone.evidence[0]), int(clusters.evidence[0]))
     assert got == {False: (FAMILIAR, FAMILIAR), True: (FAMILIAR, FLEET_STATIC)}
+
+
+def test_a_single_origin_view_equals_the_merge_loop() -> None:
+    """merge_models of one robot's model (the view of a robot alone: its arrays copied) against the merge loop
+    of the same model (forced by a second origin with no categories, which adds nothing), on random models
+    with and without equal rows (those merge), fewer origins than rows, no categories: every array bit for
+    bit with its dtype and shape, and the origins."""
+    rng = np.random.default_rng(37)
+    empty = schema.Model(robot="zz", seq=0, stamp=0.0, origin="zz", version=1, weights=np.zeros((0, 28)),
+                         votes=np.zeros(0), origins=[], motion=np.zeros((0, 2)), unverified=np.zeros(0))
+    for trial in range(200):
+        c = int(rng.integers(0, 11))
+        w = rng.random((c, 28))
+        if c > 2 and trial % 3 == 0:
+            w[c - 1] = w[0]  # two equal rows: the merge proper
+        m = schema.Model(robot="a", seq=0, stamp=0.0, origin="a", version=1, weights=w,
+                         votes=rng.uniform(1, 100, c), origins=["a", "b"][: c % 3],
+                         motion=None if trial % 4 == 0 else rng.integers(0, 9, (c, 2)).astype(float),
+                         unverified=None if trial % 5 == 0 else rng.integers(0, 9, c).astype(float))
+        fast, loop = merge_models({"a": m}, "a"), merge_models({"a": m, "zz": empty}, "a")
+        assert fast.origins == loop.origins
+        for name in ("weights", "votes", "motion", "unverified"):
+            x, y = getattr(fast, name), getattr(loop, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name

@@ -191,3 +191,37 @@ def test_a_bound_is_reported_before_any_other_fault_of_the_fields() -> None:
     assert schema.decode(schema.encode(model), schema.Model).origins == ["a", "b", "c"]
     with pytest.raises(schema.LimitError, match="limits.max_categories"):
         schema.decode(schema.encode(model), schema.Model, dataclasses.replace(schema.DEFAULT_LIMITS, max_categories=2))
+
+
+def test_decoded_arrays_are_the_payload_bytes_copied_and_encode_takes_any_layout() -> None:
+    """decode fills each array from the payload's bytes: against np.frombuffer(…).reshape(…).copy() (the form
+    before) the same values, dtype, shape and flags (owning, writable, C order), zero-size arrays too; encode
+    of arrays in another dtype or layout (float32 for <f8, transposed, strided, lists) gives the bytes of the
+    same message with C-contiguous arrays of the schema's dtypes (np.ascontiguousarray, the form before)."""
+    rng = np.random.default_rng(41)
+    for trial in range(100):
+        q, p, t = int(rng.integers(0, 6)), int(rng.integers(0, 30)), int(rng.integers(0, 4))
+        offsets = np.sort(rng.integers(0, p + 1, q + 1)).astype(np.int32)
+        clusters = schema.Clusters(
+            robot="r", seq=trial, stamp=float(trial), scan_seq=trial, pose=rng.normal(size=3),
+            points=rng.normal(size=(2, p)).astype(np.float32).T,  # float32, transposed
+            offsets=offsets, cog=rng.normal(size=(q, 4))[:, ::2],
+            features=rng.random((q, 14)).tolist() if q else np.zeros((0, 14)),
+            category=rng.integers(-1, 9, q), dominant=rng.random(q) < 0.5, beam_span=rng.integers(0, 99, (q, 2)),
+            votes=rng.random(t), evidence=rng.integers(-1, 5, q).astype(np.int8))
+        tidy = dataclasses.replace(clusters, **{
+            name: np.ascontiguousarray(getattr(clusters, name), dtype=spec.dtype)
+            for name, spec in schema._specs(schema.Clusters)
+            if spec.kind == "array" and getattr(clusters, name) is not None})
+        payload = schema.encode(clusters)
+        assert payload == schema.encode(tidy)
+        got = schema.decode(payload, schema.Clusters)
+        obj = msgpack.unpackb(payload, raw=False)
+        for name, spec in schema._specs(schema.Clusters):
+            if spec.kind != "array" or obj.get(name) is None:
+                continue
+            raw = obj[name]
+            want = np.frombuffer(raw["data"], dtype=np.dtype(spec.dtype)).reshape(raw["shape"]).copy()
+            have = getattr(got, name)
+            assert have.dtype == want.dtype and have.shape == want.shape and have.tobytes() == want.tobytes()
+            assert have.flags.owndata and have.flags.writeable and have.flags.c_contiguous

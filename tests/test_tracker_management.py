@@ -413,3 +413,29 @@ def test_travelled_equals_the_axis_by_axis_distance() -> None:
         want = np.hypot(table.last_z[:, 0] - table.birth[:, 0], table.last_z[:, 1] - table.birth[:, 1])
         got = management.travelled(table)
         assert got.shape == (T,) and np.array_equal(got, want)
+
+
+def test_select_by_take_equals_indexing_every_array() -> None:
+    """TrackTable.select gathers the rows of its arrays of several dimensions by take: against indexing every
+    array with the same rows (a boolean mask and an integer list, repeated and reordered rows too), each array
+    bit for bit with its dtype and shape, on random tables."""
+    import dataclasses
+
+    rng = np.random.default_rng(23)
+    N = 8
+    for _ in range(100):
+        T = int(rng.integers(0, 15))
+        t = management.TrackTable(
+            np.arange(T) + 3, rng.normal(size=(T, 2, 5)), rng.normal(size=(T, 2, 5, 5)), rng.random((T, 2)),
+            rng.random(T) < 0.5, rng.random((T, N)) < 0.5, rng.integers(-2, 10, (T, N)),
+            rng.integers(-2, 8, (T, N)).astype(np.int8), rng.integers(0, 5, T), rng.normal(size=(T, 2)),
+            rng.random(T), rng.normal(size=(T, 2)), rng.random((T, 2)), rng.random(T), rng.random((T, N)),
+            rng.random(T), rng.random(T), rng.random((T, N)) < 0.3)
+        rows = rng.integers(0, T, int(rng.integers(0, 2 * T + 1))) if T else np.zeros(0, np.int64)
+        for keep in (rng.random(T) < 0.6, rows):
+            got = t.select(keep)
+            for f in dataclasses.fields(t):
+                want = getattr(t, f.name)[keep]
+                have = getattr(got, f.name)
+                assert have.dtype == want.dtype and have.shape == want.shape, f.name
+                assert have.tobytes() == want.tobytes(), f.name

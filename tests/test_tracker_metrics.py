@@ -191,3 +191,30 @@ def test_rms_of_eq_9_is_np_mean_of_its_terms_bit_for_bit() -> None:
         vf = v.reshape(T, r * M, 2)
         want = float(np.sqrt(np.mean(w[:, 0, :] * (vf * vf).sum(axis=-1)) * r * M))
         assert rms == want or (np.isnan(rms) and np.isnan(want))
+
+
+def test_squared_norms_by_columns_equal_the_last_axis_sums() -> None:
+    """eq. 9's |v|² in frame_metrics and r² in apparent_motion_sigma, by columns, against the sums over the
+    last axis of two (the form before) on random inputs, bit for bit."""
+    from services.tracker import management
+    from services.tracker.metrics import frame_metrics, innovation_weights
+
+    rng = np.random.default_rng(43)
+    for _ in range(200):
+        T, r, M = int(rng.integers(1, 8)), 2, int(rng.integers(1, 6))
+        mu = rng.dirichlet([1.0, 1.0], T)
+        beta_mode = rng.dirichlet(np.ones(M + 1), (T, r))
+        v = rng.normal(0.0, 0.5, (T, r, M, 2))
+        rms, _ = frame_metrics(mu, beta_mode, v, None)
+        w = innovation_weights(mu, beta_mode).reshape(T, 1, r * M)
+        vf = v.reshape(T, r * M, 2)
+        terms = w[:, 0, :] * (vf * vf).sum(axis=-1)
+        want = float(np.sqrt(terms.sum() / terms.size * r * M))
+        assert rms == want
+        table = management.new_tracks(rng.normal(size=(T, 2)), 1, 0.0, np.array([0.5, 0.5]), 0.06,
+                                      np.zeros(T, np.int64), np.zeros(T, np.int8), management.ManagementParams())
+        table.pose_var = rng.random((T, 2))
+        laser = rng.normal(size=2)
+        r2 = ((table.last_z - laser) ** 2).sum(axis=1)
+        assert management.apparent_motion_sigma(table, laser).tobytes() == np.sqrt(
+            table.pose_var[:, 0] + r2 * table.pose_var[:, 1]).tobytes()

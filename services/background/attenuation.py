@@ -569,7 +569,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         if config.free_space.near_surface_m > 0.0:
             surface = ~no_return & np.isfinite(r_prior)
             candidates = surface & (r < r_prior - config.attenuation.delta_m)
-            if candidates.any():
+            if np.count_nonzero(candidates):
                 unobserved |= near_background_surface(r, cos_b, sin_b, moved, bg, candidates,
                                                       config.free_space.near_surface_m,
                                                       config.free_space.near_surface_min_weight)
@@ -589,7 +589,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         receding, recession = receding_surfaces(r, r_prior, no_return, case == CASE_CONSISTENT, prior_rec, bearings,
                                                 bg.angle_increment, config, veil)
         moving = moving | receding
-    if veil is not None and veil.any():
+    if veil is not None and np.count_nonzero(veil):
         # a veiling point nearer than the background is on no surface; one farther than it still shows that
         # the space in front is free (a surface revealed behind a depth edge), and is taken as it reads
         keep = veil & np.isfinite(r_prior) & (r < r_prior)
@@ -616,9 +616,9 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
         moving=moving, case=case, sigma=sigma, r_prior=r_prior, w_prior=w_prior, refreshed=refreshed,
         frozen=held,
         counts={"unknown": int(counts[0]), "consistent": int(counts[1]), "farther": int(counts[2]),
-                "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(refreshed.sum()),
-                "frozen": int(held.sum()), "receding": int(receding.sum()),
-                "remembered": int((remembered & ~frozen_mask).sum())},
+                "nearer": int(counts[3]), "revealed": int(counts[4]), "refreshed": int(np.count_nonzero(refreshed)),
+                "frozen": int(np.count_nonzero(held)), "receding": int(np.count_nonzero(receding)),
+                "remembered": int(np.count_nonzero(remembered & ~frozen_mask))},
     )
     return nxt, result
 

@@ -98,7 +98,7 @@ class OdometryBuffer:
         return self._stamps[-1] if self._stamps else -math.inf
 
     def add(self, stamp: float, pose: F64) -> None:
-        if not all(math.isfinite(float(v)) for v in (stamp, *pose)):
+        if not all(map(math.isfinite, (stamp, *pose))):
             return
         if self._stamps and stamp < self._stamps[-1]:
             self.clear()  # odometry went back in time (a replay restarted): the old history is void
@@ -127,25 +127,27 @@ class OdometryBuffer:
             self._paired = stamp
         if not self._stamps:
             return None, "icp_only"
-        t = self._stamps  # finite and increasing (add): a binary search of the list is np.searchsorted's index,
-        i = bisect.bisect_left(t, stamp) if not math.isnan(stamp) else len(t)  # NaN sorting after all of it
+        # the stamps (Python floats, finite and increasing: add) searched by bisect on the list, np.searchsorted's
+        # index on their array (a NaN stamp sorts after all); the arithmetic in doubles, as on that array's
+        t, stamp_ = self._stamps, float(stamp)
+        i = bisect.bisect_left(t, stamp_) if not math.isnan(stamp_) else len(t)
         for j in (i - 1, i):
-            if 0 <= j < len(t) and abs(t[j] - stamp) <= self.config.match_s:
+            if 0 <= j < len(t) and abs(t[j] - stamp_) <= self.config.match_s:
                 return self._poses[j].copy(), "odom"
         if 0 < i < len(t) and t[i] - t[i - 1] <= self.config.max_gap_s:
             a, b = self._poses[i - 1], self._poses[i]
-            f = (stamp - t[i - 1]) / (t[i] - t[i - 1])
+            f = (stamp_ - t[i - 1]) / (t[i] - t[i - 1])
             dth = float(wrap_angle(b[2] - a[2]))
             return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                              float(wrap_angle(a[2] + f * dth))]), "interpolated"
-        if i < len(t) or not stamp - t[-1] <= self.config.extrapolate_s:  # NaN stamps too
+        if i < len(t) or not stamp_ - t[-1] <= self.config.extrapolate_s:  # NaN stamps too
             return None, "icp_only"
         # the velocity over at least EXTRAPOLATION_BASELINE_S: two Odoms of a 50 Hz stream 20 ms apart carry
         # their noise into the velocity, multiplied by how far past them the scan is
         j = max(bisect.bisect_right(t, t[-1] - EXTRAPOLATION_BASELINE_S) - 1, 0)
         if not 0.0 < t[-1] - t[j] <= self.config.max_gap_s:
             return None, "icp_only"
-        f = (stamp - t[-1]) / (t[-1] - t[j])
+        f = (stamp_ - t[-1]) / (t[-1] - t[j])
         # the step from Odom j to the newest, in the newest's frame, carried on f times (a constant twist, to
         # first order)
         return compose(self._poses[-1], f * relative(self._poses[j], self._poses[-1])), "extrapolated"
@@ -324,7 +326,7 @@ class BackgroundStage:
         odom, source = self._scan_odometry(msg)
         self.odom_sources[source] += 1
         diag: dict[str, Any] = {"odom_source": source, "reset": "", "inliers": math.nan, "residual": math.nan,
-                                "icp_reason": "", "valid": int(scan.valid.sum())}
+                                "icp_reason": "", "valid": int(np.count_nonzero(scan.valid))}
         reason = self._reset_reason(msg, scan.n, scan.max_range)
         beam_pose = None
         on_structure = None  # the static memory's marks (veto_births)
@@ -527,7 +529,8 @@ class BackgroundStage:
         if len(self._recent) >= a.window and (sum(m[0] for m in self._recent_motion) >= a.min_motion_m
                                               or sum(m[1] for m in self._recent_motion)
                                               >= math.radians(a.min_turn_deg)):
-            found = attached_returns(np.stack(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
+            # np.array of the list: the (window, n) rows np.stack gives, without its per-row Python steps
+            found = attached_returns(np.array(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
                                      a.max_range_m)
             if a.hold:
                 if frozen is not None:
@@ -545,7 +548,7 @@ class BackgroundStage:
             if frozen is not None:
                 attached &= ~frozen
             self._attached_range = np.where(attached, self._attached_range, np.nan)
-        diag["attached"] = int(attached.sum())
+        diag["attached"] = int(np.count_nonzero(attached))
         return attached if never is None else never | attached
 
     def _timing(self, msg: schema.Scan, n: int) -> tuple[float, F64] | None:
@@ -586,7 +589,7 @@ class BackgroundStage:
                                    scan.trig)
         if never is not None:
             moving &= ~never
-        diag["completed"] = int(moving.sum() - result.moving.sum())
+        diag["completed"] = int(np.count_nonzero(moving)) - int(np.count_nonzero(result.moving))
         diag.update(result.counts)
         return moving
 

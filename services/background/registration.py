@@ -39,7 +39,7 @@ def densify(points: F64, max_gap_m: float, step_m: float) -> F64:
     gap = np.hypot(seg[:, 0], seg[:, 1])
     extra = np.where(gap < max_gap_m, np.ceil(gap / step_m).astype(np.int64) - 1, 0)
     extra = np.maximum(extra, 0)
-    if not extra.any():
+    if not np.count_nonzero(extra):
         return pts
     rep = np.arange(seg.shape[0]).repeat(extra)
     k = np.arange(rep.size) - (extra.cumsum() - extra).repeat(extra) + 1

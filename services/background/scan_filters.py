@@ -55,7 +55,7 @@ def veiling_points(ranges: F64, angle_increment: float, min_angle_deg: float, wi
         farther_i = ri > rj
         veil[:-k] |= shadow & farther_i
         veil[k:] |= shadow & ~farther_i
-    if surface_min_points > 0 and veil.any():
+    if surface_min_points > 0 and np.count_nonzero(veil):
         veil &= ~grazing_surfaces(r, veil, angle_increment, surface_min_points, surface_tolerance_m)
     return veil
 

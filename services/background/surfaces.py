@@ -106,7 +106,7 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
     if frozen is None or radius_m <= 0.0:
         return moving
     seeds = moving & frozen
-    if not seeds.any() or not (frozen & ~moving).any():
+    if not np.count_nonzero(seeds) or not np.count_nonzero(frozen & ~moving):
         return moving
     r = np.asarray(ranges, dtype=np.float64)
     cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
@@ -142,7 +142,7 @@ def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_r
     recession = np.where(consistent, rc.decay * prior_recession, 0.0)
     recession = recession + np.where(pushed, r - r_prior, 0.0)
     receding = pushed & (recession > rc.threshold_m)
-    if receding.any():
+    if np.count_nonzero(receding):
         clean = np.where(no_return, np.nan, r)
         if veil is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
             clean = np.where(veil & np.isfinite(r_prior), r_prior, clean)

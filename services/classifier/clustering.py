@@ -38,8 +38,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.blocks import row_blocks
-from common.geometry import row_norms
 from common.config import ClusteringParams
+from common.geometry import row_norms
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -209,10 +209,10 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
         minima = local_minima(smooth_scan(np.asarray(ranges, dtype=float), range_max, cfg.smoothing_beams))
         at_min = minima[np.minimum(np.maximum(bm, 0), len(minima) - 1)] & (bm >= 0) & (bm < len(minima))
         passes = np.add.reduceat(at_min.astype(np.int64), offsets[:-1]) > 0  # eq. 7: c_t ∩ L*_min ≠ ∅
-        if angle_increment is not None and cfg.minimum_search_m > 0 and not passes.all():
+        if angle_increment is not None and cfg.minimum_search_m > 0 and np.count_nonzero(passes) < passes.size:
             passes |= near_object_minimum(bm, offsets, np.asarray(ranges, dtype=float), minima,
                                           float(angle_increment), cfg.break_distance_m, cfg.minimum_search_m)
-        if angle_increment is not None and cfg.compact_object_m > 0 and not passes.all():
+        if angle_increment is not None and cfg.compact_object_m > 0 and np.count_nonzero(passes) < passes.size:
             obj, ok = compact_objects(np.asarray(ranges, dtype=float), float(angle_increment), cfg.break_distance_m,
                                       cfg.compact_object_m, cfg.compact_object_min_beams)
             passes |= (counts >= cfg.compact_object_min_points) & on_compact_object(bm, offsets, obj, ok)

@@ -303,6 +303,10 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
     if own is not None and own in models:
         names.remove(own)
         names.insert(0, own)
+    if len(names) == 1:  # one origin (a robot alone): its model as it is, unless two of its rows are equal
+        view = _single_view(models[names[0]], dim)
+        if view is not None:
+            return view
     weights: list[F64] = []
     votes: list[float] = []
     origins: list[str] = []
@@ -332,6 +336,19 @@ def merge_models(models: Mapping[str, schema.Model], own: str | None = None, dim
             origins.append(m.origins[j] if j < len(m.origins) else m.origin)
     return FleetView(np.array(weights).reshape(-1, 2 * dim), np.array(votes, dtype=float), origins,
                      np.array(motion, dtype=float).reshape(-1, 2), np.array(unverified, dtype=float))
+
+
+def _single_view(m: schema.Model, dim: int) -> FleetView | None:
+    """:func:`merge_models` of one model whose weight rows all differ (None when two are equal: the merge
+    proper): every row is its own category, so the view is copies of its arrays (the same values, dtypes
+    and shapes as the merge loop builds), without the loop."""
+    w = np.asarray(m.weights, dtype=float).reshape(-1, 2 * dim)
+    c, raw, size = len(w), np.ascontiguousarray(w, dtype="<f8").tobytes(), 16 * dim
+    if len({raw[j * size:(j + 1) * size] for j in range(c)}) < c:
+        return None
+    return FleetView(w.copy(), np.array(np.asarray(m.votes, dtype=float)[:c]),
+                     [m.origins[j] if j < len(m.origins) else m.origin for j in range(c)],
+                     np.array(motion_of(m)[:c], dtype=float), np.array(unverified_of(m)[:c], dtype=float))
 
 
 class FleetModelRefused(ValueError):

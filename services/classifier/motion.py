@@ -153,11 +153,11 @@ class MotionRecord:
         count changed."""
         c = np.asarray(categories, dtype=np.int64).reshape(-1)
         keep = c >= 0
-        if keep.any() and len(verified_cog):
+        if np.count_nonzero(keep) and len(verified_cog):
             d = np.hypot(*(np.asarray(cog, dtype=float)[:, None, :] - np.asarray(verified_cog, dtype=float)[None]
                            ).transpose(2, 0, 1))
             keep &= d.min(axis=1) > self.cfg.unverified_near_m
-        if not keep.any():
+        if not np.count_nonzero(keep):
             return False
         self.resize(int(c[keep].max()) + 1)
         np.add.at(self.unverified, c[keep], 1.0)

@@ -109,7 +109,7 @@ class ClassifierStage:
         self.params = params or Params()
         self.config = self.params.classifier
         self._bounds = feature_bounds(self.config.features)
-        self._neutral = neutral_mask(self.config.features)
+        self._neutral_columns = neutral_mask(self.config.features).nonzero()[0]  # the features set to 0
         self.robot = robot
         self.art = FuzzyART.from_config(self.config.fuzzy_art, N_FEATURES)
         self.voting = VotingVector(self.config.voting)
@@ -243,14 +243,15 @@ class ClassifierStage:
         if cfg.features.viewpoint_free:
             raw = viewpoint_free_features(raw, cs.offsets, cs.beams, ranges, msg.angle_increment)
         x = normalise_features(raw, self._bounds)
-        x[:, self._neutral] = 0.0
+        if self._neutral_columns.size:
+            x[:, self._neutral_columns] = 0.0
         view = self.view()
         category = classify_with(view.weights, self._view_norm, x, cfg.fuzzy_art)
         dominant = dominant_mask(view.votes, category, cfg.voting.dominance_margin, self._view_groups)
         evidence = category_evidence(view.votes, category, dominant, cfg.voting.mature_belief,
                                      cfg.voting.familiar_belief, view.motion, cfg.motion, self._view_groups)
         second = None
-        if cfg.fleet.enabled and cfg.fleet.second_opinion and self._view_others.any():
+        if cfg.fleet.enabled and cfg.fleet.second_opinion and np.count_nonzero(self._view_others):
             theirs = np.flatnonzero(self._view_others)
             f = classify_with(view.weights[theirs], self._view_norm[theirs], x, cfg.fuzzy_art)
             second = np.where(f >= 0, theirs[np.maximum(f, 0)], -1)

@@ -143,7 +143,7 @@ def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[n
     out = np.asarray(evidence, dtype=np.int8).copy()
     b = np.asarray(votes, dtype=float)
     fleet = np.asarray(others, dtype=bool).reshape(-1)[:b.size]
-    if not cfg.enabled or not fleet.any():
+    if not cfg.enabled or not np.count_nonzero(fleet):
         return out
     c = np.asarray(categories, dtype=np.int64)
     known = (c >= 0) & (c < b.size)
@@ -164,7 +164,7 @@ def fleet_evidence(evidence: NDArray[np.int8], votes: F64, categories: NDArray[n
         fk = (f >= 0) & (f < b.size)
         fat = np.where(fk, f, 0)
         out[known & ~theirs & fk & fleet[fat] & static[fat]] = FLEET_STATIC
-    mature_other = bool((b[fleet] >= mature_belief).any())
+    mature_other = bool(np.count_nonzero(b[fleet] >= mature_belief))
     if mature_other:
         out[~known] = FLEET_NOVEL
     return out

@@ -414,7 +414,8 @@ class TrackerStage:
             self._stats["ids_unreserved"] += int(new_idx.size - ids_left)
             new_idx = new_idx[:ids_left]
         if new_idx.size:
-            born = management.new_tracks(z.take(new_idx, axis=0), self._next_id, stamp, self._mu0, self.config.imm.sigma_z,
+            born = management.new_tracks(z.take(new_idx, axis=0), self._next_id, stamp, self._mu0,
+                                         self.config.imm.sigma_z,
                                          meas.category[new_idx], meas.evidence[new_idx], mc, meas.var[new_idx],
                                          meas.extent[new_idx])
             self._next_id += int(new_idx.size)
