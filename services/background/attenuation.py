@@ -273,12 +273,12 @@ def rebin_by_bearing(points: F64, n: int, angle_min: float, angle_increment: flo
     cand_r = r
     cand_src = np.arange(pts.shape[0], dtype=np.int64)
     if connect_m > 0.0 and pts.shape[0] > 1:
-        dx, dy = np.diff(x), np.diff(y)
+        dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]  # np.diff's subtractions
         fa, fb = f[:-1], f[1:]
         lo = np.ceil(np.minimum(fa, fb))
         span = np.floor(np.maximum(fa, fb)) - lo + 1.0
-        pair = np.flatnonzero((span >= 1.0) & (span <= max_fill_bins)
-                              & (dx * dx + dy * dy < connect_m * connect_m))
+        pair = ((span >= 1.0) & (span <= max_fill_bins)
+                & (dx * dx + dy * dy < connect_m * connect_m)).nonzero()[0]
         if pair.size:
             width = span[pair].astype(np.int64)  # bins of each pair, ≥ 1
             if int(width.max()) == 1:  # at most one bin between neighbours
@@ -587,7 +587,7 @@ def attenuate_background(bg: BackgroundMap, ranges: NDArray[np.floating], delta:
     if math.isfinite(config.recession.threshold_m):
         prior_rec = np.zeros(n) if bg.recession is None else np.where(source >= 0, bg.recession[source], 0.0)
         receding, recession = receding_surfaces(r, r_prior, no_return, case == CASE_CONSISTENT, prior_rec, bearings,
-                                                bg.angle_increment, config, veil)
+                                                bg.angle_increment, config, veil, trig)
         moving = moving | receding
     if veil is not None and np.count_nonzero(veil):
         # a veiling point nearer than the background is on no surface; one farther than it still shows that
@@ -631,7 +631,7 @@ def moving_points(ranges: F64, bearings: F64, moving: B, pose: F64,
     """eq. 5: the points of the moving beams in absolute coordinates, for the laser pose (x_R, y_R, θ_R);
     with ``beam_pose`` (n, 3), each beam from the laser's pose at its own time, in the frame of ``pose``
     (deskew.py). Returns points (s, 2) and their beam indices (s,)."""
-    beams = np.flatnonzero(moving).astype(np.int32)
+    beams = moving.nonzero()[0].astype(np.int32)
     r = np.asarray(ranges, dtype=np.float64)[beams]
     if beam_pose is None:
         a = bearings[beams] + float(pose[2])

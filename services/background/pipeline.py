@@ -408,7 +408,8 @@ class BackgroundStage:
         bearings, cos_b, sin_b = beam_trig(n, msg.angle_min, msg.angle_increment)
         # ICP registers surfaces: a veiling point, strung between two of them, is on neither
         registered = valid if veil is None else valid & ~veil
-        points = np.stack([ranges[registered] * cos_b[registered], ranges[registered] * sin_b[registered]], axis=-1)
+        r_reg = ranges[registered]
+        points = np.stack([r_reg * cos_b[registered], r_reg * sin_b[registered]], axis=-1)
         return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean, (cos_b, sin_b))
 
     def _start_map(self, msg: schema.Scan, scan: ScanReading, odom: F64 | None, reason: str) -> NDArray[np.bool_]:
@@ -526,9 +527,9 @@ class BackgroundStage:
             return never
         if self._attached_range is None or self._attached_range.shape != scan.clean.shape:
             self._attached_range = np.full(scan.n, np.nan)
-        if len(self._recent) >= a.window and (sum(m[0] for m in self._recent_motion) >= a.min_motion_m
-                                              or sum(m[1] for m in self._recent_motion)
-                                              >= math.radians(a.min_turn_deg)):
+        travel, turn = zip(*self._recent_motion, strict=True)  # the window's translations and rotations, in order
+        if len(self._recent) >= a.window and (sum(travel) >= a.min_motion_m
+                                              or sum(turn) >= math.radians(a.min_turn_deg)):
             # np.array of the list: the (window, n) rows np.stack gives, without its per-row Python steps
             found = attached_returns(np.array(self._recent), scan.clean, a.tolerance_m, a.min_fraction,
                                      a.max_range_m)

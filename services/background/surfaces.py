@@ -60,7 +60,7 @@ def _segments_of(x: F64, y: F64, gap_m: float) -> I64:
     """:func:`scan_segments` of the beams' points (x, y): labels 0, 1, … in beam order, +1 at each gap."""
     out = np.zeros(x.shape[0], dtype=np.int64)
     if x.shape[0] > 1:
-        np.cumsum(~(np.hypot(np.diff(x), np.diff(y)) < gap_m), out=out[1:])
+        np.cumsum(~(np.hypot(x[1:] - x[:-1], y[1:] - y[:-1]) < gap_m), out=out[1:])  # np.diff's subtractions
     return out
 
 
@@ -81,7 +81,7 @@ def _free_standing(r: F64, x: F64, y: F64, segment: I64, max_extent_m: float, ju
     beam order, as :func:`scan_segments` gives them)."""
     n = r.shape[0]
     # the first beam of each segment (what np.unique(segment, return_index=True) gives for such labels)
-    first = np.flatnonzero(segment[1:] != segment[:-1]) + 1 if n > 1 else np.zeros(0, np.int64)
+    first = (segment[1:] != segment[:-1]).nonzero()[0] + 1 if n > 1 else np.zeros(0, np.int64)
     first = np.concatenate([np.zeros(min(n, 1), np.int64), first])
     last = np.concatenate([first[1:] - 1, [n - 1]])
     extent = np.hypot(x[last] - x[first], y[last] - y[first])
@@ -113,8 +113,8 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
     x, y = r * cos_b, r * sin_b
     segment = _segments_of(x, y, gap_m)
     free = _free_standing(r, x, y, segment, max_extent_m, jump_m)
-    cand = np.flatnonzero(frozen & ~moving & free)
-    src = np.flatnonzero(seeds)
+    cand = (frozen & ~moving & free).nonzero()[0]
+    src = seeds.nonzero()[0]
     hit = np.zeros(cand.size, dtype=bool)
     for rows in row_blocks(cand.size, src.size):  # (candidates, seeds) in bounded blocks (common.blocks)
         c = cand[rows]
@@ -127,11 +127,13 @@ def complete_verified(moving: B, ranges: F64, bearings: F64, frozen: B | None, g
 
 
 def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_recession: F64, bearings: F64,
-                      angle_increment: float, config: BackgroundParams, veil: B | None = None) -> tuple[B, F64]:
+                      angle_increment: float, config: BackgroundParams, veil: B | None = None,
+                      trig: tuple[F64, F64] | None = None) -> tuple[B, F64]:
     """The receding-target cue (module docstring) for one frame: which beams are moving because their surface
     has been pushed back consistently, and each bin's recession carried to the next frame. ``r`` the scan
     (no return = the range limit), ``r_prior`` r*(k|k-1), ``consistent`` the bins of eq. 4 case 1,
-    ``prior_recession`` the recession propagated with the bins' points, ``veil`` the veiling points."""
+    ``prior_recession`` the recession propagated with the bins' points, ``veil`` the veiling points; ``trig`` =
+    (cos φ, sin φ) of the bearings if already known."""
     rc = config.recession
     n = r.shape[0]
     # the surface's incidence from the neighbouring beams: |dr/dφ| / r = tan(angle to the surface normal)
@@ -146,7 +148,8 @@ def receding_surfaces(r: F64, r_prior: F64, no_return: B, consistent: B, prior_r
         clean = np.where(no_return, np.nan, r)
         if veil is not None:  # a veiling point does not cut its surface in two (it lies on an edge)
             clean = np.where(veil & np.isfinite(r_prior), r_prior, clean)
-        x, y = clean * np.cos(bearings), clean * np.sin(bearings)
+        cos_b, sin_b = trig if trig is not None else (np.cos(bearings), np.sin(bearings))
+        x, y = clean * cos_b, clean * sin_b
         segment = _segments_of(x, y, config.surface.gap_m)
         receding &= _free_standing(clean, x, y, segment, config.surface.max_extent_m, config.surface.jump_m)
         # the surface moved away as a whole, not a few noisy beams of it: enough of its beams were pushed
