@@ -502,13 +502,13 @@ def test_pose_at_by_bisect_equals_the_searchsorted_form() -> None:
 def test_tracked_of_by_comparisons_equals_the_isin_form() -> None:
     """The static memory's tracked positions of a Verified: the sure kinds by one comparison each, against
     np.isin of (RESUMING, PROVED, LOST), on random kinds and travels (and absent kinds or travels)."""
-    stage = BackgroundStage(Params())
+    stage = BackgroundStage(Params().with_overrides({"background.static_memory.track_min_travel_m": 0.5}))
     rng = np.random.default_rng(31)
     for trial in range(200):
         k = int(rng.integers(0, 20))
         xy = rng.normal(size=(k, 2))
         kind = rng.integers(0, 5, k).astype(np.int8)
-        travel = rng.random(k).astype(np.float32) * 2
+        travel = (rng.random(k) * rng.choice([0.5, 4.0], k)).astype(np.float32)  # some below the 0.5 m
         msg = schema.Verified(robot="r", seq=0, stamp=0.0, scan_seq=0, clusters=np.zeros(0, np.int32),
                               track_ids=np.zeros(0, np.int32), occluded=np.zeros((0, 2), np.int32),
                               tracked=xy, tracked_kind=None if trial % 7 == 0 else kind,
