@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
+G = TypeVar("G", bound=np.generic)
 
 
 def wrap_angle(a: F64 | float) -> F64:
@@ -34,6 +36,15 @@ def inverse(a: F64) -> F64:
 def relative(a: F64, b: F64) -> F64:
     """Pose of b in a's frame: a⁻¹ ⊕ b."""
     return compose(inverse(a), b)
+
+
+def column_pairs(a: NDArray[G], b: NDArray[G]) -> NDArray[G]:
+    """The (n, 2) array of columns a and b (1-D, of length n each): what ``np.stack([a, b], axis=-1)`` gives,
+    dtype included, filled in place (np.stack's Python steps are twice the work of these three calls)."""
+    out = np.empty((a.shape[0], 2), dtype=np.result_type(a, b))
+    out[:, 0] = a
+    out[:, 1] = b
+    return out
 
 
 def row_norms(v: F64) -> F64:

@@ -97,6 +97,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import BackgroundParams, FreeSpaceParams
+from common.geometry import column_pairs
 from services.background.surfaces import near_background_surface, receding_surfaces
 
 F64 = NDArray[np.float64]
@@ -242,7 +243,7 @@ def propagate_background(r_back: F64, bearings: F64, delta: F64,
     c, s, dx, dy = _motion_terms(delta)
     px = r_back * cos_b - dx
     py = r_back * sin_b - dy
-    return np.stack([c * px + s * py, -s * px + c * py], axis=-1)
+    return column_pairs(c * px + s * py, -s * px + c * py)
 
 
 def _motion_terms(delta: F64) -> tuple[F64 | float, F64 | float, F64 | float, F64 | float]:
@@ -635,11 +636,11 @@ def moving_points(ranges: F64, bearings: F64, moving: B, pose: F64,
     r = np.asarray(ranges, dtype=np.float64)[beams]
     if beam_pose is None:
         a = bearings[beams] + float(pose[2])
-        pts = np.stack([r * np.cos(a) + float(pose[0]), r * np.sin(a) + float(pose[1])], axis=-1)
+        pts = column_pairs(r * np.cos(a) + float(pose[0]), r * np.sin(a) + float(pose[1]))
         return pts.reshape(-1, 2), beams
     q = np.asarray(beam_pose, dtype=np.float64)[beams]
     c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
     ox, oy = float(pose[0]) + c * q[:, 0] - s * q[:, 1], float(pose[1]) + s * q[:, 0] + c * q[:, 1]
     a = bearings[beams] + float(pose[2]) + q[:, 2]
-    pts = np.stack([r * np.cos(a) + ox, r * np.sin(a) + oy], axis=-1)
+    pts = column_pairs(r * np.cos(a) + ox, r * np.sin(a) + oy)
     return pts.reshape(-1, 2), beams

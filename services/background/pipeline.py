@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 
 from common import schema
 from common.config import MotionSigma, OdometryParams, Params
-from common.geometry import compose, relative, wrap_angle
+from common.geometry import column_pairs, compose, relative, wrap_angle
 from common.scan_order import DROPPED, RESTART, ScanOrder
 from services.background.attenuation import (
     BackgroundMap,
@@ -409,7 +409,7 @@ class BackgroundStage:
         # ICP registers surfaces: a veiling point, strung between two of them, is on neither
         registered = valid if veil is None else valid & ~veil
         r_reg = ranges[registered]
-        points = np.stack([r_reg * cos_b[registered], r_reg * sin_b[registered]], axis=-1)
+        points = column_pairs(r_reg * cos_b[registered], r_reg * sin_b[registered])
         return ScanReading(ranges, n, bearings, max_range, valid, veil, registered, points, clean, (cos_b, sin_b))
 
     def _start_map(self, msg: schema.Scan, scan: ScanReading, odom: F64 | None, reason: str) -> NDArray[np.bool_]:

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from common.blocks import row_blocks
 from common.config import ClusteringParams
-from common.geometry import row_norms
+from common.geometry import column_pairs, row_norms
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -64,7 +64,7 @@ class ClusterSet:
         """[first, last] beam index of each cluster, (q, 2)."""
         if self.count == 0:
             return np.zeros((0, 2), dtype=np.int64)
-        return np.stack([self.beams[self.offsets[:-1]], self.beams[self.offsets[1:] - 1]], axis=1)
+        return column_pairs(self.beams[self.offsets[:-1]], self.beams[self.offsets[1:] - 1])
 
 
 def binomial_kernel(width: int) -> F64:

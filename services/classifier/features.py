@@ -132,7 +132,7 @@ def align_previous_scan(prev_ranges: F64, prev_angle_min: float, prev_angle_incr
     cos_b, sin_b = _beam_trig(len(r), float(prev_angle_min), float(prev_angle_increment))
     r_ok = r[ok]
     world = geometry.transform_points(np.asarray(prev_pose, dtype=float),
-                                      np.stack([r_ok * cos_b[ok], r_ok * sin_b[ok]], axis=-1))
+                                      geometry.column_pairs(r_ok * cos_b[ok], r_ok * sin_b[ok]))
     local = geometry.transform_points(geometry.inverse(np.asarray(pose, dtype=float)), world)
     rng = np.hypot(local[:, 0], local[:, 1])
     centre = angle_min + 0.5 * angle_increment * (n_beams - 1)  # wrap about the middle of the fan
@@ -177,13 +177,13 @@ def compute_features(points: F64, offsets: I64, beams: I64, ranges: F64, angle_m
     # both coordinates in one lexsort: column j's segments are labelled seg + j·q (sorted values per segment)
     s_xy = pts.T.ravel()[np.lexsort((pts.T.ravel(), seg3[:2 * N]))]
     lo, hi = starts + (counts - 1) // 2, starts + counts // 2
-    med = np.stack([0.5 * (s_xy[lo] + s_xy[hi]), 0.5 * (s_xy[N + lo] + s_xy[N + hi])], axis=1)
+    med = geometry.column_pairs(0.5 * (s_xy[lo] + s_xy[hi]), 0.5 * (s_xy[N + lo] + s_xy[N + hi]))
     out[:, 2] = _segment_sum(geometry.row_norms(pts - med.take(seg, axis=0)), seg, q) / n
 
     # 3, 4 jump distances to the neighbouring returns of the raw scan (laser frame)
     r = np.asarray(ranges, dtype=float)
     cos_b, sin_b = _beam_trig(len(r), float(angle_min), float(angle_increment))
-    raw = np.stack([r * cos_b, r * sin_b], axis=-1)
+    raw = geometry.column_pairs(r * cos_b, r * sin_b)
     prev, nxt = _neighbour_returns(r)
     b_first, b_last = beams[starts], beams[last]
     for col, b, nb in ((3, b_first, prev[b_first]), (4, b_last, nxt[b_last])):
