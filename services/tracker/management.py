@@ -307,7 +307,7 @@ def remember_lost(lost: LostTracks, table: TrackTable, delete: B1, stamp: float,
     if np.count_nonzero(gone):
         gone &= travelled(table) >= cfg.reacquire.min_travel_m
     if not np.count_nonzero(gone):  # the usual frame: nobody lost, nothing or little forgotten
-        return lost if keep.all() else lost.select(keep)
+        return lost if np.count_nonzero(keep) == keep.size else lost.select(keep)
     pos = table.last_z[gone] if xbar is None else xbar[gone][:, [models.IX, models.IY]]
     vel = np.zeros_like(pos) if xbar is None else xbar[gone][:, [models.IVX, models.IVY]]
     return LostTracks(np.concatenate([lost.ids[keep], table.ids[gone]]),

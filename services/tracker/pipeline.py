@@ -139,7 +139,8 @@ class TrackerStage:
         cog = np.asarray(msg.cog, dtype=float).reshape(-1, 2)
         n = cog.shape[0]
         # |x| ≤ max is False for NaN: the usual message, every centre finite and near, in one test
-        if bool((np.abs(cog) <= self.config.max_coordinate).all()):
+        inside = np.abs(cog) <= self.config.max_coordinate
+        if np.count_nonzero(inside) == inside.size:
             keep = np.arange(n)
         else:
             finite = np.isfinite(cog).all(axis=1)
@@ -178,7 +179,7 @@ class TrackerStage:
         offsets = np.asarray(msg.offsets, dtype=np.int64).reshape(-1)
         points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
         fits = offsets.size == n + 1 and (n == 0 or (offsets[0] == 0 and offsets[-1] == points.shape[0]
-                                                     and bool((np.diff(offsets) >= 0).all())))
+                                                     and not np.count_nonzero(offsets[1:] < offsets[:-1])))
         if not fits:
             return np.full(n, self.config.imm.sigma_z**2), np.full(n, np.nan)
         count, extent, rng = measurement.cluster_geometry(points, offsets, cog, laser[:2])
