@@ -10,6 +10,7 @@ import queue
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from services.background.static_memory import FreeSpace, StaticMemory, cell_keys
 from services.classifier.pipeline import marked_clusters
 from services.eval.chain import Chain
 from services.eval.run import source_params
+from services.eval.scoring import to_truth_frame
 from services.eval.sources import open_source
 from services.tracker.pipeline import TrackerStage
 from tests.conftest import recording_steps
@@ -429,6 +431,16 @@ loop = true
 """
 
 
+def _confirmed_near_target(out: Any, f: Any) -> bool:
+    """Whether a confirmed track lies within 0.5 m of the frame's first target, in the truth frame (the tracker's
+    absolute frame is the one of the estimated poses, which the odometry's drift moves off the world)."""
+    confirmed = np.asarray(out.tracks.confirmed, bool)
+    if not confirmed.any():
+        return False
+    xy, _ = to_truth_frame(np.asarray(out.tracks.state)[confirmed], np.asarray(out.moving.pose), f.true_pose)
+    return bool(np.min(np.hypot(*(xy - f.targets.xy[0]).T)) < 0.5)
+
+
 def _past_structure(path: Path, sets: tuple[str, ...]) -> tuple[float, float, int]:
     """The person of PAST_STRUCTURE: the fraction of its beams moving, of the frames it is seen in (≥ 3 beams)
     with a confirmed track within 0.5 m of it, and the beams the memory vetoed."""
@@ -446,10 +458,7 @@ def _past_structure(path: Path, sets: tuple[str, ...]) -> tuple[float, float, in
         seen += 1
         hit += int(on.sum())
         moving += int((np.asarray(out.moving.moving, bool) & on).sum())
-        state, confirmed = np.asarray(out.tracks.state), np.asarray(out.tracks.confirmed, bool)
-        if confirmed.any():
-            x, y = f.targets.xy[0]
-            tracked += bool(np.min(np.hypot(state[confirmed, 0] - x, state[confirmed, 2] - y)) < 0.5)
+        tracked += _confirmed_near_target(out, f)
     return moving / hit, tracked / seen, vetoed
 
 
@@ -465,7 +474,7 @@ def test_a_person_walking_past_posts_and_walls_stays_moving_and_tracked(tmp_path
           f"vetoed {vetoed}; defaults {m_def:.3f}, {t_def:.3f}, vetoed {vetoed_def}")
     assert vetoed >= 40  # the memory is at work in this scene (the posts and walls a turning robot sees)
     assert m_on >= 0.9 and m_on >= m_off - 0.01
-    assert t_on >= 0.45 and t_on >= t_off - 0.02
+    assert t_on >= 0.9 and t_on >= t_off - 0.02
     assert vetoed_def > 0 and m_def >= m_off - 0.01 and t_def >= t_off - 0.02
 
 
@@ -688,9 +697,7 @@ def _tracked_while_walking(path: Path, sets: tuple[str, ...], stands_s: float) -
         if int((np.asarray(f.beam_hit) > 0).sum()) < 3:
             continue
         seen += 1
-        state, confirmed = np.asarray(out.tracks.state), np.asarray(out.tracks.confirmed, bool)
-        x, y = f.targets.xy[0]
-        tracked += bool(confirmed.any() and np.min(np.hypot(state[confirmed, 0] - x, state[confirmed, 2] - y)) < 0.5)
+        tracked += _confirmed_near_target(out, f)
     return tracked / max(seen, 1)
 
 
