@@ -30,7 +30,7 @@ PURE := common $(wildcard services/driver/s300.py services/driver/beams.py servi
   services/background/attenuation.py services/background/deskew.py services/background/surfaces.py services/background/scan_filters.py services/background/registration.py services/background/pipeline.py services/background/static_memory.py \
   services/classifier/clustering.py services/classifier/features.py services/classifier/fuzzy_art.py \
   services/classifier/voting.py services/classifier/model.py services/classifier/pipeline.py services/classifier/motion.py \
-  services/tracker/models.py services/tracker/measurement.py services/tracker/imm.py services/tracker/jpda.py services/tracker/management.py \
+  services/tracker/models.py services/tracker/measurement.py services/tracker/imm.py services/tracker/chi_square.py services/tracker/jpda.py services/tracker/management.py \
   services/tracker/metrics.py services/tracker/pipeline.py services/eval/scoring.py services/eval/chain.py)
 
 typecheck: $(STAMP)

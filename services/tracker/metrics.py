@@ -30,7 +30,8 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import gammaincinv
+
+from services.tracker.chi_square import chi_square_quantile
 
 F64 = NDArray[np.float64]
 B1 = NDArray[np.bool_]
@@ -74,14 +75,13 @@ def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tup
     """(lower, upper) of the time-averaged NIS over ``n_terms`` = Σ_k N_k track-frames: the two-sided
     ``confidence`` region χ²⁻¹_dof(α/2) / n, χ²⁻¹_dof(1 − α/2) / n with α = 1 − confidence, dof = dim · n.
 
-    χ²⁻¹_dof(p) = 2 P⁻¹(dof/2, p) with P the regularised lower incomplete gamma function: the same number
-    as ``scipy.stats.chi2.ppf`` without its per-call overhead (tests compare the two)."""
+    The quantiles of an even dof come from :mod:`services.tracker.chi_square` (the number of
+    ``scipy.stats.chi2.ppf`` without importing scipy into the tracker: tests compare the two)."""
     if n_terms <= 0:
         return float("nan"), float("nan")
-    half_dof = 0.5 * dim * n_terms
     tail = 0.5 * (1.0 - confidence)
-    lower, upper = 2.0 * gammaincinv(half_dof, np.array([tail, 1.0 - tail])) / n_terms
-    return float(lower), float(upper)
+    dof = dim * n_terms
+    return _chi_square_quantile(dof, tail) / n_terms, _chi_square_quantile(dof, 1.0 - tail) / n_terms
 
 
 def nis_upper_one_sided(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> float:
@@ -90,24 +90,38 @@ def nis_upper_one_sided(n_terms: int, confidence: float = 0.95, dim: int = MEAS_
     band's upper end, χ²⁻¹_dof(1 − α/2) / n)."""
     if n_terms <= 0:
         return float("nan")
-    return float(2.0 * gammaincinv(0.5 * dim * n_terms, confidence) / n_terms)
+    return _chi_square_quantile(dim * n_terms, confidence) / n_terms
 
 
-@lru_cache(maxsize=4)
-def _band_uppers(max_terms: int, confidence: float) -> F64:
-    n = np.arange(1, max_terms + 1, dtype=np.float64)
-    return 2.0 * gammaincinv(0.5 * MEAS_DIM * n, 1.0 - 0.5 * (1.0 - confidence)) / n
+def _chi_square_quantile(dof: int, p: float) -> float:
+    """χ²⁻¹_dof(p): without scipy for an even dof (the tracker's, dim = 2), through scipy (imported here,
+    not at start-up) for an odd one."""
+    if dof % 2 == 0:
+        return chi_square_quantile(dof, p)
+    from scipy.special import gammaincinv
+
+    return float(2.0 * gammaincinv(0.5 * dof, p))
 
 
 def terms_of_band(upper: float, confidence: float = 0.95, max_terms: int = 20 * 400) -> int:
     """Σ N_k of a frame from the upper end of its two-sided band (:func:`nis_band`, which the tracker
     reports per frame): the band's upper end falls strictly with n, so n is the one whose band it is
-    (0 when none matches, or for NaN)."""
+    (0 when none matches, or for NaN). Found by bisection on :func:`nis_band` (cached), so only the
+    ~13 bands on the way are computed, not all ``max_terms``."""
     if not math.isfinite(upper):
         return 0
-    table = _band_uppers(max_terms, confidence)
-    i = int(np.argmin(np.abs(table - upper)))
-    return i + 1 if abs(table[i] - upper) <= 1e-9 * max(upper, 1.0) else 0
+    lo, hi = 1, max_terms  # the first n whose upper end is ≤ upper (max_terms if none)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if nis_band(mid, confidence)[1] > upper:
+            lo = mid + 1
+        else:
+            hi = mid
+    # the nearest upper end is that of lo or of lo − 1 (the smaller n on a tie)
+    n = lo
+    if lo > 1 and abs(nis_band(lo - 1, confidence)[1] - upper) <= abs(nis_band(lo, confidence)[1] - upper):
+        n = lo - 1
+    return n if abs(nis_band(n, confidence)[1] - upper) <= 1e-9 * max(upper, 1.0) else 0
 
 
 def nis_band_scipy(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tuple[float, float]:
