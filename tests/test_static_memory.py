@@ -164,6 +164,116 @@ def test_near_points_equals_the_distance_to_every_centre() -> None:
         assert near_points(world, valid, centres, margin).tolist() == (valid & (d2 <= margin * margin)).tolist()
 
 
+def test_near_points_by_columns_is_the_broadcast_distance_bit_for_bit() -> None:
+    """near_points's column form (|p − c|² from the x and y columns, the box by columns) answers as the (n, k, 2)
+    broadcast summed over its last axis: centres with NaN and inf, and returns at exactly the margin from a
+    centre (quarter-metre grids: the squares are exact), where one rounding would flip the answer."""
+    rng = np.random.default_rng(12)
+    ties = 0
+    for _ in range(300):
+        n, k = int(rng.integers(1, 120)), int(rng.integers(1, 70))
+        world = rng.integers(-12, 13, (n, 2)) * 0.25 if rng.random() < 0.5 else rng.uniform(-3.0, 3.0, (n, 2))
+        centres = rng.integers(-12, 13, (k, 2)) * 0.25 if rng.random() < 0.5 else rng.uniform(-3.0, 3.0, (k, 2))
+        centres[rng.random((k, 2)) < 0.05] = rng.choice([np.nan, np.inf, -np.inf])
+        valid = rng.random(n) < 0.8
+        margin = float(rng.choice([0.25, 0.5, 0.75])) if rng.random() < 0.5 else float(rng.uniform(0.05, 1.5))
+        c = centres[np.isfinite(centres).all(axis=1)]
+        want = np.zeros(n, dtype=bool)
+        if c.shape[0]:
+            d2 = np.min(np.sum((world[:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
+            want = valid & (d2 <= margin * margin)
+            ties += int(np.count_nonzero(valid & (d2 == margin * margin)))
+        got = near_points(world, valid, centres, margin)
+        assert got.dtype == np.bool_ and got.tolist() == want.tolist()
+    assert ties > 50
+
+
+def _reference_distinct_scans(mem: StaticMemory, query: np.ndarray, radius: np.ndarray | float,
+                              before: float = math.inf, away_from: np.ndarray | None = None) -> np.ndarray:
+    """distinct_scans written plainly: every remembered point of the scans that count, against every query."""
+    c = mem.config
+    scans = [s for s in mem._scans if s[1] <= before]
+    if away_from is not None and c.min_baseline_m > 0.0:
+        here = np.asarray(away_from, dtype=np.float64)[:2]
+        scans = [s for s in scans if float(np.sum((np.asarray(s[3]) - here) ** 2)) >= c.min_baseline_m ** 2]
+    q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
+    r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (q.shape[0],)), c.radius_max_m)
+    out = np.zeros(q.shape[0], dtype=np.int64)
+    for _, _, p, _ in scans:
+        if p.shape[0]:
+            d2 = np.sum((p[None, :, :] - q[:, None, :]) ** 2, axis=2)
+            out += (d2 <= (r ** 2)[:, None]).any(axis=1)
+    return out
+
+
+def test_distinct_scans_is_the_plain_count_over_every_remembered_point() -> None:
+    """The grid index (built by columns, the baseline on Python floats, scan numbers by repeat) counts as the
+    plain all-pairs form: random memories with a baseline, a ``before``, per-point and scalar radii, points on
+    cell boundaries and at exactly r."""
+    rng = np.random.default_rng(13)
+    asked = 0
+    for trial in range(120):
+        mem = _memory(min_baseline_m=float(rng.choice([0.0, 0.2, 0.5])), scans=int(rng.integers(1, 12)),
+                      window_s=float(rng.choice([0.5, 1.0, 5.0])), radius_max_m=0.15)
+        t = 0.0
+        for _ in range(int(rng.integers(1, 15))):
+            t += float(rng.choice([0.08, 0.1, -0.05])) if trial % 7 else 0.08
+            m = int(rng.integers(0, 40))
+            pts = rng.integers(-20, 21, (m, 2)) * 0.05 if rng.random() < 0.5 else rng.uniform(-1.0, 1.0, (m, 2))
+            # laser positions on a 0.1 m grid with ``here`` at the origin put some at exactly the baseline
+            at = None if rng.random() < 0.2 else rng.integers(-5, 6, 2) * 0.1 if rng.random() < 0.5 else \
+                rng.uniform(-0.5, 0.5, 2)
+            mem.remember(t, pts, at)
+        for _ in range(3):
+            nq = int(rng.integers(0, 25))
+            q = rng.integers(-20, 21, (nq, 2)) * 0.05 if rng.random() < 0.5 else rng.uniform(-1.0, 1.0, (nq, 2))
+            radius = rng.choice([0.05, 0.1, 0.3]) if rng.random() < 0.5 else rng.uniform(0.0, 0.2, nq)
+            before = float(rng.choice([math.inf, t, t - 0.1]))
+            here = None if rng.random() < 0.3 else np.zeros(2) if rng.random() < 0.5 else rng.uniform(-0.5, 0.5, 2)
+            got = mem.distinct_scans(q, radius, before, here)
+            assert got.dtype == np.int64
+            assert got.tolist() == _reference_distinct_scans(mem, q, radius, before, here).tolist()
+            asked += int(np.count_nonzero(got))
+    assert asked > 200
+
+
+def test_the_voxel_thinning_keeps_the_first_point_of_each_voxel_as_np_unique_does() -> None:
+    """remember's thinning by one stable sort (and a copy when no voxel holds two points) keeps exactly the
+    points ``np.unique(…, return_index=True)`` kept, in scan order, bit for bit."""
+    rng = np.random.default_rng(14)
+    for _ in range(200):
+        m = int(rng.integers(1, 200))
+        pts = rng.uniform(-2.0, 2.0, (m, 2)) if rng.random() < 0.5 else rng.integers(-30, 31, (m, 2)) * 0.005
+        if rng.random() < 0.3:  # some scans hold no two points in one voxel
+            pts = np.unique(np.floor(pts / 0.01), axis=0) * 0.01 + 0.005
+        mem = _memory(voxel_m=0.01)
+        mem.remember(0.0, pts)
+        _, first = np.unique(cell_keys(np.floor(pts / 0.01).astype(np.int64)), return_index=True)
+        kept = mem._scans[-1][2]
+        want = pts[np.sort(first)]
+        assert kept.dtype == want.dtype and kept.shape == want.shape and kept.tobytes() == want.tobytes()
+        assert kept is not pts and kept.flags.c_contiguous
+
+
+def test_world_points_is_eq5_of_moving_points_for_every_beam() -> None:
+    """veto_static's world points of every beam are what attenuation.moving_points gives with every beam
+    moving, bit for bit (float64 and float32 ranges, zero ranges of no return)."""
+    from services.background.attenuation import moving_points
+    from services.background.static_memory import world_points
+
+    rng = np.random.default_rng(15)
+    for _ in range(50):
+        n = int(rng.integers(2, 1082))
+        bearings = np.linspace(-2.35, 2.35, n)
+        ranges = np.where(rng.random(n) < 0.1, 0.0, rng.uniform(0.1, 30.0, n))
+        if rng.random() < 0.3:
+            ranges = ranges.astype(np.float32)
+        pose = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-np.pi, np.pi)])
+        want, _ = moving_points(ranges, bearings, np.ones(n, dtype=bool), pose)
+        got = world_points(ranges, bearings, pose)
+        assert got.dtype == want.dtype and got.shape == want.shape and got.tobytes() == want.tobytes()
+
+
 def test_pose_error_widens_the_radius_up_to_its_cap() -> None:
     bearings, ranges = _beams()
     n = ranges.shape[0]

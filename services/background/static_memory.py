@@ -78,7 +78,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import StaticMemoryParams
-from services.background.attenuation import moving_points
+from common.geometry import column_pairs
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -96,15 +96,23 @@ def cell_keys(cells: I64) -> I64:
     return ((c[..., 0] + _HALF) << np.int64(32)) | ((c[..., 1] + _HALF) & np.int64(0xFFFFFFFF))
 
 
+def point_keys(x: F64, y: F64, size: float) -> I64:
+    """The :func:`cell_keys` of the cells of side ``size`` holding the points (x, y) (columns of (m,) each):
+    ``cell_keys(np.floor(points / size).astype(np.int64))``, by columns."""
+    cx = np.floor(x / size).astype(np.int64)
+    cy = np.floor(y / size).astype(np.int64)
+    return ((cx + _HALF) << np.int64(32)) | ((cy + _HALF) & np.int64(0xFFFFFFFF))
+
+
 @dataclass
 class StaticMemory:
     """The static returns of the last scans in the world frame (module docstring)."""
 
     config: StaticMemoryParams
     #: per remembered scan: its number (counted here), stamp, world points (m, 2) and the laser's position
-    _scans: list[tuple[int, float, F64, F64]] = field(default_factory=list)
+    _scans: list[tuple[int, float, F64, tuple[float, float]]] = field(default_factory=list)
     _count: int = 0  # scans taken
-    _index: tuple[F64, I64, I64] | None = None  # points, scan numbers, keys: sorted by key (None: stale)
+    _index: tuple[F64, F64, I64, I64] | None = None  # points' x, y, scan numbers, keys: by key (None: stale)
     _indexed: tuple[float, tuple[float, float] | None] = (math.inf, None)  # the index's ``before``, ``away_from``
     #: where verified targets were over the last ``verified_hold_s`` (the same ring, of their returns)
     targets: StaticMemory | None = None
@@ -143,33 +151,45 @@ class StaticMemory:
             self._scans.clear()
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if c.voxel_m > 0.0 and pts.shape[0]:  # one point per voxel: a near wall holds many beams per cell
-            _, first = np.unique(cell_keys(np.floor(pts / c.voxel_m).astype(np.int64)), return_index=True)
-            pts = pts[np.sort(first)]
-        xy = np.zeros(2) if at is None else np.asarray(at, dtype=np.float64).reshape(-1)[:2].copy()
+            keys = point_keys(pts[:, 0], pts[:, 1], c.voxel_m)
+            order = keys.argsort(kind="stable")
+            sorted_keys = keys.take(order)
+            again = sorted_keys[1:] == sorted_keys[:-1]  # not the first point of its voxel
+            if np.count_nonzero(again):  # the first of each voxel (np.unique's return_index), in scan order
+                first = np.concatenate([order[:1], order[1:].compress(~again)])
+                first.sort()
+                pts = pts.take(first, axis=0)
+            else:  # every point in a voxel of its own (the usual scan): all of them, as a copy
+                pts = pts.copy()
+        xy = (0.0, 0.0) if at is None else tuple(np.asarray(at, dtype=np.float64).reshape(-1)[:2].tolist())
         self._scans.append((self._count, float(stamp), pts, xy))
         self._count += 1
         keep = [s for s in self._scans[-c.scans:] if stamp - s[1] <= c.window_s]
         self._scans[:] = keep
         self._index = None
 
-    def _build(self, before: float, away_from: F64 | None = None) -> tuple[F64, I64, I64]:
+    def _build(self, before: float, away_from: F64 | None = None) -> tuple[F64, F64, I64, I64]:
         """The index of the scans stamped at or before ``before`` and, with ``away_from`` (x, y), seen from at
         least ``min_baseline_m`` from there."""
         key = (before, None if away_from is None else (float(away_from[0]), float(away_from[1])))
         if self._index is None or self._indexed != key:
             scans = [s for s in self._scans if s[1] <= before]
-            if away_from is not None and self.config.min_baseline_m > 0.0:
+            if key[1] is not None and self.config.min_baseline_m > 0.0:
                 b2 = self.config.min_baseline_m ** 2
-                here = np.asarray(away_from, dtype=np.float64)[:2]
-                scans = [s for s in scans if float(np.sum((s[3] - here) ** 2)) >= b2]
+                hx, hy = key[1]
+                # |laser − here|² on Python floats: the sum of two squares numpy makes of the (2,) difference
+                scans = [s for s in scans if (s[3][0] - hx) * (s[3][0] - hx) + (s[3][1] - hy) * (s[3][1] - hy) >= b2]
             if scans:
                 pts = np.concatenate([p for _, _, p, _ in scans])
-                scan = np.concatenate([np.full(p.shape[0], k, dtype=np.int64) for k, _, p, _ in scans])
-            else:
-                pts, scan = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-            keys = cell_keys(np.floor(pts / self.config.radius_max_m).astype(np.int64))
-            order = np.argsort(keys, kind="stable")
-            self._index = (pts[order], scan[order], keys[order])
+                scan = np.repeat(np.array([k for k, _, _, _ in scans], dtype=np.int64),
+                                 [p.shape[0] for _, _, p, _ in scans])
+                x, y = pts[:, 0], pts[:, 1]
+                keys = point_keys(x, y, self.config.radius_max_m)
+                order = keys.argsort(kind="stable")
+                self._index = (x.take(order), y.take(order), scan.take(order), keys.take(order))
+            else:  # nothing to look in (a robot slower than min_baseline_m over the window)
+                none = np.zeros(0)
+                self._index = (none, none, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
             self._indexed = key
         return self._index
 
@@ -181,10 +201,10 @@ class StaticMemory:
         ``radius_max_m``, the cell of the grid)."""
         q = np.asarray(query, dtype=np.float64).reshape(-1, 2)
         nq = q.shape[0]
-        r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (nq,)), self.config.radius_max_m)
-        pts, scan, keys = self._build(before, away_from)
+        x, y, scan, keys = self._build(before, away_from)
         if nq == 0 or keys.shape[0] == 0:
             return np.zeros(nq, dtype=np.int64)
+        r = np.minimum(np.broadcast_to(np.asarray(radius, dtype=np.float64), (nq,)), self.config.radius_max_m)
         cell = np.floor(q / self.config.radius_max_m).astype(np.int64)
         around = cell_keys(cell[:, None, :] + _OFFSETS[None, :, :]).ravel()  # (q·9,)
         lo = np.searchsorted(keys, around, side="left")
@@ -197,8 +217,9 @@ class StaticMemory:
         # candidate j of neighbourhood cell i is keys[lo[i] + j]
         start = np.repeat(lo - np.concatenate([[0], np.cumsum(size)[:-1]]), size)
         cand = start + np.arange(total)
-        d2 = np.sum((pts[cand] - q[owner]) ** 2, axis=1)
-        near = d2 <= r[owner] ** 2
+        dx = x.take(cand) - q[:, 0].take(owner)  # |p − q|² by columns (a last axis of two reduces slowly)
+        dy = y.take(cand) - q[:, 1].take(owner)
+        near = dx * dx + dy * dy <= r.take(owner) ** 2
         pairs = np.unique(owner[near] * (self._count + 1) + scan[cand[near]])  # distinct (query, scan)
         return np.bincount(pairs // (self._count + 1), minlength=nq).astype(np.int64)
 
@@ -264,6 +285,13 @@ class FreeSpace:
         return np.sum(inside & farther.all(axis=-1), axis=0).astype(np.int64)
 
 
+def world_points(ranges: F64, bearings: F64, pose: F64) -> F64:
+    """eq. 5 for every beam (n, 2): what ``attenuation.moving_points`` gives with every beam moving, without
+    its gathers of the whole scan."""
+    a = bearings + float(pose[2])
+    return column_pairs(ranges * np.cos(a) + float(pose[0]), ranges * np.sin(a) + float(pose[1]))
+
+
 def memory_acts(requires: str, from_odometry: bool, icp_used: bool) -> bool:
     """Whether the memory acts on a frame whose motion came from odometry (refined or not) or from an accepted
     ICP alone, as ``requires`` asks (``odometry``, ``registration``, ``any``)."""
@@ -273,19 +301,19 @@ def memory_acts(requires: str, from_odometry: bool, icp_used: bool) -> bool:
 def near_verified(world: F64, valid: B, frozen: B | None, margin_m: float) -> B:
     """Beams of verified targets (``frozen``: the bins they occlude) and returns within ``margin_m`` of one of
     their returns."""
-    if frozen is None or not frozen.any():
+    if frozen is None or not np.count_nonzero(frozen):
         return np.zeros(world.shape[0], dtype=bool)
-    return frozen | near_points(world, valid & ~frozen, world[frozen & valid], margin_m)
+    return frozen | near_points(world, valid & ~frozen, world.compress(frozen & valid, axis=0), margin_m)
 
 
 def moving_clusters(world: F64, moving: B, break_m: float) -> I64:
     """The clusters the classifier will make of the moving beams (clustering.py: moving points in beam order,
     split where consecutive ones are more than ``break_m`` apart): a cluster index per moving beam, in beam
     order."""
-    p = world[moving]
-    if not p.shape[0]:
+    x, y = world[:, 0].compress(moving), world[:, 1].compress(moving)
+    if not x.shape[0]:
         return np.zeros(0, dtype=np.int64)
-    step = np.hypot(np.diff(p[:, 0]), np.diff(p[:, 1]))
+    step = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])  # np.diff's own subtraction
     return np.concatenate([[0], np.cumsum(step > break_m)]).astype(np.int64)
 
 
@@ -293,15 +321,22 @@ def near_points(world: F64, valid: B, centres: F64, margin_m: float) -> B:
     """Valid returns (n,) within ``margin_m`` of one of ``centres`` (k, 2)."""
     near = np.zeros(world.shape[0], dtype=bool)
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
-    c = c[np.isfinite(c).all(axis=1)]
-    if margin_m <= 0.0 or not c.shape[0] or not valid.any():
+    cx, cy = c[:, 0], c[:, 1]
+    finite = np.isfinite(cx) & np.isfinite(cy)
+    if np.count_nonzero(finite) < finite.shape[0]:
+        cx, cy = cx[finite], cy[finite]
+    if margin_m <= 0.0 or not cx.shape[0] or not np.count_nonzero(valid):
         return near
-    idx = np.flatnonzero(valid)
-    p = world[idx]
+    idx = valid.nonzero()[0]
+    px, py = world[:, 0].take(idx), world[:, 1].take(idx)
     # only returns inside the centres' bounding box grown by the margin can be near one (most of a scan is not)
-    box = np.all((p >= c.min(axis=0) - margin_m) & (p <= c.max(axis=0) + margin_m), axis=1)
-    idx, p = idx[box], p[box]
-    d2 = np.min(np.sum((p[:, None, :] - c[None, :, :]) ** 2, axis=2), axis=1)
+    box = ((px >= cx.min() - margin_m) & (px <= cx.max() + margin_m)
+           & (py >= cy.min() - margin_m) & (py <= cy.max() + margin_m))
+    idx, px, py = idx[box], px[box], py[box]
+    # |p − c|² by columns (k, 2 per pair): numpy reduces a last axis of two elements several times slower
+    dx = px[:, None] - cx[None, :]
+    dy = py[:, None] - cy[None, :]
+    d2 = (dx * dx + dy * dy).min(axis=1)
     near[idx[d2 <= margin_m * margin_m]] = True
     return near
 
@@ -322,7 +357,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
     ``radius_m``)."""
     c = memory.config
     r = np.where(valid, ranges, 0.0)
-    world, _ = moving_points(r, bearings, np.ones(r.shape[0], dtype=bool), pose)  # eq. 5 for every beam
+    world = world_points(r, bearings, pose)
     verified = near_verified(world, valid, frozen, c.verified_margin_m)
     if memory.targets is not None:  # where a verified target was lately: a target whose track was just lost
         memory.targets.remember(stamp, world[valid & frozen] if frozen is not None else np.zeros((0, 2)))
@@ -337,12 +372,15 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         idx = np.flatnonzero(ask)
         ask[idx[memory.free.seen_free(world[idx], stamp) >= c.free_min_scans]] = False
     static = np.zeros(r.shape[0], dtype=bool)
-    if ask.any():
-        sigma = np.nan_to_num(np.asarray(pose_sigma, dtype=np.float64).reshape(2))
-        idx = np.flatnonzero(ask)
-        radius = c.radius_m + c.pose_sigmas * (sigma[0] + r[idx] * sigma[1])
-        static[idx] = memory.distinct_scans(world[idx], radius, stamp - c.min_age_s, pose[:2]) >= c.min_scans
-        if c.cluster_fraction > 0.0 and static.any():
+    if np.count_nonzero(ask):
+        sigma_t, sigma_theta = np.asarray(pose_sigma, dtype=np.float64).reshape(2).tolist()
+        if not (math.isfinite(sigma_t) and math.isfinite(sigma_theta)):
+            sigma_t, sigma_theta = np.nan_to_num(np.array([sigma_t, sigma_theta])).tolist()
+        idx = ask.nonzero()[0]
+        radius = c.radius_m + c.pose_sigmas * (sigma_t + r.take(idx) * sigma_theta)
+        static[idx] = memory.distinct_scans(world.take(idx, axis=0), radius, stamp - c.min_age_s,
+                                            pose[:2]) >= c.min_scans
+        if c.cluster_fraction > 0.0 and np.count_nonzero(static):
             cluster = moving_clusters(world, moving, break_m)
             size = np.bincount(cluster)
             on = np.bincount(cluster, static[moving], minlength=size.size) / size
@@ -354,7 +392,7 @@ def veto_static(memory: StaticMemory, ranges: F64, bearings: F64, pose: F64, mov
         keep &= ~near_verified(world, valid, moving, c.moving_margin_m)
     if never is not None:
         keep &= ~never
-    memory.remember(stamp, world[keep], pose[:2])
+    memory.remember(stamp, world.compress(keep, axis=0), pose[:2])
     if memory.free is not None:
         memory.free.remember(stamp, pose, np.where(valid, ranges, np.nan), bearings)
-    return out, static, int(static.sum())
+    return out, static, int(np.count_nonzero(static))
