@@ -312,6 +312,35 @@ def test_a_cart_moving_along_its_side_is_kept_by_its_compact_object_and_a_wall_e
     assert cluster_moving_points(pts, moving, ranges, 9.6, wide, angle_increment=INC).count == 2  # + the wall
 
 
+def test_a_cluster_only_on_one_beam_objects_is_dropped_and_a_target_with_one_moving_beam_is_not() -> None:
+    """classifier.clustering.min_object_beams: the lone beam of a chair leg 4.84 m away in front of a wall at
+    9.9 m, and a mixed pixel between that leg's place and the wall, each "moving" by itself (the static worlds'
+    phantoms, docs/evaluation.md "Session 10"), are dropped, and so is a cluster of two table legs each one beam
+    wide, and a lone return between no returns; a disc (ten beams) of which one beam moves and a person's two
+    legs are kept."""
+    n = 361
+    a = -np.pi / 2 + INC * np.arange(n)
+    ranges = np.full(n, 9.9)
+    ranges[100] = 4.84  # the leg
+    ranges[200] = 6.5  # a mixed pixel
+    ranges[[120, 125]] = 4.0  # two table legs 0.17 m apart: one cluster
+    ranges[250:260] = 3.0  # the disc
+    ranges[150:154] = 3.0  # a person's legs
+    ranges[158:162] = 3.05
+    ranges[297:304] = np.nan
+    ranges[300] = 2.0  # the lone return between no returns
+    moving = np.r_[100, 120, 125, 150:154, 158:162, 200, 255, 300]
+    pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
+    default = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringParams(local_minima_filter=False),
+                                    angle_increment=INC)
+    assert default.beam_span.tolist() == [[100, 100], [120, 125], [150, 161], [200, 200], [255, 255], [300, 300]]
+    on = cluster_moving_points(pts, moving, ranges, 9.6,
+                               ClusteringParams(local_minima_filter=False, min_object_beams=2), angle_increment=INC)
+    assert on.beam_span.tolist() == [[150, 161], [255, 255]]
+    assert cluster_moving_points(pts, moving, ranges, 9.6,  # with eq. 7 as well: the same two
+                                 ClusteringParams(min_object_beams=2), angle_increment=INC).count <= 2
+
+
 def _features_by_definition(p: np.ndarray, b: np.ndarray, r: np.ndarray, a0: float, inc: float) -> dict[int, float]:
     """Features 2–5 and 7–12 of one cluster (points p (n, 2), beams b) straight from the module table, one
     cluster at a time, without the batched gathers."""

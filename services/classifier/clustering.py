@@ -205,6 +205,11 @@ def cluster_moving_points(points: F64, beams: I64, ranges: F64, range_max: float
     offsets = distance_clusters(pts, bm, cfg.break_distance_m)
     counts = offsets[1:] - offsets[:-1]
     keep = counts >= cfg.min_points
+    if cfg.min_object_beams > 1 and len(counts):  # only on narrow objects: a leg at range, a mixed pixel
+        obj = scan_objects(np.asarray(ranges, dtype=float), cfg.break_distance_m)
+        wide = np.bincount(obj)[obj] >= cfg.min_object_beams
+        on_wide = wide[np.minimum(np.maximum(bm, 0), obj.size - 1)]
+        keep &= np.add.reduceat(on_wide.astype(np.int64), offsets[:-1]) > 0
     if cfg.local_minima_filter and len(counts):
         minima = local_minima(smooth_scan(np.asarray(ranges, dtype=float), range_max, cfg.smoothing_beams))
         at_min = minima[np.minimum(np.maximum(bm, 0), len(minima) - 1)] & (bm >= 0) & (bm < len(minima))
