@@ -90,18 +90,21 @@ _OFFSETS = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.i
 _HALF = np.int64(1 << 31)
 
 
+def _pack(cx: I64, cy: I64) -> I64:
+    """The int64 key of integer cells (cx, cy): x in the high half, y in the low."""
+    return ((cx + _HALF) << np.int64(32)) | ((cy + _HALF) & np.int64(0xFFFFFFFF))
+
+
 def cell_keys(cells: I64) -> I64:
     """One int64 key per integer cell (c, 2)."""
     c = np.asarray(cells, dtype=np.int64)
-    return ((c[..., 0] + _HALF) << np.int64(32)) | ((c[..., 1] + _HALF) & np.int64(0xFFFFFFFF))
+    return _pack(c[..., 0], c[..., 1])
 
 
 def point_keys(x: F64, y: F64, size: float) -> I64:
     """The :func:`cell_keys` of the cells of side ``size`` holding the points (x, y) (columns of (m,) each):
     ``cell_keys(np.floor(points / size).astype(np.int64))``, by columns."""
-    cx = np.floor(x / size).astype(np.int64)
-    cy = np.floor(y / size).astype(np.int64)
-    return ((cx + _HALF) << np.int64(32)) | ((cy + _HALF) & np.int64(0xFFFFFFFF))
+    return _pack(np.floor(x / size).astype(np.int64), np.floor(y / size).astype(np.int64))
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Chi-square quantiles of an even number of degrees of freedom without scipy (pure: the standard library).
+"""Chi-square quantiles of an even number of degrees of freedom without scipy (pure: the standard library;
+scipy only for an odd one, :func:`chi2_ppf`).
 
 The tracker needs χ²⁻¹_dof(p) for its NIS band (dof = 2 Σ_k N_k, services/tracker/metrics.py) and its gate
 (dof = 2, services/tracker/jpda.py). χ²⁻¹_dof(p) = 2 P⁻¹(dof/2, p) with P the regularised lower incomplete
@@ -157,3 +158,14 @@ def chi_square_quantile(dof: int, p: float) -> float:
     if dof < 2 or dof % 2:
         raise ValueError(f"chi_square_quantile needs an even dof >= 2, not {dof}")
     return 2.0 * gamma_quantile(dof // 2, p)
+
+
+def chi2_ppf(dof: int, p: float) -> float:
+    """χ²⁻¹_dof(p) for any dof ≥ 1 (``scipy.stats.chi2.ppf(p, dof)``): :func:`chi_square_quantile` for an even
+    dof, scipy.special for an odd one, imported only then (the tracker's dof are even: scipy.special costs a
+    service ~25 MB of resident memory, scipy.stats 2–3 s at start-up)."""
+    if dof % 2 == 0:
+        return chi_square_quantile(dof, p)
+    from scipy.special import gammaincinv
+
+    return float(2.0 * gammaincinv(0.5 * dof, p))

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import JPDAParams
-from services.tracker.chi_square import chi_square_quantile
+from services.tracker.chi_square import chi2_ppf
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -57,13 +57,7 @@ def gate_threshold(p_gate: float, dim: int = 2) -> float:
         # χ²₂ is the exponential law of mean 2: γ = −2 ln(1 − P_G), with 1 − P_G exact for P_G ≥ ½ (Sterbenz),
         # so γ is the correctly rounded quantile of the given P_G (tests compare it with scipy's)
         return -2.0 * math.log(1.0 - p_gate)
-    if dim % 2 == 0:  # χ²⁻¹_dim(p) = 2 P⁻¹(dim/2, p) of an integer shape, without scipy (tests compare them)
-        return chi_square_quantile(dim, p_gate)
-    # an odd dim: scipy.special, imported only here (scipy.stats costs 2–3 s at start-up, which a restarted
-    # tracker cannot afford; scipy.special ~25 MB of resident memory)
-    from scipy.special import gammaincinv
-
-    return float(2.0 * gammaincinv(0.5 * dim, p_gate))
+    return chi2_ppf(dim, p_gate)  # without scipy for an even dim (tests compare them)
 
 
 def independent_groups(gated: B1) -> tuple[int, I64, I64]:

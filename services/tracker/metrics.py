@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from services.tracker.chi_square import chi_square_quantile
+from services.tracker.chi_square import chi2_ppf
 
 F64 = NDArray[np.float64]
 B1 = NDArray[np.bool_]
@@ -81,7 +81,7 @@ def nis_band(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> tup
         return float("nan"), float("nan")
     tail = 0.5 * (1.0 - confidence)
     dof = dim * n_terms
-    return _chi_square_quantile(dof, tail) / n_terms, _chi_square_quantile(dof, 1.0 - tail) / n_terms
+    return chi2_ppf(dof, tail) / n_terms, chi2_ppf(dof, 1.0 - tail) / n_terms
 
 
 def nis_upper_one_sided(n_terms: int, confidence: float = 0.95, dim: int = MEAS_DIM) -> float:
@@ -90,17 +90,7 @@ def nis_upper_one_sided(n_terms: int, confidence: float = 0.95, dim: int = MEAS_
     band's upper end, χ²⁻¹_dof(1 − α/2) / n)."""
     if n_terms <= 0:
         return float("nan")
-    return _chi_square_quantile(dim * n_terms, confidence) / n_terms
-
-
-def _chi_square_quantile(dof: int, p: float) -> float:
-    """χ²⁻¹_dof(p): without scipy for an even dof (the tracker's, dim = 2), through scipy (imported here,
-    not at start-up) for an odd one."""
-    if dof % 2 == 0:
-        return chi_square_quantile(dof, p)
-    from scipy.special import gammaincinv
-
-    return float(2.0 * gammaincinv(0.5 * dof, p))
+    return chi2_ppf(dim * n_terms, confidence) / n_terms
 
 
 def terms_of_band(upper: float, confidence: float = 0.95, max_terms: int = 20 * 400) -> int:
