@@ -446,7 +446,7 @@ class ClusteringParams(_Table):
     smoothing_beams: int = Field(5, ge=1, le=101, description="width (odd) of the binomial kernel of eq. 7")
     local_minima_filter: bool = Field(True, description="eq. 7: keep clusters holding a local minimum")
     min_points: int = Field(1, ge=1, le=10_000, description="smaller clusters are dropped (1: the paper)")
-    min_object_beams: int = Field(1, ge=1, le=10_000, description="a cluster none of whose points lies on a raw-scan "
+    min_object_beams: int = Field(2, ge=1, le=10_000, description="a cluster none of whose points lies on a raw-scan "
                                                                   "object (consecutive returns without a range jump "
                                                                   "over break_distance_m) of at least this many beams "
                                                                   "is dropped: a lone beam (a leg at range, a mixed "

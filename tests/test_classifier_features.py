@@ -331,9 +331,10 @@ def test_a_cluster_only_on_one_beam_objects_is_dropped_and_a_target_with_one_mov
     ranges[300] = 2.0  # the lone return between no returns
     moving = np.r_[100, 120, 125, 150:154, 158:162, 200, 255, 300]
     pts = np.stack([ranges[moving] * np.cos(a[moving]), ranges[moving] * np.sin(a[moving])], axis=1)
-    default = cluster_moving_points(pts, moving, ranges, 9.6, ClusteringParams(local_minima_filter=False),
-                                    angle_increment=INC)
-    assert default.beam_span.tolist() == [[100, 100], [120, 125], [150, 161], [200, 200], [255, 255], [300, 300]]
+    off = cluster_moving_points(pts, moving, ranges, 9.6,
+                                ClusteringParams(local_minima_filter=False, min_object_beams=1), angle_increment=INC)
+    assert off.beam_span.tolist() == [[100, 100], [120, 125], [150, 161], [200, 200], [255, 255], [300, 300]]
+    assert ClusteringParams().min_object_beams == 2  # on by default
     on = cluster_moving_points(pts, moving, ranges, 9.6,
                                ClusteringParams(local_minima_filter=False, min_object_beams=2), angle_increment=INC)
     assert on.beam_span.tolist() == [[150, 161], [255, 255]]

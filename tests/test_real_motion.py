@@ -24,7 +24,8 @@ BACKGROUND_FIX = ("background.free_space.stable_sigma_max_turn_deg=0.5", "backgr
 CONFIRMATION_FIX = ("background.pose_uncertainty.measured=true", "tracker.management.pose_error_sigmas=3")  # default
 MEMORY_FIX = ("background.static_memory.enabled=true",)  # default
 WITHOUT = ("background.pose_uncertainty.measured=false", "tracker.management.pose_error_sigmas=0",
-           "background.static_memory.enabled=false")  # none of the fixes
+           "background.static_memory.enabled=false",
+           "classifier.clustering.min_object_beams=1")  # none of the fixes (one-beam clusters kept, too)
 
 
 @functools.lru_cache(maxsize=4)
@@ -98,8 +99,11 @@ def test_a_blind_constant_velocity_guess_has_no_measured_pose_error() -> None:
                 (icp if out.moving.icp_used else blind).append(float(np.max(out.moving.pose_sigma)))
         return blind, icp
 
-    blind, icp = sigmas(())
+    # one-beam clusters kept: dropped (the default), fewer false tracks are verified, their bins not frozen, and
+    # ICP has the points it lacked in all but one of these scans, so that there is no blind frame to look at
+    kept = ("classifier.clustering.min_object_beams=1",)
+    blind, icp = sigmas(kept)
     assert len(blind) >= 20 and max(blind) == 0.0
     assert len(icp) >= 20 and min(icp) >= 0.01  # the ICP model's floor, or what the frame measured
-    blind_model, _ = sigmas(("background.pose_uncertainty.measured=false",))
+    blind_model, _ = sigmas((*kept, "background.pose_uncertainty.measured=false"))
     assert len(blind_model) >= 20 and min(blind_model) >= 0.05

@@ -477,8 +477,12 @@ def _mit_csail(sets: tuple[str, ...]) -> tuple[int, float, float]:
 
 
 def test_on_real_scans_the_memory_removes_moving_beams_and_confirmed_tracks_on_static_structure() -> None:
-    before = _mit_csail(OFF)
-    after = _mit_csail(ON)
+    # one-beam clusters kept (min_object_beams = 1): the default drops them, and then these scans give 2 confirmed
+    # tracks with the memory and without (moving beams a scan 7.11 -> 5.31): what the memory took here, dropping
+    # them takes too
+    kept = ("classifier.clustering.min_object_beams=1",)
+    before = _mit_csail(OFF + kept)
+    after = _mit_csail(ON + kept)
     print(f"mit-csail, first {FRAMES} scans: confirmed {before[0]} -> {after[0]}, moving beams a scan "
           f"{before[1]:.2f} -> {after[1]:.2f} (vetoed {after[2]:.2f})")
     assert before[2] == 0.0 and after[2] >= 1.0
