@@ -830,6 +830,14 @@ class ManagementParams(_Table):
                                                                   "nor kept (1 = off)")
     # a flood of clutter must not stall the tracker
     max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
+    # the counts above are frames: M-of-N, tentative_max_misses, confirmed_max_misses and standing_max_misses
+    # mean 0.32 s, 0.48 s, 0.24 s and 0.8 s at 12.5 Hz (the paper's S300, where they were chosen), half that
+    # at 25 Hz and 2.7 times that at 4.7 Hz; with a time base they keep their durations at any scan rate
+    timebase_hz: float = Field(0.0, ge=0, le=1000, description="the scan rate the frame counts of the "
+                                                                "confirmation rules and deletions are given "
+                                                                "for: they are scaled by the measured scan rate "
+                                                                "over this (management.at_scan_rate; 0 = off, "
+                                                                "counts in frames at any rate)")
 
     @model_validator(mode="after")
     def _speeds(self) -> ManagementParams:

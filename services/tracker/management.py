@@ -77,6 +77,14 @@ confirmation rules):
   a confirmed track; of two confirmed tracks within ``merge_distance`` of each other (one target, coalesced
   tracks), the one with more consecutive misses, on a tie the younger.
 
+- **Time base** (``timebase_hz``; 0 = off): the counts above are frames, which last as long as the scan
+  interval: 4 hits of 6 and 10 misses are 0.48 s and 0.8 s at 12.5 Hz, 0.24 s and 0.4 s at 25 Hz, 1.3 s and
+  2.1 s at 4.7 Hz. With a time base, the tracker measures the scan rate (the median of its recent scan
+  intervals) and :func:`at_scan_rate` scales every count by that rate over ``timebase_hz`` (rounded, at
+  least 1, M at most N), so that the windows and deletions keep the durations they have at the time base:
+  a fast scanner asks for more hits of a tentative track (the same 0.5 s of evidence) and coasts a
+  confirmed track as long in seconds, a slow one confirms and deletes on fewer frames.
+
 At most ``max_tracks`` tracks exist; initiation beyond it is refused (counted). Track ids increase from 1
 and are never reused. Everything is batched over tracks.
 """
@@ -84,13 +92,14 @@ and are never reused. Everything is batched over tracks.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import ConfirmationParams, ManagementParams
+from common.config import ConfirmationParams, ConfirmRule, ManagementParams
 from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import models
 
@@ -250,6 +259,54 @@ def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     holds = (table.evidence[:, :, None] == _KIND_ORDER).sum(axis=1) >= (min_fraction * hits)[:, None]
     last = holds.shape[1] - 1 - holds[:, ::-1].argmax(axis=1)
     return np.where(holds.any(axis=1), _KIND_ORDER[last], np.int8(UNFAMILIAR)).astype(np.int8)
+
+
+#: the confirmation rules of ConfirmationParams (each an M-of-N with its own counts)
+RULE_NAMES = ("familiar", "unfamiliar", "novel", "outlier", "static", "fleet_moving", "fleet_static", "fleet_novel")
+
+
+def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
+    """The rules of ``cfg`` at a scan rate of ``rate_hz`` (module docstring, "Time base"): with
+    ``cfg.timebase_hz`` > 0 every frame count (each rule's M and N, ``tentative_max_misses``,
+    ``confirmed_max_misses``, ``standing_max_misses``) times rate_hz / timebase_hz, rounded half up, at least
+    1, M at most N; ``cfg`` itself without a time base or a rate."""
+    if cfg.timebase_hz <= 0.0 or not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        return cfg
+    scale = rate_hz / cfg.timebase_hz
+
+    def count(frames: int) -> int:
+        return max(1, math.floor(frames * scale + 0.5))
+
+    def rule(r: ConfirmRule) -> ConfirmRule:
+        n = count(r.n)
+        return r.model_copy(update={"n": n, "m": min(n, count(r.m))})
+
+    conf = cfg.confirmation.model_copy(update={name: rule(getattr(cfg.confirmation, name)) for name in RULE_NAMES})
+    return cfg.model_copy(update={"confirmation": conf, "tentative_max_misses": count(cfg.tentative_max_misses),
+                                  "confirmed_max_misses": count(cfg.confirmed_max_misses),
+                                  "standing_max_misses": count(cfg.standing_max_misses)})
+
+
+def with_window(table: TrackTable, window: int) -> TrackTable:
+    """``table`` with per-frame windows (hits, categories, evidence, d2, structure) of the last ``window``
+    frames: the oldest frames dropped, or frames without a hit put before the oldest (the rules' N changed
+    with the scan rate, :func:`at_scan_rate`)."""
+    have = table.hits.shape[1]
+    if window == have:
+        return table
+    if window < have:
+        keep = slice(have - window, None)
+        return replace(table, hits=table.hits[:, keep].copy(), categories=table.categories[:, keep].copy(),
+                       evidence=table.evidence[:, keep].copy(), d2=table.d2[:, keep].copy(),
+                       structure=table.structure[:, keep].copy())
+    pad = window - have
+
+    def older(a: NDArray[Any], fill: Any) -> NDArray[Any]:
+        return np.concatenate([np.full((a.shape[0], pad), fill, a.dtype), a], axis=1)
+
+    return replace(table, hits=older(table.hits, False), categories=older(table.categories, NO_CLUSTER),
+                   evidence=older(table.evidence, NO_CLUSTER), d2=older(table.d2, np.nan),
+                   structure=older(table.structure, False))
 
 
 def travelled(table: TrackTable) -> F64:
