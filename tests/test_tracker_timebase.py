@@ -24,8 +24,9 @@ def _walker(k: int, rate_hz: float, speed: float = 1.0) -> np.ndarray:
     return np.array([1.0 + speed * k / rate_hz, 0.3 * speed * k / rate_hz])  # 1.04 m/s at speed 1
 
 
-def _timebase(hz: float) -> Params:
-    return Params().with_overrides({"tracker.management.timebase_hz": hz})
+def _timebase(hz: float, shorten: str = "none") -> Params:
+    return Params().with_overrides({"tracker.management.timebase_hz": hz,
+                                    "tracker.management.timebase_shorten": shorten})
 
 
 def test_the_frame_counts_scale_with_the_scan_rate() -> None:
@@ -36,10 +37,14 @@ def test_the_frame_counts_scale_with_the_scan_rate() -> None:
         assert (r.m, r.n) == (2 * r0.m, 2 * r0.n) and r.min_displacement_m == r0.min_displacement_m
     assert (fast.tentative_max_misses, fast.confirmed_max_misses, fast.standing_max_misses) == (6, 20, 20)
     assert fast.confirmation.window == 12
-    # mit-csail's 4.7 Hz: 4 of 6 (1.3 s) → 2 of 2 (0.43 s), 10 misses (2.1 s) → 4 (0.85 s)
-    slow = management.at_scan_rate(base, 4.7)
+    # below the time base (mit-csail's 4.7 Hz) the counts stay as given, unless timebase_shorten says so
+    assert management.at_scan_rate(base, 4.7) == base
+    both = _timebase(12.5, "all").tracker.management
+    slow = management.at_scan_rate(both, 4.7)  # 4 of 6 (1.3 s) → 2 of 2 (0.43 s), 10 misses (2.1 s) → 4 (0.85 s)
     assert (slow.confirmation.familiar.m, slow.confirmation.familiar.n) == (2, 2)
     assert (slow.tentative_max_misses, slow.confirmed_max_misses, slow.standing_max_misses) == (1, 4, 4)
+    deletion = management.at_scan_rate(_timebase(12.5, "deletion").tracker.management, 4.7)
+    assert deletion.confirmation == base.confirmation and deletion.confirmed_max_misses == 4
     # at the time base, and without one, the counts as given
     assert management.at_scan_rate(base, 12.5) == base
     off = Params().tracker.management
@@ -96,10 +101,11 @@ def _confirmed_after_s(rate_hz: float, params: Params, speed: float = 1.0) -> fl
 
 
 def test_a_slow_scanner_confirms_on_the_seconds_of_evidence_of_the_time_base() -> None:
-    # at 4.7 Hz 4 hits of 6 take 0.64 s; with the time base 2 of 2, and the 0.3 m of rule 3 (two steps of
-    # 0.22 m) decides: 0.43 s
+    # at 4.7 Hz 4 hits of 6 take 0.64 s; scaled down (timebase_shorten "all") 2 of 2, and the 0.3 m of rule 3
+    # (two steps of 0.22 m) decides: 0.43 s; by default the 4 hits are kept
     assert round(_confirmed_after_s(4.7, Params()), 2) == 0.64
-    assert round(_confirmed_after_s(4.7, _timebase(12.5)), 2) == 0.43
+    assert round(_confirmed_after_s(4.7, _timebase(12.5, "all")), 2) == 0.43
+    assert round(_confirmed_after_s(4.7, _timebase(12.5)), 2) == 0.64
     # at 25 Hz 4 of 6 is 0.12 s of evidence: a runner (2.1 m/s) is confirmed once it made its 0.3 m, 0.16 s;
     # with the time base 8 of 12 (0.28 s), as 4 of 6 are at 12.5 Hz
     assert round(_confirmed_after_s(25.0, Params(), 2.0), 2) == 0.16

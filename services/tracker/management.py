@@ -83,7 +83,10 @@ confirmation rules):
   intervals) and :func:`at_scan_rate` scales every count by that rate over ``timebase_hz`` (rounded, at
   least 1, M at most N), so that the windows and deletions keep the durations they have at the time base:
   a fast scanner asks for more hits of a tentative track (the same 0.5 s of evidence) and coasts a
-  confirmed track as long in seconds, a slow one confirms and deletes on fewer frames.
+  confirmed track as long in seconds. Below the time base the counts stay as given unless
+  ``timebase_shorten`` says otherwise: a slow scanner's fewer frames are less evidence (4 hits are 4
+  independent looks at a tentative track however long they take), so by default it keeps the frames, and
+  only ``timebase_shorten = "deletion"`` (or ``"all"``) shortens its deletions (or its M-of-N too).
 
 At most ``max_tracks`` tracks exist; initiation beyond it is refused (counted). Track ids increase from 1
 and are never reused. Everything is batched over tracks.
@@ -269,22 +272,27 @@ def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
     """The rules of ``cfg`` at a scan rate of ``rate_hz`` (module docstring, "Time base"): with
     ``cfg.timebase_hz`` > 0 every frame count (each rule's M and N, ``tentative_max_misses``,
     ``confirmed_max_misses``, ``standing_max_misses``) times rate_hz / timebase_hz, rounded half up, at least
-    1, M at most N; ``cfg`` itself without a time base or a rate."""
+    1, M at most N; below the time base only the counts ``timebase_shorten`` names ("none": none, the counts
+    given; "deletion": the three deletions; "all"); ``cfg`` itself without a time base or a rate."""
     if cfg.timebase_hz <= 0.0 or not (math.isfinite(rate_hz) and rate_hz > 0.0):
         return cfg
     scale = rate_hz / cfg.timebase_hz
+    # below the time base (a slower scanner) only what ``timebase_shorten`` names is scaled down
+    confirm_scale = scale if cfg.timebase_shorten == "all" else max(scale, 1.0)
+    delete_scale = scale if cfg.timebase_shorten in ("all", "deletion") else max(scale, 1.0)
 
-    def count(frames: int) -> int:
-        return max(1, math.floor(frames * scale + 0.5))
+    def count(frames: int, by: float) -> int:
+        return max(1, math.floor(frames * by + 0.5))
 
     def rule(r: ConfirmRule) -> ConfirmRule:
-        n = count(r.n)
-        return r.model_copy(update={"n": n, "m": min(n, count(r.m))})
+        n = count(r.n, confirm_scale)
+        return r.model_copy(update={"n": n, "m": min(n, count(r.m, confirm_scale))})
 
     conf = cfg.confirmation.model_copy(update={name: rule(getattr(cfg.confirmation, name)) for name in RULE_NAMES})
-    return cfg.model_copy(update={"confirmation": conf, "tentative_max_misses": count(cfg.tentative_max_misses),
-                                  "confirmed_max_misses": count(cfg.confirmed_max_misses),
-                                  "standing_max_misses": count(cfg.standing_max_misses)})
+    return cfg.model_copy(update={
+        "confirmation": conf, "tentative_max_misses": count(cfg.tentative_max_misses, delete_scale),
+        "confirmed_max_misses": count(cfg.confirmed_max_misses, delete_scale),
+        "standing_max_misses": count(cfg.standing_max_misses, delete_scale)})
 
 
 def with_window(table: TrackTable, window: int) -> TrackTable:
