@@ -838,10 +838,11 @@ class ManagementParams(_Table):
                                                                 "for: they are scaled by the measured scan rate "
                                                                 "over this (management.at_scan_rate; 0 = off, "
                                                                 "counts in frames at any rate)")
-    timebase_shorten: Literal["none", "deletion", "all"] = Field(
+    timebase_shorten: Literal["none", "confirmed", "deletion", "all"] = Field(
         "none", description="below the time base the counts are kept as given (none: fewer frames are less "
                             "evidence, and a slow scanner confirms and deletes on the frames of the time base), "
-                            "or the deletions (deletion) or every count (all) scaled down too")
+                            "or the confirmed tracks' deletions (confirmed: confirmed_max_misses and "
+                            "standing_max_misses), every deletion (deletion) or every count (all) scaled down too")
 
     @model_validator(mode="after")
     def _speeds(self) -> ManagementParams:

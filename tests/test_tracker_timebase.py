@@ -45,6 +45,10 @@ def test_the_frame_counts_scale_with_the_scan_rate() -> None:
     assert (slow.tentative_max_misses, slow.confirmed_max_misses, slow.standing_max_misses) == (1, 4, 4)
     deletion = management.at_scan_rate(_timebase(12.5, "deletion").tracker.management, 4.7)
     assert deletion.confirmation == base.confirmation and deletion.confirmed_max_misses == 4
+    assert deletion.tentative_max_misses == 1
+    coast = management.at_scan_rate(_timebase(12.5, "confirmed").tracker.management, 4.7)
+    assert coast.confirmation == base.confirmation and coast.tentative_max_misses == 3
+    assert (coast.confirmed_max_misses, coast.standing_max_misses) == (4, 4)
     # at the time base, and without one, the counts as given
     assert management.at_scan_rate(base, 12.5) == base
     off = Params().tracker.management
@@ -111,3 +115,26 @@ def test_a_slow_scanner_confirms_on_the_seconds_of_evidence_of_the_time_base() -
     assert round(_confirmed_after_s(25.0, Params(), 2.0), 2) == 0.16
     assert round(_confirmed_after_s(25.0, _timebase(12.5), 2.0), 2) == 0.28
     assert _confirmed_after_s(12.5, Params()) == _confirmed_after_s(12.5, _timebase(12.5))
+
+
+def _coasts_s(rate_hz: float, params: Params) -> float:
+    """A target walks 3 s and vanishes: how long its confirmed track coasts before it is deleted."""
+    stage = TrackerStage(params)
+    walk = round(3.0 * rate_hz)
+    for k in range(walk):
+        tracks, _ = stage.on_clusters(_clusters(k, _walker(k, rate_hz), rate_hz))
+    assert tracks.confirmed.tolist() == [True]
+    for k in range(walk, walk + 40):
+        tracks, _ = stage.on_clusters(_clusters(k, np.zeros((0, 2)), rate_hz))
+        if not tracks.ids.size:
+            return (k - walk + 1) / rate_hz
+    return float("inf")
+
+
+def test_a_slow_scanner_coasts_a_lost_target_as_long_in_seconds_with_timebase_shorten_confirmed() -> None:
+    # at 4.7 Hz (mit-csail) 10 misses are 2.1 s of coasting, in which the prediction's gate grows over the
+    # scene; with "confirmed" 4 misses, 0.85 s (0.8 s at 12.5 Hz), and the tentative rules stay as given
+    assert round(_coasts_s(4.7, Params()), 2) == 2.13
+    assert round(_coasts_s(4.7, _timebase(12.5, "confirmed")), 2) == 0.85
+    assert round(_coasts_s(4.7, _timebase(12.5)), 2) == 2.13  # "none": the frames as given
+    assert _coasts_s(12.5, Params()) == _coasts_s(12.5, _timebase(12.5, "confirmed")) == 0.8

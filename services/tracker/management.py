@@ -273,13 +273,15 @@ def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
     ``cfg.timebase_hz`` > 0 every frame count (each rule's M and N, ``tentative_max_misses``,
     ``confirmed_max_misses``, ``standing_max_misses``) times rate_hz / timebase_hz, rounded half up, at least
     1, M at most N; below the time base only the counts ``timebase_shorten`` names ("none": none, the counts
-    given; "deletion": the three deletions; "all"); ``cfg`` itself without a time base or a rate."""
+    given; "confirmed": the confirmed tracks' two deletions; "deletion": the three deletions; "all");
+    ``cfg`` itself without a time base or a rate."""
     if cfg.timebase_hz <= 0.0 or not (math.isfinite(rate_hz) and rate_hz > 0.0):
         return cfg
     scale = rate_hz / cfg.timebase_hz
     # below the time base (a slower scanner) only what ``timebase_shorten`` names is scaled down
     confirm_scale = scale if cfg.timebase_shorten == "all" else max(scale, 1.0)
     delete_scale = scale if cfg.timebase_shorten in ("all", "deletion") else max(scale, 1.0)
+    coast_scale = scale if cfg.timebase_shorten != "none" else max(scale, 1.0)  # the confirmed tracks'
 
     def count(frames: int, by: float) -> int:
         return max(1, math.floor(frames * by + 0.5))
@@ -291,8 +293,8 @@ def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
     conf = cfg.confirmation.model_copy(update={name: rule(getattr(cfg.confirmation, name)) for name in RULE_NAMES})
     return cfg.model_copy(update={
         "confirmation": conf, "tentative_max_misses": count(cfg.tentative_max_misses, delete_scale),
-        "confirmed_max_misses": count(cfg.confirmed_max_misses, delete_scale),
-        "standing_max_misses": count(cfg.standing_max_misses, delete_scale)})
+        "confirmed_max_misses": count(cfg.confirmed_max_misses, coast_scale),
+        "standing_max_misses": count(cfg.standing_max_misses, coast_scale)})
 
 
 def with_window(table: TrackTable, window: int) -> TrackTable:
