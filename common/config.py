@@ -433,6 +433,14 @@ class BackgroundParams(_Table):
     static_memory: StaticMemoryParams = StaticMemoryParams()
     geometry_tol: float = Field(1e-6, ge=0, le=1, description="an angle_min / angle_increment change beyond this "
                                                               "resets the map (rad)")
+    # eq. 6's weights and the freeze hold count scans: a bin's weight falls from w_init to w_min in 0.8 s at
+    # 12.5 Hz but in 0.4 s at 25 Hz, so a fast scanner absorbs a standing target in half the time
+    timebase_hz: float = Field(0.0, ge=0, le=1000, description="the scan rate the scan counts of eq. 6 (w_init, "
+                                                                "w_max, w_no_return) and freeze_hold_frames are "
+                                                                "given for: above it they are scaled by the "
+                                                                "measured scan rate over this, so that they last "
+                                                                "as long (pipeline.at_scan_rate; 0 = off; below "
+                                                                "it they stay as given)")
 
 
 # --------------------------------------------------------------------------- classifier (sections II–III)

@@ -1,4 +1,5 @@
-"""The time base of the management rules (tracker.management.timebase_hz; management.py, "Time base")."""
+"""The time base of the frame counts: tracker.management.timebase_hz (management.py, "Time base") and
+background.timebase_hz (services/background/pipeline.py, at_scan_rate)."""
 
 from __future__ import annotations
 
@@ -138,3 +139,35 @@ def test_a_slow_scanner_coasts_a_lost_target_as_long_in_seconds_with_timebase_sh
     assert round(_coasts_s(4.7, _timebase(12.5, "confirmed")), 2) == 0.85
     assert round(_coasts_s(4.7, _timebase(12.5)), 2) == 2.13  # "none": the frames as given
     assert _coasts_s(12.5, Params()) == _coasts_s(12.5, _timebase(12.5, "confirmed")) == 0.8
+
+
+def _absorbed_after_s(rate_hz: float, params: Params) -> float:
+    """A person (a disc of 0.25 m) appears standing before the stationary scanner of the background tests
+    and stays, never verified: how long its beams stay moving before eq. 6 absorbs them (s)."""
+    from services.background.pipeline import BackgroundStage
+    from tests.test_background_pipeline import PILLARS, cast, scan_msg
+
+    stage = BackgroundStage(params.with_overrides({"background.registration.enabled": False}))
+    pose, first = np.zeros(3), round(2.0 * rate_hz)
+    for k in range(first + round(4.0 * rate_hz)):
+        discs = PILLARS + ([(4.0, 0.0, 0.25)] if k >= first else [])
+        m = stage.on_scan(scan_msg(k, cast(pose, discs), stamp=k / rate_hz))
+        if k > first and np.count_nonzero(m.moving) <= 2:  # its edge beam may stay
+            return (k - first) / rate_hz
+    return float("inf")
+
+
+def test_a_fast_scanner_absorbs_a_standing_target_as_late_in_seconds_with_the_background_time_base() -> None:
+    from services.background.pipeline import at_scan_rate
+
+    base = Params().with_overrides({"background.timebase_hz": 12.5}).background
+    fast = at_scan_rate(base, 25.0)
+    assert (fast.attenuation.w_init, fast.attenuation.w_max, fast.attenuation.w_no_return) == (20, 40, 4)
+    assert fast.attenuation.w_min == 1 and fast.verified.freeze_hold_frames == 8
+    assert at_scan_rate(base, 10.0) is base and at_scan_rate(Params().background, 25.0) is Params().background
+    on = Params().with_overrides({"background.timebase_hz": 12.5})
+    at_12 = _absorbed_after_s(12.5, Params())
+    assert at_12 == _absorbed_after_s(12.5, on) == 1.52  # the wall behind it at w_max = 20: 19 frames
+    # at 25 Hz in frames the weights run down in half the seconds; with the time base as at 12.5 Hz
+    assert abs(_absorbed_after_s(25.0, Params()) - at_12 / 2) <= 0.08
+    assert abs(_absorbed_after_s(25.0, on) - at_12) <= 0.08
