@@ -433,6 +433,14 @@ class BackgroundParams(_Table):
     static_memory: StaticMemoryParams = StaticMemoryParams()
     geometry_tol: float = Field(1e-6, ge=0, le=1, description="an angle_min / angle_increment change beyond this "
                                                               "resets the map (rad)")
+    # eq. 6's weights and the freeze hold count scans: a bin's weight falls from w_init to w_min in 0.8 s at
+    # 12.5 Hz but in 0.4 s at 25 Hz, so a fast scanner absorbs a standing target in half the time
+    timebase_hz: float = Field(0.0, ge=0, le=1000, description="the scan rate the scan counts of eq. 6 (w_init, "
+                                                                "w_max, w_no_return) and freeze_hold_frames are "
+                                                                "given for: above it they are scaled by the "
+                                                                "measured scan rate over this, so that they last "
+                                                                "as long (pipeline.at_scan_rate; 0 = off; below "
+                                                                "it they stay as given)")
 
 
 # --------------------------------------------------------------------------- classifier (sections II–III)
@@ -830,6 +838,19 @@ class ManagementParams(_Table):
                                                                   "nor kept (1 = off)")
     # a flood of clutter must not stall the tracker
     max_tracks: int = Field(200, ge=1, le=100_000, description="no new tracks beyond this many")
+    # the counts above are frames: M-of-N, tentative_max_misses, confirmed_max_misses and standing_max_misses
+    # mean 0.32 s, 0.48 s, 0.24 s and 0.8 s at 12.5 Hz (the paper's S300, where they were chosen), half that
+    # at 25 Hz and 2.7 times that at 4.7 Hz; with a time base they keep their durations at any scan rate
+    timebase_hz: float = Field(0.0, ge=0, le=1000, description="the scan rate the frame counts of the "
+                                                                "confirmation rules and deletions are given "
+                                                                "for: they are scaled by the measured scan rate "
+                                                                "over this (management.at_scan_rate; 0 = off, "
+                                                                "counts in frames at any rate)")
+    timebase_shorten: Literal["none", "confirmed", "deletion", "all"] = Field(
+        "none", description="below the time base the counts are kept as given (none: fewer frames are less "
+                            "evidence, and a slow scanner confirms and deletes on the frames of the time base), "
+                            "or the confirmed tracks' deletions (confirmed: confirmed_max_misses and "
+                            "standing_max_misses), every deletion (deletion) or every count (all) scaled down too")
 
     @model_validator(mode="after")
     def _speeds(self) -> ManagementParams:
