@@ -400,8 +400,11 @@ def test_running_classifier_refuses_and_counts_a_spoofed_model(router: Router, t
                                      lambda s: stats.append(schema.decode(s.payload.to_bytes(), schema.Stats)))
     try:
         wait_for(lambda: bool(stats), 30, "the classifier's stats")
-        r1 = session.declare_publisher("artrack/r1/classifier/model")
-        r2 = session.declare_publisher("artrack/r2/classifier/model")
+        # blocking, as the classifier's own model publisher: the huge model is fragmented, and a put that may
+        # be dropped under congestion (Zenoh's default for data) would be lost in a full transmission queue
+        block = zenoh.CongestionControl.BLOCK
+        r1 = session.declare_publisher("artrack/r1/classifier/model", congestion_control=block)
+        r2 = session.declare_publisher("artrack/r2/classifier/model", congestion_control=block)
         wait_for(lambda: r2.matching_status.matching and r1.matching_status.matching, 10, "the fleet subscriber")
         r2.put(schema.encode(make_model("r2", 5, 4, seed=1)))
         wait_for(lambda: stats[-1].extra.get("view_origins") == {"r2": 4}, 10, "r2's model in the view")
