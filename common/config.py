@@ -766,8 +766,12 @@ class ConfirmationParams(_Table):
     @property
     def window(self) -> int:
         """Frames of history a track keeps: the longest N of the rules."""
-        return max(self.familiar.n, self.unfamiliar.n, self.novel.n, self.outlier.n, self.static.n,
-                   self.fleet_moving.n, self.fleet_static.n, self.fleet_novel.n)
+        return max(getattr(self, name).n for name in CONFIRM_RULES)
+
+
+#: the fields of ConfirmationParams that are confirmation rules, each an M-of-N of its own
+CONFIRM_RULES: tuple[str, ...] = tuple(name for name, f in ConfirmationParams.model_fields.items()
+                                       if f.annotation is ConfirmRule)
 
 
 class ReacquireParams(_Table):

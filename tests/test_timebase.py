@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from common import schema
-from common.config import Params
+from common.config import CONFIRM_RULES, Params
 from services.tracker import management
 from services.tracker.pipeline import TrackerStage
 
@@ -33,7 +33,7 @@ def _timebase(hz: float, shorten: str = "none") -> Params:
 def test_the_frame_counts_scale_with_the_scan_rate() -> None:
     base = _timebase(12.5).tracker.management
     fast = management.at_scan_rate(base, 25.0)
-    for name in management.RULE_NAMES:  # every rule: 4 of 6 → 8 of 12 (the fleet's 3 of 4 → 6 of 8)
+    for name in CONFIRM_RULES:  # every rule: 4 of 6 → 8 of 12 (the fleet's 3 of 4 → 6 of 8)
         r0, r = getattr(base.confirmation, name), getattr(fast.confirmation, name)
         assert (r.m, r.n) == (2 * r0.m, 2 * r0.n) and r.min_displacement_m == r0.min_displacement_m
     assert (fast.tentative_max_misses, fast.confirmed_max_misses, fast.standing_max_misses) == (6, 20, 20)

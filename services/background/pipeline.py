@@ -50,6 +50,7 @@ from common import schema
 from common.config import BackgroundParams, MotionSigma, OdometryParams, Params
 from common.geometry import column_pairs, compose, relative, wrap_angle
 from common.scan_order import DROPPED, RESTART, ScanOrder
+from common.scan_rate import ScanRate, scaled_count
 from services.background.attenuation import (
     BackgroundMap,
     FrameResult,
@@ -71,10 +72,6 @@ F64 = NDArray[np.float64]
 ODOM_SOURCES = ("odom", "interpolated", "extrapolated", "icp_only")
 #: Odometry is extrapolated with its velocity over at least this long (OdometryBuffer.pose_at).
 EXTRAPOLATION_BASELINE_S = 0.1
-#: scan intervals the scan rate of the time base is the median of, and the relative change of that rate that
-#: rescales the scan counts (a steady scanner's jitter does not; the tracker's are the same)
-RATE_INTERVALS = 25
-RATE_TOLERANCE = 0.02
 
 
 class OdometryBuffer:
@@ -191,8 +188,7 @@ class BackgroundStage:
         self.odom_sources: Counter[str] = Counter()
         self._last_stamp = -math.inf
         self._dt = math.nan  # stamp of this scan minus the previous one's
-        self._intervals: list[float] = []  # the last scan intervals (s), for the time base (at_scan_rate)
-        self._rate_hz = 0.0  # the scan rate self.config is scaled to (0: not yet)
+        self._scan_rate = ScanRate()  # for the time base (at_scan_rate)
         self._last_seq: int | None = None
         self.order = ScanOrder(self.params.limits.max_late_frames)
         self._last_odom: F64 | None = None
@@ -500,18 +496,13 @@ class BackgroundStage:
 
     def _follow_scan_rate(self) -> None:
         """With a time base (``background.timebase_hz``), the scan counts of eq. 6 and the freeze at the scan
-        rate measured (:func:`at_scan_rate`): the median of the last RATE_INTERVALS intervals, rescaled when it
-        moves by more than RATE_TOLERANCE (as the tracker's, services/tracker/pipeline.py)."""
+        rate measured (:func:`at_scan_rate`, common/scan_rate.py)."""
         base = self.params.background
-        if base.timebase_hz <= 0.0 or not (math.isfinite(self._dt) and self._dt > 0.0):
+        if base.timebase_hz <= 0.0:
             return
-        self._intervals.append(self._dt)
-        del self._intervals[:-RATE_INTERVALS]
-        rate = 1.0 / float(np.median(self._intervals))
-        if self._rate_hz > 0.0 and abs(rate - self._rate_hz) <= RATE_TOLERANCE * self._rate_hz:
-            return
-        self._rate_hz = rate
-        self.config = at_scan_rate(base, rate)
+        rate = self._scan_rate.update(self._dt)
+        if rate is not None:
+            self.config = at_scan_rate(base, rate)
 
     def _plausible(self, delta: F64, max_speed_mps: float, max_turn_dps: float) -> bool:
         """Whether the motion ``delta`` over this scan's interval is within a speed and turn rate (0 = no
@@ -662,15 +653,12 @@ def at_scan_rate(config: BackgroundParams, rate_hz: float) -> BackgroundParams:
     if config.timebase_hz <= 0.0 or not (math.isfinite(rate_hz) and rate_hz > config.timebase_hz):
         return config
     scale = rate_hz / config.timebase_hz
-
-    def count(frames: int) -> int:
-        return max(1, math.floor(frames * scale + 0.5))
-
     a, v = config.attenuation, config.verified
     return config.model_copy(update={
-        "attenuation": a.model_copy(update={"w_init": count(a.w_init), "w_max": count(a.w_max),
-                                            "w_no_return": count(a.w_no_return)}),
-        "verified": v.model_copy(update={"freeze_hold_frames": count(v.freeze_hold_frames)})})
+        "attenuation": a.model_copy(update={"w_init": scaled_count(a.w_init, scale),
+                                            "w_max": scaled_count(a.w_max, scale),
+                                            "w_no_return": scaled_count(a.w_no_return, scale)}),
+        "verified": v.model_copy(update={"freeze_hold_frames": scaled_count(v.freeze_hold_frames, scale)})})
 
 
 def motion_sigma(delta: F64, model: MotionSigma) -> F64:

@@ -102,7 +102,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.config import ConfirmationParams, ConfirmRule, ManagementParams
+from common.config import CONFIRM_RULES, ConfirmationParams, ConfirmRule, ManagementParams
+from common.scan_rate import scaled_count
 from common.schema import FAMILIAR, FLEET_MOVING, FLEET_NOVEL, FLEET_STATIC, NOVEL, OUTLIER, STATIC, UNFAMILIAR
 from services.tracker import models
 
@@ -264,10 +265,6 @@ def track_evidence(table: TrackTable, min_fraction: float) -> NDArray[np.int8]:
     return np.where(holds.any(axis=1), _KIND_ORDER[last], np.int8(UNFAMILIAR)).astype(np.int8)
 
 
-#: the confirmation rules of ConfirmationParams (each an M-of-N with its own counts)
-RULE_NAMES = ("familiar", "unfamiliar", "novel", "outlier", "static", "fleet_moving", "fleet_static", "fleet_novel")
-
-
 def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
     """The rules of ``cfg`` at a scan rate of ``rate_hz`` (module docstring, "Time base"): with
     ``cfg.timebase_hz`` > 0 every frame count (each rule's M and N, ``tentative_max_misses``,
@@ -283,18 +280,15 @@ def at_scan_rate(cfg: ManagementParams, rate_hz: float) -> ManagementParams:
     delete_scale = scale if cfg.timebase_shorten in ("all", "deletion") else max(scale, 1.0)
     coast_scale = scale if cfg.timebase_shorten != "none" else max(scale, 1.0)  # the confirmed tracks'
 
-    def count(frames: int, by: float) -> int:
-        return max(1, math.floor(frames * by + 0.5))
-
     def rule(r: ConfirmRule) -> ConfirmRule:
-        n = count(r.n, confirm_scale)
-        return r.model_copy(update={"n": n, "m": min(n, count(r.m, confirm_scale))})
+        n = scaled_count(r.n, confirm_scale)
+        return r.model_copy(update={"n": n, "m": min(n, scaled_count(r.m, confirm_scale))})
 
-    conf = cfg.confirmation.model_copy(update={name: rule(getattr(cfg.confirmation, name)) for name in RULE_NAMES})
+    conf = cfg.confirmation.model_copy(update={name: rule(getattr(cfg.confirmation, name)) for name in CONFIRM_RULES})
     return cfg.model_copy(update={
-        "confirmation": conf, "tentative_max_misses": count(cfg.tentative_max_misses, delete_scale),
-        "confirmed_max_misses": count(cfg.confirmed_max_misses, coast_scale),
-        "standing_max_misses": count(cfg.standing_max_misses, coast_scale)})
+        "confirmation": conf, "tentative_max_misses": scaled_count(cfg.tentative_max_misses, delete_scale),
+        "confirmed_max_misses": scaled_count(cfg.confirmed_max_misses, coast_scale),
+        "standing_max_misses": scaled_count(cfg.standing_max_misses, coast_scale)})
 
 
 def with_window(table: TrackTable, window: int) -> TrackTable:

@@ -33,12 +33,8 @@ from numpy.typing import NDArray
 from common import schema
 from common.config import Params
 from common.scan_order import DROPPED, ScanOrder
+from common.scan_rate import ScanRate
 from services.tracker import imm, jpda, management, measurement, metrics, models
-
-#: scan intervals the scan rate of the time base is the median of, and the relative change of that rate that
-#: rescales the management rules (a steady scanner's jitter does not)
-RATE_INTERVALS = 25
-RATE_TOLERANCE = 0.02
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -92,8 +88,7 @@ class TrackerStage:
         #: ids below this may be issued (None: any; the service sets it to what its state file reserved)
         self.id_stop: int | None = None
         self._last_stamp: float | None = None
-        self._intervals: list[float] = []  # the last scan intervals (s), for the time base (management.py)
-        self._rate_hz = 0.0  # the scan rate the counts of self.config.management are scaled to (0: not yet)
+        self._scan_rate = ScanRate()  # for the time base (management.at_scan_rate)
         self._seq = 0
         self.order = ScanOrder(self.params.limits.max_late_frames)
         self._nis = metrics.NisWindow(self.config.nis_window, self.config.nis_confidence)
@@ -210,18 +205,14 @@ class TrackerStage:
         return stamp, dt
 
     def follow_scan_rate(self, dt: float | None) -> None:
-        """With a time base (``management.timebase_hz``), the management rules at the scan rate measured: the
-        median of the last RATE_INTERVALS scan intervals; rescaled (and the track windows resized) when it
-        moves by more than RATE_TOLERANCE (management.py, "Time base")."""
+        """With a time base (``management.timebase_hz``), the management rules at the scan rate measured
+        (common/scan_rate.py), and the track windows resized with them (management.py, "Time base")."""
         base = self.params.tracker.management
-        if base.timebase_hz <= 0.0 or dt is None or not (math.isfinite(dt) and dt > 0.0):
+        if base.timebase_hz <= 0.0:
             return
-        self._intervals.append(dt)
-        del self._intervals[:-RATE_INTERVALS]
-        rate = 1.0 / float(np.median(self._intervals))
-        if self._rate_hz > 0.0 and abs(rate - self._rate_hz) <= RATE_TOLERANCE * self._rate_hz:
+        rate = self._scan_rate.update(dt)
+        if rate is None:
             return
-        self._rate_hz = rate
         mc = management.at_scan_rate(base, rate)
         self.config = self.config.model_copy(update={"management": mc})
         self.tracks = management.with_window(self.tracks, mc.confirmation.window)
